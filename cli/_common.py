@@ -1,0 +1,69 @@
+"""What both command-line tools share: the error edge, output helpers, shared options.
+
+The CLIs only parse arguments, call the Python API and format results (the sqlite-utils model).
+Every user-facing failure is a `LegoError` or `LegoGraphError`; `ErrorHandlingGroup` turns it into
+``Error: ...`` on stderr and exit code 2, once, here. Diagnostics go to stderr so stdout stays
+pipeable; ``--json`` output goes to stdout. Import heavy modules (torch) inside command bodies so
+``--help`` stays fast and ``lego-query`` never needs torch.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from typing import Annotated, Any
+
+import typer
+from typer.core import TyperGroup
+
+from lego.errors import LegoError
+from lego_graph.errors import LegoGraphError
+
+__all__ = ["ErrorHandlingGroup", "new_app", "fail", "print_json", "err_console", "JsonOpt", "QuietOpt"]
+
+JsonOpt = Annotated[bool, typer.Option("--json", help="Print machine-readable JSON on stdout.")]
+QuietOpt = Annotated[bool, typer.Option("--quiet", "-q", help="No progress output.")]
+
+
+def err_console():
+    from rich.console import Console
+
+    return Console(stderr=True)
+
+
+def fail(message: str, code: int = 2) -> None:
+    """Print ``Error: message`` on stderr and exit with `code`."""
+    typer.echo(f"Error: {message}", err=True)
+    raise typer.Exit(code)
+
+
+class ErrorHandlingGroup(TyperGroup):
+    """A Typer group that reports the project's exceptions as ``Error: ...`` with exit code 2."""
+
+    def invoke(self, ctx):
+        try:
+            return super().invoke(ctx)
+        except (LegoError, LegoGraphError) as exc:
+            fail(str(exc))
+        except FileNotFoundError as exc:
+            fail(f"{exc.strerror}: {exc.filename}")
+
+
+def new_app(help: str) -> typer.Typer:
+    return typer.Typer(
+        cls=ErrorHandlingGroup, help=help, no_args_is_help=True, add_completion=False,
+        pretty_exceptions_enable=False, rich_markup_mode=None,
+    )
+
+
+def print_json(obj: Any) -> None:
+    """Write `obj` as JSON on stdout (numpy scalars and arrays converted)."""
+
+    def default(o):
+        if hasattr(o, "tolist"):
+            return o.tolist()
+        if hasattr(o, "__fspath__"):
+            return str(o)
+        raise TypeError(f"cannot serialise {type(o).__name__}")
+
+    sys.stdout.write(json.dumps(obj, default=default, indent=2) + "\n")

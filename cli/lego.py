@@ -1,0 +1,21 @@
+"""`lego`: the trainer's command line (synth, render, inspect, build, demo, eval, ...).
+
+Each command group lives in its own module with a ``register(app)`` function; this file only joins
+them.
+"""
+
+from __future__ import annotations
+
+from lego_cli._common import new_app
+
+app = new_app("LEGO trainer: multi-view images -> leveled, language-grounded 3D scene graph.")
+
+# One line per command module: `from lego_cli import <module>; <module>.register(app)`.
+
+
+def main() -> None:
+    app()
+
+
+if __name__ == "__main__":
+    main()

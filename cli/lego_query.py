@@ -1,0 +1,21 @@
+"""`lego-query`: the scene-graph database and query engine's command line.
+
+Never imports torch: it runs on an install without the trainer's dependencies. Each command group
+lives in its own module with a ``register(app)`` function; this file only joins them.
+"""
+
+from __future__ import annotations
+
+from lego_cli._common import new_app
+
+app = new_app("Query and manage LEGO scene-graph databases.")
+
+# One line per command module: `from lego_cli import <module>; <module>.register(app)`.
+
+
+def main() -> None:
+    app()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,1 @@
+"""Rendering of Gaussian fields: the CPU reference rasterizer, the gsplat backend, contributions."""
