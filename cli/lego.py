@@ -10,7 +10,11 @@ from lego_cli._common import new_app
 
 app = new_app("LEGO trainer: multi-view images -> leveled, language-grounded 3D scene graph.")
 
-# One line per command module: `from lego_cli import <module>; <module>.register(app)`.
+# One line per command module: `from lego_cli import <module>; <module>.register(app)`; evaluation
+# commands register on `eval_app` instead.
+from lego_cli._eval import eval_app  # noqa: E402
+
+app.add_typer(eval_app, name="eval")
 
 
 def main() -> None:
