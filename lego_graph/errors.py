@@ -23,6 +23,7 @@ __all__ = [
     "EncoderUnavailable",
     "DimensionMismatch",
     "ParseError",
+    "ModelError",
 ]
 
 
@@ -87,3 +88,7 @@ class DimensionMismatch(LegoGraphError):
 
 class ParseError(LegoGraphError):
     """A query text cannot be parsed into a chain."""
+
+
+class ModelError(EncoderUnavailable):
+    """A model directory (ONNX text encoder) is missing files or has the wrong inputs/outputs."""
