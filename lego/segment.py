@@ -1,21 +1,54 @@
-"""`SegmentTree`: the nested segments of a scene (output of the segmentation stage, Sec 3.2).
+"""`SegmentTree`: the nested segments of a scene, and `build_tree`, the top-down recursive HDBSCAN
+that makes it ("Hierarchical Scene Segmentation", Sec 3.2).
 
 Level convention (as in lego.levels and the database): level 0 is the root (the whole scene);
 levels 1..L are the structural levels, 1 the coarsest. Every node holds the sorted ids of its
 Gaussians; a child's Gaussians are a subset of its parent's, and siblings are disjoint.
+
+`build_tree` follows the paper: starting from the root, the children of a level-(k-1) node are the
+HDBSCAN clusters (the `hdbscan` package) of its Gaussians on their level-k features f_k, recursively
+until level L. Where the paper is silent (choices measured by ``bench/bench_tree.py`` and
+``lego eval segments``):
+
+- **Features are L2-normalised** per level before clustering (Euclidean distance on the unit sphere
+  is monotone in cosine, the similarity the contrastive loss shapes).
+- **Who enters clustering**: the Gaussians in `include` (by default all; the pipeline passes
+  `segmentable_gaussians`: seen by at least one training view and opaque enough). The root holds
+  every Gaussian of the scene; the excluded ones stay in the root only (their features were never
+  trained, so any cluster they joined would be noise).
+- **Noise joins its nearest cluster** (highest cosine to the cluster's normalised mean), so the
+  children of a node partition it and every level is a partition of the clustered Gaussians (which
+  the graph stage and the per-level metrics want). HDBSCAN labels boundary Gaussians, whose rendered
+  features blend two entities, as noise more often than a segment would lose them.
+- **A node that does not split** (fewer than two clusters, or too small to hold two) gets no
+  children: it is a leaf, and `SegmentTree.labels` reports it at every deeper level (recursion
+  "until level L or no split").
+- **Minimum cluster size** is relative to the parent (``min_cluster_fraction`` of the clustered
+  points) with an absolute floor (``min_cluster_size``); ``allow_single_cluster`` lets HDBSCAN answer
+  "one cluster" for a node without parts instead of cutting a blob into density fragments, and
+  ``cluster_selection_epsilon`` (distance on the unit sphere) merges clusters closer than it.
+- **Large parents**: HDBSCAN runs on a random sample of ``max_points`` Gaussians and the rest join
+  the nearest cluster mean, so a million Gaussians finish in minutes.
 """
 
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
 
-from lego.errors import RunDirError
+from lego.errors import ConfigError, RunDirError
 
-__all__ = ["SegmentNode", "SegmentTree"]
+if TYPE_CHECKING:
+    from lego.render.contributions import Contributions
+
+__all__ = ["SegmentNode", "SegmentTree", "TreeConfig", "build_tree", "segmentable_gaussians", "TREE_FILE"]
+
+TREE_FILE = "segment_tree.npz"  # name of the tree in a run directory (with segment_tree.json beside it)
 
 _FORMAT = "lego-segment-tree/1"
 
@@ -96,3 +129,136 @@ class SegmentTree:
         except (OSError, ValueError, KeyError, TypeError) as exc:
             raise RunDirError(f"cannot read segment tree {path}: {exc}") from None
         return cls(nodes, int(meta["n_gaussians"]))
+
+
+@dataclass
+class TreeConfig:
+    """Settings of `build_tree` (see the module docstring for what each choice means)."""
+
+    min_cluster_fraction: float = 0.02  # minimum cluster size, relative to the clustered parent
+    min_cluster_size: int = 10  # absolute floor of the minimum cluster size
+    min_samples: int | None = 5  # HDBSCAN's density smoothing (None = the minimum cluster size)
+    cluster_selection_epsilon: float = 0.3  # merge clusters closer than this on the unit sphere
+    allow_single_cluster: bool = True
+    max_points: int = 20_000  # parents larger than this cluster a random sample of this size
+    seed: int = 0
+
+    def validate(self) -> None:
+        if not 0.0 <= self.min_cluster_fraction < 0.5:
+            raise ConfigError(f"TreeConfig.min_cluster_fraction must be in [0, 0.5), got {self.min_cluster_fraction}")
+        if self.min_cluster_size < 2:
+            raise ConfigError(f"TreeConfig.min_cluster_size must be >= 2, got {self.min_cluster_size}")
+        if self.min_samples is not None and self.min_samples < 1:
+            raise ConfigError(f"TreeConfig.min_samples must be >= 1 or None, got {self.min_samples}")
+        if self.cluster_selection_epsilon < 0:
+            raise ConfigError(f"TreeConfig.cluster_selection_epsilon must be >= 0, got {self.cluster_selection_epsilon}")
+        if self.max_points < 2 * self.min_cluster_size:
+            raise ConfigError(f"TreeConfig.max_points must be >= 2 * min_cluster_size, got {self.max_points}")
+
+
+def segmentable_gaussians(
+    opacities: np.ndarray,  # [N] in 0..1
+    contributions: "Sequence[Contributions]",  # the training views
+    min_opacity: float = 0.05,
+) -> np.ndarray:
+    """``[N]`` bool: the Gaussians that enter clustering, i.e. a top-K contributor of at least one
+    training view (their features were trained) with opacity >= `min_opacity`."""
+    opacities = np.asarray(opacities, dtype=np.float32).reshape(-1)
+    seen = np.zeros(opacities.shape[0], dtype=bool)
+    for c in contributions:
+        ids = c.visible_gaussians().numpy()
+        if ids.size and ids.max() >= seen.shape[0]:
+            raise ConfigError(f"contributions name Gaussian {ids.max()} but the scene has {seen.shape[0]}")
+        seen[ids] = True
+    return seen & (opacities >= min_opacity)
+
+
+def _normalised(x: np.ndarray) -> np.ndarray:
+    return x / np.maximum(np.linalg.norm(x, axis=1, keepdims=True), 1e-12)
+
+
+def _split(x: np.ndarray, config: TreeConfig, rng: np.random.Generator) -> np.ndarray | None:
+    """Cluster the unit rows ``x [n, d]``; ``[n]`` labels 0..C-1 (largest first) or None (no split)."""
+    import hdbscan
+
+    n = x.shape[0]
+    sample = rng.choice(n, config.max_points, replace=False) if n > config.max_points else np.arange(n)
+    m = sample.shape[0]
+    size = max(config.min_cluster_size, math.ceil(config.min_cluster_fraction * m))
+    if m < 2 * size:
+        return None
+    clusterer = hdbscan.HDBSCAN(
+        min_cluster_size=size, min_samples=min(config.min_samples or size, size),
+        cluster_selection_epsilon=config.cluster_selection_epsilon,
+        allow_single_cluster=config.allow_single_cluster, core_dist_n_jobs=1,
+    )
+    found = clusterer.fit(x[sample].astype(np.float64)).labels_
+    clusters = np.unique(found[found >= 0])
+    if clusters.shape[0] < 2:
+        return None
+    centroids = _normalised(np.stack([x[sample[found == c]].mean(axis=0) for c in clusters]))  # [C, d]
+    labels = np.argmax(x @ centroids.T, axis=1)  # nearest cluster mean for every point ...
+    kept = found >= 0
+    labels[sample[kept]] = np.searchsorted(clusters, found[kept])  # ... HDBSCAN's own label where it has one
+    counts = np.bincount(labels, minlength=clusters.shape[0])
+    if np.count_nonzero(counts) < 2:
+        return None
+    rank = np.empty_like(counts)
+    rank[np.argsort(-counts, kind="stable")] = np.arange(counts.shape[0])
+    return rank[labels]
+
+
+def build_tree(
+    features,  # [N, L, d] identity features (numpy array or torch tensor)
+    *,
+    max_level: int | None = None,  # deepest level to build (the levels in use); default L
+    include: np.ndarray | None = None,  # [N] bool Gaussians that enter clustering; default all
+    config: TreeConfig | None = None,
+    quiet: bool = False,
+) -> SegmentTree:
+    """Top-down recursive HDBSCAN (Sec 3.2): root = all Gaussians (level 0); the children of each
+    level-(k-1) node are the clusters of its Gaussians on normalised f_k, until `max_level`.
+
+    Nodes are numbered breadth first (all level-k nodes before level k+1), children largest first.
+    """
+    config = config or TreeConfig()
+    config.validate()
+    if hasattr(features, "detach"):
+        features = features.detach().cpu().numpy()
+    features = np.asarray(features, dtype=np.float32)
+    if features.ndim != 3 or features.shape[0] < 1:
+        raise ConfigError(f"build_tree needs features [N, L, d] with N >= 1, got shape {features.shape}")
+    N, L, _ = features.shape
+    max_level = L if max_level is None else max_level
+    if not 1 <= max_level <= L:
+        raise ConfigError(f"max_level must be in 1..{L} (the feature field's levels), got {max_level}")
+    if include is None:
+        include = np.ones(N, dtype=bool)
+    include = np.asarray(include, dtype=bool)
+    if include.shape != (N,):
+        raise ConfigError(f"include must be [{N}] bool, got shape {include.shape}")
+
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
+
+    rng = np.random.default_rng(config.seed)
+    nodes = [SegmentNode(0, 0, None, np.arange(N, dtype=np.int64))]
+    frontier = [(0, np.flatnonzero(include).astype(np.int64))]
+    progress = Progress(TextColumn("tree level {task.fields[level]}"), BarColumn(), MofNCompleteColumn(),
+                        console=Console(stderr=True), disable=quiet)
+    with progress:
+        for level in range(1, max_level + 1):
+            if not frontier:
+                break
+            task = progress.add_task("tree", total=len(frontier), level=level)
+            following = []
+            for parent, members in frontier:
+                labels = _split(_normalised(features[members, level - 1]), config, rng) if members.size else None
+                if labels is not None:
+                    for c in range(int(labels.max()) + 1):
+                        child = members[labels == c]
+                        nodes.append(SegmentNode(len(nodes), level, parent, child))
+                        following.append((len(nodes) - 1, child))
+                progress.advance(task)
+            frontier = following
+    return SegmentTree(nodes, N)

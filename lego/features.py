@@ -1,0 +1,487 @@
+"""The identity feature field and its training (paper Sec 3.2, Supp A.2, Supp B).
+
+Every Gaussian carries a composite identity feature ``f in R^{L x d}`` (L = 8 levels, d = 8 dims
+by default, Supp B); level k reads only row ``f_k`` ("Level Feature Embedding", Sec 3.2). Geometry
+is frozen, so the rendered feature of pixel p at level k is the gather
+``F_k(p) = sum_t w[p, t] f_k[ids[p, t]]`` over the pixel's precomputed top-K contributors
+(`lego.render.contributions.gather_features`, DESIGN.md decision 1). Each iteration (Supp B) takes
+one training view, 4 sampled levels and 1,500 sampled pixels; only the sampled levels are gathered
+and only they receive gradients.
+
+Losses, per sampled level k over the pair batch B of the view (Sec 3.2 Eqs. 3-5, Supp A.2 Eq. 11):
+
+- ``L_contrast = sum_{(i,j) in B} w_k^{ij} (1 - 2 I_k(i,j)) S(F_k^i, F_k^j)`` with ``S = cos`` for
+  positive pairs and ``max(0, cos)`` for negative pairs (the zero-clamp), and the area weights
+  ``w_k`` normalised to sum to 1 over B within the level (they arrive so in the `PairBatch`);
+- ``L_pos = I_k(i,j) ||F_k^i - F_k^j||^2``;
+- ``L_3d = |1 - ||f_k|| |`` on primitive features, ``L_2d = |1 - ||F_k^i|| |`` on rendered ones.
+
+Where the paper is silent (each choice is measured by ``bench/bench_features.py`` on the synthetic
+world; the figures are in the issue note):
+
+- **Reductions.** L_contrast is summed over B with the normalised weights (so every level weighs 1,
+  as Supp A.2 says), then averaged over the sampled levels. L_pos, which the paper writes without a
+  weight, is averaged over B (uniform 1/|B|, negatives contributing 0), then over levels. L_3d is
+  averaged over the Gaussians it applies to and the sampled levels; L_2d over the sampled pixels
+  that have at least one contributor (a pixel with none renders 0 and has no gradient) and levels.
+- **Loss weights** (the paper gives none): ``w_contrast = 1``, ``w_pos``, ``w_3d``, ``w_2d`` in
+  `FeatureConfig`; defaults from the sweep in the bench.
+- **Where L_3d applies**: to the Gaussians gathered in the iteration (the contributors of the
+  sampled pixels in the sampled view) at the sampled levels. Those are exactly the primitives whose
+  features the rendered losses move; a Gaussian never rendered carries no identity signal and its
+  length is irrelevant downstream (the tree clusters normalised features, and never-seen Gaussians
+  do not enter it, see `lego.segment`). It also keeps an iteration O(P K) instead of O(N).
+- **Adam** is applied lazily ("sparse Adam", the default ``sparse_adam=True``): only the
+  (Gaussian, level) entries gathered in an iteration are updated, each with its own step count for
+  bias correction. Dense Adam (``sparse_adam=False``) also moves every untouched entry by its stale
+  momentum and costs O(N L d) per iteration; the bench compares the two.
+- **Initialisation**: each f_k is a random unit vector (seeded), already satisfying L_3d.
+- **Levels and view sampling**: each iteration draws one view uniformly and
+  ``min(levels_per_iter, n_levels)`` distinct levels uniformly from the ``n_levels`` levels in use
+  (the level stage's count, at most L); rows above ``n_levels`` are never trained.
+
+Running state lives in an explicit `FeatureState` (features, Adam moments, step counts, iteration,
+random generator); `FeatureConfig` holds settings only (the gsplat strategy style). Checkpoints are
+``torch.save`` of a flat dict of tensors, read back with ``weights_only=True``; resuming from the
+last checkpoint continues the exact random stream, so an interrupted run ends bit-identical to an
+uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Sequence
+
+import torch
+from torch import Tensor
+
+from lego.errors import ConfigError, RunDirError
+from lego.render.contributions import Contributions, gather_features
+
+if TYPE_CHECKING:  # the indicator module is the level stage's; only its types are used here
+    from lego.indicator import PairBatch, ViewSupervision
+    from lego.scene.cameras import Cameras
+    from lego.scene.gaussians import Gaussians
+
+__all__ = [
+    "FeatureConfig",
+    "FeatureState",
+    "init_state",
+    "sample_levels",
+    "feature_losses",
+    "render_sampled",
+    "training_step",
+    "train_features",
+    "check_against_rasterizer",
+    "save_checkpoint",
+    "load_checkpoint",
+    "CONFIG_FILE",
+    "CHECKPOINT_FILE",
+]
+
+CONFIG_FILE = "features_config.json"
+CHECKPOINT_FILE = "features_checkpoint.pt"
+
+# Settings that may differ between a run and its resumption (they do not change the result up to the
+# iteration reached).
+_RESUMABLE_FIELDS = {"iterations", "checkpoint_every", "verify_every"}
+
+
+@dataclass
+class FeatureConfig:
+    """Settings of the feature field and its training (no running state)."""
+
+    n_levels: int = 8  # L, rows of the composite feature (Supp B)
+    dim: int = 8  # d, dimensions per level (Supp B)
+    iterations: int = 10_000  # Supp B
+    levels_per_iter: int = 4  # sampled levels per iteration (Supp B)
+    pixels_per_iter: int = 1500  # sampled pixels per iteration (Supp B)
+    uniform_fraction: float = 0.5  # share of uniformly sampled pixels, rest by p(i) (Supp A.2)
+    lr: float = 0.01  # Adam learning rate (not given by the paper; see the bench sweep)
+    beta1: float = 0.9
+    beta2: float = 0.999
+    eps: float = 1e-8
+    w_contrast: float = 1.0
+    w_pos: float = 1.0  # not given by the paper; see the bench sweep
+    w_3d: float = 0.1  # not given by the paper; see the bench sweep
+    w_2d: float = 0.1  # not given by the paper; see the bench sweep
+    reweight: bool = True  # area re-weighting W; False = uniform 1/|B| per level (ablation)
+    pos_loss: bool = True  # L_pos; False = ablation
+    normalise: bool = True  # L_3d and L_2d; False = ablation
+    sparse_adam: bool = True  # lazy Adam on gathered entries only (see module docstring)
+    seed: int = 0
+    checkpoint_every: int = 1000  # iterations between checkpoints (0 = only at the end)
+    verify_every: int = 0  # debug: compare gathered with rasterised features every n iterations
+
+    def validate(self) -> None:
+        positive = ("n_levels", "dim", "iterations", "levels_per_iter", "pixels_per_iter")
+        for name in positive:
+            if getattr(self, name) < 1:
+                raise ConfigError(f"FeatureConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if not 0.0 <= self.uniform_fraction <= 1.0:
+            raise ConfigError(f"FeatureConfig.uniform_fraction must be in [0, 1], got {self.uniform_fraction}")
+        if not (self.lr > 0 and 0 <= self.beta1 < 1 and 0 <= self.beta2 < 1 and self.eps > 0):
+            raise ConfigError(
+                f"Adam settings out of range: lr={self.lr}, betas=({self.beta1}, {self.beta2}), eps={self.eps}"
+            )
+        for name in ("w_contrast", "w_pos", "w_3d", "w_2d"):
+            if getattr(self, name) < 0:
+                raise ConfigError(f"FeatureConfig.{name} must be >= 0, got {getattr(self, name)}")
+        if self.checkpoint_every < 0 or self.verify_every < 0:
+            raise ConfigError("FeatureConfig.checkpoint_every and verify_every must be >= 0")
+
+
+@dataclass
+class FeatureState:
+    """The running state of feature training (everything a checkpoint holds)."""
+
+    features: Tensor  # [N, L, d] the identity feature field f
+    exp_avg: Tensor  # [N, L, d] Adam first moment
+    exp_avg_sq: Tensor  # [N, L, d] Adam second moment
+    steps: Tensor  # [N, L] int32 Adam steps taken by each (Gaussian, level) entry
+    n_levels: int  # levels in use (trained rows are 1..n_levels)
+    iteration: int  # iterations done
+    generator: torch.Generator  # the one random stream of training (views, levels, pixels, pairs)
+    last: dict[str, float] = field(default_factory=dict)  # loss terms of the last iteration
+    checks: list[dict[str, float]] = field(default_factory=list)  # verify_every results
+
+    @property
+    def n_gaussians(self) -> int:
+        return int(self.features.shape[0])
+
+
+def init_state(n_gaussians: int, n_levels: int, config: FeatureConfig) -> FeatureState:
+    """A fresh state: random unit f_k for every Gaussian and level, zero moments, seeded generator."""
+    config.validate()
+    if n_gaussians < 1:
+        raise ConfigError(f"feature training needs at least one Gaussian, got {n_gaussians}")
+    if not 1 <= n_levels <= config.n_levels:
+        raise ConfigError(
+            f"{n_levels} levels in use but the feature field has L={config.n_levels} rows: "
+            f"raise FeatureConfig.n_levels or lower the level count"
+        )
+    g = torch.Generator().manual_seed(config.seed)
+    f = torch.randn(n_gaussians, config.n_levels, config.dim, generator=g)
+    f = f / f.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    return FeatureState(
+        features=f, exp_avg=torch.zeros_like(f), exp_avg_sq=torch.zeros_like(f),
+        steps=torch.zeros(n_gaussians, config.n_levels, dtype=torch.int32),
+        n_levels=n_levels, iteration=0, generator=g,
+    )
+
+
+def sample_levels(n_levels: int, count: int, generator: torch.Generator) -> Tensor:
+    """``[S]`` int64 sorted distinct 1-based levels, S = min(count, n_levels), drawn uniformly."""
+    perm = torch.randperm(n_levels, generator=generator)[: min(count, n_levels)]
+    return perm.sort().values + 1
+
+
+def _check_batch(rendered: Tensor, batch: "PairBatch") -> None:
+    P, S = rendered.shape[0], rendered.shape[1]
+    B = batch.i.shape[0]
+    if batch.levels.shape != (S,):
+        raise ConfigError(f"PairBatch.levels must be [{S}] for {S} rendered levels, got {list(batch.levels.shape)}")
+    if batch.j.shape != (B,) or batch.same.shape != (S, B) or batch.weight.shape != (S, B):
+        raise ConfigError(
+            f"PairBatch shapes disagree: i {list(batch.i.shape)}, j {list(batch.j.shape)}, "
+            f"same {list(batch.same.shape)}, weight {list(batch.weight.shape)} (expected [B], [B], [S, B], [S, B])"
+        )
+    if B and (int(batch.i.min()) < 0 or int(batch.j.min()) < 0 or int(batch.i.max()) >= P or int(batch.j.max()) >= P):
+        raise ConfigError(f"PairBatch.i/j must index the {P} pixels of the batch")
+
+
+def feature_losses(
+    rendered: Tensor,  # [P, S, d] rendered features F of the batch pixels at the sampled levels
+    batch: "PairBatch",  # pairs over the P pixels; same/weight [S, B]
+    primitive: Tensor | None,  # [U, S, d] primitive features f_k the L_3d term applies to
+    config: FeatureConfig,
+    covered: Tensor | None = None,  # [P] bool, pixels with >= 1 contributor (L_2d); None = all
+) -> dict[str, Tensor]:
+    """The loss terms of Sec 3.2 / Supp A.2 (reductions as in the module docstring).
+
+    Returns scalar tensors ``contrast``, ``pos``, ``norm3d``, ``norm2d`` and their weighted sum
+    ``total``. Switched-off terms (``pos_loss``/``normalise`` False) are zero tensors. With
+    ``reweight=False`` the batch's area weights are replaced by the uniform ``1/|B|`` per level.
+    """
+    _check_batch(rendered, batch)
+    P, S, _ = rendered.shape
+    B = batch.i.shape[0]
+    zero = rendered.sum() * 0.0
+    out = {"contrast": zero, "pos": zero, "norm3d": zero, "norm2d": zero}
+    if B:
+        F = rendered.transpose(0, 1)  # [S, P, d]
+        gram = torch.bmm(F, F.transpose(1, 2)).reshape(S, P * P)  # [S, P*P] F_i . F_j
+        flat = batch.i.long() * P + batch.j.long()  # [B]
+        dot = gram[:, flat]  # [S, B]
+        norm = F.norm(dim=-1)  # [S, P]
+        ni, nj = norm[:, batch.i], norm[:, batch.j]  # [S, B]
+        cos = dot / (ni * nj).clamp_min(1e-12)
+        same = batch.same.bool()
+        weight = batch.weight.to(cos.dtype) if config.reweight else torch.full_like(cos, 1.0 / B)
+        # (1 - 2 I) S(F_i, F_j): -cos for positives, +max(0, cos) for negatives (zero-clamp).
+        signed = torch.where(same, -cos, cos.clamp_min(0.0))
+        out["contrast"] = (weight * signed).sum(dim=1).mean()
+        if config.pos_loss:
+            sq = (ni.square() + nj.square() - 2.0 * dot).clamp_min(0.0)  # ||F_i - F_j||^2
+            out["pos"] = (sq * same).sum(dim=1).mean() / B
+    if config.normalise:
+        if primitive is not None and primitive.numel():
+            out["norm3d"] = (1.0 - primitive.norm(dim=-1)).abs().mean()
+        lengths = rendered.norm(dim=-1)  # [P, S]
+        if covered is not None:
+            lengths = lengths[covered]
+        if lengths.numel():
+            out["norm2d"] = (1.0 - lengths).abs().mean()
+    out["total"] = (
+        config.w_contrast * out["contrast"] + config.w_pos * out["pos"]
+        + config.w_3d * out["norm3d"] + config.w_2d * out["norm2d"]
+    )
+    return out
+
+
+def render_sampled(
+    features: Tensor,  # [N, L, d]
+    contributions: Contributions,
+    pixels: Tensor,  # [P] int64 flat y*W + x
+    levels: Tensor,  # [S] int64 1-based
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Gather the sampled levels' features of the pixels' contributors (DESIGN.md decision 1).
+
+    Returns ``(rendered [P, S, d], leaf [U, S, d], rows [U], covered [P])``: ``leaf`` is a
+    differentiable copy of ``features[rows][:, levels - 1]`` for the U distinct contributing
+    Gaussians ``rows``, and ``rendered`` is computed from it with `gather_features`, so the gradient
+    lands on ``leaf`` only: the unsampled levels and the Gaussians that do not contribute get none.
+    """
+    H, W = contributions.shape
+    K = contributions.top_k
+    ids = contributions.ids.reshape(H * W, K)[pixels]  # [P, K]
+    weights = contributions.weights.reshape(H * W, K)[pixels]  # [P, K]
+    flat = ids.reshape(-1).long()
+    valid = flat >= 0
+    rows, inverse = torch.unique(flat[valid], return_inverse=True)  # [U], [nnz]
+    local = torch.full_like(flat, -1)
+    local[valid] = inverse
+    S, d = levels.shape[0], features.shape[2]
+    leaf = features[rows[:, None], (levels - 1)[None, :]].detach().requires_grad_(True)  # [U, S, d]
+    rendered = gather_features(leaf.reshape(-1, S * d), local.reshape(ids.shape), weights)  # [P, S*d]
+    covered = (ids >= 0).any(dim=1)
+    return rendered.reshape(-1, S, d), leaf, rows, covered
+
+
+def _adam_update(state: FeatureState, rows: Tensor, levels: Tensor, grad: Tensor, config: FeatureConfig) -> None:
+    """One Adam step on the entries ``(rows x levels)`` with gradient ``grad [U, S, d]``.
+
+    Lazy (``sparse_adam``): only these entries move, each with its own step count. Dense: the
+    gradient is scattered into a zero ``[N, L, d]`` tensor and every entry takes a step.
+    """
+    if config.sparse_adam:
+        idx = (rows[:, None], (levels - 1)[None, :])
+        m, v = state.exp_avg[idx], state.exp_avg_sq[idx]
+        t = state.steps[idx] + 1  # [U, S]
+    else:
+        full = torch.zeros_like(state.features)
+        full[rows[:, None], (levels - 1)[None, :]] = grad
+        grad = full
+        idx = (slice(None), slice(None))
+        m, v = state.exp_avg, state.exp_avg_sq
+        t = state.steps + 1
+    m = config.beta1 * m + (1.0 - config.beta1) * grad
+    v = config.beta2 * v + (1.0 - config.beta2) * grad.square()
+    tf = t.to(grad.dtype)[..., None]
+    m_hat = m / (1.0 - config.beta1 ** tf)
+    v_hat = v / (1.0 - config.beta2 ** tf)
+    state.features[idx] = state.features[idx] - config.lr * m_hat / (v_hat.sqrt() + config.eps)
+    state.exp_avg[idx] = m
+    state.exp_avg_sq[idx] = v
+    state.steps[idx] = t
+
+
+def training_step(
+    state: FeatureState,
+    config: FeatureConfig,
+    contributions: Sequence[Contributions],  # [V] per training view
+    supervision: Sequence["ViewSupervision"],  # [V] same views, same order
+) -> tuple[int, Tensor, Tensor]:
+    """One iteration: a view, its levels and pixels, the gathered render, the losses, an Adam step.
+
+    Returns ``(view, levels [S], pixels [P])`` of the iteration; the loss terms are in ``state.last``.
+    """
+    g = state.generator
+    view = int(torch.randint(len(contributions), (1,), generator=g))
+    levels = sample_levels(state.n_levels, config.levels_per_iter, g)
+    sup = supervision[view]
+    pixels = sup.sample_pixels(config.pixels_per_iter, g, config.uniform_fraction)
+    batch = sup.batch(pixels, levels, g)
+    rendered, leaf, rows, covered = render_sampled(state.features, contributions[view], batch.pixels.long(),
+                                                   batch.levels.long())
+    losses = feature_losses(rendered, batch, leaf, config, covered)
+    if losses["total"].requires_grad:
+        losses["total"].backward()
+        _adam_update(state, rows, batch.levels.long(), leaf.grad, config)
+    state.iteration += 1
+    state.last = {k: float(v) for k, v in losses.items()}
+    return view, batch.levels.long(), batch.pixels.long()
+
+
+def check_against_rasterizer(
+    features: Tensor,  # [N, D] per-Gaussian values (e.g. one level's f_k, or several levels flattened)
+    gaussians: "Gaussians",
+    cameras: "Cameras",
+    view: int,
+    contributions: Contributions,  # of `view`
+    pixels: Tensor,  # [P] int64 flat y*W + x
+) -> dict[str, float]:
+    """Compare the gathered render of `features` with a full rasterisation of them (DESIGN.md dec. 1).
+
+    Returns ``max_abs_error`` and ``mean_abs_error`` over the pixels and channels, and the pixels'
+    ``mean_coverage`` (weight share kept by the top K): the two agree exactly when K covers every
+    contributor, and the error is bounded by the dropped weight times the feature magnitude otherwise.
+    """
+    from lego.render.rasterize import rasterize
+
+    W, H = cameras.size(view)
+    if contributions.shape != (H, W):
+        raise ConfigError(f"contributions are {contributions.shape} but view {view} is {(H, W)} (H, W)")
+    values = features.detach().float()
+    full = rasterize(gaussians, cameras.viewmats[view], cameras.Ks[view], W, H, colors=values,
+                     background=torch.zeros(values.shape[1]), top_k=0).image.reshape(H * W, -1)[pixels]
+    K = contributions.top_k
+    gathered = gather_features(values, contributions.ids.reshape(H * W, K)[pixels],
+                               contributions.weights.reshape(H * W, K)[pixels])
+    err = (full - gathered).abs()
+    return {
+        "max_abs_error": float(err.max()) if err.numel() else 0.0,
+        "mean_abs_error": float(err.mean()) if err.numel() else 0.0,
+        "mean_coverage": float(contributions.coverage.reshape(-1)[pixels].mean()),
+    }
+
+
+def save_checkpoint(path: str | Path, state: FeatureState) -> None:
+    """Write the state as a flat dict of tensors (atomically: a temporary file, then a rename)."""
+    path = Path(path)
+    tensors = {
+        "features": state.features, "exp_avg": state.exp_avg, "exp_avg_sq": state.exp_avg_sq,
+        "steps": state.steps, "n_levels": torch.tensor(state.n_levels),
+        "iteration": torch.tensor(state.iteration), "rng": state.generator.get_state(),
+    }
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(tensors, tmp)
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path: str | Path) -> FeatureState:
+    """Read a checkpoint written by `save_checkpoint` (``weights_only=True``: tensors only)."""
+    path = Path(path)
+    try:
+        z = torch.load(path, weights_only=True, map_location="cpu")
+        f = z["features"]
+        if f.ndim != 3 or z["exp_avg"].shape != f.shape or z["exp_avg_sq"].shape != f.shape \
+                or tuple(z["steps"].shape) != tuple(f.shape[:2]):
+            raise RunDirError(f"checkpoint {path} holds tensors of inconsistent shapes")
+        g = torch.Generator()
+        g.set_state(z["rng"])
+        return FeatureState(
+            features=f, exp_avg=z["exp_avg"], exp_avg_sq=z["exp_avg_sq"], steps=z["steps"],
+            n_levels=int(z["n_levels"]), iteration=int(z["iteration"]), generator=g,
+        )
+    except (OSError, RuntimeError, KeyError, TypeError, ValueError) as exc:
+        raise RunDirError(f"cannot read feature checkpoint {path}: {exc}; delete it to start afresh") from None
+
+
+def _resume_state(run_dir: Path, config: FeatureConfig, n_gaussians: int, n_levels: int) -> FeatureState | None:
+    ckpt, cfg_path = run_dir / CHECKPOINT_FILE, run_dir / CONFIG_FILE
+    if not ckpt.exists():
+        return None
+    if cfg_path.exists():
+        try:
+            saved = json.loads(cfg_path.read_text())
+        except (OSError, ValueError) as exc:
+            raise RunDirError(f"cannot read {cfg_path}: {exc}") from None
+        now = dataclasses.asdict(config)
+        differ = sorted(k for k in set(saved) | set(now) if k not in _RESUMABLE_FIELDS and saved.get(k) != now.get(k))
+        if differ:
+            raise RunDirError(
+                f"{run_dir} holds a feature checkpoint trained with other settings ({', '.join(differ)}): "
+                f"use a new run directory or start afresh (resume=False)"
+            )
+    state = load_checkpoint(ckpt)
+    if state.n_gaussians != n_gaussians or state.n_levels != n_levels:
+        raise RunDirError(
+            f"checkpoint {ckpt} is for {state.n_gaussians} Gaussians and {state.n_levels} levels, "
+            f"not {n_gaussians} and {n_levels}: use a new run directory or start afresh (resume=False)"
+        )
+    return state
+
+
+def train_features(
+    contributions: Sequence[Contributions],  # [V] per training view
+    supervision: Sequence["ViewSupervision"],  # [V] dense-indicator supervision of the same views
+    n_gaussians: int,
+    n_levels: int,  # levels in use (the level stage's count), <= config.n_levels
+    config: FeatureConfig | None = None,
+    *,
+    run_dir: str | Path | None = None,  # checkpoints and the resolved config go here
+    resume: bool = True,  # continue from run_dir's last checkpoint when there is one
+    quiet: bool = False,
+    gaussians: "Gaussians | None" = None,  # only for verify_every
+    cameras: "Cameras | None" = None,  # only for verify_every
+) -> FeatureState:
+    """Train the identity feature field (Sec 3.2) for ``config.iterations`` iterations.
+
+    With a ``run_dir``, the resolved config is saved there as ``features_config.json`` and a
+    checkpoint ``features_checkpoint.pt`` every ``checkpoint_every`` iterations and at the end; a
+    later call with ``resume=True`` continues from it (settings other than ``iterations``,
+    ``checkpoint_every`` and ``verify_every`` must match). Progress is a rich bar on stderr.
+    """
+    config = config or FeatureConfig()
+    config.validate()
+    if len(contributions) == 0 or len(contributions) != len(supervision):
+        raise ConfigError(
+            f"feature training needs one supervision per view: {len(contributions)} contributions, "
+            f"{len(supervision)} supervisions"
+        )
+    for v, (c, s) in enumerate(zip(contributions, supervision)):
+        if c.shape != (s.height, s.width):
+            raise ConfigError(f"view {v}: contributions are {c.shape} (H, W) but its supervision is "
+                              f"{(s.height, s.width)}")
+    if config.verify_every and (gaussians is None or cameras is None):
+        raise ConfigError("verify_every needs the Gaussians and the cameras of the training views")
+    run_dir = Path(run_dir) if run_dir is not None else None
+    state = _resume_state(run_dir, config, n_gaussians, n_levels) if (run_dir and resume) else None
+    if state is None:
+        state = init_state(n_gaussians, n_levels, config)
+    if run_dir is not None:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        (run_dir / CONFIG_FILE).write_text(json.dumps(dataclasses.asdict(config), indent=1))
+
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    progress = Progress(
+        TextColumn("features"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
+        TextColumn("{task.fields[info]}"), console=Console(stderr=True), disable=quiet, transient=False,
+    )
+    with progress:
+        task = progress.add_task("features", total=config.iterations, completed=state.iteration, info="")
+        while state.iteration < config.iterations:
+            view, levels, pixels = training_step(state, config, contributions, supervision)
+            if config.verify_every and state.iteration % config.verify_every == 0:
+                values = state.features[:, levels - 1].reshape(state.n_gaussians, -1)
+                check = check_against_rasterizer(values, gaussians, cameras, view, contributions[view], pixels)
+                state.checks.append({"iteration": state.iteration, "view": view, **check})
+                if not quiet:
+                    progress.console.print(f"gathered vs rasterised at iteration {state.iteration}: {check}")
+            if run_dir is not None and config.checkpoint_every and state.iteration % config.checkpoint_every == 0:
+                save_checkpoint(run_dir / CHECKPOINT_FILE, state)
+            if state.iteration % 50 == 0 or state.iteration == config.iterations:
+                last = state.last
+                progress.update(task, completed=state.iteration,
+                                info=f"loss {last['total']:.4f} (contrast {last['contrast']:+.4f})")
+        progress.update(task, completed=state.iteration)
+    if run_dir is not None:
+        save_checkpoint(run_dir / CHECKPOINT_FILE, state)
+    return state
