@@ -1,0 +1,147 @@
+"""`lego_graph.clip_onnx`: CLIP tokenisation and the ONNX text tower, on the tiny CLIP fixture."""
+
+from __future__ import annotations
+
+import json
+import re
+import shutil
+from importlib.metadata import entry_points
+
+import numpy as np
+import onnx
+import pytest
+from onnx import TensorProto, helper
+
+from lego_graph.clip_onnx import ClipTextEncoder, resolve_model_dir, text_encoder
+from lego_graph.errors import EncoderUnavailable, ModelError
+
+TEXTS = ["a photo of a mug", "the handle of the pitcher beside the rolling pin", "Bicycle", "wheel", "x"]
+
+
+def _reference_ids(model_dir, text: str, ctx: int = 77) -> list[int]:
+    """open_clip's SimpleTokenizer algorithm written out for ASCII text, from the vocabulary/merges."""
+    model = json.loads((model_dir / "tokenizer.json").read_text())["model"]
+    vocab = model["vocab"]
+    ranks = {tuple(m.split(" ")) if isinstance(m, str) else tuple(m): i for i, m in enumerate(model["merges"])}
+    ids = []
+    for word in re.findall(r"'s|'t|'re|'ve|'m|'ll|'d|[a-z]+|[0-9]|[^\sa-z0-9]+", " ".join(text.split()).lower()):
+        parts = list(word[:-1]) + [word[-1] + "</w>"]
+        while len(parts) > 1:
+            pairs = [(ranks.get((a, b), float("inf")), i) for i, (a, b) in enumerate(zip(parts, parts[1:]))]
+            rank, _ = min(pairs)
+            if rank == float("inf"):
+                break
+            first, second = next(p for p, r in ranks.items() if r == rank)
+            merged, i = [], 0
+            while i < len(parts):
+                if i < len(parts) - 1 and parts[i] == first and parts[i + 1] == second:
+                    merged.append(first + second)
+                    i += 2
+                else:
+                    merged.append(parts[i])
+                    i += 1
+            parts = merged
+        ids += [vocab[p] for p in parts]
+    tokens = [vocab["<start_of_text>"], *ids, vocab["<end_of_text>"]]
+    if len(tokens) > ctx:
+        tokens = tokens[:ctx]
+        tokens[-1] = vocab["<end_of_text>"]
+    return tokens + [0] * (ctx - len(tokens))
+
+
+@pytest.fixture(scope="module")
+def enc(tiny_clip_dir):
+    return ClipTextEncoder(tiny_clip_dir)
+
+
+def test_tokens_match_open_clip_algorithm(enc, tiny_clip_dir):
+    texts = TEXTS + ["  The   MUG's handle, 2 cups!  ", "zebra quokka"]
+    ids = enc.tokenizer(texts)
+    assert ids.dtype == np.int64 and ids.shape == (len(texts), 77)
+    for row, text in zip(ids, texts):
+        assert row.tolist() == _reference_ids(tiny_clip_dir, text)
+
+
+def test_truncation_keeps_the_end_token(enc):
+    ids = enc.tokenizer(["mug " * 200])[0]
+    assert ids[0] == enc.tokenizer.sot_id and ids[-1] == enc.tokenizer.eot_id
+    assert (ids[1:-1] != 0).all() and ids.max() == enc.tokenizer.eot_id
+
+
+def test_shapes_norms_and_model_id(enc):
+    x = enc.encode(TEXTS)
+    assert x.dtype == np.float32 and x.shape == (len(TEXTS), enc.dim) == (5, 16)
+    np.testing.assert_allclose(np.linalg.norm(x, axis=1), 1.0, atol=1e-5)
+    assert enc.model_id == "clip-onnx:tiny-clip"
+    assert enc.encode([]).shape == (0, 16)
+    assert not np.allclose(x[0], x[1])  # different texts, different embeddings
+
+
+def test_batching_and_determinism(tiny_clip_dir, enc):
+    whole = enc.encode(TEXTS)
+    singles = np.concatenate([enc.encode([t]) for t in TEXTS])
+    small_batches = ClipTextEncoder(tiny_clip_dir, batch_size=2).encode(TEXTS)
+    np.testing.assert_allclose(whole, singles, atol=1e-6)
+    np.testing.assert_allclose(whole, small_batches, atol=1e-6)
+    np.testing.assert_array_equal(whole, enc.encode(TEXTS))
+    np.testing.assert_allclose(enc.encode("a photo of a mug")[0], whole[0], atol=1e-6)
+
+
+def test_resolve_by_name_through_lego_models(tiny_clip_dir, monkeypatch, tmp_path):
+    monkeypatch.setenv("LEGO_MODELS", str(tmp_path) + ":" + str(tiny_clip_dir.parent))
+    assert resolve_model_dir("tiny-clip") == tiny_clip_dir
+    assert text_encoder("tiny-clip").model_id == "clip-onnx:tiny-clip"
+    with pytest.raises(EncoderUnavailable, match="LEGO_MODELS"):
+        resolve_model_dir("no-such-model")
+    with pytest.raises(EncoderUnavailable, match="needs a model"):
+        text_encoder(None)
+
+
+def test_name_must_match_the_config(tiny_clip_dir, monkeypatch, tmp_path):
+    shutil.copytree(tiny_clip_dir, tmp_path / "other-name")
+    monkeypatch.setenv("LEGO_MODELS", str(tmp_path))
+    with pytest.raises(ModelError, match="'tiny-clip', not 'other-name'"):
+        resolve_model_dir("other-name")
+
+
+def test_entry_point_is_registered(tiny_clip_dir):
+    (ep,) = [e for e in entry_points(group="lego_graph.encoders") if e.name == "clip-onnx"]
+    assert ep.load()(str(tiny_clip_dir)).model_id == "clip-onnx:tiny-clip"
+
+
+@pytest.mark.parametrize("missing", ["text.onnx", "tokenizer.json", "config.json"])
+def test_missing_file_is_named(tiny_clip_dir, tmp_path, missing):
+    bad = shutil.copytree(tiny_clip_dir, tmp_path / "m")
+    (bad / missing).unlink()
+    with pytest.raises(ModelError, match=re.escape(missing)):
+        ClipTextEncoder(bad)
+
+
+def test_bad_config_field_is_named(tiny_clip_dir, tmp_path):
+    bad = shutil.copytree(tiny_clip_dir, tmp_path / "m")
+    cfg = json.loads((bad / "config.json").read_text())
+    cfg["embed_dim"] = "sixteen"
+    (bad / "config.json").write_text(json.dumps(cfg))
+    with pytest.raises(ModelError, match="embed_dim"):
+        ClipTextEncoder(bad)
+    cfg["embed_dim"] = 32  # disagrees with the graph's output size
+    (bad / "config.json").write_text(json.dumps(cfg))
+    with pytest.raises(ModelError, match="embedding size 16 but config.json says 32"):
+        ClipTextEncoder(bad)
+
+
+def test_wrong_input_name_is_named(tiny_clip_dir, tmp_path):
+    bad = shutil.copytree(tiny_clip_dir, tmp_path / "m")
+    graph = helper.make_graph(
+        [helper.make_node("Cast", ["ids"], ["text_embeds"], to=TensorProto.FLOAT)], "g",
+        [helper.make_tensor_value_info("ids", TensorProto.INT64, ["n", 77])],
+        [helper.make_tensor_value_info("text_embeds", TensorProto.FLOAT, ["n", 77])],
+    )
+    onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)], ir_version=8), bad / "text.onnx")
+    with pytest.raises(ModelError, match="no input 'input_ids'.*'ids'"):
+        ClipTextEncoder(bad)
+
+
+def test_unavailable_provider_is_refused(tiny_clip_dir):
+    with pytest.raises(ModelError, match="TensorrtExecutionProvider"):
+        ClipTextEncoder(tiny_clip_dir, providers=["TensorrtExecutionProvider"])
