@@ -1,0 +1,347 @@
+"""Level-wise dense indicator and pixel-pair supervision of one view (Sec 3.1, Supp A.1, Supp A.2).
+
+Levels follow `lego.levels` (1-based, 1 = coarsest). For a pixel i, ``M(i)`` is the set of the
+view's masks covering it (masks of level 0, i.e. dropped, are ignored). For a target level k
+(Supp A.1):
+
+- recursive inclusion: ``M_inc^k(i) = {m in M(i) | l(m) > k}``;
+- structural inheritance: ``l*(i, k) = max{l(m) | m in M(i), l(m) <= k}`` and
+  ``M_inh^k(i) = {m in M(i) | l(m) = l*(i, k)}`` (empty when no mask of level <= k covers i);
+- ``M_k(i) = M_inh^k(i) U M_inc^k(i)`` and ``I_k(i, j) = [M_k(i) ∩ M_k(j) != ∅]``.
+
+``M_k(i)`` depends on i only through ``M(i)``, so `ViewSupervision.build` finds the distinct
+covering sets ("patterns") of the view once and computes every pattern's active sets for all L
+levels as bitsets (``words`` int64 per level, bit ``b`` of word ``w`` = kept mask ``64 w + b``).
+A batch then only compares the patterns of its sampled pixels and gathers.
+
+Since ``M_{k+1}(i) ⊆ M_k(i)`` for every pixel, monotonicity and recursive inclusion hold exactly;
+for ``k`` above the finest level present, ``M_k(i) = M_L(i)`` (nothing finer, same inheritance), so
+any level ``1..MAX_LEVELS`` may be asked for.
+
+Choices where the paper is silent:
+
+- **Valid pixels** (the paper's V) are the pixels covered by at least one kept mask. Pixel sampling
+  (both the uniform and the scale-weighted part) draws only valid pixels; a pixel covered by no mask
+  has empty active sets, so it would be a negative of *every* pixel, itself included — no
+  supervision is better than that contradictory one (SAGA also ignores unmasked pixels). If a
+  caller passes such pixels to `batch` anyway, their pairs get weight 0.
+- **Area rule** ``A_k^i``: the area of "the active mask governing pixel i at level k" is the area
+  of the masks at the level nearest k: the inherited level ``l*(i, k)`` when it exists, otherwise
+  the coarsest finer level present at i; when several masks of that level cover i, the smallest
+  (the most specific). Areas are fractions of the view's pixels, so ``tau_max`` does not depend on
+  resolution.
+- ``tau_max`` = `TAU_MAX` = 1e5 caps ``1 / (A_i A_j)`` at the value of a pair of masks that each
+  cover ~0.32 % of the view (~200 px of a 256x256 view), the smallest parts the simulated SAM emits.
+- **Pair sets over the sampled levels** (default, ``q_levels="sampled"``): Q_in / Q_pos / Q_neg
+  (Supp A.2) quantify over the S levels of the batch, the ones the loss is computed on, so that
+  |Q_pos| and |Q_neg| are balanced for *these* levels; ``q_levels="all"`` quantifies over all
+  ``n_levels``, the literal reading.
+- **Empty Q_in**: when no pair is inconsistent (e.g. every sampled level lies below the finest mask
+  of the view), the batch takes ``P`` pairs (the number of sampled pixels) from each of Q_pos and
+  Q_neg, so the view still contributes a balanced signal.
+- Pair sampling from Q_pos / Q_neg is without replacement; all of a set is taken when it holds
+  fewer pairs than asked.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from lego.errors import ConfigError, MaskError
+from lego.levels import MAX_LEVELS
+from lego.masks.maskset import MaskSet
+
+__all__ = ["TAU_MAX", "PairBatch", "PairSets", "ViewSupervision"]
+
+TAU_MAX = 1e5  # cap of 1 / (A_i A_j), areas as fractions of the view (module doc)
+_CHUNK = 2048  # patterns processed at once in `build` (bounds memory at [chunk, L, M] bools)
+
+
+@dataclass
+class PairBatch:
+    """The pixel pairs of one view and iteration, with their supervision (Supp A.2)."""
+
+    pixels: Tensor  # [P] int64 flat pixel indices y * W + x
+    levels: Tensor  # [S] int64 sampled levels (1-based)
+    i: Tensor  # [B] int64 index into `pixels`
+    j: Tensor  # [B] int64 index into `pixels` (i < j)
+    same: Tensor  # [S, B] bool, I_k(i, j) for each sampled level k
+    weight: Tensor  # [S, B] float32 w_k^{ij} = min(1 / (A_i A_j), tau_max), normalised to sum 1 per level
+    n_in: int = 0  # |Q_in| among all unique pairs
+    n_pos: int = 0  # |Q_pos|
+    n_neg: int = 0  # |Q_neg|
+
+
+@dataclass
+class PairSets:
+    """All ``P (P - 1) / 2`` unique pairs of sampled pixels and their partition (Supp A.2)."""
+
+    i: Tensor  # [Q] int64 index into the pixels
+    j: Tensor  # [Q] int64, i < j
+    code: Tensor  # [Q] int64, bit k - 1 set iff I_k(i, j) = 1 (k = 1..n_levels)
+    q_in: Tensor  # [Q] bool: I_k differs between two of the quantified levels
+    q_pos: Tensor  # [Q] bool: I_k = 1 at every quantified level
+    q_neg: Tensor  # [Q] bool: I_k = 0 at every quantified level
+
+
+@lru_cache(maxsize=4)
+def _unique_pairs(P: int) -> tuple[Tensor, Tensor]:
+    ij = torch.triu_indices(P, P, offset=1)
+    return ij[0].contiguous(), ij[1].contiguous()
+
+
+def _pack(bits: np.ndarray, words: int) -> np.ndarray:
+    """bool ``[..., M]`` -> int64 ``[..., words]`` (bit b of word w = column 64 w + b)."""
+    lead = bits.shape[:-1]
+    pad = np.zeros((*lead, words * 64), bool)
+    pad[..., : bits.shape[-1]] = bits
+    return np.packbits(pad, axis=-1, bitorder="little").view("<i8").reshape(*lead, words)
+
+
+class ViewSupervision:
+    """Everything needed to supervise one view: per-pixel bitsets of covering masks, mask levels and areas."""
+
+    def __init__(self, *, height: int, width: int, n_levels: int, pixel_pattern: np.ndarray,
+                 pattern_cover: np.ndarray, pattern_active: np.ndarray, pattern_area: np.ndarray,
+                 mask_index: np.ndarray, mask_levels: np.ndarray, mask_areas: np.ndarray, tau_max: float):
+        self.height, self.width, self.n_levels = int(height), int(width), int(n_levels)
+        self.tau_max = float(tau_max)
+        self.mask_index = mask_index  # [M'] int64 index in the MaskSet of each kept mask (bit order)
+        self.mask_levels = mask_levels  # [M'] int64 1..n_levels
+        self.mask_areas = mask_areas  # [M'] float64 area as a fraction of the view
+        self.pixel_pattern = torch.from_numpy(pixel_pattern)  # [H*W] int64 pattern of each pixel
+        self.pattern_cover = torch.from_numpy(pattern_cover)  # [U, words] int64 M(i) of each pattern
+        self.pattern_active = torch.from_numpy(pattern_active)  # [U, L, words] int64 M_k(i)
+        self.pattern_area = torch.from_numpy(pattern_area)  # [U, L] float64 A_k^i (inf: no mask)
+        inv_area = np.where(np.isfinite(pattern_area), 1.0 / pattern_area, 0.0).sum(1)  # [U]
+        prob = inv_area[pixel_pattern]
+        self.valid = torch.from_numpy(np.flatnonzero(prob > 0))  # [V] int64 valid pixels
+        self._prob_valid = torch.from_numpy(prob[self.valid.numpy()])  # [V] float64 sum_k 1 / A_k^i
+
+    @property
+    def words(self) -> int:
+        return int(self.pattern_cover.shape[1])
+
+    @classmethod
+    def build(cls, masks: MaskSet, levels: np.ndarray, n_levels: int, tau_max: float = TAU_MAX) -> "ViewSupervision":
+        """Precompute the view's covering patterns and their active sets / areas at every level.
+
+        masks: ``[M, H, W]``; levels: ``[M]`` int level of each mask, 1..n_levels (0 = ignore);
+        n_levels: L of the assignment (1..MAX_LEVELS).
+        """
+        if not isinstance(n_levels, (int, np.integer)) or not 1 <= n_levels <= MAX_LEVELS:
+            raise ConfigError(f"n_levels must be an integer in 1..{MAX_LEVELS}, got {n_levels!r}")
+        if not tau_max > 0:
+            raise ConfigError(f"tau_max must be > 0, got {tau_max!r}")
+        levels = np.asarray(levels)
+        if levels.shape != (len(masks),) or not np.issubdtype(levels.dtype, np.integer):
+            raise MaskError(f"levels must be an integer array [{len(masks)}], one per mask; got "
+                            f"{levels.dtype} {levels.shape}")
+        if levels.size and (levels.min() < 0 or levels.max() > n_levels):
+            raise MaskError(f"mask levels must be in 0..{n_levels} (0 = dropped); found "
+                            f"{int(levels.min())}..{int(levels.max())}")
+        H, W = masks.shape
+        keep = np.flatnonzero(levels > 0)
+        lv = levels[keep].astype(np.int64)
+        Mk = keep.size
+        words = max(1, -(-Mk // 64))
+        cover = masks.masks[keep].reshape(Mk, H * W)
+        areas = cover.sum(1) / float(H * W)
+        pix_words = _pack(cover.T, words)  # [H*W, words]
+        patterns, pixel_pattern = np.unique(pix_words, axis=0, return_inverse=True)
+        pixel_pattern = pixel_pattern.reshape(-1).astype(np.int64)
+        U, L = patterns.shape[0], int(n_levels)
+        member_all = np.unpackbits(patterns.view(np.uint8).reshape(U, -1), axis=1, bitorder="little")[:, :Mk].astype(bool)
+        k = np.arange(1, L + 1)
+        active = np.zeros((U, L, words), np.int64)
+        area = np.full((U, L), np.inf)
+        for a in range(0, U, _CHUNK):
+            member = member_all[a:a + _CHUNK]  # [u, M']
+            has = np.stack([(member & (lv == l)).any(1) for l in k], 1)  # [u, L] a mask of level l covers
+            lstar = np.maximum.accumulate(np.where(has, k, 0), axis=1)  # [u, L] l*(i, k), 0 = none
+            nxt = np.where(has, k, L + 1)
+            finer = np.concatenate([np.minimum.accumulate(nxt[:, ::-1], axis=1)[:, ::-1][:, 1:],
+                                    np.full((member.shape[0], 1), L + 1)], 1)  # [u, L] min{l > k present}
+            lvm = lv[None, None, :]  # [1, 1, M']
+            act = member[:, None, :] & ((lvm == lstar[:, :, None]) | (lvm > k[None, :, None]))  # [u, L, M']
+            active[a:a + _CHUNK] = _pack(act, words)
+            gov = np.where(lstar > 0, lstar, finer)  # [u, L] governing level (L + 1: none)
+            sel = member[:, None, :] & (lvm == gov[:, :, None])
+            area[a:a + _CHUNK] = np.where(sel, areas[None, None, :], np.inf).min(-1) if Mk else np.inf
+        return cls(height=H, width=W, n_levels=L, pixel_pattern=pixel_pattern, pattern_cover=patterns,
+                   pattern_active=active, pattern_area=area, mask_index=keep.astype(np.int64),
+                   mask_levels=lv, mask_areas=areas, tau_max=tau_max)
+
+    # -- checks --------------------------------------------------------------------------------------
+    def _check_pixels(self, pixels: Tensor) -> Tensor:
+        if not isinstance(pixels, Tensor) or pixels.ndim != 1 or pixels.dtype not in (torch.int64, torch.int32):
+            raise ConfigError(f"pixels must be a [P] int64 tensor of flat indices y * W + x, got "
+                              f"{getattr(pixels, 'dtype', type(pixels))} {tuple(getattr(pixels, 'shape', ()))}")
+        n = self.height * self.width
+        if pixels.numel() and (int(pixels.min()) < 0 or int(pixels.max()) >= n):
+            raise ConfigError(f"pixel indices must be in 0..{n - 1} for a {self.height}x{self.width} view")
+        return pixels.long()
+
+    def _level_index(self, levels: Tensor) -> Tensor:
+        levels = torch.as_tensor(levels)
+        if levels.ndim != 1 or levels.numel() == 0 or levels.is_floating_point():
+            raise ConfigError(f"levels must be a non-empty [S] integer tensor, got {levels.dtype} {tuple(levels.shape)}")
+        if int(levels.min()) < 1 or int(levels.max()) > MAX_LEVELS:
+            raise ConfigError(f"levels must be in 1..{MAX_LEVELS} (1 = coarsest), got {levels.tolist()}")
+        return levels.long().clamp_max(self.n_levels) - 1  # levels above n_levels equal level n_levels
+
+    # -- per-pixel queries ---------------------------------------------------------------------------
+    def active_sets(self, pixels: Tensor) -> Tensor:
+        """``[P, L, words]`` int64 bitsets: M_k(i) for every pixel and level k = 1..n_levels."""
+        return self.pattern_active[self.pixel_pattern[self._check_pixels(pixels)]]
+
+    def areas(self, pixels: Tensor) -> Tensor:
+        """``[P, L]`` float64 A_k^i, fraction of the view (inf for a pixel no mask covers)."""
+        return self.pattern_area[self.pixel_pattern[self._check_pixels(pixels)]]
+
+    def indicator(self, pixels: Tensor) -> Tensor:
+        """``[L, P, P]`` bool I_k(i, j), dense (for tests and small P)."""
+        act = self.active_sets(pixels)
+        return ((act[:, None] & act[None, :]) != 0).any(-1).permute(2, 0, 1)
+
+    def sample_pixels(self, n: int, generator: torch.Generator, uniform_fraction: float = 0.5) -> Tensor:
+        """``[P]`` int64 distinct valid pixels: ``round(n * uniform_fraction)`` uniform, the rest with
+        ``p(i) ∝ sum_k 1 / A_k^i`` (Supp A.2). All valid pixels when there are at most n."""
+        if not isinstance(n, (int, np.integer)) or n < 0:
+            raise ConfigError(f"number of pixels must be an integer >= 0, got {n!r}")
+        if not 0.0 <= uniform_fraction <= 1.0:
+            raise ConfigError(f"uniform_fraction must be in [0, 1], got {uniform_fraction!r}")
+        nv = self.valid.numel()
+        if n >= nv:
+            return self.valid.clone()
+        n_u = int(round(n * uniform_fraction))
+        order = torch.randperm(nv, generator=generator)
+        uniform = order[:n_u]
+        if n == n_u:
+            return self.valid[uniform]
+        p = self._prob_valid.clone()
+        p[uniform] = 0.0
+        weighted = torch.multinomial(p, n - n_u, replacement=False, generator=generator)
+        return self.valid[torch.cat([uniform, weighted])]
+
+    # -- pairs ---------------------------------------------------------------------------------------
+    def _pattern_table(self, pixels: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """Distinct patterns of `pixels` and their pairwise codes.
+
+        Returns ``ug [U]`` pattern ids, ``inv [P]`` index of each pixel's pattern in ``ug``, and
+        ``table [U, U]`` int64 with bit k - 1 set iff ``M_k(a) ∩ M_k(b) != ∅`` (one batched matmul
+        of the active-set memberships per level).
+        """
+        ug, inv = torch.unique(self.pixel_pattern[pixels], return_inverse=True)
+        act = self.pattern_active[ug]  # [U, L, words]
+        bits = (act.unsqueeze(-1) >> torch.arange(64)) & 1  # [U, L, words, 64]
+        member = bits.reshape(act.shape[0], self.n_levels, -1).transpose(0, 1).float()  # [L, U, 64 words]
+        inter = torch.bmm(member, member.transpose(1, 2)) > 0.5  # [L, U, U]
+        shifts = torch.arange(self.n_levels, dtype=torch.int64)[:, None, None]
+        return ug, inv, (inter.long() << shifts).sum(0)
+
+    def _quantified(self, levels: Tensor | None, q_levels: str) -> int:
+        if q_levels not in ("sampled", "all"):
+            raise ConfigError(f"q_levels must be 'sampled' or 'all', got {q_levels!r}")
+        if levels is None or q_levels == "all":
+            return (1 << self.n_levels) - 1
+        return int((torch.ones(1, dtype=torch.int64) << self._level_index(levels)).unique().sum())
+
+    def pair_sets(self, pixels: Tensor, levels: Tensor | None = None, q_levels: str = "sampled") -> PairSets:
+        """Partition *all* unique pairs of `pixels` into Q_in / Q_pos / Q_neg (Supp A.2).
+
+        The reference enumeration (``P (P - 1) / 2`` pairs): `batch` draws the same sets without
+        enumerating them. The quantifier runs over `levels` (``q_levels="sampled"``) or over all
+        n_levels (``q_levels="all"``, also used when `levels` is None).
+        """
+        pixels = self._check_pixels(pixels)
+        qmask = self._quantified(levels, q_levels)
+        _, inv, table = self._pattern_table(pixels)
+        pi, pj = _unique_pairs(int(pixels.numel()))
+        code = table.reshape(-1)[inv[pi] * table.shape[0] + inv[pj]]
+        m = code & qmask
+        pos = m == qmask
+        neg = m == 0
+        return PairSets(pi, pj, code, ~(pos | neg), pos, neg)
+
+    def batch(self, pixels: Tensor, levels: Tensor, generator: torch.Generator, q_levels: str = "sampled") -> PairBatch:
+        """The batch B of Supp A.2 for sampled `pixels` ``[P]`` and sampled `levels` ``[S]`` (1-based):
+        all of Q_in plus ``|Q_in| / 2`` pairs drawn without replacement from each of Q_pos and Q_neg
+        (module doc for the empty-Q_in rule), with ``I_k`` and the normalised area weights of every
+        sampled level.
+
+        Pixels sharing a covering pattern are interchangeable, so the sets are counted per pair of
+        patterns (``U x U``) and only the pairs that enter B are materialised.
+        """
+        pixels = self._check_pixels(pixels)
+        kidx = self._level_index(levels)
+        qmask = self._quantified(levels, q_levels)
+        P = int(pixels.numel())
+        ug, inv, table = self._pattern_table(pixels)
+        U = int(ug.numel())
+        order = torch.argsort(inv, stable=True)  # pixels grouped by pattern
+        size = torch.bincount(inv, minlength=U)  # [U]
+        start = torch.cumsum(size, 0) - size
+        ga, gb = torch.triu_indices(U, U)  # pattern pairs a <= b
+        count = torch.where(ga == gb, size[ga] * (size[ga] - 1) // 2, size[ga] * size[gb])  # pixel pairs each
+        m = table[ga, gb] & qmask
+        kind = torch.where(m == qmask, 1, torch.where(m == 0, 2, 0))  # 0 in, 1 pos, 2 neg
+        n_set = [int(count[kind == c].sum()) for c in range(3)]
+        take = n_set[0] // 2 if n_set[0] else P
+
+        def pairs_of(c: int, k: int | None) -> tuple[Tensor, Tensor]:
+            sel = torch.nonzero((kind == c) & (count > 0)).reshape(-1)
+            cnt = count[sel]
+            cum = torch.cumsum(cnt, 0)
+            n = int(cum[-1]) if cnt.numel() else 0
+            v = torch.arange(n) if k is None or k >= n else _sample_distinct(n, k, generator)
+            gp = torch.searchsorted(cum, v, right=True)  # which pattern pair
+            r = v - (cum - cnt)[gp]  # offset inside it
+            a, b = ga[sel][gp], gb[sel][gp]
+            return _pair_offsets(a, b, r, start, size)
+
+        parts = [pairs_of(0, None), pairs_of(1, take), pairs_of(2, take)]
+        s1 = torch.cat([p[0] for p in parts])
+        s2 = torch.cat([p[1] for p in parts])
+        x, y = order[s1], order[s2]
+        i, j = torch.minimum(x, y), torch.maximum(x, y)
+        code = table[inv[i], inv[j]]
+        same = ((code[None, :] >> kidx[:, None]) & 1).bool()  # [S, B]
+        a = self.pattern_area[ug][inv][:, kidx]  # [P, S]
+        raw = (1.0 / (a[i] * a[j])).clamp_max(self.tau_max).T  # [S, B], 0 for uncovered pixels
+        total = raw.sum(1, keepdim=True)
+        weight = torch.where(total > 0, raw / total.clamp_min(1e-300), torch.zeros_like(raw)).float()
+        return PairBatch(pixels=pixels, levels=torch.as_tensor(levels).long(), i=i, j=j, same=same,
+                         weight=weight, n_in=n_set[0], n_pos=n_set[1], n_neg=n_set[2])
+
+
+def _sample_distinct(n: int, k: int, generator: torch.Generator) -> Tensor:
+    """k distinct integers drawn uniformly from ``0..n-1`` in O(k log k) (k < n)."""
+    if 3 * k >= n:
+        return torch.randperm(n, generator=generator)[:k]
+    while True:  # distinct values of a with-replacement draw are a uniform subset; keep a uniform k of them
+        d = torch.unique(torch.randint(0, n, (k + k // 4 + 16,), generator=generator))
+        if d.numel() >= k:
+            return d[torch.randperm(d.numel(), generator=generator)[:k]]
+
+
+def _pair_offsets(a: Tensor, b: Tensor, r: Tensor, start: Tensor, size: Tensor) -> tuple[Tensor, Tensor]:
+    """Positions (in pattern-sorted order) of the r-th pixel pair of pattern pair (a, b).
+
+    a < b: the product ``size[a] x size[b]``, row-major. a == b: the r-th unordered pair (c, d),
+    c < d, of the group, enumerated as (0,1), (0,2), (1,2), (0,3), ...
+    """
+    nb = size[b]
+    diag = a == b
+    row = torch.floor((1.0 + torch.sqrt(1.0 + 8.0 * r.double())) / 2.0).long()
+    row = row - (row * (row - 1) // 2 > r).long()  # one-step corrections of the float root
+    row = row + ((row + 1) * row // 2 <= r).long()
+    col = r - row * (row - 1) // 2
+    first = torch.where(diag, col, r // nb.clamp_min(1))
+    second = torch.where(diag, row, r % nb.clamp_min(1))
+    return start[a] + first, start[b] + second
