@@ -24,6 +24,8 @@ __all__ = [
     "DimensionMismatch",
     "ParseError",
     "ModelError",
+    "ParserUnavailable",
+    "QueryError",
 ]
 
 
@@ -92,3 +94,11 @@ class ParseError(LegoGraphError):
 
 class ModelError(EncoderUnavailable):
     """A model directory (ONNX text encoder) is missing files or has the wrong inputs/outputs."""
+
+
+class ParserUnavailable(LegoGraphError):
+    """A query parser name matches no built-in, registered or entry-point parser, or fails to load."""
+
+
+class QueryError(LegoGraphError):
+    """A query's arguments cannot be used with this graph (beam width, ratio, levels, model id)."""
