@@ -1,0 +1,201 @@
+"""From the segment tree to the level-wise language scene graph (Sec 3.3, Supp A.3).
+
+Every non-root node of the `SegmentTree` becomes a `lego_graph.model` node (same id, same level;
+level-1 nodes have no parent, the root being the whole scene) with its geometry from the Gaussian
+means, its Gaussian membership, its optimal views and its embedding E_c (keyed by the encoder's
+model id) from `lego.language.grounding`. Edges:
+
+- **E_hier**: parent -> child, from the tree (derived by `SceneGraph` from the parents).
+- **E_adj**: two nodes whose bounding spheres intersect, ``|c_i - c_j| <= r_i + r_j``, that are
+  not ancestor and descendant. Computed across levels by default: Supp A.3 removes the E_adj that
+  parent-child pairs "inherently trigger", which only happens when adjacency is tested between
+  levels; "independent nodes" of Sec 3.3 are then the pairs without a hierarchical relation. We drop
+  every ancestor-descendant pair (not only parent-child), since a grandparent always intersects its
+  grandchild just as trivially. ``adjacency="same-level"`` keeps only pairs of one level.
+  Found with a KD-tree: node i queries the ball of radius 2 r_i around its centroid, which holds
+  every intersecting j with r_j <= r_i; the larger node of each intersecting pair finds it.
+
+Geometry choices (the paper is silent): centroid = mean of the member Gaussians' means; radius =
+the `radius_quantile` (default 0.95) quantile of their distances to the centroid, so a few stray
+Gaussians (floaters absorbed into a segment) do not inflate the sphere and with it the adjacency;
+bbox = exact min/max of the member means.
+
+Optional zero-shot labels: with a vocabulary, each embedded node gets the vocabulary entry of
+highest cosine with E_c as ``label`` and that cosine as ``score``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from lego.errors import ConfigError, RunDirError
+from lego.language.grounding import Grounding
+from lego.segment import SegmentTree
+from lego_graph.model import NodeTable, SceneGraph
+
+__all__ = ["ADJACENCY_MODES", "node_geometry", "adjacency_pairs", "load_vocabulary", "label_nodes", "build_graph"]
+
+ADJACENCY_MODES = ("all-levels", "same-level")
+
+
+def node_geometry(means: np.ndarray, members: Sequence[np.ndarray], radius_quantile: float = 0.95):
+    """Per node: ``(centroid [n, 3], radius [n], bbox_min [n, 3], bbox_max [n, 3])`` float64.
+
+    means: ``[N, 3]`` Gaussian centres; members[i]: the Gaussian ids of node i (non-empty).
+    """
+    if not 0 < radius_quantile <= 1:
+        raise ConfigError(f"radius_quantile must be in (0, 1], got {radius_quantile}")
+    n = len(members)
+    centroid, bmin, bmax = np.zeros((n, 3)), np.zeros((n, 3)), np.zeros((n, 3))
+    radius = np.zeros(n)
+    for i, ids in enumerate(members):
+        pts = means[ids].astype(np.float64)
+        if not len(pts):
+            raise RunDirError(f"segment {i} has no Gaussians: a segment tree node must hold at least one")
+        centroid[i] = pts.mean(0)
+        radius[i] = np.quantile(np.linalg.norm(pts - centroid[i], axis=1), radius_quantile)
+        bmin[i], bmax[i] = pts.min(0), pts.max(0)
+    return centroid, radius, bmin, bmax
+
+
+def _ancestor_table(parent_row: np.ndarray, level: np.ndarray) -> np.ndarray:
+    """``[n, L + 1]`` int64: the row of each node's ancestor (or itself) at each level, -1 = none."""
+    n, depth = len(level), int(level.max(initial=0))
+    anc = np.full((n, depth + 1), -1, np.int64)
+    cur = np.arange(n)
+    while (cur >= 0).any():
+        live = cur >= 0
+        anc[np.flatnonzero(live), level[cur[live]]] = cur[live]
+        cur = np.where(live, parent_row[np.maximum(cur, 0)], -1)
+    return anc
+
+
+def adjacency_pairs(centroid: np.ndarray, radius: np.ndarray, level: np.ndarray, parent_row: np.ndarray,
+                    adjacency: str = "all-levels") -> np.ndarray:
+    """E_adj as ``[E, 2]`` int64 row pairs (i < j), sorted: bounding spheres intersect, not ancestor and
+    descendant (Supp A.3), and of one level when ``adjacency == "same-level"``.
+
+    centroid ``[n, 3]``, radius ``[n]``, level ``[n]``, parent_row ``[n]`` (row of the parent, -1 = none).
+    """
+    if adjacency not in ADJACENCY_MODES:
+        raise ConfigError(f"adjacency must be one of {ADJACENCY_MODES}, got {adjacency!r}")
+    n = len(radius)
+    if n < 2:
+        return np.zeros((0, 2), np.int64)
+    from scipy.spatial import cKDTree
+
+    found = cKDTree(centroid).query_ball_point(centroid, 2.0 * radius)
+    lengths = np.fromiter((len(f) for f in found), np.int64, n)
+    i = np.repeat(np.arange(n), lengths)
+    j = np.fromiter((x for f in found for x in f), np.int64, int(lengths.sum()))
+    keep = (i != j) & (np.linalg.norm(centroid[i] - centroid[j], axis=1) <= radius[i] + radius[j])
+    if adjacency == "same-level":
+        keep &= level[i] == level[j]
+    pairs = np.unique(np.sort(np.stack([i[keep], j[keep]], 1), axis=1), axis=0).reshape(-1, 2)
+    anc = _ancestor_table(parent_row, level)
+    a, b = pairs[:, 0], pairs[:, 1]
+    shallow, deep = np.where(level[a] <= level[b], a, b), np.where(level[a] <= level[b], b, a)
+    related = anc[deep, level[shallow]] == shallow
+    return pairs[~related]
+
+
+def load_vocabulary(vocabulary: str | Path | Sequence[str]) -> list[str]:
+    """Labels from a list, or from a text file with one label a line ('#' comments, blanks skipped).
+    Duplicates are dropped, order kept."""
+    if isinstance(vocabulary, (str, Path)):
+        path = Path(vocabulary)
+        try:
+            lines = path.read_text(encoding="utf-8").splitlines()
+        except OSError as exc:
+            raise ConfigError(f"cannot read vocabulary file {path}: {exc.strerror or exc}") from None
+        items = [ln.strip() for ln in lines if ln.strip() and not ln.strip().startswith("#")]
+        where = str(path)
+    else:
+        items = [str(x).strip() for x in vocabulary if str(x).strip()]
+        where = "the vocabulary list"
+    if not items:
+        raise ConfigError(f"{where} holds no labels")
+    return list(dict.fromkeys(items))
+
+
+def label_nodes(embeddings: np.ndarray, vocabulary: Sequence[str], encoder, prompt: str = "{}"):
+    """Zero-shot labels: ``(labels [m] list[str], scores [m] float64 cosines)`` for unit rows
+    ``embeddings [m, d]``. encoder: a trainer `Encoder` (``encode_texts``) or a lego_graph text
+    encoder (``encode``) of the same space; each label is embedded as ``prompt.format(label)``."""
+    if "{}" not in prompt:
+        raise ConfigError(f"the label prompt must contain '{{}}' where the label goes, got {prompt!r}")
+    texts = [prompt.format(v) for v in vocabulary]
+    encode = getattr(encoder, "encode_texts", None) or encoder.encode
+    text = np.asarray(encode(texts), np.float32)
+    if text.shape != (len(texts), embeddings.shape[1]):
+        raise ConfigError(f"the text encoder gave {list(text.shape)} for {len(texts)} labels; "
+                          f"node embeddings have {embeddings.shape[1]} dimensions")
+    sims = embeddings @ text.T  # [m, n_labels]
+    best = sims.argmax(1) if len(vocabulary) else np.zeros(0, np.int64)
+    return [vocabulary[b] for b in best], sims[np.arange(len(best)), best].astype(np.float64)
+
+
+def build_graph(tree: SegmentTree, means: np.ndarray, grounding: Grounding | None = None, *,
+                view_names: Sequence[str] | None = None, radius_quantile: float = 0.95,
+                adjacency: str = "all-levels", vocabulary: str | Path | Sequence[str] | None = None,
+                encoder=None, prompt: str = "{}", attrs: dict[str, Any] | None = None) -> SceneGraph:
+    """The scene graph of `tree` (Sec 3.3, Supp A.3). See the module docstring for the rules.
+
+    means: ``[N, 3]`` Gaussian centres (``Gaussians.means``); grounding: embeddings and optimal views
+    (nodes it did not embed have no embedding); view_names: image name per view, for `ViewRef.name`;
+    vocabulary + encoder: zero-shot labels (the encoder must be the grounding's model).
+    """
+    means = np.asarray(means.detach().cpu().numpy() if hasattr(means, "detach") else means, np.float64)
+    if means.ndim != 2 or means.shape[1] != 3 or len(means) != tree.n_gaussians:
+        raise ConfigError(f"means must be [{tree.n_gaussians}, 3] (one per Gaussian of the tree), got {list(means.shape)}")
+    nodes = tree.nodes[1:]
+    n = len(nodes)
+    ids = np.array([x.id for x in nodes], np.int64)
+    level = np.array([x.level for x in nodes], np.int64)
+    parent = np.array([-1 if x.parent == 0 else x.parent for x in nodes], np.int64)
+    centroid, radius, bmin, bmax = node_geometry(means, [x.gaussians for x in nodes], radius_quantile)
+    parent_row = np.where(parent >= 0, parent - 1, -1)  # tree ids are rows + 1 here (root left out)
+    adj = ids[adjacency_pairs(centroid, radius, level, parent_row, adjacency)]
+
+    if grounding is not None and len(grounding.node_ids) and not (
+            (grounding.node_ids >= 1) & (grounding.node_ids <= n)).all():
+        raise ConfigError(f"the grounding names nodes outside this tree's 1..{n}: was it made for another tree?")
+    views = grounding.views if grounding is not None else {}
+    choices = [views.get(int(i), ()) for i in ids]
+    flat = [c for cs in choices for c in cs]
+    if view_names is not None and flat and max(c.view for c in flat) >= len(view_names):
+        raise ConfigError(f"view {max(c.view for c in flat)} is grounded but only {len(view_names)} view names are given")
+    node_attrs = [{"views": [{"view": c.view, "mask": c.mask, "box": list(c.box), "visibility": c.visibility,
+                              "coverage": c.coverage, "iou": c.iou} for c in cs]} if cs else {} for cs in choices]
+    embeddings, labels, scores = {}, [None] * n, np.full(n, np.nan)
+    if grounding is not None and len(grounding.node_ids):
+        embeddings[grounding.model_id] = (grounding.node_ids.copy(), grounding.embeddings.copy())
+    if vocabulary is not None:
+        if encoder is None or grounding is None:
+            raise ConfigError("labels from a vocabulary need the grounding and its encoder")
+        if encoder.model_id != grounding.model_id:
+            raise ConfigError(f"the label encoder is {encoder.model_id!r} but nodes are embedded with {grounding.model_id!r}")
+        if len(grounding.node_ids):
+            names, best = label_nodes(grounding.embeddings, load_vocabulary(vocabulary), encoder, prompt)
+            rows = grounding.node_ids - 1
+            for r, name in zip(rows, names):
+                labels[r] = name
+            scores[rows] = best
+    members = [x.gaussians.astype(np.uint32) for x in nodes]
+    table = NodeTable(
+        ids=ids, level=level, parent=parent, centroid=centroid, radius=radius, bbox_min=bmin, bbox_max=bmax,
+        n_gaussians=np.array([len(m) for m in members], np.int64),
+        member_offsets=np.concatenate([[0], np.cumsum([len(m) for m in members])]).astype(np.int64),
+        members=np.concatenate(members) if n else np.zeros(0, np.uint32),
+        embeddings=embeddings,
+        view_offsets=np.concatenate([[0], np.cumsum([len(cs) for cs in choices])]).astype(np.int64),
+        view_ids=np.array([c.view for c in flat], np.int64),
+        view_scores=np.array([c.score for c in flat], np.float64),
+        view_names=[view_names[c.view] if view_names is not None else "" for c in flat],
+        label=labels, caption=[None] * n, score=scores, attrs=node_attrs,
+    )
+    graph_attrs = {"radius_quantile": radius_quantile, "adjacency": adjacency, **(attrs or {})}
+    return SceneGraph.from_table(table, adj, attrs=graph_attrs)

@@ -1,0 +1,139 @@
+"""`lego.graph`: node geometry, the E_hier / E_adj rules (Sec 3.3, Supp A.3), labels, build_graph."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from lego.errors import ConfigError
+from lego.graph import adjacency_pairs, build_graph, label_nodes, load_vocabulary, node_geometry
+from lego.language.grounding import Grounding, ViewChoice, ViewScores
+from lego.segment import SegmentNode, SegmentTree
+
+# rows: 0 A, 1 B, 2 C, 7 D at level 1; 3 A1, 4 A2 (under A), 5 B1 (under B) at level 2; 6 A2a (under A2) at level 3
+CENTROID = np.array([[0, 0, 0], [2.5, 0, 0], [10, 0, 0], [-1, 0, 0], [1.2, 0, 0], [2, 0, 0], [1.2, 0, 0], [10, 0, 1.5]], float)
+RADIUS = np.array([2, 1, 1, .5, .5, .5, .1, 1], float)
+LEVEL = np.array([1, 1, 1, 2, 2, 2, 3, 1])
+PARENT = np.array([-1, -1, -1, 0, 0, 1, 4, -1])
+
+
+def _pairs(mode: str) -> set[tuple[int, int]]:
+    return {tuple(p) for p in adjacency_pairs(CENTROID, RADIUS, LEVEL, PARENT, mode).tolist()}
+
+
+def test_adjacency_rules():
+    # A-B: 2.5 <= 2 + 1; C-D: 1.5 <= 2 (along z); A2-B1: 0.8 <= 1 (level 2); across levels A-B1: 2 <= 2.5,
+    # B-A2: 1.3 <= 1.5. Intersecting ancestor pairs A-A1, A-A2, A-A2a (grandparent), A2-A2a, B-B1 are not
+    # adjacent; nor are disjoint spheres (A1-A2: 2.2 > 1, A2a-B1: 0.8 > 0.6, B-C ...).
+    assert _pairs("all-levels") == {(0, 1), (2, 7), (4, 5), (0, 5), (1, 4)}
+    assert _pairs("same-level") == {(0, 1), (2, 7), (4, 5)}
+
+
+def test_adjacency_touching_spheres_and_degenerate_inputs():
+    c = np.array([[0, 0, 0], [3, 0, 0], [0, 0, 0]], float)
+    r = np.array([1, 2, 0], float)
+    lv, par = np.ones(3, int), np.full(3, -1)
+    assert adjacency_pairs(c, r, lv, par).tolist() == [[0, 1], [0, 2]]  # touching counts; 2 lies inside 0
+    assert adjacency_pairs(c[:1], r[:1], lv[:1], par[:1]).shape == (0, 2)
+    with pytest.raises(ConfigError, match="adjacency must be one of"):
+        adjacency_pairs(c, r, lv, par, "all")
+
+
+def test_geometry_radius_is_robust_to_outliers():
+    means = np.zeros((22, 3))
+    means[19] = [100, 0, 0]
+    means[20:] = [[0, 0, 0], [2, 0, 0]]
+    core = np.arange(20)
+    c, r, lo, hi = node_geometry(means, [core, np.array([20, 21])], radius_quantile=0.95)
+    np.testing.assert_allclose(c, [[5, 0, 0], [1, 0, 0]])
+    # distances 5 (x19) and 95: the 0.95 quantile interpolates at 18.05 -> 5 + 0.05 * 90
+    np.testing.assert_allclose(r, [9.5, 1.0])  # both points of the second node lie at distance 1
+    np.testing.assert_allclose(node_geometry(means, [core], radius_quantile=1.0)[1], [95])
+    np.testing.assert_allclose(lo, [[0, 0, 0], [0, 0, 0]])
+    np.testing.assert_allclose(hi, [[100, 0, 0], [2, 0, 0]])
+    with pytest.raises(ConfigError, match="radius_quantile"):
+        node_geometry(means, [core], radius_quantile=0)
+
+
+class TableEncoder:
+    """Texts are embedded by a fixed table (hand-checkable cosines)."""
+
+    model_id, dim = "table", 3
+    TABLE = {"red mug": [1, 0, 0], "green leaf": [0, 1, 0], "blue box": [0, 0, 1]}
+
+    def encode_texts(self, texts):
+        return np.array([self.TABLE[t] for t in texts], np.float32)
+
+    def encode_crops(self, crops):
+        raise AssertionError("not used")
+
+
+def _tree_and_means():
+    """Root; level 1: node 1 = {0, 1} around x=0, node 2 = {2, 3} around x=3; level 2: node 3 = {0} under 1."""
+    tree = SegmentTree([SegmentNode(0, 0, None, np.arange(4)), SegmentNode(1, 1, 0, np.array([0, 1])),
+                        SegmentNode(2, 1, 0, np.array([2, 3])), SegmentNode(3, 2, 1, np.array([0]))], n_gaussians=4)
+    means = np.array([[-1, 0, 0], [1, 0, 0], [2.5, 0, 0], [3.5, 0, 0]], float)
+    return tree, means
+
+
+def _grounding() -> Grounding:
+    emb = np.array([[0.6, 0.8, 0], [0, 0, 1]], np.float32)  # nodes 1 and 3; node 2 was never seen
+    choice = ViewChoice(view=1, score=0.5, visibility=1.0, coverage=0.5, iou=1.0, mask=2, box=(0, 0, 4, 2))
+    zeros = np.zeros((4, 2), np.float32)
+    scores = ViewScores(zeros, zeros, zeros, zeros, np.full((4, 2), -1, np.int32))
+    return Grounding("table", 3, np.array([1, 3]), emb, {1: (choice,), 2: (), 3: ()}, scores)
+
+
+def test_build_graph_nodes_edges_views_and_embeddings():
+    tree, means = _tree_and_means()
+    g = build_graph(tree, means, _grounding(), view_names=["a.png", "b.png"], radius_quantile=1.0)
+    assert list(g.ids) == [1, 2, 3] and g.levels == [1, 2]
+    n1, n2, n3 = g.node(1), g.node(2), g.node(3)
+    assert (n1.parent, n2.parent, n3.parent) == (None, None, 1)
+    np.testing.assert_allclose(n2.centroid, [3, 0, 0])
+    assert n2.radius == pytest.approx(0.5) and n1.radius == pytest.approx(1.0)
+    np.testing.assert_array_equal(n1.members, [0, 1])
+    assert n1.members.dtype == np.uint32 and n1.n_gaussians == 2
+    # spheres of 1 (x=0, r=1) and 2 (x=3, r=0.5) do not meet; 3 is a point inside 1 (its parent)
+    assert [(e.src, e.dst, e.kind) for e in g.edges] == [(1, 3, "hier")]
+    assert n1.best_views[0].view == 1 and n1.best_views[0].name == "b.png" and n1.best_views[0].score == 0.5
+    assert n1.attrs["views"][0]["mask"] == 2 and n2.best_views == ()
+    np.testing.assert_allclose(n1.embeddings["table"], [0.6, 0.8, 0])
+    assert "table" not in n2.embeddings and g.embedding_dims == {"table": 3}
+    assert n1.label is None and n1.score is None
+    # node 2 = {0.5, 3.5}: centroid 2, radius 1.5 reaches node 1's sphere (2 <= 1 + 1.5), not node 3 (x=-1)
+    means2 = means.copy()
+    means2[2] = [0.5, 0, 0]
+    g2 = build_graph(tree, means2, _grounding(), radius_quantile=1.0)
+    assert {(e.src, e.dst) for e in g2.edges_of("adj")} == {(1, 2)}
+
+
+def test_labels_from_a_vocabulary_file(tmp_path):
+    vocab = tmp_path / "vocab.txt"
+    vocab.write_text("# labels\nred mug\n\ngreen leaf\nblue box\nred mug\n")
+    assert load_vocabulary(vocab) == ["red mug", "green leaf", "blue box"]
+    tree, means = _tree_and_means()
+    g = build_graph(tree, means, _grounding(), vocabulary=vocab, encoder=TableEncoder())
+    # node 1 = (0.6, 0.8, 0): cos 0.6 with "red mug", 0.8 with "green leaf"; node 3 = "blue box" exactly
+    assert (g.node(1).label, g.node(3).label, g.node(2).label) == ("green leaf", "blue box", None)
+    assert g.node(1).score == pytest.approx(0.8) and g.node(3).score == pytest.approx(1.0)
+    labels, scores = label_nodes(np.eye(3, dtype=np.float32), ["red mug", "blue box"], TableEncoder())
+    assert labels == ["red mug", "red mug", "blue box"] and scores.tolist() == [1, 0, 1]
+
+
+def test_label_and_input_errors(tmp_path):
+    tree, means = _tree_and_means()
+    with pytest.raises(ConfigError, match="holds no labels"):
+        load_vocabulary(["", "  "])
+    with pytest.raises(ConfigError, match="cannot read vocabulary file"):
+        load_vocabulary(tmp_path / "missing.txt")
+    with pytest.raises(ConfigError, match="need the grounding and its encoder"):
+        build_graph(tree, means, _grounding(), vocabulary=["red mug"])
+    other = TableEncoder()
+    other.model_id = "clip-onnx:other"
+    with pytest.raises(ConfigError, match="label encoder is 'clip-onnx:other'"):
+        build_graph(tree, means, _grounding(), vocabulary=["red mug"], encoder=other)
+    with pytest.raises(ConfigError, match=r"means must be \[4, 3\]"):
+        build_graph(tree, means[:3])
+    with pytest.raises(ConfigError, match="prompt"):
+        label_nodes(np.eye(3, dtype=np.float32), ["red mug"], TableEncoder(), prompt="a photo")
