@@ -42,7 +42,7 @@ synthetic world by ``bench/bench_levels.py``; the figures are in the issue note)
    ``ln s`` over ``N(m_i) U {m_i}`` (log bins of width ``bin_width``: hierarchy levels are scale
    *ratios*, so log bins give every level the same resolution), smoothed by a Gaussian of
    ``smoothing`` bins (the paper says "histogram"; with tens of masks a raw histogram has spurious
-   one-count peaks), then ``scipy.signal.find_peaks`` with prominence
+   one-count peaks; the kernel is scaled so that an isolated mask still counts 1), then ``scipy.signal.find_peaks`` with prominence
    ``>= max(min_prominence, rel_prominence * max)``: the number of peaks adapts to the region. At
    most ``max_levels`` peaks are kept (the most prominent), sorted coarse to fine, and
    ``l_i = argmin_l |ln s_i - ln p_l|`` (in log scale by default: a mask between two peaks goes to
@@ -96,14 +96,16 @@ class LevelParams:
     """Every knob of the level stage (defaults measured on the synthetic world, see the module doc)."""
 
     lift: str = "depth"  # "depth" (expected depth through the camera) | "gaussian" (heaviest Gaussian's centre)
-    erosion_radius: int = 2  # px, disk radius removed from each mask's boundary before lifting
+    erosion_radius: int = 2  # px, disk radius of the mask erosion before lifting (0 = none)
+    boundary: str = "core"  # "core": drop pixels outside the eroded core's depth range | "erode": lift the eroded mask
+    depth_margin: float = 0.05  # "core": the core's depth range widened by this share of its far end
     min_alpha: float = 0.5  # a pixel is liftable when its rendered opacity is at least this
     min_points: int = 8  # fewer liftable pixels (even un-eroded) -> the mask is dropped (level 0)
     support_min_weight: float = 0.05  # a Gaussian is "seen" by a mask if its weight w at one mask pixel >= this
     overlap_threshold: float = 0.5  # m_j in N(m_i) iff max(c(i->j), c(j->i)) >= this
     bin_width: float = 0.1  # width of a histogram bin in ln(scale) (0.1 = 10.5% steps)
     smoothing: float = 1.0  # std of the Gaussian smoothing of the histogram, in bins (0 = raw histogram)
-    min_prominence: float = 1.0  # a peak's prominence must be >= this many masks ...
+    min_prominence: float = 0.5  # a peak's prominence must be >= this many masks ...
     rel_prominence: float = 0.1  # ... and >= this share of the histogram's maximum
     max_levels: int = MAX_LEVELS  # at most this many peaks (levels) per region
     log_assignment: bool = True  # l_i = argmin |ln s_i - ln p_l| (True) or |s_i - p_l| (False, literal)
@@ -112,6 +114,10 @@ class LevelParams:
         """Raise `ConfigError` naming the first invalid field."""
         if self.lift not in ("depth", "gaussian"):
             raise ConfigError(f"LevelParams.lift must be 'depth' or 'gaussian', got {self.lift!r}")
+        if self.boundary not in ("core", "erode"):
+            raise ConfigError(f"LevelParams.boundary must be 'core' or 'erode', got {self.boundary!r}")
+        if not self.depth_margin >= 0:
+            raise ConfigError(f"LevelParams.depth_margin must be >= 0, got {self.depth_margin!r}")
         if not isinstance(self.erosion_radius, (int, np.integer)) or self.erosion_radius < 0:
             raise ConfigError(f"LevelParams.erosion_radius must be an integer >= 0, got {self.erosion_radius!r}")
         if not isinstance(self.min_points, (int, np.integer)) or self.min_points < 2:
@@ -168,7 +174,7 @@ class LevelDiagnostics:
         ls = self.log_scales[region]
         raw, _ = np.histogram(ls[np.isfinite(ls)], bins=self.bin_edges)
         raw = raw.astype(np.float64)
-        smooth = gaussian_filter1d(raw, self.params.smoothing, mode="constant") if self.params.smoothing > 0 else raw
+        smooth = _smooth(raw, self.params.smoothing)
         return 0.5 * (self.bin_edges[1:] + self.bin_edges[:-1]), raw, smooth
 
 
@@ -221,6 +227,19 @@ def _pixel_points(contrib: Contributions, viewmat: Tensor, K: Tensor, means: Ten
     return points, ok
 
 
+def _row_range(rows_mask: np.ndarray, values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Min and max of `values` ``[n]`` over the set entries of each row of ``[M, n]`` (inf, -inf if none)."""
+    M = rows_mask.shape[0]
+    rows, cols = np.nonzero(rows_mask)
+    lo, hi = np.full(M, np.inf), np.full(M, -np.inf)
+    if rows.size:
+        first = np.flatnonzero(np.r_[True, rows[1:] != rows[:-1]])
+        v = values[cols]
+        lo[rows[first]] = np.minimum.reduceat(v, first)
+        hi[rows[first]] = np.maximum.reduceat(v, first)
+    return lo, hi
+
+
 def lift_masks(masks: MaskSet, contrib: Contributions, viewmat: Tensor, K: Tensor, means: Tensor,
                params: LevelParams) -> MaskLift:
     """Lift one view's masks to 3D and measure ``s_i`` (module doc, step 1).
@@ -229,16 +248,26 @@ def lift_masks(masks: MaskSet, contrib: Contributions, viewmat: Tensor, K: Tenso
     world-to-camera (OpenCV); K ``[3, 3]``; means ``[N, 3]`` Gaussian centres (``lift="gaussian"``).
     """
     M = len(masks)
-    H, W = masks.shape
     points, ok = _pixel_points(contrib, viewmat, K, means, params.lift)
     ok &= contrib.alpha.reshape(-1).numpy() >= params.min_alpha
     full = masks.masks.reshape(M, -1) & ok[None]
+    use = full
     if params.erosion_radius > 0 and M:
         eroded = binary_erosion(masks.masks, structure=_disk(params.erosion_radius)[None], border_value=1)
         eroded = eroded.reshape(M, -1) & ok[None]
-        use = np.where((eroded.sum(1) >= params.min_points)[:, None], eroded, full)
-    else:
-        use = full
+        enough = eroded.sum(1) >= params.min_points
+        if params.boundary == "erode":
+            use = np.where(enough[:, None], eroded, full)
+        else:  # "core": keep the full mask's pixels whose camera depth lies in the eroded core's range
+            Vm = viewmat.double().numpy()
+            z = points @ Vm[2, :3] + Vm[2, 3]  # [H*W] camera depth of the lifted points
+            core = np.where(enough[:, None], eroded, full)
+            lo, hi = _row_range(core, z)  # [M] depth range of each core
+            pad = params.depth_margin * hi
+            rows, cols = np.nonzero(full)
+            inside = (z[cols] >= (lo - pad)[rows]) & (z[cols] <= (hi + pad)[rows])
+            use = np.zeros_like(full)
+            use[rows[inside], cols[inside]] = True
     n = use.sum(1).astype(np.int64)
     keep = n >= params.min_points
     use &= keep[:, None]
@@ -301,6 +330,17 @@ def covisibility(hits: sp.csr_matrix, support: sp.csr_matrix, threshold: float) 
 # -- 3. local peaks --------------------------------------------------------------------------------
 
 
+def _smooth(counts: np.ndarray, sigma: float) -> np.ndarray:
+    """Gaussian smoothing along the last axis, scaled so that one isolated mask peaks at 1: the
+    smoothed histogram and the prominences stay in units of masks."""
+    if sigma <= 0:
+        return counts
+    impulse = np.zeros(int(8 * sigma) + 3)
+    impulse[impulse.size // 2] = 1.0
+    peak = gaussian_filter1d(impulse, sigma, mode="constant").max()
+    return gaussian_filter1d(counts, sigma, axis=-1, mode="constant") / peak
+
+
 def _bin_edges(log_scales: np.ndarray, bin_width: float, smoothing: float) -> np.ndarray:
     finite = log_scales[np.isfinite(log_scales)]
     pad = (3.0 * smoothing + 2.0) * bin_width  # room for a peak at the extremes to rise and fall
@@ -326,8 +366,7 @@ def local_peaks(log_scales: np.ndarray, neighbours: sp.csr_matrix, params: Level
     onehot = sp.csr_matrix((np.ones(idx.size), (idx, b)), shape=(T, nb))
     region = (neighbours.astype(np.float64) + sp.identity(T, format="csr")).tocsr()
     counts = (region[idx] @ onehot).toarray()  # [T_alive, B]: scales of N(m_i) U {m_i}
-    if params.smoothing > 0:
-        counts = gaussian_filter1d(counts, params.smoothing, axis=1, mode="constant")
+    counts = _smooth(counts, params.smoothing)
     centres = 0.5 * (bin_edges[1:] + bin_edges[:-1])
     levels = np.zeros(T, np.int64)
     peaks: list[np.ndarray] = [np.zeros(0)] * T
