@@ -15,6 +15,7 @@ app = new_app("LEGO trainer: multi-view images -> leveled, language-grounded 3D 
 from lego_cli._eval import eval_app  # noqa: E402
 
 app.add_typer(eval_app, name="eval")
+from lego_cli import export_cmds; export_cmds.register(app)  # noqa: E402, E702
 
 
 def main() -> None:

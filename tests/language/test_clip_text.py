@@ -12,41 +12,11 @@ import onnx
 import pytest
 from onnx import TensorProto, helper
 
+from fixtures.tiny_clip import reference_token_ids
 from lego_graph.clip_onnx import ClipTextEncoder, resolve_model_dir, text_encoder
 from lego_graph.errors import EncoderUnavailable, ModelError
 
 TEXTS = ["a photo of a mug", "the handle of the pitcher beside the rolling pin", "Bicycle", "wheel", "x"]
-
-
-def _reference_ids(model_dir, text: str, ctx: int = 77) -> list[int]:
-    """open_clip's SimpleTokenizer algorithm written out for ASCII text, from the vocabulary/merges."""
-    model = json.loads((model_dir / "tokenizer.json").read_text())["model"]
-    vocab = model["vocab"]
-    ranks = {tuple(m.split(" ")) if isinstance(m, str) else tuple(m): i for i, m in enumerate(model["merges"])}
-    ids = []
-    for word in re.findall(r"'s|'t|'re|'ve|'m|'ll|'d|[a-z]+|[0-9]|[^\sa-z0-9]+", " ".join(text.split()).lower()):
-        parts = list(word[:-1]) + [word[-1] + "</w>"]
-        while len(parts) > 1:
-            pairs = [(ranks.get((a, b), float("inf")), i) for i, (a, b) in enumerate(zip(parts, parts[1:]))]
-            rank, _ = min(pairs)
-            if rank == float("inf"):
-                break
-            first, second = next(p for p, r in ranks.items() if r == rank)
-            merged, i = [], 0
-            while i < len(parts):
-                if i < len(parts) - 1 and parts[i] == first and parts[i + 1] == second:
-                    merged.append(first + second)
-                    i += 2
-                else:
-                    merged.append(parts[i])
-                    i += 1
-            parts = merged
-        ids += [vocab[p] for p in parts]
-    tokens = [vocab["<start_of_text>"], *ids, vocab["<end_of_text>"]]
-    if len(tokens) > ctx:
-        tokens = tokens[:ctx]
-        tokens[-1] = vocab["<end_of_text>"]
-    return tokens + [0] * (ctx - len(tokens))
 
 
 @pytest.fixture(scope="module")
@@ -59,7 +29,7 @@ def test_tokens_match_open_clip_algorithm(enc, tiny_clip_dir):
     ids = enc.tokenizer(texts)
     assert ids.dtype == np.int64 and ids.shape == (len(texts), 77)
     for row, text in zip(ids, texts):
-        assert row.tolist() == _reference_ids(tiny_clip_dir, text)
+        assert row.tolist() == reference_token_ids(tiny_clip_dir, text)
 
 
 def test_truncation_keeps_the_end_token(enc):
