@@ -73,11 +73,11 @@ _POSSESSIVE = "'s"
 _REQUESTS = tuple(tuple(p.split()) for p in (
     "please", "kindly", "can you", "could you", "would you", "will you", "help me", "i want to",
     "i want", "i need to", "i need", "i'd like to", "i would like to", "i'd like", "i would like",
-    "i am looking for", "i'm looking for", "looking for", "let's", "to", "me", "us",
-    "find", "find me", "segment", "show me", "show", "where is", "where are", "where's", "where",
+    "i am looking for", "i'm looking for", "looking for", "let's", "let us", "to", "me", "us",
+    "find", "find me", "segment", "show me", "show", "where is", "where are", "where",
     "locate", "select", "highlight", "point to", "point at", "point out", "look for", "search for",
     "search", "get", "get me", "give me", "identify", "detect", "mark", "retrieve", "pick",
-    "pick out", "grab", "what is", "what's", "which is", "is there", "are there", "display",
+    "pick out", "grab", "what is", "which is", "is there", "are there", "there is", "display",
     "outline", "isolate", "fetch", "bring me", "tell me", "query",
 ))
 _TRAILERS = tuple(tuple(p.split()) for p in (
@@ -117,6 +117,7 @@ _IRREGULAR = {
     "brownies": "brownie", "selfies": "selfie", "zombies": "zombie", "hoodies": "hoodie",
     "beanies": "beanie", "lies": "lie", "dies": "die", "species": "species",
 }
+_CONTRACTIONS = re.compile(r"\b(where|what|which|who|it|that|there|here)'s\b")
 _WORD = re.compile(r"'s|[^\W_]+(?:['-][^\W_]+)*")
 
 
@@ -139,6 +140,8 @@ def singularise(word: str) -> str:
 def _normalise(text: str) -> list[str]:
     text = unicodedata.normalize("NFKC", text).casefold()
     text = text.replace("\u2019", "'").replace("\u2018", "'").replace("`", "'")
+    text = _CONTRACTIONS.sub(lambda m: m.group(1) + " is", text)  # where's -> where is
+    text = re.sub(r"\blet's\b", "let us", text)
     text = re.sub(r"(?<=[^\W_])'s\b", " 's", text)  # pitcher's -> pitcher 's
     text = re.sub(r"(?<=[^\W_]s)'(?![^\W_])", " 's", text)  # pitchers' -> pitchers 's
     return _WORD.findall(text)
@@ -217,6 +220,8 @@ def parse_rules(text: str) -> Chain:
         words.pop()
         if kinds and kinds[-1] != _POSSESSIVE:
             kinds[-1] = last
+    if phrases == [""]:
+        raise ParseError(f"the query {text!r} names no object (only request words and articles)")
     for k, p in enumerate(phrases):
         if not p:
             if k == 0:
