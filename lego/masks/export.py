@@ -67,15 +67,15 @@ def _dynamic_crop(SamOnnxModel):
     return _SamOnnxModel
 
 
-def _check_out_dir(out_dir: Path, overwrite: bool) -> None:
+def _check_out_dir(out_dir: Path, force: bool) -> None:
     if out_dir.exists() and not out_dir.is_dir():
         raise ConfigError(f"{out_dir} exists and is not a directory")
-    if out_dir.is_dir() and any(out_dir.iterdir()) and not overwrite:
-        raise ConfigError(f"{out_dir} is not empty; choose a new directory or pass overwrite (--force)")
+    if out_dir.is_dir() and any(out_dir.iterdir()) and not force:
+        raise ConfigError(f"{out_dir} is not empty; choose a new directory or pass force (--force)")
 
 
 def export_sam_onnx(checkpoint: str | Path, model_type: str, out_dir: str | Path, *, opset: int = 17,
-                    overwrite: bool = False) -> dict:
+                    force: bool = False) -> dict:
     """Build SAM `model_type` from `checkpoint` and write the ONNX directory; returns a summary dict."""
     checkpoint, out_dir = Path(checkpoint), Path(out_dir)
     if model_type not in MODEL_TYPES:
@@ -84,25 +84,25 @@ def export_sam_onnx(checkpoint: str | Path, model_type: str, out_dir: str | Path
         raise ConfigError(f"SAM checkpoint {checkpoint} not found (e.g. sam_vit_h_4b8939.pth from the SAM release)")
     if opset < 11:
         raise ConfigError(f"opset must be >= 11 (SAM's export needs it), got {opset}")
-    _check_out_dir(out_dir, overwrite)
+    _check_out_dir(out_dir, force)
     registry, _ = _segment_anything()
     try:
         sam = registry[model_type](checkpoint=str(checkpoint))
     except (RuntimeError, KeyError, ValueError, OSError) as exc:
         raise ModelError(f"cannot load SAM {model_type} from {checkpoint} (is it a {model_type} checkpoint?): "
                          f"{exc}") from None
-    return write_sam_onnx_dir(sam, out_dir, model_type=model_type, opset=opset, overwrite=overwrite)
+    return write_sam_onnx_dir(sam, out_dir, model_type=model_type, opset=opset, force=force)
 
 
 def write_sam_onnx_dir(sam, out_dir: str | Path, *, model_type: str, opset: int = 17,
-                       overwrite: bool = False) -> dict:
+                       force: bool = False) -> dict:
     """Export a built segment_anything `Sam` (any size, also random weights) to `out_dir`."""
     import onnx
     import torch
 
     _, SamOnnxModel = _segment_anything()
     out_dir = Path(out_dir)
-    _check_out_dir(out_dir, overwrite)
+    _check_out_dir(out_dir, force)
     sam = sam.eval()
     S = int(sam.image_encoder.img_size)
     C = int(sam.prompt_encoder.embed_dim)

@@ -38,14 +38,14 @@ import numpy as np
 from lego.errors import ConfigError, MaskError
 from lego.masks.classical import ClassicalSettings, classical_masks
 from lego.masks.files import MASK_FORMATS, find_view_file, read_view_masks
-from lego.masks.maskset import MaskSet
+from lego.masks.maskset import GRANULARITY_NAMES, MaskSet
 from lego.masks.sam_onnx import SamAmgSettings
 
 if TYPE_CHECKING:
     from lego.scene.record import SceneRecord
 
 __all__ = ["MaskSource", "parse_mask_source", "masks_for_scene", "masks_folder", "resize_nearest",
-           "SOURCE_HELP"]
+           "save_scene_masks", "SOURCE_HELP"]
 
 SOURCE_HELP = "files | files:DIR | synthetic | sam-onnx:DIR | classical"
 _KINDS = ("files", "synthetic", "sam-onnx", "classical")
@@ -137,6 +137,34 @@ def masks_for_scene(record: SceneRecord, source: str | MaskSource, *, quiet: boo
 
     return _compute(record, src, lambda image: classical_masks(image, s), asdict(s),
                     {"scikit-image": version("scikit-image")}, cache_dir, quiet)
+
+
+def save_scene_masks(record: SceneRecord, masksets: list[MaskSet], out_dir: str | Path,
+                     overlay_view: int = 0) -> dict:
+    """Write ``out_dir/<stem>.npz`` per view and ``out_dir/overlay_<stem>.png`` of one view; a summary dict.
+
+    The npz files are what the `files` source reads back, so `out_dir` can serve as a scene's
+    ``masks/`` folder or as ``files:DIR``.
+    """
+    from lego.masks.overlay import save_overlay
+
+    if len(masksets) != len(record):
+        raise MaskError(f"{len(masksets)} mask sets for {len(record)} views")
+    if not 0 <= overlay_view < len(record):
+        raise ConfigError(f"overlay view {overlay_view} is out of range for {len(record)} views")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    views = []
+    for v, ms in enumerate(masksets):
+        stem = Path(record.image_paths[v]).stem
+        ms.save(out / f"{stem}.npz")
+        counts = {GRANULARITY_NAMES[t]: int((ms.granularity == t).sum()) for t in (0, 1, 2, -1)}
+        views.append({"view": record.cameras.names[v], "file": str(out / f"{stem}.npz"), "masks": len(ms),
+                      "size": [ms.shape[1], ms.shape[0]], "by_granularity": counts})
+    stem = Path(record.image_paths[overlay_view]).stem
+    overlay = save_overlay(out / f"overlay_{stem}.png", record.image(overlay_view), masksets[overlay_view])
+    return {"scene": str(record.root), "out": str(out), "views": views, "overlay": str(overlay),
+            "total_masks": sum(len(ms) for ms in masksets)}
 
 
 # -- files -----------------------------------------------------------------------------------------
