@@ -51,7 +51,7 @@ def register(app: typer.Typer) -> None:
         if view is not None and view not in names and view not in stems:
             raise ConfigError(f"no view {view!r} in {scene}; views are named like {names[0]!r} or {stems[0]!r}")
         index = 0 if view is None else (names.index(view) if view in names else stems.index(view))
-        masksets = masks_for_scene(record, src, quiet=quiet or json_out, settings=settings, device=device)
+        masksets = masks_for_scene(record, src, quiet=quiet, settings=settings, device=device)
         summary = save_scene_masks(record, masksets, out, overlay_view=index)
         summary["source"] = str(src)
         if json_out:

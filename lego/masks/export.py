@@ -149,7 +149,7 @@ def write_sam_onnx_dir(sam, out_dir: str | Path, *, model_type: str, opset: int 
                 opset_version=opset, do_constant_folding=True, dynamo=False,
             )
         encoder = onnx.load(str(raw / "encoder.onnx"))  # pulls in any external data the exporter wrote
-        external = encoder.ByteSize() > _PROTOBUF_LIMIT
+        external = sum(t.ByteSize() for t in encoder.graph.initializer) > _PROTOBUF_LIMIT - 2**27
         onnx.save_model(encoder, str(tmp / "encoder.onnx"), save_as_external_data=external,
                         all_tensors_to_one_file=True, location="encoder.onnx.data")
         del encoder

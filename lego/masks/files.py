@@ -153,6 +153,9 @@ def _stack(path: Path, masks: list[np.ndarray], gran, scores, size: tuple[int, i
         if size is None:
             raise MaskError(f"{path} holds no masks and no image size; write an empty list only with a size")
         return MaskSet.empty(*size)
+    if size is not None and masks[0].shape != tuple(size):
+        raise MaskError(f"{path}: masks are {masks[0].shape[1]}x{masks[0].shape[0]} but the file's image is "
+                        f"{size[1]}x{size[0]} (WxH)")
     return MaskSet(np.stack(masks), np.asarray(gran, np.int8), np.asarray(scores, np.float32))
 
 
