@@ -108,11 +108,13 @@ def _project_flat(ids: np.ndarray, weights: np.ndarray, labels: np.ndarray, min_
     lab = np.where(ids >= 0, labels[np.maximum(ids, 0)], -1)  # [P, K]
     w = np.where(lab >= 0, weights, 0.0)
     first = lab[:, 0]
-    uniform = ((lab == first[:, None]) | (lab < 0)).all(1)
     best = first.astype(np.int64)
     best_w = np.where(lab == first[:, None], w, 0.0).sum(1)
-    mixed = np.flatnonzero(~uniform)
-    if mixed.size:  # pixels whose contributors come from several segments: weight per label
+    # the heaviest contributor's label is the answer when the pixel has no other label, or when it
+    # already holds half of the weight (compositing weights sum to <= 1, so no label can hold more)
+    settled = (best_w >= 0.5) | ((lab == first[:, None]) | (lab < 0)).all(1)
+    mixed = np.flatnonzero(~settled)
+    if mixed.size:  # the other pixels: weight per label, by comparing the K labels pairwise
         lm, wm = lab[mixed], w[mixed]
         share = ((lm[:, :, None] == lm[:, None, :]) * wm[:, None, :]).sum(-1)  # [Q, K]
         share = np.where(lm >= 0, share, -1.0)
@@ -173,7 +175,9 @@ def view_scores(tree: SegmentTree, contributions: Sequence[Contributions], masks
             if ids.size and ids.max() >= tree.n_gaussians:
                 raise RunDirError(f"view {v}: contributions name Gaussian {int(ids.max())} but the segment "
                                   f"tree has {tree.n_gaussians}; were they rendered from another field?")
-            visible = np.unique(ids[ids >= 0])
+            seen_mask = np.zeros(tree.n_gaussians, bool)
+            seen_mask[ids[ids >= 0]] = True  # (np.unique would sort P*K ids: 10x slower)
+            visible = np.flatnonzero(seen_mask)
             m_idx, p_idx = np.nonzero(ms.masks.reshape(len(ms), -1))
             area_m = ms.areas.astype(np.float64)
             for node_ids, lab in levels.values():
