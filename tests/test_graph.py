@@ -137,3 +137,24 @@ def test_label_and_input_errors(tmp_path):
         build_graph(tree, means[:3])
     with pytest.raises(ConfigError, match="prompt"):
         label_nodes(np.eye(3, dtype=np.float32), ["red mug"], TableEncoder(), prompt="a photo")
+
+
+def test_labels_with_tiny_clip_match_the_query_side(tmp_path, monkeypatch):
+    from fixtures.tiny_clip import make_tiny_clip
+    from lego.language.clip_onnx import ClipEncoder
+    from lego_graph.encoders import resolve_text_encoder
+
+    enc = ClipEncoder(make_tiny_clip(tmp_path / "tiny-clip-graph", name="tiny-clip-graph", seed=1))
+    tree, means = _tree_and_means()
+    crops_emb = enc.encode_images([np.full((8, 8, 3), c, np.float32) for c in (0.2, 0.8)])
+    g0 = _grounding()
+    grounding = Grounding(enc.model_id, enc.dim, g0.node_ids, crops_emb, g0.views, g0.scores)
+    vocab = ["red mug", "green leaf", "bicycle", "flowerpot"]
+    g = build_graph(tree, means, grounding, vocabulary=vocab, encoder=enc, prompt="a photo of a {}")
+    monkeypatch.setenv("LEGO_MODELS", str(tmp_path))
+    text = resolve_text_encoder(enc.model_id).encode([f"a photo of a {v}" for v in vocab])
+    for node_id, e in zip((1, 3), crops_emb):
+        sims = text @ e
+        assert g.node(node_id).label == vocab[int(sims.argmax())]
+        assert g.node(node_id).score == pytest.approx(float(sims.max()), abs=1e-5)
+    np.testing.assert_allclose(g.node(3).embeddings[enc.model_id], crops_emb[1])

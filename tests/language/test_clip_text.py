@@ -115,3 +115,11 @@ def test_wrong_input_name_is_named(tiny_clip_dir, tmp_path):
 def test_unavailable_provider_is_refused(tiny_clip_dir):
     with pytest.raises(ModelError, match="TensorrtExecutionProvider"):
         ClipTextEncoder(tiny_clip_dir, providers=["TensorrtExecutionProvider"])
+
+
+def test_query_side_resolves_the_recorded_model_id(tiny_clip_dir, monkeypatch, enc):
+    from lego_graph.encoders import encode_texts, resolve_text_encoder
+
+    monkeypatch.setenv("LEGO_MODELS", str(tiny_clip_dir.parent))
+    query = resolve_text_encoder(enc.model_id, dim=16)
+    np.testing.assert_allclose(encode_texts(query, TEXTS), enc.encode(TEXTS), atol=1e-6)
