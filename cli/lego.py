@@ -17,6 +17,7 @@ from lego_cli._eval import eval_app  # noqa: E402
 app.add_typer(eval_app, name="eval")
 from lego_cli import export_cmds; export_cmds.register(app)  # noqa: E402, E702
 from lego_cli import mask_cmds; mask_cmds.register(app)  # noqa: E402, E702
+from lego_cli import synth_cmds; synth_cmds.register(app)  # noqa: E402, E702
 
 
 def main() -> None:

@@ -1,0 +1,102 @@
+"""The contact sheet of a synthetic scene: views, simulated SAM masks and ground-truth level maps.
+
+One row per chosen view (a far ring view, a near ring view, and the close-up and the detail view
+that show the deepest object largest): the image and its simulated SAM masks by granularity
+(`lego.masks.overlay.draw_overlay`: whole red, part green, subpart blue), then the ground-truth
+node map at every depth (one stable colour per node, white lines between nodes, background dark).
+Reading a row left to right shows the view dependence the level stage must undo: the same flower
+is a "part" in the far row and a "whole" in the detail row.
+"""
+
+from __future__ import annotations
+
+import colorsys
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from lego.masks.maskset import MaskSet
+from lego.synthetic.groundtruth import GroundTruth
+
+__all__ = ["contact_sheet", "node_colors", "pick_views"]
+
+_DEPTH_NAMES = {1: "objects", 2: "parts", 3: "subparts"}
+
+
+def node_colors(n: int) -> np.ndarray:
+    """``[n, 3]`` uint8 distinct, stable colours (golden-ratio hues, varying value)."""
+    out = np.zeros((n, 3), np.uint8)
+    for i in range(n):
+        h = (i * 0.618033988749895) % 1.0
+        s = 0.55 + 0.35 * ((i * 7) % 3) / 2
+        v = 0.95 - 0.25 * ((i * 5) % 2)
+        out[i] = np.round(np.array(colorsys.hsv_to_rgb(h, s, v)) * 255)
+    return out
+
+
+def _level_panel(ids: np.ndarray, colors: np.ndarray) -> np.ndarray:
+    panel = np.full(ids.shape + (3,), 35, np.uint8)
+    fg = ids >= 0
+    panel[fg] = colors[ids[fg]]
+    edge = np.zeros_like(fg)
+    edge[:, 1:] |= ids[:, 1:] != ids[:, :-1]
+    edge[1:, :] |= ids[1:, :] != ids[:-1, :]
+    panel[edge & fg] = 255
+    return panel
+
+
+def pick_views(truth: GroundTruth, kinds: Sequence[str], n_views: int = 4) -> list[int]:
+    """Views for the sheet: the first far and near ring views, then the close-up and detail views
+    where the deepest object covers the most pixels."""
+    deep = max((o for o in truth.objects), key=lambda o: (o.get("levels", 0), o["id"]), default=None)
+    picks: list[int] = []
+    for kind in ("far", "near"):
+        if kind in kinds:
+            picks.append(list(kinds).index(kind))
+    for kind in ("close-up", "detail"):
+        cand = [v for v, k in enumerate(kinds) if k == kind]
+        if cand and deep is not None:
+            picks.append(max(cand, key=lambda v: truth.node_areas(v)[deep["id"]]))
+    for v in range(len(kinds)):  # top up with the other views in order
+        if len(picks) >= n_views:
+            break
+        if v not in picks:
+            picks.append(v)
+    return picks[:n_views]
+
+
+def contact_sheet(path: str | Path, truth: GroundTruth, images: Sequence[np.ndarray], masksets: Sequence[MaskSet],
+                  kinds: Sequence[str], n_views: int = 4) -> Path:
+    """Write the contact sheet PNG (module docstring) and return its path."""
+    from PIL import Image, ImageDraw
+
+    from lego.masks.overlay import draw_overlay
+
+    colors = node_colors(len(truth))
+    rows = []
+    for v in pick_views(truth, kinds, n_views):
+        overlay = draw_overlay(images[v], masksets[v])
+        scale = overlay.shape[0] // images[v].shape[0]
+        maps = truth.view_maps(v)
+        panels = [overlay]
+        for d in range(1, maps.shape[0]):
+            pil = Image.fromarray(_level_panel(maps[d], colors))
+            pil = pil.resize((pil.width * scale, pil.height * scale), Image.Resampling.NEAREST)
+            draw = ImageDraw.Draw(pil)
+            label = f"GT depth {d}" + (f" ({_DEPTH_NAMES[d]})" if d in _DEPTH_NAMES else "")
+            draw.rectangle([0, 0, 6 * len(label) + 6, 13], fill=(0, 0, 0))
+            draw.text((3, 1), label, fill=(255, 255, 255))
+            panels.append(np.pad(np.asarray(pil), ((0, 0), (2, 0), (0, 0)), constant_values=255))
+        row = np.concatenate(panels, axis=1)
+        header = Image.new("RGB", (row.shape[1], 18), (255, 255, 255))
+        n_objects = len(np.unique(maps[1][maps[1] >= 0]))
+        ImageDraw.Draw(header).text(
+            (4, 3), f"{truth.view_names[v]}  ({kinds[v]} view)  {len(masksets[v])} simulated SAM masks, "
+                    f"{n_objects} objects visible", fill=(0, 0, 0))
+        rows.append(np.concatenate([np.asarray(header), row], axis=0))
+    width = max(r.shape[1] for r in rows)
+    rows = [np.pad(r, ((0, 6), (0, width - r.shape[1]), (0, 0)), constant_values=255) for r in rows]
+    path = Path(path)
+    Image.fromarray(np.concatenate(rows, axis=0)).save(path)
+    return path
