@@ -28,6 +28,7 @@ is silent:
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Callable, Sequence
 
 import numpy as np
@@ -39,6 +40,8 @@ from lego.render.contributions import Contributions
 from lego.segment import SegmentTree
 
 __all__ = ["ViewChoice", "ViewScores", "Grounding", "project_segments", "view_scores", "ground_segments"]
+
+_FORMAT = "lego-grounding/1"
 
 
 @dataclass(frozen=True)
@@ -87,6 +90,36 @@ class Grounding:
         if i < len(self.node_ids) and self.node_ids[i] == node_id:
             return self.embeddings[i]
         return None
+
+    def save(self, path: str | Path) -> None:
+        """One ``.npz`` (no pickle): embeddings, the chosen views as columns, and the score matrices."""
+        rows = [(node, c) for node, cs in sorted(self.views.items()) for c in cs]
+        col = lambda f, dt: np.array([f(node, c) for node, c in rows], dt)  # noqa: E731
+        np.savez_compressed(
+            path, format=np.array(_FORMAT), model_id=np.array(self.model_id), dim=np.array(self.dim),
+            node_ids=self.node_ids, embeddings=self.embeddings,
+            all_nodes=np.array(sorted(self.views), np.int64), view_node=col(lambda n, c: n, np.int64),
+            view=col(lambda n, c: c.view, np.int64), mask=col(lambda n, c: c.mask, np.int64),
+            box=col(lambda n, c: c.box, np.int64).reshape(-1, 4),
+            factors=col(lambda n, c: (c.score, c.visibility, c.coverage, c.iou), np.float64).reshape(-1, 4),
+            **{f"scores_{k}": getattr(self.scores, k) for k in ("score", "visibility", "coverage", "iou", "best_mask")},
+        )
+
+    @classmethod
+    def load(cls, path: str | Path) -> "Grounding":
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                if "format" not in z or str(z["format"]) != _FORMAT:
+                    raise RunDirError(f"{path} is not a grounding file (expected format {_FORMAT})")
+                views: dict[int, list[ViewChoice]] = {int(n): [] for n in z["all_nodes"]}
+                for n, v, m, box, f in zip(z["view_node"], z["view"], z["mask"], z["box"], z["factors"]):
+                    views[int(n)].append(ViewChoice(int(v), float(f[0]), float(f[1]), float(f[2]), float(f[3]),
+                                                    int(m), tuple(int(b) for b in box)))
+                scores = ViewScores(**{k: z[f"scores_{k}"] for k in ("score", "visibility", "coverage", "iou", "best_mask")})
+                return cls(str(z["model_id"]), int(z["dim"]), z["node_ids"], z["embeddings"],
+                           {n: tuple(cs) for n, cs in views.items()}, scores)
+        except (OSError, ValueError, KeyError) as exc:
+            raise RunDirError(f"cannot read grounding file {path}: {exc}") from None
 
 
 def _progress(quiet: bool):

@@ -18,9 +18,9 @@ import numpy as np
 import pytest
 import torch
 
-from lego.errors import ConfigError, MaskError
+from lego.errors import ConfigError, MaskError, RunDirError
 from lego.language.clip_onnx import ClipEncoder
-from lego.language.grounding import ground_segments, project_segments, view_scores
+from lego.language.grounding import Grounding, ground_segments, project_segments, view_scores
 from lego.masks.maskset import MaskSet
 from lego.render.contributions import Contributions
 from lego.segment import SegmentNode, SegmentTree
@@ -118,6 +118,20 @@ def test_grounding_crops_views_and_mean_embedding():
     g1 = ground_segments(_tree(), [VIEW0, VIEW1], [MASKS0, MASKS1], IMAGES, enc, tau=1)
     assert [c.view for c in g1.views[2]] == [1]
     np.testing.assert_allclose(g1.embedding(2), e(IMAGES[1]), rtol=1e-5)
+
+
+def test_grounding_save_load_round_trip(tmp_path):
+    g = ground_segments(_tree(), [VIEW0, VIEW1], [MASKS0, MASKS1], IMAGES, ColourEncoder())
+    g.save(tmp_path / "grounding.npz")
+    back = Grounding.load(tmp_path / "grounding.npz")
+    assert (back.model_id, back.dim, back.views) == (g.model_id, g.dim, g.views)
+    np.testing.assert_array_equal(back.node_ids, g.node_ids)
+    np.testing.assert_array_equal(back.embeddings, g.embeddings)
+    np.testing.assert_array_equal(back.scores.best_mask, g.scores.best_mask)
+    np.testing.assert_array_equal(back.scores.score, g.scores.score)
+    (tmp_path / "other.npz").write_bytes(b"not a grounding")
+    with pytest.raises(RunDirError, match="cannot read grounding file"):
+        Grounding.load(tmp_path / "other.npz")
 
 
 def test_unseen_segment_gets_no_embedding():
