@@ -8,6 +8,7 @@ import shutil
 import numpy as np
 import pytest
 
+from fixtures.tiny_clip import tiny_clip_dir  # noqa: F401 (fixture)
 from lego.errors import ModelError
 from lego.language.clip_onnx import ClipEncoder, clip_preprocess, square_pad
 from lego.language.encoders import Crop, Encoder

@@ -12,7 +12,7 @@ import onnx
 import pytest
 from onnx import TensorProto, helper
 
-from fixtures.tiny_clip import reference_token_ids
+from fixtures.tiny_clip import reference_token_ids, tiny_clip_dir  # noqa: F401 (fixture)
 from lego_graph.clip_onnx import ClipTextEncoder, resolve_model_dir, text_encoder
 from lego_graph.errors import EncoderUnavailable, ModelError
 

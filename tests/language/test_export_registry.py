@@ -11,7 +11,7 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
-from fixtures.tiny_clip import MEAN, STD, bpe_of, reference_token_ids
+from fixtures.tiny_clip import MEAN, STD, bpe_of, reference_token_ids, tiny_clip_dir  # noqa: F401 (fixture)
 from lego.errors import ConfigError, DependencyError, ModelError
 from lego.language.clip_onnx import ClipEncoder
 from lego.language.export import default_model_name, export_clip, export_clip_model

@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 import torch
 
+from fixtures.tiny_clip import tiny_clip_dir  # noqa: F401 (fixture)
 from lego.errors import ConfigError, MaskError, RunDirError
 from lego.language.clip_onnx import ClipEncoder
 from lego.language.grounding import Grounding, ground_segments, project_segments, view_scores
