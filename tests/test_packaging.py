@@ -11,7 +11,7 @@ import tomllib
 import click
 import typer.main
 
-from conftest import REPO
+from _support import REPO
 
 
 def _declared_packages() -> set[str]:

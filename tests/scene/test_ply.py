@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import shared_data
+from _support import shared_data
 from lego.errors import PlyError
 from lego.scene.gaussians import Gaussians
 from lego.scene.ply import read_ply, write_ply
