@@ -61,7 +61,7 @@ __all__ = [
     "query",
 ]
 
-DEFAULT_BEAM = 5  # chosen on crafted confusable scenes: see bench/bench_query.py --sweep
+DEFAULT_BEAM = 8  # chosen on crafted confusable scenes (bench/bench_query.py --sweep-only): see beam_search
 DEFAULT_LEVELS = 3  # Supp B: the top three levels
 DEFAULT_RATIO = 0.9  # Supp B: S >= 0.9 * S_max
 Mode = Literal["flat", "top-k", "chain"]

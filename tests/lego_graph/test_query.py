@@ -265,7 +265,7 @@ def test_query_modes_and_top():
     g = kitchen()
     single = query(g, "the pitchers")  # one object after parsing -> flat on "pitcher"
     assert single.mode == "flat" and single.chain == Chain(("pitcher",)) and {h.node_id for h in single.results} == {2, 3}
-    forced = query(g, "handle", mode="chain")
+    forced = query(g, "handle", mode="chain", beam=5)
     assert forced.mode == "chain" and forced.best.node_id == 13 and len(forced.results) == 5
     assert [h.node_id for h in query(g, "handle", top=3).results] == [13, 14, 11]
     assert query(g, "handle", top=3).mode == "top-k"
