@@ -22,8 +22,12 @@ world; the figures are in the issue note):
 - **Reductions.** L_contrast is summed over B with the normalised weights (so every level weighs 1,
   as Supp A.2 says), then averaged over the sampled levels. L_pos, which the paper writes without a
   weight, is averaged over B (uniform 1/|B|, negatives contributing 0), then over levels. L_3d is
-  averaged over the Gaussians it applies to and the sampled levels; L_2d over the sampled pixels
-  that have at least one contributor (a pixel with none renders 0 and has no gradient) and levels.
+  averaged over the Gaussians it applies to and the sampled levels; L_2d over the sampled *opaque*
+  pixels and levels.
+- **Which pixels L_2d applies to**: those whose gathered weight ``sum_t w[p, t]`` (the pixel's
+  opacity kept by the top K) is at least ``l2d_min_weight`` (0.9). A pixel that is partly
+  background (a silhouette) renders ``||F|| <= sum_t w < 1`` even when every contributor is a unit
+  vector, so pushing it to unit length would fight L_3d by inflating its Gaussians.
 - **Loss weights** (the paper gives none): ``w_contrast = 1``, ``w_pos``, ``w_3d``, ``w_2d`` in
   `FeatureConfig`; defaults from the sweep in the bench.
 - **Where L_3d applies**: to the Gaussians gathered in the iteration (the contributors of the
@@ -52,6 +56,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import pickle
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Sequence
@@ -107,8 +112,9 @@ class FeatureConfig:
     eps: float = 1e-8
     w_contrast: float = 1.0
     w_pos: float = 1.0  # not given by the paper; see the bench sweep
-    w_3d: float = 0.1  # not given by the paper; see the bench sweep
-    w_2d: float = 0.1  # not given by the paper; see the bench sweep
+    w_3d: float = 1.0  # not given by the paper; see the bench sweep
+    w_2d: float = 1.0  # not given by the paper; see the bench sweep
+    l2d_min_weight: float = 0.9  # L_2d only on pixels whose gathered weight reaches this (opaque)
     reweight: bool = True  # area re-weighting W; False = uniform 1/|B| per level (ablation)
     pos_loss: bool = True  # L_pos; False = ablation
     normalise: bool = True  # L_3d and L_2d; False = ablation
@@ -122,6 +128,8 @@ class FeatureConfig:
         for name in positive:
             if getattr(self, name) < 1:
                 raise ConfigError(f"FeatureConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if not 0.0 <= self.l2d_min_weight <= 1.0:
+            raise ConfigError(f"FeatureConfig.l2d_min_weight must be in [0, 1], got {self.l2d_min_weight}")
         if not 0.0 <= self.uniform_fraction <= 1.0:
             raise ConfigError(f"FeatureConfig.uniform_fraction must be in [0, 1], got {self.uniform_fraction}")
         if not (self.lr > 0 and 0 <= self.beta1 < 1 and 0 <= self.beta2 < 1 and self.eps > 0):
@@ -199,7 +207,7 @@ def feature_losses(
     batch: "PairBatch",  # pairs over the P pixels; same/weight [S, B]
     primitive: Tensor | None,  # [U, S, d] primitive features f_k the L_3d term applies to
     config: FeatureConfig,
-    covered: Tensor | None = None,  # [P] bool, pixels with >= 1 contributor (L_2d); None = all
+    opaque: Tensor | None = None,  # [P] bool, the pixels L_2d applies to; None = all
 ) -> dict[str, Tensor]:
     """The loss terms of Sec 3.2 / Supp A.2 (reductions as in the module docstring).
 
@@ -232,8 +240,8 @@ def feature_losses(
         if primitive is not None and primitive.numel():
             out["norm3d"] = (1.0 - primitive.norm(dim=-1)).abs().mean()
         lengths = rendered.norm(dim=-1)  # [P, S]
-        if covered is not None:
-            lengths = lengths[covered]
+        if opaque is not None:
+            lengths = lengths[opaque]
         if lengths.numel():
             out["norm2d"] = (1.0 - lengths).abs().mean()
     out["total"] = (
@@ -251,10 +259,11 @@ def render_sampled(
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Gather the sampled levels' features of the pixels' contributors (DESIGN.md decision 1).
 
-    Returns ``(rendered [P, S, d], leaf [U, S, d], rows [U], covered [P])``: ``leaf`` is a
+    Returns ``(rendered [P, S, d], leaf [U, S, d], rows [U], kept [P])``: ``leaf`` is a
     differentiable copy of ``features[rows][:, levels - 1]`` for the U distinct contributing
     Gaussians ``rows``, and ``rendered`` is computed from it with `gather_features`, so the gradient
     lands on ``leaf`` only: the unsampled levels and the Gaussians that do not contribute get none.
+    ``kept`` is each pixel's gathered weight ``sum_t w[p, t]``.
     """
     H, W = contributions.shape
     K = contributions.top_k
@@ -268,8 +277,8 @@ def render_sampled(
     S, d = levels.shape[0], features.shape[2]
     leaf = features[rows[:, None], (levels - 1)[None, :]].detach().requires_grad_(True)  # [U, S, d]
     rendered = gather_features(leaf.reshape(-1, S * d), local.reshape(ids.shape), weights)  # [P, S*d]
-    covered = (ids >= 0).any(dim=1)
-    return rendered.reshape(-1, S, d), leaf, rows, covered
+    kept = torch.where(ids >= 0, weights, torch.zeros_like(weights)).sum(dim=1)
+    return rendered.reshape(-1, S, d), leaf, rows, kept
 
 
 def _adam_update(state: FeatureState, rows: Tensor, levels: Tensor, grad: Tensor, config: FeatureConfig) -> None:
@@ -316,14 +325,14 @@ def training_step(
     sup = supervision[view]
     pixels = sup.sample_pixels(config.pixels_per_iter, g, config.uniform_fraction)
     batch = sup.batch(pixels, levels, g)
-    rendered, leaf, rows, covered = render_sampled(state.features, contributions[view], batch.pixels.long(),
-                                                   batch.levels.long())
-    losses = feature_losses(rendered, batch, leaf, config, covered)
+    rendered, leaf, rows, kept = render_sampled(state.features, contributions[view], batch.pixels.long(),
+                                                batch.levels.long())
+    losses = feature_losses(rendered, batch, leaf, config, kept >= config.l2d_min_weight)
     if losses["total"].requires_grad:
         losses["total"].backward()
         _adam_update(state, rows, batch.levels.long(), leaf.grad, config)
     state.iteration += 1
-    state.last = {k: float(v) for k, v in losses.items()}
+    state.last = {k: float(v.detach()) for k, v in losses.items()}
     return view, batch.levels.long(), batch.pixels.long()
 
 
@@ -388,7 +397,7 @@ def load_checkpoint(path: str | Path) -> FeatureState:
             features=f, exp_avg=z["exp_avg"], exp_avg_sq=z["exp_avg_sq"], steps=z["steps"],
             n_levels=int(z["n_levels"]), iteration=int(z["iteration"]), generator=g,
         )
-    except (OSError, RuntimeError, KeyError, TypeError, ValueError) as exc:
+    except (OSError, RuntimeError, KeyError, TypeError, ValueError, pickle.UnpicklingError) as exc:
         raise RunDirError(f"cannot read feature checkpoint {path}: {exc}; delete it to start afresh") from None
 
 

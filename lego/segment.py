@@ -13,7 +13,8 @@ until level L. Where the paper is silent (choices measured by ``bench/bench_tree
 - **Features are L2-normalised** per level before clustering (Euclidean distance on the unit sphere
   is monotone in cosine, the similarity the contrastive loss shapes).
 - **Who enters clustering**: the Gaussians in `include` (by default all; the pipeline passes
-  `segmentable_gaussians`: seen by at least one training view and opaque enough). The root holds
+  `segmentable_gaussians`: the heaviest contributor of some pixel of a training view, and opaque
+  enough). The root holds
   every Gaussian of the scene; the excluded ones stay in the root only (their features were never
   trained, so any cluster they joined would be noise).
 - **Noise joins its nearest cluster** (highest cosine to the cluster's normalised mean), so the
@@ -160,17 +161,28 @@ def segmentable_gaussians(
     opacities: np.ndarray,  # [N] in 0..1
     contributions: "Sequence[Contributions]",  # the training views
     min_opacity: float = 0.05,
+    min_pixels: int = 1,
 ) -> np.ndarray:
-    """``[N]`` bool: the Gaussians that enter clustering, i.e. a top-K contributor of at least one
-    training view (their features were trained) with opacity >= `min_opacity`."""
+    """``[N]`` bool: the Gaussians that enter clustering: the *heaviest* contributor of at least
+    `min_pixels` pixels over the training views, with opacity >= `min_opacity`.
+
+    A Gaussian that only ever contributes behind or beside the one a pixel shows gets a small share
+    of a pixel whose label belongs to its occluder or neighbour; Adam normalises away the smallness
+    of that gradient, so its feature drifts toward the wrong entity. Being what some pixel shows is
+    the evidence that its feature was learnt from its own entity's masks (measured on the tiny test
+    scene: of the Gaussians clustered into the wrong object, 94% were never a heaviest contributor,
+    against 28% of the right ones).
+    """
     opacities = np.asarray(opacities, dtype=np.float32).reshape(-1)
-    seen = np.zeros(opacities.shape[0], dtype=bool)
+    N = opacities.shape[0]
+    shown = np.zeros(N, dtype=np.int64)
     for c in contributions:
-        ids = c.visible_gaussians().numpy()
-        if ids.size and ids.max() >= seen.shape[0]:
-            raise ConfigError(f"contributions name Gaussian {ids.max()} but the scene has {seen.shape[0]}")
-        seen[ids] = True
-    return seen & (opacities >= min_opacity)
+        top = c.ids[..., 0].reshape(-1)
+        top = top[top >= 0].long().numpy()
+        if top.size and top.max() >= N:
+            raise ConfigError(f"contributions name Gaussian {top.max()} but the scene has {N}")
+        shown += np.bincount(top, minlength=N)
+    return (shown >= min_pixels) & (opacities >= min_opacity)
 
 
 def _normalised(x: np.ndarray) -> np.ndarray:
