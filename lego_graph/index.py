@@ -1,20 +1,37 @@
 """FAISS inner-product indexes over node embeddings.
 
 One `NodeIndex` per (version, embedding model). Vectors are unit rows, so inner product = cosine
-similarity (the score of Supp A.3 and Supp B). Below `exact_threshold` vectors the index is exact
-(`IndexFlatIP`); above it, HNSW (`IndexHNSWFlat`, inner-product metric) which needs no training and
-keeps recall high at 1M vectors. Search can be restricted to some levels: a per-level sub-index is
-built lazily for each level set asked for (small: levels are few), so a level-restricted search is as
-fast as an unrestricted one.
+similarity (the score of Supp A.3 and Supp B). The paper is silent on indexing; the choices here
+were measured with ``bench/bench_index.py`` on 2 CPU cores (figures in its docstring):
 
-`to_bytes` / `from_bytes` serialise with `faiss.serialize_index` plus the ids and levels; the store
-keeps a SHA-256 checksum beside the blob and rebuilds from the embeddings when it does not match.
+- At or below `IndexParams.exact_threshold` vectors (100k) the index is exact (`IndexFlatIP`): it
+  costs nothing to build and scans 100k 512-d vectors in a few milliseconds per query.
+- Above it, IVF-Flat: a spherical k-means coarse quantiser with ``nlist`` ~ sqrt(n) lists (a power
+  of two), trained on ``train_per_list`` sampled vectors per list; vectors are scored exactly within
+  the ``nprobe`` lists nearest the query. HNSW was rejected: M=32 took ~80 s per 100k vectors to
+  build here (M=16 ~35 s), i.e. minutes at 1M, against ~1-2 minutes for IVF at 1M and seconds at
+  100k. ``nprobe`` is *calibrated* at build time: the smallest power of two whose recall@10 against
+  exact search reaches ``target_recall`` on queries made from the indexed vectors themselves (each a
+  sampled vector plus noise of norm 1, cosine ~0.7 to it). On clustered, CLIP-like embeddings that is
+  1-4 lists; on structureless uniform vectors it grows until the recall is met (slower, but never
+  silently wrong).
+- Search can be restricted to some levels. A level set holding at most `exact_threshold` vectors
+  is searched exactly over its rows (a sub-index built once per level set); a larger one searches
+  the IVF with a bitmap selector and ``nprobe`` scaled by ``n / n_selected``.
+
+Serialisation (`to_bytes` / `from_bytes`) stores what is expensive to recompute, not the vectors,
+which the database already holds: ids, levels and parameters, plus for IVF the centroids, each
+vector's list and the calibrated ``nprobe``; loading re-fills the inverted lists from the embeddings
+without re-assigning them. The store keeps a SHA-256 `checksum` beside the blob and rebuilds the
+index from the embeddings when it is missing or does not match.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import io
+import json
 from collections.abc import Iterable
 from dataclasses import dataclass
 
@@ -24,6 +41,9 @@ import numpy as np
 from lego_graph.errors import DimensionMismatch, IndexError_
 
 __all__ = ["IndexParams", "NodeIndex", "normalise_rows"]
+
+_CALIBRATION_QUERIES = 256
+_CALIBRATION_K = 10
 
 
 def normalise_rows(x: np.ndarray) -> np.ndarray:
@@ -37,54 +57,158 @@ def normalise_rows(x: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True)
 class IndexParams:
-    exact_threshold: int = 50_000  # at or below: IndexFlatIP; above: HNSW
-    hnsw_m: int = 32  # graph degree
-    ef_construction: int = 80
-    ef_search: int = 128
+    exact_threshold: int = 100_000  # at or below: exact IndexFlatIP; above: IVF-Flat
+    nlist: int = 0  # IVF lists; 0 = the power of two nearest sqrt(n)
+    nprobe: int = 0  # lists searched per query; 0 = calibrated at build to reach target_recall
+    target_recall: float = 0.95  # recall@10 against exact search that the calibration aims for
+    train_per_list: int = 48  # k-means training vectors per list (sampled)
+    kmeans_iters: int = 10
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("exact_threshold", "nlist", "nprobe", "train_per_list", "kmeans_iters", "seed"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 0:
+                raise IndexError_(f"IndexParams.{name} must be an int >= 0, got {value!r}")
+        if not 0 < self.target_recall <= 1:
+            raise IndexError_(f"IndexParams.target_recall must be in (0, 1], got {self.target_recall!r}")
+        if self.train_per_list < 1 or self.kmeans_iters < 1:
+            raise IndexError_("IndexParams.train_per_list and kmeans_iters must be >= 1")
+
+    def kind_for(self, n: int) -> str:
+        """``"flat"`` or ``"ivf"``: the index kind built over `n` vectors."""
+        return "ivf" if n > self.exact_threshold else "flat"
+
+    def nlist_for(self, n: int) -> int:
+        if self.nlist:
+            return max(1, min(self.nlist, n))
+        return max(1, min(n, 1 << int(round(np.log2(max(np.sqrt(n), 1.0))))))
+
+
+@dataclass(frozen=True)
+class _Restricted:
+    """A search restricted to some levels: index positions -> rows of `NodeIndex.ids`."""
+
+    rows: np.ndarray  # [ntotal of `index`] row of each index position
+    index: "faiss.Index"
+    n: int  # vectors that can be returned
+    search_params: "faiss.SearchParameters | None" = None
+    keep_alive: tuple = ()  # the selector and its bitmap, referenced by search_params
+
+
+def _recall(found: np.ndarray, truth: np.ndarray) -> float:
+    """Mean fraction of each row of `truth` ([q, k] positions) present in the same row of `found`."""
+    hits = (found[:, :, None] == truth[:, None, :]).any(1) & (truth >= 0)
+    return float(hits.sum() / max(1, (truth >= 0).sum()))
 
 
 class NodeIndex:
     """Cosine search over ``vectors [n, d]`` of nodes ``ids [n]`` at ``levels [n]``."""
 
     def __init__(self, ids: np.ndarray, vectors: np.ndarray, levels: np.ndarray,
-                 params: IndexParams = IndexParams(), *, _index: "faiss.Index | None" = None) -> None:
+                 params: IndexParams = IndexParams(), *, _state: dict | None = None) -> None:
         ids = np.ascontiguousarray(ids, dtype=np.int64).reshape(-1)
         levels = np.ascontiguousarray(levels, dtype=np.int64).reshape(-1)
-        vectors = normalise_rows(vectors) if len(ids) else np.zeros((0, vectors.shape[-1] if vectors.ndim == 2 else 0), np.float32)
+        vectors = np.asarray(vectors)
+        if vectors.ndim != 2:
+            raise DimensionMismatch(f"vectors must have shape [n, d], got {list(vectors.shape)}")
         if not (len(ids) == len(levels) == vectors.shape[0]):
             raise IndexError_(f"{len(ids)} ids, {len(levels)} levels and {vectors.shape[0]} vectors: they must match")
-        self.ids, self.levels, self.vectors, self.params = ids, levels, vectors, params
+        if not isinstance(params, IndexParams):
+            raise IndexError_(f"params must be IndexParams, got {type(params).__name__}")
+        self.ids, self.levels, self.params = ids, levels, params
+        self.vectors = normalise_rows(vectors) if len(ids) else np.zeros((0, vectors.shape[1]), np.float32)
         self.dim = int(vectors.shape[1])
-        self._index = _index if _index is not None else self._build(vectors)
-        self._by_levels: dict[tuple[int, ...], tuple[np.ndarray, "faiss.Index"]] = {}
+        self.kind = params.kind_for(len(ids)) if _state is None else _state["kind"]
+        self.nprobe = 0
+        self._centroids = self._assign = None
+        if self.kind == "ivf":
+            if _state is None:
+                self._train()
+            else:
+                self._centroids, self._assign, self.nprobe = _state["centroids"], _state["assign"], _state["nprobe"]
+            self._index = self._ivf(self._centroids, self._assign)
+            if _state is None and not params.nprobe:
+                self.nprobe = self._calibrate()
+            self._index.nprobe = self.nprobe
+        else:
+            self._index = self._flat(self.vectors)
+        self._by_levels: dict[tuple[int, ...], tuple] = {}
         self._order = np.argsort(ids, kind="stable")
 
-    def _build(self, vectors: np.ndarray) -> "faiss.Index":
-        if len(vectors) > self.params.exact_threshold:
-            index = faiss.IndexHNSWFlat(self.dim, self.params.hnsw_m, faiss.METRIC_INNER_PRODUCT)
-            index.hnsw.efConstruction = self.params.ef_construction
-            index.hnsw.efSearch = self.params.ef_search
-        else:
-            index = faiss.IndexFlatIP(self.dim)
+    # -- building ----------------------------------------------------------------------------------
+    def _flat(self, vectors: np.ndarray) -> "faiss.Index":
+        index = faiss.IndexFlatIP(self.dim)
         if len(vectors):
             index.add(vectors)
         return index
+
+    def _train(self) -> None:
+        """Spherical k-means on a sample -> centroids ``[nlist, d]``; every vector's nearest list."""
+        n, p = len(self.ids), self.params
+        nlist = p.nlist_for(n)
+        rng = np.random.default_rng(p.seed)
+        n_train = min(n, p.train_per_list * nlist)
+        sample = self.vectors[np.sort(rng.choice(n, n_train, replace=False))] if n_train < n else self.vectors
+        kmeans = faiss.Kmeans(self.dim, nlist, niter=p.kmeans_iters, seed=p.seed, spherical=True,
+                              min_points_per_centroid=1, max_points_per_centroid=p.train_per_list + 1)
+        kmeans.train(np.ascontiguousarray(sample))
+        self._centroids = np.ascontiguousarray(kmeans.centroids, dtype=np.float32)
+        _, assign = kmeans.index.search(self.vectors, 1)
+        self._assign = assign.reshape(-1).astype(np.int32)
+        self.nprobe = min(p.nprobe, nlist) if p.nprobe else 0
+
+    def _ivf(self, centroids: np.ndarray, assign: np.ndarray) -> "faiss.Index":
+        """IVF-Flat over `self.vectors` with the given centroids and list of each vector (no re-assignment)."""
+        quantizer = faiss.IndexFlatIP(self.dim)
+        quantizer.add(np.ascontiguousarray(centroids, dtype=np.float32))
+        ivf = faiss.IndexIVFFlat(quantizer, self.dim, len(centroids), faiss.METRIC_INNER_PRODUCT)
+        lists = np.ascontiguousarray(assign, dtype=np.int64)
+        ivf.add_core(len(self.vectors), faiss.swig_ptr(self.vectors), None, faiss.swig_ptr(lists))
+        return ivf
+
+    def _calibrate(self) -> int:
+        """The smallest power-of-two nprobe whose recall@10 on perturbed indexed vectors reaches the target."""
+        n, nlist = len(self.ids), len(self._centroids)
+        rng = np.random.default_rng(self.params.seed + 1)
+        rows = rng.choice(n, min(n, _CALIBRATION_QUERIES), replace=False)
+        noise = rng.standard_normal((len(rows), self.dim)).astype(np.float32) / np.float32(np.sqrt(self.dim))
+        q = normalise_rows(self.vectors[rows] + noise)
+        k = min(_CALIBRATION_K, n)
+        _, truth = faiss.knn(q, self.vectors, k, metric=faiss.METRIC_INNER_PRODUCT)
+        nprobe = 1
+        while nprobe < nlist:
+            self._index.nprobe = nprobe
+            _, found = self._index.search(q, k)
+            if _recall(found, truth) >= self.params.target_recall:
+                break
+            nprobe *= 2
+        return min(nprobe, nlist)
 
     def __len__(self) -> int:
         return len(self.ids)
 
     @property
     def exact(self) -> bool:
-        return isinstance(self._index, faiss.IndexFlatIP)
+        return self.kind == "flat"
 
-    def _sub(self, levels: tuple[int, ...]) -> tuple[np.ndarray, "faiss.Index"]:
+    # -- search ------------------------------------------------------------------------------------
+    def _sub(self, levels: tuple[int, ...]) -> "_Restricted":
+        """How to search a level set (built once per set)."""
         if levels not in self._by_levels:
-            rows = np.flatnonzero(np.isin(self.levels, levels))
+            mask = np.isin(self.levels, levels)
+            rows = np.flatnonzero(mask)
             if len(rows) == len(self.ids):
-                self._by_levels[levels] = (np.arange(len(self.ids)), self._index)
+                entry = _Restricted(np.arange(len(self.ids)), self._index, len(rows))
+            elif self.kind == "flat" or len(rows) <= self.params.exact_threshold:
+                entry = _Restricted(rows, self._flat(self.vectors[rows]), len(rows))
             else:
-                sub = self._build(self.vectors[rows])
-                self._by_levels[levels] = (rows, sub)
+                bitmap = np.packbits(mask, bitorder="little")
+                selector = faiss.IDSelectorBitmap(len(mask), faiss.swig_ptr(bitmap))
+                nprobe = min(len(self._centroids), int(np.ceil(self.nprobe * len(mask) / len(rows))))
+                entry = _Restricted(np.arange(len(self.ids)), self._index, len(rows),
+                                    faiss.SearchParametersIVF(sel=selector, nprobe=nprobe), (selector, bitmap))
+            self._by_levels[levels] = entry
         return self._by_levels[levels]
 
     def search(self, queries: np.ndarray, k: int, levels: Iterable[int] | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -96,21 +220,21 @@ class NodeIndex:
         q = normalise_rows(queries)
         if q.shape[1] != self.dim:
             raise DimensionMismatch(f"query vectors have {q.shape[1]} dimensions, the index has {self.dim}")
-        if k < 1:
-            raise IndexError_(f"k must be >= 1, got {k}")
+        if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1:
+            raise IndexError_(f"k must be an int >= 1, got {k!r}")
         if levels is None:
-            rows, index = np.arange(len(self.ids)), self._index
+            how = _Restricted(np.arange(len(self.ids)), self._index, len(self.ids))
         else:
-            rows, index = self._sub(tuple(sorted(set(int(l) for l in levels))))
+            how = self._sub(tuple(sorted({int(lv) for lv in levels})))
         out_ids = np.full((q.shape[0], k), -1, np.int64)
         out_scores = np.full((q.shape[0], k), -np.inf, np.float32)
-        if index.ntotal == 0:
+        if how.n == 0:
             return out_ids, out_scores
-        scores, pos = index.search(q, min(k, index.ntotal))
+        kk = min(int(k), how.n)
+        scores, pos = how.index.search(q, kk, params=how.search_params)
         found = pos >= 0
-        n = pos.shape[1]
-        out_ids[:, :n] = np.where(found, self.ids[rows[np.maximum(pos, 0)]], -1)
-        out_scores[:, :n] = np.where(found, scores, -np.inf)
+        out_ids[:, :kk] = np.where(found, self.ids[how.rows[np.maximum(pos, 0)]], -1)
+        out_scores[:, :kk] = np.where(found, scores, -np.inf)
         return out_ids, out_scores
 
     def scores(self, query: np.ndarray, node_ids: np.ndarray) -> np.ndarray:
@@ -122,21 +246,28 @@ class NodeIndex:
         return self.vectors[pos] @ q
 
     def _positions(self, node_ids: np.ndarray) -> np.ndarray:
-        node_ids = np.asarray(node_ids, dtype=np.int64)
-        at = np.searchsorted(self.ids, node_ids, sorter=self._order)
-        at = np.minimum(at, len(self.ids) - 1)
+        node_ids = np.asarray(node_ids, dtype=np.int64).reshape(-1)
+        if not len(node_ids):
+            return np.zeros(0, np.int64)
+        if not len(self.ids):
+            raise IndexError_(f"nodes {node_ids[:5].tolist()} are not in the index (it is empty)")
+        at = np.minimum(np.searchsorted(self.ids, node_ids, sorter=self._order), len(self.ids) - 1)
         pos = self._order[at]
-        if len(node_ids) and (len(self.ids) == 0 or (self.ids[pos] != node_ids).any()):
-            missing = node_ids[self.ids[pos] != node_ids] if len(self.ids) else node_ids
-            raise IndexError_(f"nodes {missing[:5].tolist()} are not in the index")
+        if (self.ids[pos] != node_ids).any():
+            raise IndexError_(f"nodes {node_ids[self.ids[pos] != node_ids][:5].tolist()} are not in the index")
         return pos
 
-    # -- serialisation ------------------------------------------------------------------------------
+    # -- serialisation -----------------------------------------------------------------------------
     def to_bytes(self) -> bytes:
+        """A compact, pickle-free blob (npz): kind, parameters, ids, levels and, for IVF, the
+        centroids, each vector's list and nprobe. The vectors are not included."""
         buf = io.BytesIO()
-        np.savez(buf, ids=self.ids, levels=self.levels, index=faiss.serialize_index(self._index),
-                 params=np.array([self.params.exact_threshold, self.params.hnsw_m,
-                                  self.params.ef_construction, self.params.ef_search], np.int64))
+        arrays = {"ids": self.ids, "levels": self.levels,
+                  "meta": np.frombuffer(json.dumps({"kind": self.kind, "dim": self.dim, "nprobe": self.nprobe,
+                                                    "params": dataclasses.asdict(self.params)}).encode(), np.uint8)}
+        if self.kind == "ivf":
+            arrays.update(centroids=self._centroids, assign=self._assign)
+        np.savez(buf, **arrays)
         return buf.getvalue()
 
     @staticmethod
@@ -145,20 +276,30 @@ class NodeIndex:
 
     @classmethod
     def from_bytes(cls, blob: bytes, vectors: np.ndarray) -> "NodeIndex":
-        """Rebuild a serialised index; `vectors` are the embeddings it was built from (kept for
-        level sub-indexes and exact re-scoring). Raises `IndexError_` when the blob is unreadable or
-        does not match the vectors."""
+        """Rebuild a serialised index over `vectors` ``[n, d]``, the embeddings it was built from (in
+        the order of its ids). Raises `IndexError_` when the blob is unreadable or does not fit them."""
         try:
             with np.load(io.BytesIO(blob), allow_pickle=False) as z:
-                ids, levels, raw, p = z["ids"], z["levels"], z["index"], z["params"]
-            index = faiss.deserialize_index(raw)
-        except Exception as exc:  # faiss raises RuntimeError, numpy ValueError/OSError/KeyError
+                ids, levels = z["ids"], z["levels"]
+                meta = json.loads(z["meta"].tobytes().decode())
+                kind, dim, nprobe = meta["kind"], int(meta["dim"]), int(meta["nprobe"])
+                params = IndexParams(**meta["params"])
+                centroids = z["centroids"] if kind == "ivf" else None
+                assign = z["assign"] if kind == "ivf" else None
+        except Exception as exc:  # numpy raises ValueError/OSError/KeyError/BadZipFile, json ValueError
             raise IndexError_(f"serialised index is unreadable ({type(exc).__name__}: {exc})") from None
-        if index.ntotal != len(ids) or index.d != np.asarray(vectors).shape[-1] or len(ids) != len(vectors):
+        vectors = np.asarray(vectors)
+        if kind not in ("flat", "ivf") or vectors.ndim != 2 or len(ids) != len(vectors) or dim != vectors.shape[1] \
+                or len(levels) != len(ids):
             raise IndexError_(
-                f"serialised index holds {index.ntotal} vectors of {index.d} dimensions, "
-                f"the embeddings are {list(np.asarray(vectors).shape)}"
+                f"serialised {kind} index holds {len(ids)} ids of {dim} dimensions, the embeddings are "
+                f"{list(vectors.shape)}"
             )
-        if isinstance(index, faiss.IndexHNSW):
-            index.hnsw.efSearch = int(p[3])
-        return cls(ids, vectors, levels, IndexParams(*(int(x) for x in p)), _index=index)
+        state = {"kind": kind}
+        if kind == "ivf":
+            if centroids.ndim != 2 or centroids.shape[1] != dim or assign.shape != (len(ids),) \
+                    or (len(assign) and (assign.min() < 0 or assign.max() >= len(centroids))) \
+                    or not 1 <= nprobe <= len(centroids):
+                raise IndexError_("serialised IVF index has inconsistent centroids, list assignments or nprobe")
+            state.update(centroids=centroids.astype(np.float32), assign=assign.astype(np.int32), nprobe=nprobe)
+        return cls(ids, vectors, levels, params, _state=state)

@@ -330,7 +330,9 @@ class SceneGraph:
                 i = int(np.flatnonzero(missing)[0])
                 end = int(a[i]) if ra[i] < 0 else int(b[i])
                 raise GraphValidationError(f"adj edge {int(a[i])}-{int(b[i])} names node {end}, which does not exist")
-            pairs = np.unique(np.stack([ra, rb], 1), axis=0)
+            code = np.sort(ra * max(n, 1) + rb)  # rows ascending, duplicates dropped below
+            code = code[np.concatenate([[True], code[1:] != code[:-1]])]
+            pairs = np.stack([code // max(n, 1), code % max(n, 1)], 1)
             anc = self._ancestor_pairs(pairs)
             if anc.any():
                 i = int(np.flatnonzero(anc)[0])
