@@ -221,9 +221,11 @@ def generate_crop_boxes(height: int, width: int, n_layers: int,
 
 def stability_score(logits: np.ndarray, mask_threshold: float, offset: float) -> np.ndarray:
     """IoU of ``logits > thr + offset`` and ``logits > thr - offset`` over the last two axes (0 if both empty)."""
-    inner = (logits > mask_threshold + offset).sum(axis=(-1, -2))
-    outer = (logits > mask_threshold - offset).sum(axis=(-1, -2))
-    return np.where(outer > 0, inner / np.maximum(outer, 1), 0.0).astype(np.float32)
+    rows = np.asarray(logits).reshape(-1, logits.shape[-2] * logits.shape[-1])  # count_nonzero per row is fast
+    inner = np.array([np.count_nonzero(r > mask_threshold + offset) for r in rows], np.float64)
+    outer = np.array([np.count_nonzero(r > mask_threshold - offset) for r in rows], np.float64)
+    score = np.where(outer > 0, inner / np.maximum(outer, 1), 0.0).astype(np.float32)
+    return score.reshape(logits.shape[:-2])
 
 
 def masks_to_boxes(masks: np.ndarray) -> np.ndarray:
@@ -396,7 +398,7 @@ class SamOnnxMaskGenerator:
             m, iou = self._decoder.run(["masks", "iou_predictions"], {**common, "point_coords": c, "point_labels": lab})
             masks.append(m)
             ious.append(iou)
-        logits, iou = np.concatenate(masks), np.concatenate(ious)
+        logits, iou = (masks[0], ious[0]) if len(runs) == 1 else (np.concatenate(masks), np.concatenate(ious))
         if logits.ndim != 4 or logits.shape[0] != B or tuple(logits.shape[2:]) != tuple(image_hw) \
                 or iou.shape != logits.shape[:2]:
             raise ModelError(f"{self.model_dir / 'decoder.onnx'} returned masks {logits.shape} and IoU {iou.shape} "
@@ -441,32 +443,24 @@ class SamOnnxMaskGenerator:
         points = grid * np.array([cw, ch], np.float64)  # [P, 2] in the crop's pixel coordinates
         scaled = points * np.array([new_w / cw, new_h / ch])
         boxes_c, ious_c, gran_c, packed_c = [], [], [], []
+        tags3 = np.array([MULTIMASK_GRANULARITY[i] for i in (1, 2, 3)], np.int8)  # [3]: 2, 1, 0
         for start in range(0, len(points), s.points_per_batch):
             logits, iou = self.decode(emb, scaled[start:start + s.points_per_batch], (ch, cw))
-            K = logits.shape[1]
-            pick = [1, 2, 3] if K == 4 else [0, 1, 2]
-            tags = np.array([MULTIMASK_GRANULARITY[i + (1 if K == 3 else 0)] for i in pick], np.int8)
-            logits = logits[:, pick].reshape(-1, ch, cw)  # [b*3, h, w], prompt-major
-            iou = iou[:, pick].reshape(-1)
-            tags = np.tile(tags, len(iou) // 3)
-            keep = np.ones(len(iou), bool)
-            if s.pred_iou_thresh > 0:
-                keep &= iou > s.pred_iou_thresh
-            if s.stability_score_thresh > 0 and keep.any():
-                stab = np.zeros(len(iou), np.float32)
-                stab[keep] = stability_score(logits[keep], thr, s.stability_score_offset)
-                keep &= stab >= s.stability_score_thresh
-            if not keep.any():
-                continue
-            binary = logits[keep] > thr
-            iou, tags = iou[keep], tags[keep]
-            boxes = masks_to_boxes(binary) + np.array([x0, y0, x0, y0])
-            ok = binary.reshape(len(binary), -1).any(axis=1) & ~_near_crop_edge(boxes, crop, image_hw)
-            for m in binary[ok]:
-                packed_c.append(np.packbits(m.reshape(-1)))
-            boxes_c.append(boxes[ok])
-            ious_c.append(iou[ok].astype(np.float32))
-            gran_c.append(tags[ok])
+            first = 1 if logits.shape[1] == 4 else 0  # skip the single-mask token when present
+            # one prompt at a time: its [3, h, w] logits are contiguous and stay in cache
+            for block, block_iou in zip(logits[:, first:first + 3], iou[:, first:first + 3]):
+                ok = block_iou > s.pred_iou_thresh if s.pred_iou_thresh > 0 else np.ones(3, bool)
+                if s.stability_score_thresh > 0 and ok.any():
+                    ok &= stability_score(block, thr, s.stability_score_offset) >= s.stability_score_thresh
+                if not ok.any():
+                    continue
+                binary = block[ok] > thr  # [n <= 3, h, w]
+                boxes = masks_to_boxes(binary) + np.array([x0, y0, x0, y0])
+                good = binary.reshape(len(binary), -1).any(axis=1) & ~_near_crop_edge(boxes, crop, image_hw)
+                packed_c.extend(np.packbits(m.reshape(-1)) for m in binary[good])
+                boxes_c.append(boxes[good])
+                ious_c.append(block_iou[ok][good].astype(np.float32))
+                gran_c.append(tags3[ok][good])
         if not boxes_c:
             return
         boxes, ious, gran = np.concatenate(boxes_c), np.concatenate(ious_c), np.concatenate(gran_c)
