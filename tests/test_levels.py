@@ -1,9 +1,4 @@
-"""Level assignment (lego.levels) on a hand-built planar world.
-
-The world is the plane z = 0 tiled by a grid of Gaussians; cameras look straight down, so each
-pixel sees one known world point, its heaviest Gaussian is the nearest grid Gaussian and its depth is
-the camera height. Objects are nested squares on the plane, so every scale is known in closed form.
-"""
+"""Level assignment (lego.levels) on the hand-built planar world of `planar_world`."""
 
 from __future__ import annotations
 
@@ -12,6 +7,7 @@ import pytest
 import scipy.sparse as sp
 import torch
 from PIL import Image
+from planar_world import near_far_scene, plane_means, plane_view, rect_mask, square_scale, top_camera
 
 from lego.errors import ConfigError, MaskError
 from lego.levels import (
@@ -28,77 +24,12 @@ from lego.levels import (
 )
 from lego.masks.maskset import MaskSet
 from lego.render.contributions import Contributions
-from lego.scene.cameras import Cameras, look_at
-
-SPACING = 0.04
-EXTENT = 1.2
-NX = int(round(2 * EXTENT / SPACING)) + 1
-
-
-def plane_means() -> torch.Tensor:
-    xs = -EXTENT + SPACING * np.arange(NX)
-    gx, gy = np.meshgrid(xs, xs)  # id = iy * NX + ix
-    return torch.tensor(np.stack([gx.ravel(), gy.ravel(), np.zeros(gx.size)], 1), dtype=torch.float32)
-
-
-def top_camera(cx: float, cy: float, height: float, half_width: float, res: int):
-    viewmat = look_at(torch.tensor([cx, cy, height]), torch.tensor([cx, cy, 0.0]), torch.tensor([0.0, 1.0, 0.0]))
-    f = (res / 2) / (half_width / height)
-    K = torch.tensor([[f, 0, res / 2], [0, f, res / 2], [0, 0, 1]], dtype=torch.float32)
-    return viewmat, K
-
-
-def plane_view(viewmat: torch.Tensor, K: torch.Tensor, res: int):
-    """World points [res, res, 2] on z = 0 and contributions (nearest Gaussian, weight 1)."""
-    c2w = torch.linalg.inv(viewmat.double())
-    v, u = np.mgrid[0:res, 0:res]
-    Kd = K.double().numpy()
-    d = np.stack([(u + 0.5 - Kd[0, 2]) / Kd[0, 0], (v + 0.5 - Kd[1, 2]) / Kd[1, 1], np.ones(u.shape)], -1)
-    dw = d @ c2w[:3, :3].numpy().T
-    C = c2w[:3, 3].numpy()
-    t = -C[2] / dw[..., 2]  # ray parameter = camera depth (d has z = 1)
-    X = C + t[..., None] * dw
-    ix = np.clip(np.round((X[..., 0] + EXTENT) / SPACING), 0, NX - 1).astype(np.int64)
-    iy = np.clip(np.round((X[..., 1] + EXTENT) / SPACING), 0, NX - 1).astype(np.int64)
-    ids = torch.from_numpy((iy * NX + ix)[..., None].astype(np.int32))
-    contrib = Contributions(ids, torch.ones(res, res, 1), torch.from_numpy(t).float(), torch.ones(res, res))
-    return X[..., :2], contrib
-
-
-def rect_mask(X: np.ndarray, x0, x1, y0, y1) -> np.ndarray:
-    return (X[..., 0] >= x0) & (X[..., 0] < x1) & (X[..., 1] >= y0) & (X[..., 1] < y1)
-
-
-# Object A (0.8 square) > part A1 (0.4) > subpart A11 (0.15); part A2 (0.25); object B (0.5) > part B1 (0.2)
-RECTS = {
-    "A": (-1.0, -0.2, -0.4, 0.4), "A1": (-0.95, -0.55, -0.35, 0.05), "A11": (-0.85, -0.7, -0.25, -0.1),
-    "A2": (-0.5, -0.25, 0.05, 0.3), "B": (0.2, 0.7, -0.25, 0.25), "B1": (0.3, 0.5, -0.1, 0.1),
-}
-
-
-def square_scale(name: str) -> float:
-    x0, x1, y0, y1 = RECTS[name]
-    return 2 * np.sqrt(((x1 - x0) ** 2 + (y1 - y0) ** 2) / 12)
+from lego.scene.cameras import Cameras
 
 
 @pytest.fixture(scope="module")
 def near_far():
-    """A far view seeing everything (SAM tags A whole, A1 part, A11 subpart) and a near view over
-    A1 (SAM tags A1 whole, A11 part): the view dependence of Fig. 2a."""
-    res = 96
-    far = top_camera(0.0, 0.0, 3.0, 1.5, res)
-    near = top_camera(-0.75, -0.15, 1.0, 0.5, res)
-    views = []
-    for (vm, K), names, tags in (
-        (far, ["A", "A1", "A11", "A2", "B", "B1"], [0, 1, 2, 1, 0, 1]),
-        (near, ["A1", "A11"], [0, 1]),
-    ):
-        X, contrib = plane_view(vm, K, res)
-        masks = MaskSet(np.stack([rect_mask(X, *RECTS[n]) for n in names]), np.array(tags), np.ones(len(names)))
-        views.append((vm, K, names, masks, contrib))
-    cams = Cameras(torch.stack([v[0] for v in views]), torch.stack([v[1] for v in views]),
-                   torch.full((2,), res), torch.full((2,), res), ["far", "near"])
-    return cams, [v[2] for v in views], [v[3] for v in views], [v[4] for v in views], plane_means()
+    return near_far_scene()
 
 
 def test_near_and_far_views_give_the_same_part_the_same_level(near_far):
