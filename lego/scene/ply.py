@@ -34,8 +34,9 @@ import torch
 
 from lego.errors import PlyError
 from lego.scene.gaussians import Gaussians
+from lego.scene.record import PointCloud
 
-__all__ = ["read_ply", "write_ply", "REQUIRED_PROPERTIES"]
+__all__ = ["read_ply", "write_ply", "read_points_ply", "ply_vertex_properties", "is_gaussian_ply", "REQUIRED_PROPERTIES"]
 
 REQUIRED_PROPERTIES = (
     "x", "y", "z", "f_dc_0", "f_dc_1", "f_dc_2", "opacity",
@@ -180,15 +181,57 @@ def _check_finite(path: Path, data: np.ndarray) -> None:
                 )
 
 
-def read_ply(path: str | Path) -> Gaussians:
-    """Read an INRIA 3DGS PLY file as activated `Gaussians` (see the module docstring)."""
-    path = Path(path)
+def _read_bytes(path: Path, limit: int = -1) -> bytes:
     try:
-        buf = path.read_bytes()
+        with open(path, "rb") as fh:
+            return fh.read(limit)
     except FileNotFoundError:
         raise PlyError(f"PLY file not found: {path}") from None
     except OSError as exc:
         raise PlyError(f"cannot read PLY file {path}: {exc}") from None
+
+
+def ply_vertex_properties(path: str | Path) -> list[str]:
+    """The vertex property names of a PLY file (reads only its header)."""
+    path = Path(path)
+    _, elements, _ = _parse_header(path, _read_bytes(path, 1 << 20))
+    return [n for e in elements if e.name == "vertex" for n, _ in e.props]
+
+
+def is_gaussian_ply(path: str | Path) -> bool:
+    """True when the PLY's vertices have every 3DGS property (False for a plain point cloud)."""
+    return set(REQUIRED_PROPERTIES) <= set(ply_vertex_properties(path))
+
+
+def read_points_ply(path: str | Path) -> PointCloud:
+    """A plain point-cloud PLY (``x y z`` and optional ``red green blue``) as a `PointCloud`.
+
+    Integer colours are divided by their type's maximum (255 for uchar); float colours are kept;
+    points without colour are grey (0.5).
+    """
+    path = Path(path)
+    buf = _read_bytes(path)
+    fmt, elements, offset = _parse_header(path, buf)
+    data = _read_vertices(path, buf, fmt, elements, offset)
+    names = data.dtype.names
+    missing = [p for p in ("x", "y", "z") if p not in names]
+    if missing:
+        raise PlyError(f"{path}: point cloud lacks vertex properties {', '.join(missing)}")
+    _check_finite(path, data[["x", "y", "z"]])
+    xyz = np.stack([data[c].astype(np.float32) for c in ("x", "y", "z")], axis=-1)
+    if all(c in names for c in ("red", "green", "blue")):
+        cols = [data[c] for c in ("red", "green", "blue")]
+        scale = float(np.iinfo(cols[0].dtype).max) if cols[0].dtype.kind in "iu" else 1.0
+        rgb = np.stack([c.astype(np.float32) / scale for c in cols], axis=-1)
+    else:
+        rgb = np.full_like(xyz, 0.5)
+    return PointCloud(xyz=xyz, rgb=rgb)
+
+
+def read_ply(path: str | Path) -> Gaussians:
+    """Read an INRIA 3DGS PLY file as activated `Gaussians` (see the module docstring)."""
+    path = Path(path)
+    buf = _read_bytes(path)
     fmt, elements, offset = _parse_header(path, buf)
     data = _read_vertices(path, buf, fmt, elements, offset)
     names = list(data.dtype.names)
