@@ -3,16 +3,15 @@
     python bench/bench_query.py [--quick] [--sizes 10000,100000,1000000] [--dim 512] [--queries 300]
     python bench/bench_query.py --sweep-only
 
-1. **Latency.** Graphs of n nodes with realistic degrees: trees of fan-out 3-6 over 8 levels (each
-   node branches with a probability tuned so the forest reaches n nodes; roots added when one tree
-   cannot), plus ~5 adjacency edges per node between nearby same-level nodes (siblings and
-   cousins, which is where bounding spheres intersect). Embeddings are `--dim`-dimensional unit
-   vectors, each node's a noisy copy of its parent's (parts resemble their object). The index is the
-   one the store builds (`NodeIndex`: exact up to 50k vectors, HNSW above). A chain query (K = 5,
+1. **Latency.** Graphs of n nodes with realistic degrees (`lego_graph.synthetic.random_graph`):
+   8 levels, mean fan-out 4.5 (the middle of 3-6), ~5 adjacency edges per node between same-level
+   nodes; embeddings are `--dim`-dimensional unit vectors drifting from parent to child (parts
+   resemble their object). The index is the
+   one the store builds (`NodeIndex`: exact up to 100k vectors, IVF above; `--exact-threshold`). A chain query (K = 5,
    T = 3, adj then hier) follows a random real path v1 -adj-> v2 -hier-> v3 and uses noisy copies
    of their embeddings as E_o, so candidate sets are those of a real query; a flat query is a noisy
-   copy of a random node's embedding. Text encoding is excluded. Prints build seconds and p50/p95
-   milliseconds per query.
+   copy of a random node's embedding. Text encoding is excluded. Prints build seconds, p50/p95
+   milliseconds per query, and the p50 of the entry step's index search alone (top-K over all nodes).
 2. **Beam sweep** (the default K): crafted confusable scenes -- 40 objects, with 2, 4 or 8
    instances of each object class, each object with 2-4 parts drawn from 6 part classes shared
    across objects ("handle" on mugs and pitchers), ~3 adjacent objects per object; embeddings are
@@ -33,9 +32,10 @@ import time
 import faiss
 import numpy as np
 
-from lego_graph.index import NodeIndex
+from lego_graph.index import IndexParams, NodeIndex
 from lego_graph.model import NodeTable, SceneGraph
 from lego_graph.query import beam_search, flat
+from lego_graph.synthetic import random_graph
 
 MODEL = "bench"
 
@@ -57,54 +57,11 @@ def unit(x: np.ndarray) -> np.ndarray:
     return (x / np.linalg.norm(x, axis=-1, keepdims=True)).astype(np.float32)
 
 
-def make_forest(n: int, levels: int, rng) -> list[np.ndarray]:
-    """Parent rows per level (level 1 first, -1 = root) of a forest of exactly `n` nodes."""
-    full = sum(4.5**k for k in range(levels))  # expected size of a tree whose nodes all branch
-    roots = max(20, int(np.ceil(n / full)))
-    lo, hi = 0.05, 1.0
-    for _ in range(40):  # branching probability b with roots * sum_k (4.5 b)^k ~= n
-        b = (lo + hi) / 2
-        lo, hi = (b, hi) if roots * sum((4.5 * b) ** k for k in range(levels)) < n else (lo, b)
-    while True:
-        parents = [np.full(roots, -1, np.int64)]
-        total = roots
-        for _ in range(1, levels):
-            if total >= n:
-                break
-            prev = parents[-1]
-            fan = np.where(rng.random(len(prev)) < b, rng.integers(3, 7, len(prev)), 0)
-            rows = (total - len(prev)) + np.repeat(np.arange(len(prev)), fan)[: n - total]
-            parents.append(rows)
-            total += len(rows)
-        if total >= n:
-            return parents
-        b, roots = min(1.0, b * 1.05), roots if b < 1.0 else int(roots * 1.2) + 1  # a small draw: grow
-
-
-def make_graph(n: int, dim: int, seed: int = 0, levels: int = 8) -> SceneGraph:
-    """A forest of `n` nodes over `levels` levels, fan-out 3-6, ~5 adj edges per node."""
-    rng = np.random.default_rng(seed)
-    parents = make_forest(n, levels, rng)
-    vec = [unit(rng.standard_normal((len(parents[0]), dim)))]
-    for p in parents[1:]:
-        start = sum(len(x) for x in parents[: len(vec) - 1])
-        vec.append(unit(vec[-1][p - start] + 0.8 * unit(rng.standard_normal((len(p), dim)))))  # cos to parent ~0.78
-    parent = np.concatenate(parents)
-    level = np.concatenate([np.full(len(p), k + 1, np.int64) for k, p in enumerate(parents)])
-    vectors = np.concatenate(vec)
-    ids = np.arange(len(parent), dtype=np.int64)
-    adj = []
-    offset = 0
-    for p in parents:  # same-level neighbours in BFS order: siblings and cousins
-        m = len(p)
-        rows = np.arange(m)
-        for step in (1, 2):
-            adj.append(np.stack([rows[:-step], rows[step:]], 1) + offset)
-        far = np.clip(rows + rng.integers(3, 40, m), 0, m - 1)
-        adj.append(np.stack([rows, far], 1)[far != rows] + offset)
-        offset += m
-    adj = np.unique(np.sort(np.concatenate(adj), 1), axis=0)
-    return SceneGraph.from_table(table(ids, level, parent, vectors), adj, embedding_dims={MODEL: dim})
+def make_graph(n: int, dim: int) -> SceneGraph:
+    """`lego_graph.synthetic.random_graph` with mean fan-out 4.5 (the middle of 3-6) over 8 levels and
+    2.5 adj pairs per node (~5 adj edges at each node)."""
+    return random_graph(n, 8, dim, branching=4.5, adj_per_node=2.5, gaussians_per_leaf=2, views_per_node=1,
+                        model_id=MODEL)
 
 
 def chain_queries(g: SceneGraph, vectors: np.ndarray, count: int, rng, noise: float = 0.5) -> list[np.ndarray]:
@@ -127,14 +84,14 @@ def percentiles(times: list[float]) -> tuple[float, float]:
     return float(np.percentile(ms, 50)), float(np.percentile(ms, 95))
 
 
-def bench_latency(n: int, dim: int, queries: int, threads: int | None) -> None:
+def bench_latency(n: int, dim: int, queries: int, threads: int | None, params: IndexParams) -> None:
     rng = np.random.default_rng(1)
     t0 = time.perf_counter()
     g = make_graph(n, dim)
     t_graph = time.perf_counter() - t0
     ids, vectors = g.embedding_matrix(MODEL)
     t0 = time.perf_counter()
-    index = NodeIndex(ids, vectors, g.level_of(ids))
+    index = NodeIndex(ids, vectors, g.level_of(ids), params)
     t_index = time.perf_counter() - t0
     stats = g.stats()
     deg = 2 * stats["n_edges"]["adj"] / len(g)
@@ -143,24 +100,29 @@ def bench_latency(n: int, dim: int, queries: int, threads: int | None) -> None:
         faiss.omp_set_num_threads(threads)
     chains = chain_queries(g, vectors, queries, rng)
     flats = unit(vectors[rng.integers(0, len(g), queries)] + 0.5 * rng.standard_normal((queries, dim)) / np.sqrt(dim))
-    beam_search(g, chains[0], ["adj", "hier"], index=index, beam=5)  # warm the lookups and sub-indexes
-    flat(g, flats[0], index=index)
-    t_beam, t_flat, n_flat = [], [], []
+    for k in range(10):  # warm the lookups and the level sub-indexes (built once per level set)
+        beam_search(g, chains[k % len(chains)], ["adj", "hier"], index=index, beam=5)
+        flat(g, flats[k % len(flats)], index=index)
+    t_beam, t_entry, t_flat, n_flat = [], [], [], []
     for q in chains:
         t0 = time.perf_counter()
         beam_search(g, q, ["adj", "hier"], index=index, beam=5)
         t_beam.append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        index.search(q[0], 5)  # the entry step alone: top-K over every node
+        t_entry.append(time.perf_counter() - t0)
     for q in flats:
         t0 = time.perf_counter()
         r = flat(g, q, index=index)
         t_flat.append(time.perf_counter() - t0)
         n_flat.append(len(r.results))
     b50, b95 = percentiles(t_beam)
+    e50, _ = percentiles(t_entry)
     f50, f95 = percentiles(t_flat)
-    kind = "exact" if index.exact else "HNSW"
-    print(f"{len(g):>9,d} nodes  levels {len(stats['levels'])}  adj/node {deg:4.1f}  d={dim}  index {kind:5s} "
-          f"(graph {t_graph:5.1f} s, index {t_index:6.1f} s) | beam K=5 T=3: p50 {b50:6.2f} ms  p95 {b95:6.2f} ms"
-          f" | flat: p50 {f50:6.2f} ms  p95 {f95:6.2f} ms  ({np.mean(n_flat):.1f} hits)", flush=True)
+    print(f"{len(g):>9,d} nodes  levels {len(stats['levels'])}  adj/node {deg:4.1f}  d={dim}  index {index.kind:4s} "
+          f"(graph {t_graph:5.1f} s, index {t_index:6.1f} s) | beam K=5 T=3: p50 {b50:6.2f} ms  p95 {b95:6.2f} ms "
+          f"(entry search p50 {e50:6.2f} ms) | flat: p50 {f50:6.2f} ms  p95 {f95:6.2f} ms "
+          f"({np.mean(n_flat):.1f} hits)", flush=True)
     faiss.omp_set_num_threads(build_threads)
 
 
@@ -244,6 +206,9 @@ def main() -> None:
     ap.add_argument("--dim", type=int, default=512, help="embedding dimension (CLIP ViT-B/16: 512)")
     ap.add_argument("--queries", type=int, default=None, help="queries per size (default 300; quick 50)")
     ap.add_argument("--sweep-only", action="store_true", help="only the beam-width sweep")
+    ap.add_argument("--no-sweep", action="store_true", help="skip the beam-width sweep")
+    ap.add_argument("--exact-threshold", type=int, default=None,
+                    help="IndexParams.exact_threshold (default the store's: exact search up to 100k vectors)")
     ap.add_argument("--threads", type=int, default=None,
                     help="FAISS OpenMP threads while querying (default: FAISS's own; 1 avoids the thread "
                          "start-up of each single query). Indexes are built with FAISS's default.")
@@ -253,9 +218,11 @@ def main() -> None:
     if not args.sweep_only:
         sizes = [int(s) for s in (args.sizes or ("10000,100000" if args.quick else "10000,100000,1000000")).split(",")]
         queries = args.queries or (50 if args.quick else 300)
+        params = IndexParams() if args.exact_threshold is None else IndexParams(exact_threshold=args.exact_threshold)
         for n in sizes:
-            bench_latency(n, args.dim, queries, args.threads)
-    beam_sweep(args.quick)
+            bench_latency(n, args.dim, queries, args.threads, params)
+    if not args.no_sweep:
+        beam_sweep(args.quick)
 
 
 if __name__ == "__main__":

@@ -11,6 +11,7 @@ from lego_cli._common import new_app
 app = new_app("Query and manage LEGO scene-graph databases.")
 
 # One line per command module: `from lego_cli import <module>; <module>.register(app)`.
+from lego_cli import query_cmds; query_cmds.register(app)  # noqa: E402, E702
 
 
 def main() -> None:

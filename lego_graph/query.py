@@ -10,6 +10,8 @@ The functions take a `SceneGraph` (in memory or checked out of a store) and, opt
   levels (`levels`, configurable); the level holding the best node (score S_max) is selected, and
   every node of that level with S >= ratio * S_max (ratio 0.9) is returned, best first. Where the
   paper is silent: when S_max <= 0 the threshold is S_max itself, so the best node is always returned.
+  The band is collected by widening a level-restricted index search until its last score falls
+  below the threshold, so with an approximate (IVF) index a band node can be missed, as any search.
 - `top_k`: the k best nodes, optionally restricted to some levels.
 - `beam_search` (Supp A.3, "Relation-Constrained Beam Search"): entry points are the top-K nodes by
   cos(E_v, E_o1) over all levels (FAISS); at step t every kept path is extended to the neighbours of
@@ -19,6 +21,14 @@ The functions take a `SceneGraph` (in memory or checked out of a store) and, opt
   best path; the other kept paths are returned as runner-ups. Per step, the candidates of all paths
   are gathered and scored with one matrix-vector product. A path whose last node has no neighbour
   of the required kind (or none embedded) ends there; it is not kept.
+
+  Beam width (the paper gives none): default K = 8. The beam must hold the anchor's right instance
+  for the chain to reach the target, so K has to cover the instances of the first object's class
+  (and parts whose embeddings carry it). On crafted confusable scenes (``bench/bench_query.py``,
+  "the P of the O beside the A", 2 / 4 / 8 instances per class) accuracy is 54 / 44 / 48 % at
+  K = 1, 100 / 99.9 / 95.3 % at K = 5, 100 / 100 / 99.6 % at K = 8 and 100 % at K = 16, at
+  1.3x (K = 8) and 2.4x (K = 16) the time of K = 5 (the entry search, the same for every K, not
+  counted); K = 8 is the smallest width that stays above 99 % with 8 look-alike instances.
 
   Option (the paper is silent): ``descend=D > 1`` makes a hier step transitive, reaching the nodes
   within D hops straight down (descendants) or straight up (ancestors) -- a part can lie several
@@ -61,7 +71,7 @@ __all__ = [
     "query",
 ]
 
-DEFAULT_BEAM = 8  # chosen on crafted confusable scenes (bench/bench_query.py --sweep-only): see beam_search
+DEFAULT_BEAM = 8  # measured on crafted confusable scenes: see the module docstring
 DEFAULT_LEVELS = 3  # Supp B: the top three levels
 DEFAULT_RATIO = 0.9  # Supp B: S >= 0.9 * S_max
 Mode = Literal["flat", "top-k", "chain"]

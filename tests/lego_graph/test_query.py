@@ -242,14 +242,14 @@ def test_ties_are_broken_deterministically():
     assert [h.node_id for h in r.results[:2]] == [2, 3]
 
 
-def test_a_store_like_index_gives_the_same_answers_exact_or_hnsw():
+def test_a_store_like_index_gives_the_same_answers_exact_or_approximate():
     g = kitchen()
     ids, vectors = g.embedding_matrix(MODEL)
     text = "the handle of the pitcher beside the rolling pin"
     base = query(g, text).to_json()
     for params in (IndexParams(), IndexParams(exact_threshold=2)):
         index = NodeIndex(ids, vectors, g.level_of(ids), params)
-        assert index.exact == (params.exact_threshold > len(ids))
+        assert index.exact == (params.exact_threshold >= len(ids))
         assert query(g, text, index=index).to_json()["results"][0] == base["results"][0]
         assert [h.node_id for h in query(g, "handle", index=index).results] == [13, 14]
 

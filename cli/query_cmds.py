@@ -1,0 +1,146 @@
+"""`lego-query query DB TEXT` (and the shorthand `lego-query DB TEXT`) and `lego-query parse TEXT`.
+
+The commands only parse options, call `lego_graph.query` / `lego_graph.parsers` and format: JSON on
+stdout with ``--json``, a table on stderr otherwise. Every refusal (unknown parser, missing database,
+unknown version, encoder unavailable, dimension mismatch, empty query) is a `LegoGraphError`, which
+the app prints as ``Error: ...`` with exit code 2.
+
+The shorthand: when the first argument of `lego-query` is not a command name but an existing file,
+it is read as ``query FILE ...`` (a click-level default command, installed by `register` on the
+app's group class). A name that is neither a command nor a file still gets click's "No such command".
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from typer.core import TyperGroup
+
+from lego_cli._common import JsonOpt, err_console, print_json
+
+__all__ = ["register", "parse_levels"]
+
+
+def parse_levels(value: str | None) -> list[int] | None:
+    """``"1,2,3"`` -> ``[1, 2, 3]``; None stays None (the mode's default)."""
+    if value is None:
+        return None
+    try:
+        levels = [int(x) for x in value.replace(" ", "").split(",") if x]
+    except ValueError:
+        raise typer.BadParameter(f"expected comma-separated level numbers such as 1,2,3, got {value!r}") from None
+    if not levels or min(levels) < 1:
+        raise typer.BadParameter(f"levels are 1-based (1 = coarsest), got {value!r}")
+    return levels
+
+
+def _shorthand_group(base: type) -> type:
+    class QueryShorthandGroup(base):
+        """``lego-query DB TEXT ...`` = ``lego-query query DB TEXT ...`` when DB is an existing file."""
+
+        def resolve_command(self, ctx, args):
+            if args and args[0] not in self.commands and "query" in self.commands and Path(args[0]).is_file():
+                return "query", self.commands["query"], list(args)
+            return super().resolve_command(ctx, args)
+
+    return QueryShorthandGroup
+
+
+def _format_path(hit) -> str:
+    from rich.markup import escape
+
+    return escape("  ".join(f"{s.object or '?'} -> #{s.node_id} ({s.score:.3f})" for s in hit.path))
+
+
+def _print_table(result, ref: str) -> None:
+    from rich.markup import escape
+    from rich.table import Table
+
+    console = err_console()
+    what = f"chain {escape(str(result.chain))}" if result.mode == "chain" else f"{result.mode} retrieval"
+    title = f"{what} on {ref} ({result.model_id})"
+    if not result.results:
+        console.print(f"{title}: no node matches" + (" (no path follows the chain's relations)"
+                                                      if result.mode == "chain" else ""))
+        return
+    table = Table(title=title)
+    for col in ("rank", "node", "level", "label", "score") + (("path",) if result.mode == "chain" else ()):
+        table.add_column(col, justify="right" if col in ("rank", "node", "level", "score") else "left")
+    for rank, hit in enumerate(result.results, 1):
+        row = [str(rank), str(hit.node_id), str(hit.level), escape(hit.label or ""), f"{hit.score:.3f}"]
+        table.add_row(*row, *((_format_path(hit),) if result.mode == "chain" else ()))
+    console.print(table)
+
+
+def register(app: typer.Typer) -> None:
+    from lego_graph.query import DEFAULT_BEAM, DEFAULT_RATIO
+
+    @app.command("query")
+    def query_cmd(
+        db: Annotated[Path, typer.Argument(help="The scene-graph database file.")],
+        text: Annotated[str, typer.Argument(help="The query, e.g. 'the handle of the pitcher beside the rolling pin'.")],
+        flat: Annotated[bool, typer.Option(
+            "--flat", help="Flat retrieval of the whole text (Supp B), even when it names several objects.")] = False,
+        parser: Annotated[str, typer.Option(
+            "--parser", help="Query parser: rules (offline), openai (LEGO_LLM_* settings) or a plugin.")] = "rules",
+        beam: Annotated[int, typer.Option("--beam", min=1, help="Beam width K of the chain search.")] = DEFAULT_BEAM,
+        levels: Annotated[str | None, typer.Option(
+            "--levels", help="Levels to search, e.g. 1,2,3 (flat: default the top three; chain: the entry "
+                             "nodes, default all).")] = None,
+        version: Annotated[str, typer.Option(
+            "--version", help="Version to query: an id, a tag, latest, scene@latest or scene@tag.")] = "latest",
+        top: Annotated[int | None, typer.Option(
+            "--top", min=1, help="Flat: plain top-N instead of the 0.9 * S_max rule; chain: at most N paths.")] = None,
+        descend: Annotated[int, typer.Option(
+            "--descend", min=1, help="Hier steps reach D levels down or up (1 = parent/child, the paper).")] = 1,
+        ratio: Annotated[float, typer.Option(
+            "--ratio", min=0.0, max=1.0, help="Flat: keep nodes with S >= ratio * S_max.")] = DEFAULT_RATIO,
+        model: Annotated[str | None, typer.Option(
+            "--model", help="Embedding model id, when the version has several.")] = None,
+        json_out: JsonOpt = False,
+    ) -> None:
+        """Answer a query on a database version.
+
+        A compound query ("the mug on the box next to the bicycle") is parsed into a chain and answered
+        by relation-constrained beam search (Chain-of-Retrieval, Supp A.3); a single phrase ("pirate
+        hat") by flat retrieval (Supp B). Shorthand: `lego-query DB "text"`.
+        """
+        from lego_graph import store
+        from lego_graph.errors import ParseError
+        from lego_graph.parsers import get_parser
+        from lego_graph.query import default_model, query
+
+        if not text.strip():
+            raise ParseError("the query is empty: name an object, e.g. 'the handle of the pitcher'")
+        chosen_levels = parse_levels(levels)
+        the_parser = None if flat else get_parser(parser)
+        database = store.open(db)
+        graph = database.checkout(version)
+        model_id = model or default_model(graph)
+        index = database.index(version, model_id)
+        result = query(graph, text, mode="flat" if flat else "auto", model_id=model_id, index=index,
+                       parser=the_parser, beam=beam, descend=descend, levels=chosen_levels, ratio=ratio, top=top)
+        if json_out:
+            print_json({"version": version, **result.to_json()})
+        else:
+            _print_table(result, version)
+
+    @app.command("parse")
+    def parse_cmd(
+        text: Annotated[str, typer.Argument(help="The query to parse.")],
+        parser: Annotated[str, typer.Option(
+            "--parser", help="Query parser: rules (offline), openai (LEGO_LLM_* settings) or a plugin.")] = "rules",
+        json_out: JsonOpt = False,
+    ) -> None:
+        """Print the chain a query parses into: objects coarse to fine and the relations between them."""
+        from lego_graph.query import parse
+
+        chain = parse(text, parser)
+        if json_out:
+            print_json(chain.to_json())
+        else:
+            err_console().print(str(chain), markup=False, highlight=False)
+
+    app.info.cls = _shorthand_group(app.info.cls or TyperGroup)
