@@ -26,6 +26,7 @@ __all__ = [
     "ModelError",
     "ParserUnavailable",
     "QueryError",
+    "InvalidName",
 ]
 
 
@@ -102,3 +103,7 @@ class ParserUnavailable(LegoGraphError):
 
 class QueryError(LegoGraphError):
     """A query's arguments cannot be used with this graph (beam width, ratio, levels, model id)."""
+
+
+class InvalidName(LegoGraphError):
+    """A scene or tag name is not allowed (empty, with '@' or spaces, all digits, or 'latest')."""
