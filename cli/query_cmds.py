@@ -116,16 +116,18 @@ def register(app: typer.Typer) -> None:
             raise ParseError("the query is empty: name an object, e.g. 'the handle of the pitcher'")
         chosen_levels = parse_levels(levels)
         the_parser = None if flat else get_parser(parser)
-        database = store.open(db)
-        graph = database.checkout(version)
-        model_id = model or default_model(graph)
-        index = database.index(version, model_id)
+        with store.open(db) as database:
+            found = database.resolve(version)
+            graph = database.checkout(found.id)
+            model_id = model or default_model(graph)
+            index = database.index(found.id, model_id)
         result = query(graph, text, mode="flat" if flat else "auto", model_id=model_id, index=index,
                        parser=the_parser, beam=beam, descend=descend, levels=chosen_levels, ratio=ratio, top=top)
+        where = f"{found.scene}@{found.id}"
         if json_out:
-            print_json({"version": version, **result.to_json()})
+            print_json({"version": {"ref": version, "id": found.id, "scene": found.scene}, **result.to_json()})
         else:
-            _print_table(result, version)
+            _print_table(result, where)
 
     @app.command("parse")
     def parse_cmd(

@@ -1,0 +1,107 @@
+"""`lego-query query`, the `lego-query DB TEXT` shorthand, and `lego-query parse`, with typer's runner
+on a real database (the store) holding the hand-built kitchen graph."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from query_world import kitchen, register_words, unregister_words
+from typer.testing import CliRunner
+
+from lego_cli.lego_query import app
+
+TEXT = "Find the handle of the pitcher beside the rolling pin"
+
+
+@pytest.fixture(autouse=True)
+def words():
+    register_words()
+    yield
+    unregister_words()
+
+
+@pytest.fixture
+def db(tmp_path):
+    from lego_graph import store
+
+    path = tmp_path / "kitchen.db"
+    database = store.open(path, create=True)
+    database.commit("kitchen", kitchen(), "hand-built kitchen", {})
+    return path
+
+
+def run(*args):
+    result = CliRunner().invoke(app, [str(a) for a in args])
+    return result.exit_code, result.stdout, result.stderr
+
+
+def test_a_compound_query_runs_the_chain(db):
+    code, out, err = run("query", db, TEXT, "--json")
+    assert code == 0, err
+    data = json.loads(out)
+    assert data["mode"] == "chain" and data["version"] == {"ref": "latest", "id": 1, "scene": "kitchen"}
+    assert data["chain"] == {"objects": ["rolling pin", "pitcher", "handle"], "relations": ["adj", "hier"]}
+    best = data["results"][0]
+    assert best["node"] == 11 and best["label"] == "handle" and best["level"] == 2
+    assert [(s["node"], s["object"]) for s in best["path"]] == [(1, "rolling pin"), (2, "pitcher"), (11, "handle")]
+    assert best["score"] == pytest.approx(sum(s["score"] for s in best["path"]), abs=1e-5)
+
+
+def test_a_single_phrase_runs_flat_and_the_options_apply(db):
+    data = json.loads(run("query", db, "the handles", "--json")[1])
+    assert data["mode"] == "flat" and [r["node"] for r in data["results"]] == [13, 14]
+    assert [r["node"] for r in json.loads(run("query", db, "handle", "--top", 3, "--json")[1])["results"]] == [13, 14, 11]
+    assert [r["node"] for r in json.loads(run("query", db, "handle", "--ratio", 0.8, "--json")[1])["results"]] == [13, 14, 11]
+    assert json.loads(run("query", db, "pitcher", "--levels", "2", "--json")[1])["params"]["levels"] == [2]
+    bag = json.loads(run("query", db, TEXT, "--flat", "--json")[1])
+    assert bag["mode"] == "flat" and bag["chain"] is None and bag["results"][0]["node"] != 11
+    chain = json.loads(run("query", db, TEXT, "--beam", 2, "--top", 1, "--descend", 2, "--json")[1])
+    assert chain["params"]["beam"] == 2 and chain["params"]["descend"] == 2 and len(chain["results"]) == 1
+
+
+def test_the_shorthand_is_the_query_command(db):
+    code, out, err = run(db, TEXT, "--json")
+    assert code == 0, err
+    assert json.loads(out)["results"][0]["node"] == 11
+    code, _, err = run("no-such-command-or-file", "text")
+    assert code == 2 and "No such command" in err
+
+
+def test_the_human_table_goes_to_stderr(db):
+    code, out, err = run("query", db, TEXT)
+    assert code == 0 and out == ""
+    assert "rolling pin -adj-> pitcher -hier-> handle" in err and "handle -> #11" in err
+
+
+@pytest.mark.parametrize(("args", "message"), [
+    (("query", "{missing}", "mug"), "Error:"),
+    (("query", "{db}", "mug", "--version", "no-such-tag"), "Error:"),
+    (("query", "{db}", "   "), "Error: the query is empty"),
+    (("query", "{db}", "mug", "--parser", "nope"), "Error: unknown query parser 'nope'"),
+    (("query", "{db}", "on the"), "Error: in 'on the', 'on' has no object before it"),
+    (("query", "{db}", "mug", "--levels", "0"), "levels are 1-based"),
+    (("query", "{db}", "mug", "--beam", "0"), "Invalid value"),
+])
+def test_bad_input_is_an_error_with_exit_code_2(db, tmp_path, args, message):
+    args = [a.format(db=db, missing=tmp_path / "absent.db") for a in args]
+    code, out, err = run(*args)
+    assert code == 2 and message in err and out == ""
+    assert not (tmp_path / "absent.db").exists()
+
+
+def test_an_unavailable_encoder_is_an_error(db):
+    unregister_words()
+    code, _, err = run("query", db, "mug")
+    assert code == 2 and "Error: no text encoder is known for embedding model 'words'" in err
+
+
+def test_parse_prints_the_chain():
+    code, out, err = run("parse", TEXT)
+    assert code == 0 and err.strip() == "rolling pin -adj-> pitcher -hier-> handle"
+    code, out, _ = run("parse", "the dried flowers in the flowerpot", "--json")
+    assert json.loads(out) == {"objects": ["flowerpot", "dried flower"], "relations": ["hier"]}
+    code, _, err = run("parse", "find the")
+    assert code == 2 and err.startswith("Error: the query 'find the' names no object")
+    code, _, err = run("parse", "mug", "--parser", "nope")
+    assert code == 2 and "unknown query parser" in err
