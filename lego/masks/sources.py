@@ -96,6 +96,18 @@ def resize_nearest(ms: MaskSet, height: int, width: int) -> MaskSet:
     return MaskSet(ms.masks[:, rows][:, :, cols], ms.granularity, ms.scores)
 
 
+def _view_stems(record: SceneRecord) -> list[str]:
+    """Image stems of the views, the key that matches mask files to views (must be unique)."""
+    stems = [Path(p).stem for p in record.image_paths]
+    seen: dict[str, int] = {}
+    for v, stem in enumerate(stems):
+        if stem in seen:
+            raise MaskError(f"views {record.cameras.names[seen[stem]]!r} and {record.cameras.names[v]!r} share the "
+                            f"image stem {stem!r}; mask files are matched to views by stem, so rename one image")
+        seen[stem] = v
+    return stems
+
+
 def _same_aspect(hw: tuple[int, int], view_hw: tuple[int, int]) -> bool:
     """Aspect ratios equal up to rounding each side of either size to whole pixels."""
     (h, w), (H, W) = hw, view_hw
@@ -152,16 +164,17 @@ def save_scene_masks(record: SceneRecord, masksets: list[MaskSet], out_dir: str 
         raise MaskError(f"{len(masksets)} mask sets for {len(record)} views")
     if not 0 <= overlay_view < len(record):
         raise ConfigError(f"overlay view {overlay_view} is out of range for {len(record)} views")
+    stems = _view_stems(record)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     views = []
     for v, ms in enumerate(masksets):
-        stem = Path(record.image_paths[v]).stem
+        stem = stems[v]
         ms.save(out / f"{stem}.npz")
         counts = {GRANULARITY_NAMES[t]: int((ms.granularity == t).sum()) for t in (0, 1, 2, -1)}
         views.append({"view": record.cameras.names[v], "file": str(out / f"{stem}.npz"), "masks": len(ms),
                       "size": [ms.shape[1], ms.shape[0]], "by_granularity": counts})
-    stem = Path(record.image_paths[overlay_view]).stem
+    stem = stems[overlay_view]
     overlay = save_overlay(out / f"overlay_{stem}.png", record.image(overlay_view), masksets[overlay_view])
     return {"scene": str(record.root), "out": str(out), "views": views, "overlay": str(overlay),
             "total_masks": sum(len(ms) for ms in masksets)}
@@ -174,7 +187,7 @@ def _read_folder(record: SceneRecord, src: MaskSource, quiet: bool) -> list[Mask
     if not folder.is_dir():
         raise MaskError(f"scene {record.root} has no mask folder {folder}; put per-view masks there "
                         f"({', '.join(MASK_FORMATS.values())}) or use --masks sam-onnx:DIR or classical")
-    stems = [Path(p).stem for p in record.image_paths]
+    stems = _view_stems(record)
     entries = [find_view_file(folder, stem) for stem in stems]
     missing = [stem for stem, e in zip(stems, entries) if e is None]
     if missing:

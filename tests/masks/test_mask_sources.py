@@ -150,3 +150,15 @@ def test_classical_source(tmp_path):
     assert set(ms.granularity.tolist()) <= {0, 1, 2}
     with pytest.raises(ConfigError, match="ClassicalSettings"):
         masks_for_scene(record, "classical", settings=SamAmgSettings())
+
+
+def test_views_sharing_an_image_stem_are_refused(tmp_path):
+    record = make_record(tmp_path, {"a": blocks(12, 16), "b": blocks(12, 16)})
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "a.png").write_bytes(record.image_paths[0].read_bytes())
+    record.image_paths[1] = other / "a.png"
+    (tmp_path / "masks").mkdir()
+    masks_of(12, 16).save(tmp_path / "masks" / "a.npz")
+    with pytest.raises(MaskError, match="share the image stem 'a'"):
+        masks_for_scene(record, "files", quiet=True)
