@@ -224,7 +224,7 @@ def feature_losses(
         F = rendered.transpose(0, 1)  # [S, P, d]
         gram = torch.bmm(F, F.transpose(1, 2)).reshape(S, P * P)  # [S, P*P] F_i . F_j
         flat = batch.i.long() * P + batch.j.long()  # [B]
-        dot = gram[:, flat]  # [S, B]
+        dot = gram.index_select(1, flat)  # [S, B] (index_select: its backward is an index_add, no sort)
         norm = F.norm(dim=-1)  # [S, P]
         ni, nj = norm[:, batch.i], norm[:, batch.j]  # [S, B]
         cos = dot / (ni * nj).clamp_min(1e-12)

@@ -1,0 +1,251 @@
+"""Metrics of the segmentation stage (Sec 3.2) on scenes with ground truth (the synthetic world), the
+end-to-end run that produces a tree from a `lego synth` scene, and the loss ablation (Table 5).
+
+The run, reusing every stage as the pipeline does: scene -> top-K contributions -> levels
+(`lego.levels.assign_levels`) -> per-view dense-indicator supervision
+(`lego.indicator.ViewSupervision.build`) -> identity features (`lego.features.train_features`) ->
+tree (`lego.segment.build_tree` on `segmentable_gaussians`).
+
+Metrics (the ground truth uses the same deepest-ancestor rule as `SegmentTree.labels`, so at every
+depth both sides are partitions):
+
+- **3D mIoU per level k**: the tree's level-k labels and the ground-truth nodes at depth k
+  (`GroundTruth.gaussians_at`) are compared over Gaussians; clusters are matched one-to-one to
+  ground-truth nodes by the Hungarian algorithm on IoU (`scipy.optimize.linear_sum_assignment`),
+  and the mean IoU over the ground-truth nodes counts an unmatched node as 0. The root is never a
+  candidate cluster. ``miou3d`` is over the Gaussians that entered clustering (the ones a 2D-
+  supervised method can segment: see `segmentable_gaussians`); ``miou3d_all`` over every Gaussian
+  (those left in the root count as missed) — ``clustered`` is their share.
+- **Rendered 2D mIoU per level k**: each pixel takes the level-k node with the largest summed
+  compositing weight among its top-K contributors; with the 3D matching above (one identity across
+  views), each visible ground-truth node's IoU with its matched cluster's pixels, averaged over the
+  nodes of each view, then over views.
+- **Depth**: the tree's deepest level versus the ground truth's, and nodes per level on both sides.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from lego.errors import SceneError
+
+__all__ = [
+    "LevelScore", "SegmentMetrics", "SegmentInputs", "SegmentRun", "ABLATIONS",
+    "match_clusters", "score_tree", "render_labels", "load_segment_inputs", "run_segmentation",
+    "evaluate_segments",
+]
+
+# The paper's Table 5 rows: name -> FeatureConfig changes.
+ABLATIONS: dict[str, dict] = {
+    "full": {},
+    "no_reweight": {"reweight": False},
+    "no_pos": {"pos_loss": False},
+    "no_norm": {"normalise": False},
+}
+
+
+@dataclass
+class LevelScore:
+    level: int
+    miou3d: float  # over the clustered Gaussians
+    miou3d_all: float  # over every Gaussian
+    miou2d: float  # rendered, over the views
+    gt_nodes: int  # ground-truth partition cells at this depth
+    clusters: int  # tree partition cells at this level (leaves above carried down)
+
+
+@dataclass
+class SegmentMetrics:
+    levels: list[LevelScore]
+    tree_depth: int
+    gt_depth: int
+    clustered: float  # share of the Gaussians that entered clustering
+    n_nodes: int  # tree nodes (root included)
+
+    @property
+    def mean_miou3d(self) -> float:
+        return float(np.mean([s.miou3d for s in self.levels])) if self.levels else 0.0
+
+    @property
+    def mean_miou2d(self) -> float:
+        return float(np.mean([s.miou2d for s in self.levels])) if self.levels else 0.0
+
+    def to_json(self) -> dict:
+        return {**dataclasses.asdict(self), "mean_miou3d": self.mean_miou3d, "mean_miou2d": self.mean_miou2d}
+
+
+def match_clusters(pred: np.ndarray, truth: np.ndarray, exclude: tuple[int, ...] = (0,)) -> tuple[dict[int, int], dict[int, float]]:
+    """Hungarian matching of predicted clusters to ground-truth cells over the same items.
+
+    pred, truth: ``[n]`` int labels; predicted labels in `exclude` (the root) are never matched.
+    Returns ``(match, iou)``: ground-truth id -> matched predicted id (absent when unmatched), and
+    ground-truth id -> IoU of the match (0.0 when unmatched), for every ground-truth id present.
+    """
+    from scipy.optimize import linear_sum_assignment
+
+    g_ids, g_inv = np.unique(truth, return_inverse=True)
+    p_ids, p_inv = np.unique(pred, return_inverse=True)
+    inter = np.zeros((g_ids.size, p_ids.size), dtype=np.float64)
+    np.add.at(inter, (g_inv, p_inv), 1.0)
+    union = inter.sum(1, keepdims=True) + inter.sum(0, keepdims=True) - inter
+    iou = np.where(union > 0, inter / np.maximum(union, 1), 0.0)
+    iou[:, np.isin(p_ids, exclude)] = 0.0
+    rows, cols = linear_sum_assignment(-iou)
+    match, score = {}, {int(g): 0.0 for g in g_ids}
+    for r, c in zip(rows, cols):
+        if iou[r, c] > 0:
+            match[int(g_ids[r])] = int(p_ids[c])
+            score[int(g_ids[r])] = float(iou[r, c])
+    return match, score
+
+
+def render_labels(labels: np.ndarray, contributions) -> np.ndarray:
+    """``[H, W]`` int64: per pixel, the label (of ``labels [N]``) with the largest summed weight among
+    the pixel's top-K contributors; -1 where the pixel has none."""
+    import torch
+
+    H, W = contributions.shape
+    ids = contributions.ids.reshape(H * W, -1).long()
+    w = torch.where(ids >= 0, contributions.weights.reshape(H * W, -1), torch.zeros(()))
+    lab = torch.where(ids >= 0, torch.from_numpy(np.asarray(labels, np.int64))[ids.clamp_min(0)], -1)  # [P, K]
+    votes = ((lab[:, :, None] == lab[:, None, :]) * w[:, None, :]).sum(-1)  # [P, K] weight of each slot's label
+    best = lab.gather(1, votes.argmax(1, keepdim=True))[:, 0]
+    best[(ids < 0).all(1)] = -1
+    return best.reshape(H, W).numpy()
+
+
+def score_tree(tree, truth, include: np.ndarray, contributions: list, views: list[int] | None = None) -> SegmentMetrics:
+    """Per-level 3D and rendered 2D mIoU of `tree` against `truth` (see the module docstring).
+
+    include: ``[N]`` bool, the Gaussians that entered clustering; contributions: per view of
+    `truth` (its view order); views: those scored in 2D (default all).
+    """
+    if tree.n_gaussians != truth.n_gaussians:
+        raise SceneError(f"the tree has {tree.n_gaussians} Gaussians, the ground truth {truth.n_gaussians}")
+    views = list(range(len(contributions))) if views is None else views
+    scores = []
+    for k in range(1, truth.max_depth + 1):
+        pred, gt = tree.labels(k), truth.gaussians_at(k)
+        match, iou_in = match_clusters(pred[include], gt[include])
+        _, iou_all = match_clusters(pred, gt)
+        per_view = []
+        for v in views:
+            gt_map = truth.view_map(v, k)
+            pr_map = render_labels(pred, contributions[v])
+            visible = [int(g) for g in np.unique(gt_map) if g >= 0]
+            ious = []
+            for g in visible:
+                a = gt_map == g
+                b = pr_map == match[g] if g in match else np.zeros_like(a)
+                ious.append((a & b).sum() / max((a | b).sum(), 1))
+            if ious:
+                per_view.append(float(np.mean(ious)))
+        scores.append(LevelScore(
+            level=k, miou3d=float(np.mean(list(iou_in.values()))), miou3d_all=float(np.mean(list(iou_all.values()))),
+            miou2d=float(np.mean(per_view)) if per_view else 0.0, gt_nodes=int(np.unique(gt).size),
+            clusters=int(np.unique(pred[include]).size),
+        ))
+    return SegmentMetrics(scores, tree.depth, truth.max_depth, float(include.mean()), len(tree))
+
+
+@dataclass
+class SegmentInputs:
+    """What the feature stage consumes for one scene, with the ground truth to score it."""
+
+    record: object  # lego.scene.record.SceneRecord (cameras, Gaussians, images)
+    contributions: list  # [V] Contributions
+    supervision: list  # [V] ViewSupervision
+    n_levels: int  # levels in use (from the level stage)
+    truth: object  # lego.synthetic.groundtruth.GroundTruth
+    seconds: dict = field(default_factory=dict)
+
+
+def load_segment_inputs(scene_dir: str | Path, quiet: bool = True) -> SegmentInputs:
+    """Contributions, levels and supervision of a `lego synth` scene (the level stage's own loader,
+    `lego.eval.levels.load_level_inputs`, then `assign_levels` and `ViewSupervision.build`)."""
+    from lego.eval.levels import load_level_inputs
+    from lego.indicator import ViewSupervision
+    from lego.levels import assign_levels
+    from lego.scene.loaders import load_scene
+
+    t0 = time.perf_counter()
+    masks, contributions, cameras, means, truth = load_level_inputs(scene_dir, quiet=quiet)
+    t1 = time.perf_counter()
+    assignment = assign_levels(masks, contributions, cameras, means, quiet=quiet)
+    if assignment.n_levels < 1:
+        raise SceneError(f"{scene_dir}: the level stage kept no mask, so there is nothing to supervise features with")
+    supervision = [ViewSupervision.build(m, lv, assignment.n_levels) for m, lv in zip(masks, assignment.levels)]
+    t2 = time.perf_counter()
+    record = load_scene(scene_dir)
+    return SegmentInputs(record, contributions, supervision, assignment.n_levels, truth,
+                         {"contributions": round(t1 - t0, 2), "levels": round(t2 - t1, 2)})
+
+
+@dataclass
+class SegmentRun:
+    state: object  # lego.features.FeatureState
+    tree: object  # lego.segment.SegmentTree
+    include: np.ndarray  # [N] bool
+    seconds: dict
+
+
+def run_segmentation(inputs: SegmentInputs, feature_config=None, tree_config=None, *, run_dir: str | Path | None = None,
+                     quiet: bool = True) -> SegmentRun:
+    """Features then tree for one scene; with `run_dir`, the checkpoint and the tree are saved there."""
+    from lego.features import train_features
+    from lego.segment import TREE_FILE, build_tree, segmentable_gaussians
+
+    t0 = time.perf_counter()
+    gaussians = inputs.record.gaussians
+    state = train_features(inputs.contributions, inputs.supervision, len(gaussians), inputs.n_levels,
+                           feature_config, run_dir=run_dir, quiet=quiet)
+    t1 = time.perf_counter()
+    include = segmentable_gaussians(gaussians.opacities.numpy(), inputs.contributions)
+    tree = build_tree(state.features, max_level=inputs.n_levels, include=include, config=tree_config, quiet=quiet)
+    t2 = time.perf_counter()
+    if run_dir is not None:
+        tree.save(Path(run_dir) / TREE_FILE)
+    return SegmentRun(state, tree, include, {"features": round(t1 - t0, 2), "tree": round(t2 - t1, 2)})
+
+
+def evaluate_segments(scene_dir: str | Path, *, feature_config=None, tree_config=None, ablations: bool = False,
+                      run_dir: str | Path | None = None, views: list[int] | None = None,
+                      quiet: bool = True) -> dict:
+    """Run and score the segmentation of a synthetic scene; with `ablations`, every `ABLATIONS` row.
+
+    Returns a JSON-able report: per row the metrics and timings, plus the scene's level count and
+    input timings. With `run_dir`, each row's checkpoint, tree and per-level renders go to
+    ``run_dir/<row>/``.
+    """
+    from lego.features import FeatureConfig
+    from lego.viz import save_segment_renders
+
+    base = feature_config or FeatureConfig()
+    inputs = load_segment_inputs(scene_dir, quiet=quiet)
+    rows = ABLATIONS if ablations else {"full": {}}
+    report = {"scene": str(scene_dir), "n_gaussians": len(inputs.record.gaussians), "views": len(inputs.contributions),
+              "n_levels": inputs.n_levels, "gt_depth": inputs.truth.max_depth, "seconds": inputs.seconds, "rows": {}}
+    for name, changes in rows.items():
+        row_dir = Path(run_dir) / name if run_dir is not None else None
+        run = run_segmentation(inputs, dataclasses.replace(base, **changes), tree_config, run_dir=row_dir, quiet=quiet)
+        metrics = score_tree(run.tree, inputs.truth, run.include, inputs.contributions, views)
+        entry = {"metrics": metrics.to_json(), "seconds": run.seconds, "last_losses": run.state.last}
+        if row_dir is not None:
+            shown = _spread(views or list(range(len(inputs.contributions))), 4)
+            entry["renders"] = str(save_segment_renders(
+                row_dir / "segments.png", run.tree, [inputs.contributions[v] for v in shown],
+                images=[inputs.record.image(v) for v in shown], max_level=inputs.n_levels))
+        report["rows"][name] = entry
+    return report
+
+
+def _spread(items: list[int], n: int) -> list[int]:
+    """`n` items evenly spread over `items` (all of them when there are fewer)."""
+    if len(items) <= n:
+        return list(items)
+    return [items[int(round(i * (len(items) - 1) / (n - 1)))] for i in range(n)]

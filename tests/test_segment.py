@@ -1,0 +1,160 @@
+"""The top-down recursive HDBSCAN tree (lego.segment.build_tree, real hdbscan) and the Gaussians that
+enter it (segmentable_gaussians), on features with known clusters."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from lego.errors import ConfigError
+from lego.render.contributions import Contributions
+from lego.segment import TREE_FILE, SegmentTree, TreeConfig, build_tree, segmentable_gaussians
+
+
+def _directions(n: int, d: int, rng) -> np.ndarray:
+    """n orthonormal-ish directions in d dims (a random rotation of the first n axes)."""
+    q, _ = np.linalg.qr(rng.normal(size=(d, d)))
+    return q[:n]
+
+
+def hierarchical_features(rng, per_leaf: int = 60, noise: float = 0.05, d: int = 8):
+    """Features [N, 3, d] of 3 objects with 2, 3 and 2 parts; level 3 repeats level 2 (no split).
+
+    Returns (features, object [N], part [N]).
+    """
+    parts_per_object = [2, 3, 2]
+    obj = np.concatenate([np.full(p * per_leaf, o) for o, p in enumerate(parts_per_object)])
+    part = np.concatenate([np.repeat(np.arange(p), per_leaf) + sum(parts_per_object[:o])
+                           for o, p in enumerate(parts_per_object)])
+    level1 = _directions(3, d, rng)[obj]
+    level2 = _directions(7, d, rng)[part]
+    f = np.stack([level1, level2, level2], axis=1) + noise * rng.normal(size=(obj.size, 3, d))
+    return f.astype(np.float32), obj, part
+
+
+def _check_nested(tree: SegmentTree, include: np.ndarray) -> None:
+    for node in tree.nodes[1:]:
+        parent = tree.nodes[node.parent]
+        assert np.isin(node.gaussians, parent.gaussians).all(), f"node {node.id} is not inside its parent"
+        assert np.all(np.diff(node.gaussians) > 0)
+    for node in tree.nodes:
+        kids = [tree.nodes[c].gaussians for c in tree.children(node.id)]
+        if kids:
+            joined = np.concatenate(kids)
+            assert np.unique(joined).size == joined.size, f"children of {node.id} overlap"
+            expected = node.gaussians[include[node.gaussians]] if node.id == 0 else node.gaussians
+            assert np.array_equal(np.sort(joined), expected), f"children of {node.id} do not partition it"
+
+
+def _same_partition(labels: np.ndarray, truth: np.ndarray) -> bool:
+    pairs = set(zip(labels.tolist(), truth.tolist()))
+    return len(pairs) == len(set(labels.tolist())) == len(set(truth.tolist()))
+
+
+def test_known_clusters_are_recovered_level_by_level():
+    rng = np.random.default_rng(0)
+    f, obj, part = hierarchical_features(rng)
+    tree = build_tree(f, quiet=True)
+    _check_nested(tree, np.ones(len(obj), bool))
+    assert len(tree.at_level(1)) == 3 and len(tree.at_level(2)) == 7
+    assert _same_partition(tree.labels(1), obj) and _same_partition(tree.labels(2), part)
+    # level 3 repeats level 2: a part does not split, it stays a leaf
+    assert tree.at_level(3) == [] and tree.depth == 2
+    assert np.array_equal(tree.labels(3), tree.labels(2))
+    # children are numbered breadth first and largest first
+    sizes = [len(tree.nodes[c].gaussians) for c in tree.children(0)]
+    assert sizes == sorted(sizes, reverse=True)
+    assert all(tree.nodes[i].level <= tree.nodes[i + 1].level for i in range(len(tree) - 1))
+
+
+def test_torch_input_and_max_level():
+    f, obj, _ = hierarchical_features(np.random.default_rng(1))
+    tree = build_tree(torch.from_numpy(f), max_level=1, quiet=True)
+    assert tree.depth == 1 and _same_partition(tree.labels(1), obj)
+
+
+def test_noise_joins_its_nearest_cluster():
+    rng = np.random.default_rng(2)
+    f, obj, _ = hierarchical_features(rng)
+    # a few scattered points between the clusters: HDBSCAN calls them noise, they must still be placed
+    stray = rng.normal(size=(6, 3, 8)).astype(np.float32)
+    tree = build_tree(np.concatenate([f, stray]), max_level=1, quiet=True)
+    _check_nested(tree, np.ones(len(f) + 6, bool))
+    labels = tree.labels(1)
+    assert (labels[len(f):] > 0).all()  # every stray point is in some level-1 node
+    assert _same_partition(labels[: len(f)], obj)
+
+
+def test_excluded_gaussians_stay_in_the_root_only():
+    f, obj, part = hierarchical_features(np.random.default_rng(3))
+    include = np.ones(len(obj), bool)
+    include[::7] = False
+    f[~include] = np.random.default_rng(4).normal(size=f[~include].shape)  # untrained: random
+    tree = build_tree(f, include=include, quiet=True)
+    _check_nested(tree, include)
+    assert np.array_equal(tree.nodes[0].gaussians, np.arange(len(obj)))
+    assert (tree.labels(2)[~include] == 0).all()
+    assert _same_partition(tree.labels(2)[include], part[include])
+
+
+def test_large_parents_cluster_a_sample_and_assign_the_rest():
+    f, obj, part = hierarchical_features(np.random.default_rng(5), per_leaf=150)
+    tree = build_tree(f, config=TreeConfig(max_points=300), quiet=True)  # 1050 points, samples of 300
+    _check_nested(tree, np.ones(len(obj), bool))
+    assert _same_partition(tree.labels(1), obj) and _same_partition(tree.labels(2), part)
+
+
+def test_a_single_blob_does_not_split():
+    f = np.random.default_rng(6).normal(size=(1, 2, 8)) + 0.03 * np.random.default_rng(7).normal(size=(300, 2, 8))
+    tree = build_tree(f, quiet=True)
+    assert len(tree) == 1 and tree.depth == 0
+    assert (tree.labels(1) == 0).all()
+
+
+def test_minimum_cluster_size_is_relative_to_the_parent():
+    rng = np.random.default_rng(8)
+    f, obj, _ = hierarchical_features(rng, per_leaf=60)
+    # object 2 (120 points of 420) is below a 30% minimum: it cannot be a cluster of its own
+    tree = build_tree(f, max_level=1, config=TreeConfig(min_cluster_fraction=0.3), quiet=True)
+    assert len(tree.at_level(1)) < 3
+
+
+def test_tree_round_trip_in_a_run_dir(tmp_path):
+    f, _, _ = hierarchical_features(np.random.default_rng(9))
+    tree = build_tree(f, quiet=True)
+    tree.save(tmp_path / TREE_FILE)
+    back = SegmentTree.load(tmp_path / TREE_FILE)
+    assert len(back) == len(tree) and back.n_gaussians == tree.n_gaussians
+    for a, b in zip(tree.nodes, back.nodes):
+        assert (a.level, a.parent) == (b.level, b.parent) and np.array_equal(a.gaussians, b.gaussians)
+
+
+def test_bad_inputs_are_rejected():
+    f = np.zeros((10, 2, 4), np.float32)
+    with pytest.raises(ConfigError, match="features"):
+        build_tree(np.zeros((10, 4)), quiet=True)
+    with pytest.raises(ConfigError, match="max_level"):
+        build_tree(f, max_level=3, quiet=True)
+    with pytest.raises(ConfigError, match="include"):
+        build_tree(f, include=np.ones(3, bool), quiet=True)
+    with pytest.raises(ConfigError, match="min_cluster_fraction"):
+        TreeConfig(min_cluster_fraction=0.7).validate()
+
+
+def _contrib(ids, weights, H, W):
+    ids = torch.tensor(ids, dtype=torch.int32).reshape(H, W, -1)
+    weights = torch.tensor(weights, dtype=torch.float32).reshape(H, W, -1)
+    return Contributions(ids, weights, torch.ones(H, W), weights.sum(-1))
+
+
+def test_segmentable_gaussians_are_shown_somewhere_and_opaque():
+    # 1 x 3 view, K = 2: Gaussian 0 is the heaviest twice, 1 once (in a second view), 2 only behind,
+    # 3 is the heaviest but nearly transparent, 4 never appears
+    a = _contrib([[0, 2], [0, 2], [3, -1]], [[0.6, 0.3], [0.7, 0.2], [0.5, 0.0]], 1, 3)
+    b = _contrib([[1, 2], [-1, -1], [-1, -1]], [[0.9, 0.1], [0.0, 0.0], [0.0, 0.0]], 1, 3)
+    opacities = np.array([0.9, 0.9, 0.9, 0.01, 0.9])
+    assert segmentable_gaussians(opacities, [a, b]).tolist() == [True, True, False, False, False]
+    assert segmentable_gaussians(opacities, [a, b], min_pixels=2).tolist() == [True, False, False, False, False]
+    with pytest.raises(ConfigError, match="Gaussian 3"):
+        segmentable_gaussians(opacities[:3], [a])
