@@ -8,12 +8,13 @@ from lego.masks.files import MASK_FORMATS, decode_coco_rle, read_view_masks
 from lego.masks.maskset import GRANULARITY_NAMES, MaskSet
 from lego.masks.overlay import draw_overlay, save_overlay
 from lego.masks.sam_onnx import SamAmgSettings, SamOnnxConfig, SamOnnxMaskGenerator
-from lego.masks.sources import SOURCE_HELP, MaskSource, masks_for_scene, parse_mask_source
+from lego.masks.sources import SOURCE_HELP, MaskSource, masks_for_scene, parse_mask_source, save_scene_masks
 
 __all__ = [
     "MaskSet",
     "GRANULARITY_NAMES",
     "masks_for_scene",
+    "save_scene_masks",
     "parse_mask_source",
     "MaskSource",
     "SOURCE_HELP",

@@ -472,6 +472,7 @@ class SamOnnxMaskGenerator:
         cand.granularity.append(gran[keep])
 
     def _postprocess_small_regions(self, result: MaskSet) -> MaskSet:
+        """Fill small holes, drop small islands (never a whole mask), then NMS preferring unchanged masks."""
         area = self.settings.min_mask_region_area
         masks, unchanged = [], []
         for m in result.masks:
@@ -482,7 +483,6 @@ class SamOnnxMaskGenerator:
         stacked = np.stack(masks)
         keep = box_nms(masks_to_boxes(stacked), np.asarray(unchanged),
                        max(self.settings.box_nms_thresh, self.settings.crop_nms_thresh))
-        keep = keep[stacked[keep].reshape(len(keep), -1).any(axis=1)]
         return MaskSet(stacked[keep], result.granularity[keep], result.scores[keep])
 
 
