@@ -1,0 +1,86 @@
+"""`lego eval segments`: run the feature field and the HDBSCAN tree (Sec 3.2) on a synthetic scene and
+score them per level (3D and rendered 2D mIoU, depth), optionally with the loss ablation (Table 5)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from lego_cli._common import JsonOpt, QuietOpt, err_console, print_json
+
+__all__ = ["register"]
+
+
+def register(app: typer.Typer) -> None:
+    @app.command("segments")
+    def segments_cmd(
+        scene_dir: Annotated[Path, typer.Argument(help="A scene directory written by `lego synth` (with gt.json).")],
+        out: Annotated[Optional[Path], typer.Option(
+            "--out", help="Run directory: per row its feature checkpoint, segment tree and per-level renders.")] = None,
+        ablations: Annotated[bool, typer.Option(
+            "--ablations", help="Also train without re-weighting, without L_pos and without L_3d/L_2d.")] = False,
+        iterations: Annotated[int, typer.Option("--iterations", help="Feature iterations per row.")] = 10_000,
+        lr: Annotated[Optional[float], typer.Option("--lr", help="Adam learning rate (default: FeatureConfig's).")] = None,
+        w_pos: Annotated[Optional[float], typer.Option("--w-pos", help="Weight of L_pos.")] = None,
+        w_norm: Annotated[Optional[float], typer.Option("--w-norm", help="Weight of L_3d and of L_2d.")] = None,
+        seed: Annotated[int, typer.Option("--seed", help="Seed of feature training and of the tree's samples.")] = 0,
+        min_cluster_fraction: Annotated[Optional[float], typer.Option(
+            "--min-cluster-fraction", help="HDBSCAN minimum cluster size relative to the parent.")] = None,
+        json_out: JsonOpt = False,
+        quiet: QuietOpt = False,
+    ) -> None:
+        """Per-level 3D mIoU (Hungarian matching over Gaussians), rendered 2D mIoU and tree depth of the
+        segmentation of a synthetic scene; with --ablations the paper's Table 5 rows."""
+        import dataclasses
+
+        from lego.eval.segments import evaluate_segments
+        from lego.features import FeatureConfig
+        from lego.segment import TreeConfig
+
+        changes = {"iterations": iterations, "seed": seed}
+        if lr is not None:
+            changes["lr"] = lr
+        if w_pos is not None:
+            changes["w_pos"] = w_pos
+        if w_norm is not None:
+            changes["w_3d"] = changes["w_2d"] = w_norm
+        features = dataclasses.replace(FeatureConfig(), **changes)
+        features.validate()
+        tree = TreeConfig(seed=seed) if min_cluster_fraction is None else TreeConfig(
+            seed=seed, min_cluster_fraction=min_cluster_fraction)
+        tree.validate()
+        report = evaluate_segments(scene_dir, feature_config=features, tree_config=tree, ablations=ablations,
+                                   run_dir=out, quiet=quiet or json_out)
+        if json_out:
+            print_json(report)
+            return
+        if quiet:
+            return
+        from rich.table import Table
+
+        console = err_console()
+        full = report["rows"]["full"]["metrics"]
+        table = Table(title=f"segments of {scene_dir}: {report['n_gaussians']} Gaussians, {report['views']} views, "
+                            f"{report['n_levels']} levels in use", caption="3D: clustered Gaussians (all Gaussians)")
+        for name in ("level", "3D mIoU", "3D all", "2D mIoU", "GT nodes", "clusters"):
+            table.add_column(name, justify="right", no_wrap=True)
+        for s in full["levels"]:
+            table.add_row(str(s["level"]), f"{s['miou3d']:.3f}", f"{s['miou3d_all']:.3f}", f"{s['miou2d']:.3f}",
+                          str(s["gt_nodes"]), str(s["clusters"]))
+        console.print(table)
+        console.print(f"tree depth {full['tree_depth']} (ground truth {full['gt_depth']}), {full['n_nodes']} nodes, "
+                      f"{full['clustered']:.1%} of the Gaussians clustered")
+        rows = Table(title="ablation (mean over levels)")
+        for name in ("row", "3D mIoU", "3D all", "2D mIoU", "depth", "features s", "tree s"):
+            rows.add_column(name, justify="right", no_wrap=True)
+        for name, row in report["rows"].items():
+            m = row["metrics"]
+            mean_all = sum(s["miou3d_all"] for s in m["levels"]) / max(len(m["levels"]), 1)
+            rows.add_row(name, f"{m['mean_miou3d']:.3f}", f"{mean_all:.3f}", f"{m['mean_miou2d']:.3f}",
+                         str(m["tree_depth"]), f"{row['seconds']['features']:.0f}", f"{row['seconds']['tree']:.1f}")
+        console.print(rows)
+        for name, row in report["rows"].items():
+            if "renders" in row:
+                console.print(f"{name}: renders {row['renders']}")

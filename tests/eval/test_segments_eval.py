@@ -1,0 +1,119 @@
+"""Segmentation metrics (lego.eval.segments) on a hand-made ground truth, the per-level renders
+(lego.viz), and `lego eval segments` end to end on the tiny synthetic scene (slow)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from lego.eval.segments import match_clusters, render_labels, score_tree
+from lego.render.contributions import Contributions
+from lego.segment import SegmentNode, SegmentTree
+from lego.synthetic.groundtruth import GroundTruth, GTNode
+from lego.viz import node_colors, render_segments, save_segment_renders
+
+
+def _truth() -> GroundTruth:
+    """Object A (parts A1, A2) and object B (a leaf); Gaussians [A1, A1, A2, A2, B, B]; one 1 x 6 view
+    whose pixel p shows Gaussian p."""
+    nodes = [GTNode(0, "scene", 0, None, None, -1), GTNode(1, "a", 1, 0, "t", 1), GTNode(2, "a1", 2, 1, "t", 1),
+             GTNode(3, "a2", 2, 1, "t", 1), GTNode(4, "b", 1, 0, "t", 4)]
+    ids = np.array([[0, 1, 2], [0, 1, 2], [0, 1, 3], [0, 1, 3], [0, 4, 4], [0, 4, 4]])
+    maps = np.stack([np.zeros(6), [1, 1, 1, 1, 4, 4], [2, 2, 3, 3, 4, 4]]).reshape(3, 1, 6).astype(np.int32)
+    return GroundTruth(nodes, [], [], ids, ["v0"], maps={0: maps})
+
+
+def _view() -> Contributions:
+    ids = torch.tensor([[p, -1] for p in range(6)], dtype=torch.int32).reshape(1, 6, 2)
+    w = torch.tensor([[1.0, 0.0]] * 6).reshape(1, 6, 2)
+    return Contributions(ids, w, torch.ones(1, 6), torch.ones(1, 6))
+
+
+def _tree(split_a: bool, n: int = 6, b=(4, 5)) -> SegmentTree:
+    nodes = [SegmentNode(0, 0, None, np.arange(n)), SegmentNode(1, 1, 0, np.arange(4)),
+             SegmentNode(2, 1, 0, np.array(b))]
+    if split_a:
+        nodes += [SegmentNode(3, 2, 1, np.array([0, 1])), SegmentNode(4, 2, 1, np.array([2, 3]))]
+    return SegmentTree(nodes, n)
+
+
+def test_match_clusters_is_one_to_one_and_never_matches_the_root():
+    truth = np.array([5, 5, 5, 6, 6, 7])
+    pred = np.array([1, 1, 2, 2, 2, 0])
+    match, iou = match_clusters(pred, truth)
+    assert match == {5: 1, 6: 2}  # 5 -> 1 (IoU 2/3); 6 -> 2 (IoU 2/3); 7 only overlaps the root
+    assert iou == pytest.approx({5: 2 / 3, 6: 2 / 3, 7: 0.0})
+
+
+def test_perfect_tree_scores_one():
+    m = score_tree(_tree(True), _truth(), np.ones(6, bool), [_view()])
+    assert [s.miou3d for s in m.levels] == [1.0, 1.0]
+    assert [s.miou2d for s in m.levels] == [1.0, 1.0]
+    assert (m.tree_depth, m.gt_depth, m.clustered) == (2, 2, 1.0)
+
+
+def test_an_unsplit_parent_loses_one_part():
+    m = score_tree(_tree(False), _truth(), np.ones(6, bool), [_view()])
+    assert m.levels[0].miou3d == 1.0
+    # depth 2 cells {A1, A2, B} against {A, B}: B 1.0, one of A1/A2 gets A (IoU 0.5), the other 0
+    assert m.levels[1].miou3d == pytest.approx(0.5) and m.levels[1].miou2d == pytest.approx(0.5)
+    assert m.tree_depth == 1
+
+
+def test_gaussians_left_in_the_root_count_only_in_the_all_gaussians_score():
+    include = np.array([True] * 5 + [False])
+    m = score_tree(_tree(True, b=(4,)), _truth(), include, [_view()])
+    assert m.levels[0].miou3d == 1.0
+    assert m.levels[0].miou3d_all == pytest.approx((1.0 + 0.5) / 2)
+    assert m.levels[0].miou2d == pytest.approx((1.0 + 0.5) / 2)  # pixel 5 renders the root
+    assert m.clustered == pytest.approx(5 / 6)
+
+
+def test_render_labels_votes_by_summed_weight():
+    ids = torch.tensor([[[0, 1, 2], [2, -1, -1], [-1, -1, -1]]], dtype=torch.int32)  # 1 x 3, K = 3
+    w = torch.tensor([[[0.4, 0.35, 0.25], [0.9, 0.0, 0.0], [0.0, 0.0, 0.0]]])
+    c = Contributions(ids, w, torch.ones(1, 3), w.sum(-1))
+    labels = np.array([7, 8, 8])
+    assert render_labels(labels, c).tolist() == [[8, 8, -1]]
+
+
+def test_segment_renders(tmp_path):
+    tree, view = _tree(True), _view()
+    rgb = render_segments(tree, view, 2)
+    colors = node_colors(len(tree))
+    assert np.allclose(rgb[0, 0], colors[3]) and np.allclose(rgb[0, 2], colors[4]) and np.allclose(rgb[0, 4], colors[2])
+    assert len({tuple(c) for c in colors.round(3)}) == len(tree)
+    path = save_segment_renders(tmp_path / "seg.png", tree, [view, view], images=[np.zeros((1, 6, 3))] * 2)
+    from PIL import Image
+
+    with Image.open(path) as im:
+        assert im.size[0] == 3 * (6 + 2) * 2 and im.size[1] > 2 * (1 + 2) * 2
+
+
+@pytest.mark.slow
+def test_cli_on_the_tiny_synthetic_scene(tmp_path):
+    from lego.synthetic import synthesize
+    from lego_cli.lego import app
+
+    scene = tmp_path / "scene"
+    synthesize(scene, "tiny", 0, quiet=True)
+    result = CliRunner().invoke(app, ["eval", "segments", str(scene), "--iterations", "300", "--json",
+                                      "--out", str(tmp_path / "run")])
+    assert result.exit_code == 0, result.output
+    report = json.loads(result.stdout)
+    metrics = report["rows"]["full"]["metrics"]
+    assert len(metrics["levels"]) == report["gt_depth"]
+    assert metrics["levels"][0]["miou3d"] > 0.5
+    assert (tmp_path / "run" / "full" / "segment_tree.npz").exists()
+    assert (tmp_path / "run" / "full" / "segments.png").exists()
+
+
+def test_cli_rejects_a_bad_scene(tmp_path):
+    from lego_cli.lego import app
+
+    result = CliRunner().invoke(app, ["eval", "segments", str(tmp_path / "missing")])
+    assert result.exit_code == 2 and "Error:" in result.output
