@@ -1,17 +1,12 @@
-"""Fixtures of the mask tests: tiny SAM ONNX directories and hand-made scene records."""
+"""Fixtures of the mask tests: tiny SAM ONNX directories and the tiny SAM ONNX model folders."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
 import pytest
-import torch
-from PIL import Image
 
 from fixtures.tiny_sam import make_model_dir
-from lego.scene.cameras import Cameras
-from lego.scene.record import SceneRecord
 
 
 @pytest.fixture(scope="session")
@@ -28,22 +23,3 @@ def make_sam_dir(tmp_path_factory):
         return make_model_dir(tmp_path_factory.mktemp("models") / "tiny-sam-variant", **decoder_kwargs)
 
     return make
-
-
-def make_record(root: Path, images: dict[str, np.ndarray], downscale: int = 1) -> SceneRecord:
-    """A SceneRecord over PNG images written to ``root/images/<stem>.png`` (uint8 [H, W, 3] each).
-
-    With `downscale`, the cameras (and so the view sizes) are the images' size floor-divided by it.
-    """
-    (root / "images").mkdir(parents=True, exist_ok=True)
-    paths, widths, heights = [], [], []
-    for stem, img in images.items():
-        path = root / "images" / f"{stem}.png"
-        Image.fromarray(img).save(path)
-        paths.append(path)
-        heights.append(img.shape[0] // downscale)
-        widths.append(img.shape[1] // downscale)
-    V = len(paths)
-    Ks = torch.eye(3).repeat(V, 1, 1)
-    cams = Cameras(torch.eye(4).repeat(V, 1, 1), Ks, torch.tensor(widths), torch.tensor(heights), list(images))
-    return SceneRecord(root=root, format="test", cameras=cams, image_paths=paths, downscale=downscale)

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import make_record
+from mask_helpers import make_record
 from lego.errors import ConfigError, MaskError
 from lego.masks.classical import ClassicalSettings
 from lego.masks.maskset import MaskSet
