@@ -26,6 +26,8 @@ def register(app: typer.Typer) -> None:
             "--clean", help="Noise-free simulated SAM (ground-truth regions, scores 1).")] = False,
         overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace a non-empty --out directory.")] = False,
         backend: Annotated[str, typer.Option("--backend", help="Rasterizer: auto | torch | gsplat.")] = "auto",
+        contributions: Annotated[bool, typer.Option(
+            "--contributions", help="Also save each view's top-K contributions in contributions/ (~2 MB a view).")] = False,
         json_out: JsonOpt = False,
         quiet: QuietOpt = False,
     ) -> None:
@@ -38,7 +40,7 @@ def register(app: typer.Typer) -> None:
         from lego.synthetic.io import synthesize
 
         summary = synthesize(out, preset, seed, resolution=resolution, clean=clean, overwrite=overwrite,
-                             quiet=quiet or json_out, backend=backend)
+                             quiet=quiet or json_out, backend=backend, contributions=contributions)
         if json_out:
             print_json(asdict(summary))
         elif not quiet:

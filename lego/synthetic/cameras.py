@@ -7,7 +7,8 @@ of the paper), so a rig has (in this order, which is also the order of the view 
   each ring's distance as a multiple of the *fit distance* at which the scene's bounding sphere
   fills the image, its elevation and its number of views); near rings look at a point shifted
   towards the camera so that their views show different objects;
-- one ``close-up`` per object: its bounding sphere fills `closeup_fill` of the half image;
+- one ``close-up`` per object (but those of the templates in `closeup_skip`): its bounding sphere
+  fills `closeup_fill` of the half image;
 - one ``detail`` view per object with three or more levels, aimed at its part with the deepest
   subtree (the bouquet, the bear's head, ...) which fills `detail_fill` of the half image.
 
@@ -109,6 +110,8 @@ def make_rig(truth: GroundTruth, means: np.ndarray, leaf: np.ndarray, preset, se
         spheres.append(_sphere(pts))
         boxes.append((pts.min(0), pts.max(0)))
     for i, o in enumerate(objects):
+        if o.template in preset.closeup_skip:
+            continue
         c, rad = spheres[i]
         eyes.append(_closeup(c, rad, preset.closeup_fill, fov, boxes, {i}, rng))
         targets.append(c)

@@ -13,6 +13,8 @@ gt.json                ground truth: nodes (id, label, depth, parent, template, 
                        triples, per-object info, view names and kinds, generation settings
 gt/gaussians.npz       ids [N, D+1] int32: every Gaussian's node at every depth
 gt/<stem>.npz          maps [D+1, H, W] int32: every pixel's node at every depth (-1 = background)
+contributions/<stem>.npz   optional (``contributions=True``): the renders' top-K contributions
+                       (`lego.render.contributions.Contributions.save`), to skip re-rendering
 contact_sheet.png      a few views with their GT level maps and simulated SAM masks
 ```
 
@@ -23,6 +25,7 @@ nothing. `load_ground_truth` is the reader the metrics of later stages use.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 import tempfile
@@ -77,7 +80,8 @@ def _check_out(out: Path, overwrite: bool) -> None:
 
 
 def write_scene(out: str | Path, world: World, renders: list[ViewRender], masksets: list[MaskSet], *,
-                overwrite: bool = False, sam_settings: dict | None = None, contact_views: int = 4) -> Path:
+                overwrite: bool = False, sam_settings: dict | None = None, contact_views: int = 4,
+                contributions: bool = False) -> Path:
     """Write the scene directory `out` (layout in the module docstring); returns its path."""
     from PIL import Image
 
@@ -92,13 +96,15 @@ def write_scene(out: str | Path, world: World, renders: list[ViewRender], maskse
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
     try:
-        for sub in ("images", "depth", "masks", "gt"):
+        for sub in ("images", "depth", "masks", "gt") + (("contributions",) if contributions else ()):
             (tmp / sub).mkdir()
         truth = world.truth
         for v, (name, r, ms) in enumerate(zip(world.cameras.names, renders, masksets)):
             Image.fromarray(np.round(r.image * 255).astype(np.uint8)).save(tmp / "images" / f"{name}.png")
             np.save(tmp / "depth" / f"{name}.npy", r.depth.astype(np.float32))
             ms.save(tmp / "masks" / f"{name}.npz")
+            if contributions:
+                r.contributions.save(tmp / "contributions" / f"{name}.npz")
             truth.maps[v] = r.maps
         truth.meta.update({"map_method": _MAP_METHOD, "sam": sam_settings or {},
                            "n_gaussians": len(world.gaussians), "preset_settings": _preset_json(world)})
@@ -122,10 +128,7 @@ def write_scene(out: str | Path, world: World, renders: list[ViewRender], maskse
 
 
 def _preset_json(world: World) -> dict:
-    p = world.preset
-    return {"resolution": p.resolution, "budget_scale": p.budget_scale, "fov_deg": p.fov_deg,
-            "rings": [list(r) for r in p.rings], "closeup_fill": p.closeup_fill, "detail_fill": p.detail_fill,
-            "next_to_gap": p.next_to_gap}
+    return {k: v for k, v in dataclasses.asdict(world.preset).items() if k not in ("name", "description")}
 
 
 def load_ground_truth(scene_dir: str | Path) -> GroundTruth:
@@ -166,7 +169,8 @@ class SynthSummary:
 
 
 def synthesize(out: str | Path, preset: str = "tabletop", seed: int = 0, *, resolution: int | None = None,
-               clean: bool = False, overwrite: bool = False, quiet: bool = False, backend: str = "auto") -> SynthSummary:
+               clean: bool = False, overwrite: bool = False, quiet: bool = False, backend: str = "auto",
+               contributions: bool = False) -> SynthSummary:
     """Generate, render, simulate SAM on, and write one synthetic scene directory."""
     from rich.console import Console
 
@@ -194,7 +198,8 @@ def synthesize(out: str | Path, preset: str = "tabletop", seed: int = 0, *, reso
     n_masks = sum(len(m) for m in masksets)
     console.print(f"[synth] simulated SAM: {n_masks} masks, granularity shift {shift.fraction:.2f} of "
                   f"{shift.n_nodes} nodes seen twice ({t3 - t2:.1f} s)")
-    write_scene(out, world, renders, masksets, overwrite=overwrite, sam_settings=model.to_json())
+    write_scene(out, world, renders, masksets, overwrite=overwrite, sam_settings=model.to_json(),
+                contributions=contributions)
     t4 = time.perf_counter()
     console.print(f"[synth] wrote {out} ({t4 - t3:.1f} s)")
     grans = np.concatenate([m.granularity for m in masksets]) if masksets else np.zeros(0, np.int8)

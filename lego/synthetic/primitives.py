@@ -186,21 +186,23 @@ class Box(Primitive):
 
 def _disc(rx: float, ry: float, spacing: float, rng: np.random.Generator, z: float, nz: float) -> Surfels:
     """Jittered concentric-ring samples of an ellipse (semi-axes rx, ry) in the plane at height z."""
-    rings = _count(max(rx, ry), spacing, 1)
+    r_mean = math.sqrt(rx * ry)
+    rings = _count(r_mean, spacing, 1)
     dr = 1.0 / (rings + 0.5)
-    pts, tan, du = [np.zeros((1, 2))], [np.array([0.0])], [np.array([max(rx, ry) * dr])]
+    perimeter = math.pi * (3 * (rx + ry) - math.sqrt((3 * rx + ry) * (rx + 3 * ry)))  # Ramanujan
+    pts, tan, du = [np.zeros((1, 2))], [np.array([0.0])], [np.array([r_mean * dr])]
     for k in range(1, rings + 1):
-        n = _count(2 * math.pi * k * dr * max(rx, ry), spacing, 5)
+        n = _count(k * dr * perimeter, spacing, 5)
         th = (np.arange(n) + rng.uniform(-0.3, 0.3, n)) / n * 2 * math.pi + rng.uniform(0, 2 * math.pi)
         rr = k * dr + rng.uniform(-0.2, 0.2, n) * dr
         pts.append(np.stack([rx * rr * np.cos(th), ry * rr * np.sin(th)], 1))
         tan.append(th)
-        du.append(np.full(n, 2 * math.pi * k * dr * max(rx, ry) / n))
+        du.append(np.full(n, k * dr * perimeter / n))
     p2, th, du_all = np.concatenate(pts), np.concatenate(tan), np.concatenate(du)
     p = np.column_stack([p2, np.full(len(p2), z)])
     normals = np.tile([0.0, 0.0, nz], (len(p), 1))
     tangents = np.stack([-rx * np.sin(th), ry * np.cos(th), np.zeros_like(th)], 1)
-    return _pack(p, normals, tangents, du_all, max(rx, ry) * dr)
+    return _pack(p, normals, tangents, du_all, r_mean * dr)
 
 
 @dataclass

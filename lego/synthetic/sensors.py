@@ -5,8 +5,9 @@ depends on how big things look in the image: in a far view "whole" is the flower
 it is a flower (Fig. 2a of the paper). Sec. 3.1 exists to undo exactly this. The simulator
 reproduces it from the per-pixel ground truth of each view (`GroundTruth.view_maps`):
 
-1. For every visible object o (at least ``min_pixels`` pixels) its *apparent size* is
-   ``a = sqrt(area_o / (H W))``. Its start depth is ``s = 1`` while ``a <= whole_size`` and one
+1. For every visible object o (at least ``min_pixels`` pixels) its *apparent size* a is the square
+   root of the share of the image its visible pixels' bounding box covers (the extent, not the
+   pixel count, so that a sparse bouquet looks as big as it spans). Its start depth is ``s = 1`` while ``a <= whole_size`` and one
    depth deeper per further factor `level_zoom`: ``s = 1 + ceil(log(a / whole_size) / log(level_zoom))``,
    clamped so that three depths remain where the object has them (``s <= max(1, deepest - 2)``).
    With probability ``level_slip_rate`` the start slips one depth up or down (SAM is not a
@@ -40,7 +41,7 @@ from lego.errors import ConfigError
 from lego.masks.maskset import MaskSet
 from lego.synthetic.groundtruth import GroundTruth
 
-__all__ = ["SamNoise", "SamModel", "simulate_sam", "simulate_view", "start_depth", "granularity_shift",
+__all__ = ["SamNoise", "SamModel", "simulate_sam", "simulate_view", "start_depth", "apparent_size", "granularity_shift",
            "GranularityShift"]
 
 
@@ -54,7 +55,7 @@ class SamNoise:
     merge_rate: float = 0.06  # probability that a mask is merged with a touching sibling
     spurious_per_view: float = 1.5  # mean number of small spurious masks per view (Poisson)
     spurious_radius_px: tuple[float, float] = (1.5, 4.0)  # their ellipse semi-axes range (pixels)
-    level_slip_rate: float = 0.1  # probability that an object's start depth slips by one in a view
+    level_slip_rate: float = 0.05  # probability that an object's start depth slips by one in a view
     score_std: float = 0.03  # std of the noise added to a mask's IoU to make its score
 
     def __post_init__(self) -> None:
@@ -83,7 +84,7 @@ class SamNoise:
 class SamModel:
     """The granularity model of the simulated SAM (applies with and without noise)."""
 
-    whole_size: float = 0.3  # apparent size (sqrt of image share) up to which "whole" is the object
+    whole_size: float = 0.35  # apparent size (sqrt of bbox image share) up to which "whole" is the object
     level_zoom: float = 2.0  # each further factor of apparent size starts one depth deeper
     min_pixels: int = 8  # smallest region emitted (also at least min_area_frac of the image)
     min_area_frac: float = 0.0005
@@ -100,6 +101,15 @@ class SamModel:
 
     def to_json(self) -> dict:
         return asdict(self)
+
+
+def apparent_size(region: np.ndarray) -> float:
+    """sqrt of the share of the image covered by the bounding box of `region` ``[H, W]`` bool."""
+    ys = np.flatnonzero(region.any(1))
+    xs = np.flatnonzero(region.any(0))
+    if not len(ys):
+        return 0.0
+    return math.sqrt((ys[-1] - ys[0] + 1) * (xs[-1] - xs[0] + 1) / region.size)
 
 
 def start_depth(apparent: float, deepest: int, model: SamModel) -> int:
@@ -146,10 +156,10 @@ def simulate_view(truth: GroundTruth, v: int, model: SamModel, rng: np.random.Ge
         if areas[obj] < min_area:
             continue
         deepest = truth.subtree_depth(obj)
-        s = start_depth(math.sqrt(areas[obj] / (H * W)), deepest, model)
+        inside = maps[1] == obj
+        s = start_depth(apparent_size(inside), deepest, model)
         if noise.level_slip_rate and rng.random() < noise.level_slip_rate:
             s = int(np.clip(s + rng.choice([-1, 1]), 1, max(1, deepest - 2)))
-        inside = maps[1] == obj
         emitted: set[int] = set()
         for g in range(3):
             d = s + g
@@ -228,7 +238,9 @@ class GranularityShift:
     by_depth: dict  # depth -> {"nodes": n, "shifted": n, "fraction": f}
 
     def to_json(self) -> dict:
-        return asdict(self)
+        out = asdict(self)
+        out["by_depth"] = {str(k): v for k, v in self.by_depth.items()}
+        return out
 
 
 def granularity_shift(masksets: Sequence[MaskSet], truth: GroundTruth, views: Sequence[int] | None = None,

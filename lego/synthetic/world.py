@@ -9,8 +9,10 @@ node ids:
 
 - ``(part, "part_of", parent)`` for every node below an object;
 - ``(object, "on", support)`` where an object stands on a table, a box or a chair;
-- ``(a, "next_to", b)`` (a < b, listed once, symmetric) where two objects on the same support are
-  closer than the preset's ``next_to_gap`` (metres between their nearest surface points).
+- ``(a, "next_to", b)`` (a < b, listed once, symmetric) where two objects on the same support come
+  closer than ``max(NEXT_TO_MIN_GAP, NEXT_TO_SHARE * (r_a + r_b))`` between their nearest surface
+  points, r the footprint radii (so the gap that counts grows with the objects: centimetres between
+  a mug and a pitcher, decimetres between a chair and a table).
 
 Everything is a pure function of (preset, seed, overrides): one `numpy` generator per object is
 spawned from the seed, so the scene is reproducible bit for bit. Presets:
@@ -45,6 +47,8 @@ __all__ = ["Preset", "PRESETS", "Placement", "World", "generate", "LIGHT_DIR"]
 LIGHT_DIR = np.array([0.35, -0.45, 0.82]) / np.linalg.norm([0.35, -0.45, 0.82])  # baked key light
 AMBIENT = 0.55  # shading = AMBIENT + (1 - AMBIENT) * |n . LIGHT_DIR|
 OPACITY = 0.97
+NEXT_TO_MIN_GAP = 0.05  # metres
+NEXT_TO_SHARE = 0.6  # of the sum of the two footprint radii
 
 
 @dataclass(frozen=True)
@@ -69,7 +73,7 @@ class Preset:
     rings: tuple[tuple[float, float, int], ...]  # (distance / fit distance, elevation deg, views) per ring
     closeup_fill: float  # close-ups: the object's bounding radius / half the image width
     detail_fill: float  # detail views (objects with >= 3 levels): the same for their deepest part
-    next_to_gap: float  # metres
+    closeup_skip: tuple[str, ...] = ()  # templates without a close-up (furniture in a room)
     background: tuple[float, float, float] = (0.80, 0.82, 0.86)
     description: str = ""
 
@@ -77,11 +81,12 @@ class Preset:
 PRESETS: dict[str, Preset] = {
     p.name: p
     for p in (
-        Preset("tabletop", 128, 1.0, 55.0, ((1.15, 32.0, 8), (0.8, 48.0, 8), (0.5, 62.0, 8)), 0.85, 0.9, 0.12,
+        Preset("tabletop", 128, 1.0, 55.0, ((1.15, 32.0, 8), (0.8, 48.0, 8), (0.5, 62.0, 8)), 0.85, 0.9,
                description="one table with 8-9 objects (CI-sized)"),
-        Preset("room", 160, 0.75, 60.0, ((1.05, 35.0, 10), (0.7, 45.0, 10), (0.42, 55.0, 10)), 0.85, 0.9, 0.3,
+        Preset("room", 160, 0.75, 60.0, ((1.05, 35.0, 8), (0.7, 45.0, 8), (0.42, 55.0, 8)), 0.85, 0.9,
+               closeup_skip=("chair", "table"),
                description="a room: three tables with tabletop groups, chairs, a bicycle, a floor lamp"),
-        Preset("tiny", 64, 0.35, 55.0, ((1.1, 35.0, 4), (0.7, 50.0, 4), (0.45, 62.0, 3)), 0.85, 0.9, 0.12,
+        Preset("tiny", 48, 0.25, 55.0, ((1.1, 35.0, 3), (0.7, 50.0, 3), (0.45, 62.0, 2)), 0.85, 0.9,
                description="a small table with three objects (tests)"),
     )
 }
@@ -141,10 +146,11 @@ class _Layout:
         return np.random.default_rng(np.random.SeedSequence([self.seed, 1000 + index]))
 
     def add(self, template: str, size: float, region, support: int | None, yaw: float | None = None,
-            gap: float = 0.02, z: float | None = None, tries: int = 400) -> int | None:
-        """Place `template` in `region` = (xmin, ymin, xmax, ymax) on `support`; None if it does not fit."""
+            gap: float = 0.02, z: float | None = None, tries: int = 400, **build) -> int | None:
+        """Place `template` in `region` = (xmin, ymin, xmax, ymax) on `support`; None if it does not fit.
+        `build` goes to the template (e.g. a table's ``top_size``)."""
         index = len(self.items)
-        part = build_object(template, self._object_rng(index), size)
+        part = build_object(template, self._object_rng(index), size, **build)
         pts = _footprint(part, np.random.default_rng(0))
         if z is None:
             z = 0.0 if support is None else self.top_height(support)
@@ -202,7 +208,7 @@ def _tabletop_group(lay: _Layout, table: int, rng: np.random.Generator, items: l
 
 def _layout_tabletop(rng: np.random.Generator, seed: int) -> _Layout:
     lay = _Layout(rng, seed)
-    table = lay.add("table", 1.0, (-1, -1, 1, 1), None, yaw=0.0)
+    table = lay.add("table", 1.0, (-2, -2, 2, 2), None, yaw=0.0, top_size=(1.3, 0.85))
     extra = "lamp" if rng.random() < 0.5 else "teapot"
     _tabletop_group(lay, table, rng, [
         ("flowerpot", 1.25), ("flowerpot", 0.8), ("pitcher", 1.0), ("mug", 1.1), ("cardboard box", 1.0),
@@ -213,7 +219,7 @@ def _layout_tabletop(rng: np.random.Generator, seed: int) -> _Layout:
 
 def _layout_tiny(rng: np.random.Generator, seed: int) -> _Layout:
     lay = _Layout(rng, seed)
-    table = lay.add("table", 0.6, (-1, -1, 1, 1), None, yaw=0.0)
+    table = lay.add("table", 0.6, (-2, -2, 2, 2), None, yaw=0.0)
     _tabletop_group(lay, table, rng, [("flowerpot", 1.2), ("pitcher", 1.0), ("mug", 1.1)])
     return lay
 
@@ -245,7 +251,7 @@ def _layout_room(rng: np.random.Generator, seed: int) -> _Layout:
         c = chairs[int(rng.integers(len(chairs)))]
         p = lay.items[c]
         seat_z = p.position[2] + 0.47
-        lay.add("plush bear", 1.3, (p.position[0] - 0.12, p.position[1] - 0.12, p.position[0] + 0.12, p.position[1] + 0.12),
+        lay.add("plush bear", 1.1, (p.position[0] - 0.25, p.position[1] - 0.25, p.position[0] + 0.25, p.position[1] + 0.25),
                 c, z=seat_z)
     return lay
 
@@ -338,7 +344,7 @@ def generate(preset: str = "tabletop", seed: int = 0, *, resolution: int | None 
     leaf = np.concatenate(chunks["leaf"])
     means = np.concatenate(chunks["means"])
     normals = np.concatenate(chunks["normals"])
-    relations += _next_to(objects, means, leaf, nodes, p.next_to_gap)
+    relations += _next_to(objects, means, leaf, nodes)
 
     cells = np.concatenate(chunks["cells"])
     scales = np.column_stack([TANGENT_SCALE * cells[:, 0], TANGENT_SCALE * cells[:, 1], NORMAL_SCALE * cells.min(1)])
@@ -355,21 +361,23 @@ def generate(preset: str = "tabletop", seed: int = 0, *, resolution: int | None 
     return World(p, seed, gaussians, leaf, truth, cameras, kinds)
 
 
-def _next_to(objects: list[dict], means: np.ndarray, leaf: np.ndarray, nodes: list[GTNode], gap: float) -> list:
-    """``(a, "next_to", b)`` for objects on the same support whose surfaces come within `gap`."""
+def _next_to(objects: list[dict], means: np.ndarray, leaf: np.ndarray, nodes: list[GTNode]) -> list:
+    """``(a, "next_to", b)`` for objects on the same support whose surfaces come close (module doc)."""
     from scipy.spatial import cKDTree
 
-    obj_of_leaf = np.array([n.object for n in nodes])
-    owner = obj_of_leaf[leaf]
-    trees = {}
+    owner = np.array([n.object for n in nodes])[leaf]
+    trees, radii = {}, {}
     for o in objects:
         pts = means[owner == o["id"]]
         trees[o["id"]] = cKDTree(pts[:: max(1, len(pts) // 1500)])
+        xy = pts[:, :2] - pts[:, :2].mean(0)
+        radii[o["id"]] = float(np.linalg.norm(xy, axis=1).max())
     out = []
     for i, a in enumerate(objects):
         for b in objects[i + 1:]:
             if a["support"] != b["support"]:
                 continue
+            gap = max(NEXT_TO_MIN_GAP, NEXT_TO_SHARE * (radii[a["id"]] + radii[b["id"]]))
             d, _ = trees[b["id"]].query(trees[a["id"]].data, k=1, distance_upper_bound=gap)
             if np.isfinite(d).any():
                 out.append((a["id"], "next_to", b["id"]))
