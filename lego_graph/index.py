@@ -117,8 +117,8 @@ class NodeIndex:
         if not isinstance(params, IndexParams):
             raise IndexError_(f"params must be IndexParams, got {type(params).__name__}")
         self.ids, self.levels, self.params = ids, levels, params
-        self.vectors = normalise_rows(vectors) if len(ids) else np.zeros((0, vectors.shape[1]), np.float32)
         self.dim = int(vectors.shape[1])
+        self._raw, self._vectors, self._faiss = vectors, None, None
         self.kind = params.kind_for(len(ids)) if _state is None else _state["kind"]
         self.nprobe = 0
         self._centroids = self._assign = None
@@ -127,14 +127,26 @@ class NodeIndex:
                 self._train()
             else:
                 self._centroids, self._assign, self.nprobe = _state["centroids"], _state["assign"], _state["nprobe"]
-            self._index = self._ivf(self._centroids, self._assign)
+            self._faiss = self._ivf(self._centroids, self._assign)
             if _state is None and not params.nprobe:
                 self.nprobe = self._calibrate()
-            self._index.nprobe = self.nprobe
-        else:
-            self._index = self._flat(self.vectors)
-        self._by_levels: dict[tuple[int, ...], tuple] = {}
+            self._faiss.nprobe = self.nprobe
+        self._by_levels: dict[tuple[int, ...], _Restricted] = {}
         self._order = np.argsort(ids, kind="stable")
+
+    @property
+    def vectors(self) -> np.ndarray:
+        """``[n, d]`` float32 unit rows (normalised on first use: a flat index costs nothing until searched)."""
+        if self._vectors is None:
+            self._vectors = normalise_rows(self._raw) if len(self.ids) else np.zeros((0, self.dim), np.float32)
+            self._raw = None
+        return self._vectors
+
+    @property
+    def _index(self) -> "faiss.Index":
+        if self._faiss is None:
+            self._faiss = self._flat(self.vectors)
+        return self._faiss
 
     # -- building ----------------------------------------------------------------------------------
     def _flat(self, vectors: np.ndarray) -> "faiss.Index":

@@ -34,6 +34,10 @@ EdgeKind = Literal["hier", "adj"]
 EDGE_KINDS: tuple[str, ...] = ("hier", "adj")
 
 
+def _is_int(x: Any) -> bool:
+    return not isinstance(x, bool) and isinstance(x, (int, np.integer))
+
+
 def _frozen(a: Any, dtype, shape: tuple[int, ...] | None, what: str) -> np.ndarray:
     arr = np.array(a, dtype=dtype, copy=True)
     if shape is not None and arr.shape != shape:
@@ -49,6 +53,17 @@ class ViewRef:
     view: int  # index of the view in the scene
     score: float  # S(c, v)
     name: str = ""  # image name, for people
+
+    def __post_init__(self) -> None:
+        if not _is_int(self.view) or self.view < 0:
+            raise GraphValidationError(f"best view index must be an int >= 0, got {self.view!r}")
+        if isinstance(self.score, bool) or not isinstance(self.score, (int, float, np.floating, np.integer)) \
+                or not math.isfinite(self.score):
+            raise GraphValidationError(f"best view {self.view}: score must be a finite number, got {self.score!r}")
+        if not isinstance(self.name, str):
+            raise GraphValidationError(f"best view {self.view}: name must be a string, got {self.name!r}")
+        object.__setattr__(self, "view", int(self.view))
+        object.__setattr__(self, "score", float(self.score))
 
 
 @dataclass(frozen=True, eq=False)
@@ -73,14 +88,26 @@ class Node:
     def __post_init__(self) -> None:
         set_ = object.__setattr__
         where = f"node {self.id}"
-        if isinstance(self.id, bool) or not isinstance(self.id, (int, np.integer)) or self.id < 0:
+        if not _is_int(self.id) or self.id < 0:
             raise GraphValidationError(f"node id must be a non-negative int, got {self.id!r}")
         set_(self, "id", int(self.id))
-        if isinstance(self.level, bool) or not isinstance(self.level, (int, np.integer)) or self.level < 1:
+        if not _is_int(self.level) or self.level < 1:
             raise GraphValidationError(f"{where}: level must be an int >= 1, got {self.level!r}")
         set_(self, "level", int(self.level))
         if self.parent is not None:
+            if not _is_int(self.parent) or self.parent < 0:
+                raise GraphValidationError(f"{where}: parent must be None or a node id (int >= 0), got {self.parent!r}")
             set_(self, "parent", int(self.parent))
+        if not _is_int(self.n_gaussians) or self.n_gaussians < 0:
+            raise GraphValidationError(f"{where}: n_gaussians must be an int >= 0, got {self.n_gaussians!r}")
+        for name in ("label", "caption"):
+            if getattr(self, name) is not None and not isinstance(getattr(self, name), str):
+                raise GraphValidationError(f"{where}: {name} must be a string or None, got {getattr(self, name)!r}")
+        if self.score is not None:
+            if isinstance(self.score, bool) or not isinstance(self.score, (int, float, np.floating, np.integer)) \
+                    or not math.isfinite(self.score):
+                raise GraphValidationError(f"{where}: score must be a finite number or None, got {self.score!r}")
+            set_(self, "score", float(self.score))
         set_(self, "centroid", _frozen(self.centroid, np.float64, (3,), f"{where}: centroid"))
         set_(self, "bbox_min", _frozen(self.bbox_min, np.float64, (3,), f"{where}: bbox_min"))
         set_(self, "bbox_max", _frozen(self.bbox_max, np.float64, (3,), f"{where}: bbox_max"))
@@ -98,7 +125,7 @@ class Node:
         if members.size > 1 and not (np.diff(members.astype(np.int64)) > 0).all():
             raise GraphValidationError(f"{where}: members must be sorted unique Gaussian ids")
         set_(self, "members", members)
-        if members.size and self.n_gaussians in (0, None):
+        if members.size and self.n_gaussians == 0:
             set_(self, "n_gaussians", int(members.size))
         set_(self, "n_gaussians", int(self.n_gaussians))
         if members.size and members.size != self.n_gaussians:
@@ -114,7 +141,13 @@ class Node:
                 raise GraphValidationError(f"{where}: embedding {model!r} contains NaN or infinity")
             embeddings[str(model)] = arr
         set_(self, "embeddings", MappingProxyType(embeddings))
-        set_(self, "best_views", tuple(v if isinstance(v, ViewRef) else ViewRef(*v) for v in self.best_views))
+        try:
+            views = tuple(v if isinstance(v, ViewRef) else ViewRef(*v) for v in self.best_views)
+        except TypeError as exc:
+            raise GraphValidationError(f"{where}: best_views must be ViewRef or (view, score[, name]) items ({exc})") from None
+        except GraphValidationError as exc:
+            raise GraphValidationError(f"{where}: {exc}") from None
+        set_(self, "best_views", views)
         set_(self, "attrs", MappingProxyType(dict(self.attrs)))
         set_(self, "children", tuple(int(c) for c in self.children))
 
@@ -236,6 +269,50 @@ class NodeTable:
         )
 
 
+def _check_columns(t: NodeTable) -> None:
+    """Shapes, dtypes-by-value and per-node invariants of a `NodeTable` (vectorised)."""
+    n = len(t.ids)
+    shapes = {"level": (n,), "parent": (n,), "centroid": (n, 3), "radius": (n,), "bbox_min": (n, 3),
+              "bbox_max": (n, 3), "n_gaussians": (n,), "member_offsets": (n + 1,), "view_offsets": (n + 1,),
+              "score": (n,)}
+    for name, shape in shapes.items():
+        if np.shape(getattr(t, name)) != shape:
+            raise GraphValidationError(f"node table column {name} has shape {list(np.shape(getattr(t, name)))}, "
+                                       f"expected {list(shape)} for {n} nodes")
+    for name in ("label", "caption", "attrs"):
+        if len(getattr(t, name)) != n:
+            raise GraphValidationError(f"node table column {name} has {len(getattr(t, name))} entries for {n} nodes")
+    for name, offsets, total in (("members", t.member_offsets, len(t.members)),
+                                 ("best views", t.view_offsets, len(t.view_ids))):
+        if n and (offsets[0] != 0 or offsets[-1] != total or (np.diff(offsets) < 0).any()):
+            raise GraphValidationError(f"node table {name} offsets do not partition the {total} entries")
+    if not (len(t.view_ids) == len(t.view_scores) == len(t.view_names)):
+        raise GraphValidationError("node table best-view columns (ids, scores, names) differ in length")
+    bad = np.flatnonzero(~np.isfinite(t.radius) | (t.radius < 0) | ~np.isfinite(t.centroid).all(1)
+                         | ~np.isfinite(t.bbox_min).all(1) | ~np.isfinite(t.bbox_max).all(1))
+    if len(bad):
+        raise GraphValidationError(f"node {int(t.ids[bad[0]])}: centroid, radius and bbox must be finite (radius >= 0)")
+    if (t.n_gaussians < 0).any():
+        raise GraphValidationError(f"node {int(t.ids[np.argmax(t.n_gaussians < 0)])}: n_gaussians must be >= 0")
+    counts = np.diff(t.member_offsets)
+    bad = np.flatnonzero((counts > 0) & (counts != t.n_gaussians))
+    if len(bad):
+        raise GraphValidationError(f"node {int(t.ids[bad[0]])}: n_gaussians = {int(t.n_gaussians[bad[0]])} but "
+                                   f"{int(counts[bad[0]])} member ids are given")
+    if len(t.members) > 1:
+        step = np.diff(t.members.astype(np.int64)) <= 0
+        step[t.member_offsets[1:-1][(t.member_offsets[1:-1] > 0) & (t.member_offsets[1:-1] < len(t.members))] - 1] = False
+        if step.any():
+            r = int(np.searchsorted(t.member_offsets, np.argmax(step), side="right") - 1)
+            raise GraphValidationError(f"node {int(t.ids[r])}: members must be sorted unique Gaussian ids")
+    if len(t.view_ids) and (np.asarray(t.view_ids) < 0).any():
+        raise GraphValidationError("best view indexes must be >= 0")
+    for model, (eids, _) in t.embeddings.items():
+        eids = np.asarray(eids)
+        if len(eids) > 1 and (np.diff(eids) <= 0).any():
+            raise GraphValidationError(f"embedding {model!r}: node ids must be unique and ascending")
+
+
 class SceneGraph:
     """An immutable, validated scene graph: nodes by id and level, hier and adj edges.
 
@@ -293,6 +370,7 @@ class SceneGraph:
     # -- construction and validation ---------------------------------------------------------------
     def _init(self, t: NodeTable, adj: np.ndarray, edge_attrs, embedding_dims, attrs) -> None:
         n = len(t.ids)
+        _check_columns(t)
         if n > 1 and not (np.diff(t.ids) > 0).all():
             dup = t.ids[1:][np.diff(t.ids) <= 0]
             raise GraphValidationError(f"node ids must be unique and ascending; found {int(dup[0])} out of order or twice")
@@ -362,7 +440,21 @@ class SceneGraph:
                 raise GraphValidationError(f"node {int(eids[r])}: embedding {model!r} contains NaN or infinity")
             dims[model] = int(mat.shape[1])
         self._dims = MappingProxyType(dims)
-        self._edge_attrs = {k: MappingProxyType(dict(v)) for k, v in edge_attrs.items()}
+        self._edge_attrs = {}
+        if edge_attrs:
+            adj_codes = set((pairs[:, 0] * max(n, 1) + pairs[:, 1]).tolist())
+            for key, value in edge_attrs.items():
+                src, dst, kind = key
+                if kind == "adj":
+                    src, dst = min(src, dst), max(src, dst)
+                    r = self._rows([src, dst], check=False)
+                    ok = (r >= 0).all() and int(r[0] * max(n, 1) + r[1]) in adj_codes
+                else:
+                    r = self._rows([dst], check=False)
+                    ok = kind == "hier" and r[0] >= 0 and t.parent[r[0]] == src
+                if not ok:
+                    raise GraphValidationError(f"attributes are given for edge {src}-{dst} ({kind}), which is not in the graph")
+                self._edge_attrs[(int(src), int(dst), kind)] = MappingProxyType(dict(value))
         self._attrs = MappingProxyType(dict(attrs or {}))
         order = np.argsort(t.level, kind="stable")
         lv, starts = np.unique(t.level[order], return_index=True)

@@ -1,0 +1,380 @@
+"""Scene graphs as files: the versioned ``lego-graph`` JSON format (read and write), networkx
+node-link JSON and GraphML (write only).
+
+The ``lego-graph`` format, version 1 (JSON Schema: ``lego_graph/schema/graph-v1.json``, `schema()`)::
+
+    {"format": "lego-graph", "version": 1,
+     "scene": "kitchen",                   # null for a graph not taken from a database
+     "message": "...", "params": {...},    # the version's message and build parameters
+     "attrs": {...},                       # free graph attributes
+     "embedding_models": {"clip": 512},    # model id -> dimension
+     "nodes": [{"id": 4, "level": 2, "parent": 1, "children": [9, 12],
+                "centroid": [x, y, z], "radius": r, "bbox": {"min": [...], "max": [...]},
+                "n_gaussians": 812,
+                "label": "handle", "caption": "...", "score": 0.31,   # only when present
+                "best_views": [{"view": 3, "score": 0.12, "name": "frame_003.png"}],
+                "attrs": {...},                                       # only when not empty
+                "embeddings": {"clip": "<base64 float32 LE>"},        # only with embeddings
+                "members": "<base64 uint32 LE, sorted>"}, ...],       # only with members
+     "edges": {"hier": [[parent, child], ...], "adj": [[a, b], ...]}} # [a, b, {attrs}] when it has some
+
+The file is canonical: keys in the order above (free ``attrs``/``params`` objects with sorted keys),
+nodes by id, edges sorted, floats written as the shortest repr of their float64 value, compact
+separators, UTF-8, one trailing newline; so ``export -> import -> export`` is byte-identical.
+Database bookkeeping (version id, parent, creation time, tags) is not part of the file, which is a
+portable snapshot: it changes when the file is imported elsewhere. Import (`from_json`) checks the
+header, the schema and then every model invariant, and raises `FormatError` naming the offending
+field or node; nothing is returned (and so nothing is written) for a bad file.
+
+GraphML holds only scalar attributes: vectors are flattened (``centroid_x`` ...), lists and objects
+(children, best_views, attrs, edge attributes) are JSON-encoded strings, embeddings and members
+base64 strings as above, and absent values (no label) are left out; the graph attribute
+``lego_graph_encoding`` says so in the file.
+"""
+
+from __future__ import annotations
+
+import base64
+import binascii
+import json
+import os
+import tempfile
+from dataclasses import dataclass, field
+from functools import lru_cache
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from lego_graph.errors import FormatError, GraphValidationError
+from lego_graph.model import EDGE_KINDS, Edge, Node, SceneGraph, ViewRef
+
+__all__ = ["FORMAT", "FORMAT_VERSION", "EXPORT_FORMATS", "GraphDocument", "schema", "to_json", "from_json",
+           "read_json", "to_node_link", "to_graphml", "render", "write_atomic"]
+
+FORMAT = "lego-graph"
+FORMAT_VERSION = 1
+EXPORT_FORMATS = ("json", "node-link", "graphml")
+GRAPHML_NOTE = ("lists and objects (children, best_views, attrs, edge attrs) are JSON strings; centroid and bbox "
+                "are flattened to _x/_y/_z; embeddings (embedding:<model>) and members are base64 of little-endian "
+                "float32 / uint32; absent values are omitted")
+
+
+@dataclass
+class GraphDocument:
+    """A graph read from a file, with the version metadata it carried."""
+
+    graph: SceneGraph
+    scene: str | None = None
+    message: str = ""
+    params: dict[str, Any] = field(default_factory=dict)
+
+
+@lru_cache(maxsize=1)
+def _schema_text() -> str:
+    return resources.files("lego_graph").joinpath("schema", f"graph-v{FORMAT_VERSION}.json").read_text("utf-8")
+
+
+def schema() -> dict[str, Any]:
+    """The JSON Schema of the current format version (shipped as package data)."""
+    return json.loads(_schema_text())
+
+
+def _inline(node: Any, defs: dict) -> Any:
+    """`node` with every local ``{"$ref": "#/$defs/x"}`` replaced by the definition itself."""
+    if isinstance(node, dict):
+        if "$ref" in node:
+            return _inline(defs[node["$ref"].rsplit("/", 1)[-1]], defs)
+        return {k: _inline(v, defs) for k, v in node.items() if k != "$defs"}
+    if isinstance(node, list):
+        return [_inline(v, defs) for v in node]
+    return node
+
+
+@lru_cache(maxsize=1)
+def _validator():
+    """A validator of the schema with its references inlined: the same rules, validated about twice
+    as fast (reference lookups dominate jsonschema's time on large files)."""
+    import jsonschema
+
+    full = schema()
+    return jsonschema.Draft202012Validator(_inline(full, full["$defs"]))
+
+
+def _canonical(value: Any) -> Any:
+    """Free JSON data with object keys sorted (recursively)."""
+    if isinstance(value, dict):
+        return {str(k): _canonical(value[k]) for k in sorted(value, key=str)}
+    if isinstance(value, (list, tuple)):
+        return [_canonical(v) for v in value]
+    return value
+
+
+def _dumps(doc: Any) -> str:
+    return json.dumps(doc, ensure_ascii=False, allow_nan=False, separators=(",", ":")) + "\n"
+
+
+def _b64(array: np.ndarray, dtype: str) -> str:
+    return base64.b64encode(np.ascontiguousarray(array, dtype=dtype).tobytes()).decode("ascii")
+
+
+def _edge_list(graph: SceneGraph, kind: str, pairs: np.ndarray) -> list[list]:
+    out = []
+    for src, dst in pairs.tolist():
+        attrs = graph.edge_attrs(src, dst, kind)
+        out.append([src, dst, _canonical(dict(attrs))] if attrs else [src, dst])
+    return out
+
+
+def to_json(graph: SceneGraph, *, scene: str | None = None, message: str = "", params: dict | None = None,
+            with_embeddings: bool = False, with_members: bool = False) -> str:
+    """The graph in the canonical ``lego-graph`` JSON format (see the module docstring)."""
+    t = graph.table
+    n = len(t.ids)
+    ids, level, parent = t.ids.tolist(), t.level.tolist(), t.parent.tolist()
+    centroid, radius = t.centroid.tolist(), t.radius.tolist()
+    bmin, bmax, ng = t.bbox_min.tolist(), t.bbox_max.tolist(), t.n_gaussians.tolist()
+    score = t.score.tolist()
+    m_off, v_off = t.member_offsets, t.view_offsets
+    view_ids, view_scores = t.view_ids.tolist(), t.view_scores.tolist()
+    emb_rows: dict[str, dict[int, int]] = {}
+    if with_embeddings:
+        emb_rows = {m: {int(i): k for k, i in enumerate(eids)} for m, (eids, _) in t.embeddings.items()}
+    kids = t.parent >= 0
+    child_lists: dict[int, list[int]] = {}
+    for p, c in zip(t.parent[kids].tolist(), t.ids[kids].tolist()):
+        child_lists.setdefault(p, []).append(c)
+    nodes = []
+    for r in range(n):
+        node: dict[str, Any] = {
+            "id": ids[r], "level": level[r], "parent": None if parent[r] < 0 else parent[r],
+            "children": sorted(child_lists.get(ids[r], [])), "centroid": centroid[r], "radius": radius[r],
+            "bbox": {"min": bmin[r], "max": bmax[r]}, "n_gaussians": ng[r],
+        }
+        if t.label[r] is not None:
+            node["label"] = t.label[r]
+        if t.caption[r] is not None:
+            node["caption"] = t.caption[r]
+        if score[r] == score[r]:  # not NaN
+            node["score"] = score[r]
+        node["best_views"] = [{"view": view_ids[k], "score": view_scores[k], "name": t.view_names[k]}
+                              for k in range(v_off[r], v_off[r + 1])]
+        if t.attrs[r]:
+            node["attrs"] = _canonical(dict(t.attrs[r]))
+        if with_embeddings:
+            emb = {m: _b64(t.embeddings[m][1][rows[ids[r]]], "<f4") for m, rows in sorted(emb_rows.items())
+                   if ids[r] in rows}
+            if emb:
+                node["embeddings"] = emb
+        if with_members and m_off[r + 1] > m_off[r]:
+            node["members"] = _b64(t.members[m_off[r]:m_off[r + 1]], "<u4")
+        nodes.append(node)
+    doc = {
+        "format": FORMAT, "version": FORMAT_VERSION, "scene": scene, "message": message,
+        "params": _canonical(dict(params or {})), "attrs": _canonical(dict(graph.attrs)),
+        "embedding_models": {m: int(d) for m, d in sorted(graph.embedding_dims.items())},
+        "nodes": nodes,
+        "edges": {"hier": _edge_list(graph, "hier", np.stack([t.parent[kids], t.ids[kids]], 1)),
+                  "adj": _edge_list(graph, "adj", graph.adjacency())},
+    }
+    try:
+        return _dumps(doc)
+    except (TypeError, ValueError) as exc:
+        raise FormatError(f"the graph cannot be written as JSON (attrs or params must be JSON data): {exc}") from None
+
+
+# -- import -------------------------------------------------------------------------------------------
+def _no_duplicates(pairs: list[tuple[str, Any]]) -> dict:
+    out = {}
+    for key, value in pairs:
+        if key in out:
+            raise FormatError(f"duplicate key {key!r} in a JSON object")
+        out[key] = value
+    return out
+
+
+def _no_constants(name: str) -> Any:
+    raise FormatError(f"{name} is not valid JSON (numbers must be finite)")
+
+
+def _where(doc: Any, path: list) -> str:
+    """A JSON path as text, naming the node id when inside ``nodes[i]``."""
+    out = ""
+    for k, part in enumerate(path):
+        out += f"[{part}]" if isinstance(part, int) else (f".{part}" if out else str(part))
+        if k == 1 and path[0] == "nodes" and isinstance(part, int):
+            try:
+                out += f" (node {doc['nodes'][part]['id']})"
+            except (KeyError, TypeError, IndexError):
+                pass
+    return out or "the document"
+
+
+def _decode(text: str, dtype: str, where: str) -> np.ndarray:
+    try:
+        raw = base64.b64decode(text, validate=True)
+    except (binascii.Error, ValueError):
+        raise FormatError(f"{where} is not valid base64") from None
+    if len(raw) % 4:
+        raise FormatError(f"{where} holds {len(raw)} bytes, not a whole number of 4-byte values")
+    return np.frombuffer(raw, dtype=dtype)
+
+
+def from_json(text: str | bytes, *, source: str = "the JSON document") -> GraphDocument:
+    """Read and fully validate a ``lego-graph`` document; `FormatError` (naming `source` and the
+    offending field or node) for anything malformed, schema-violating or inconsistent."""
+    import jsonschema
+
+    if isinstance(text, bytes):
+        try:
+            text = text.decode("utf-8")
+        except UnicodeDecodeError as exc:
+            raise FormatError(f"{source} is not UTF-8 text ({exc})") from None
+    try:
+        doc = json.loads(text, object_pairs_hook=_no_duplicates, parse_constant=_no_constants)
+    except json.JSONDecodeError as exc:
+        raise FormatError(f"{source} is not valid JSON: {exc.msg} at line {exc.lineno}, column {exc.colno}") from None
+    except FormatError as exc:
+        raise FormatError(f"{source}: {exc}") from None
+    if not isinstance(doc, dict) or doc.get("format") != FORMAT:
+        raise FormatError(f"{source} is not a lego-graph file (its \"format\" must be {FORMAT!r})")
+    if doc.get("version") != FORMAT_VERSION:
+        version = doc.get("version")
+        hint = "written by a newer lego_graph: upgrade to read it" if isinstance(version, int) and version > FORMAT_VERSION else ""
+        raise FormatError(f"{source} has format version {version!r}; this lego_graph reads version {FORMAT_VERSION}"
+                          + (f" ({hint})" if hint else ""))
+    error = jsonschema.exceptions.best_match(_validator().iter_errors(doc))
+    if error is not None:
+        raise FormatError(f"{source}: {_where(doc, list(error.absolute_path))}: {error.message}")
+    try:
+        graph = _graph(doc)
+    except GraphValidationError as exc:
+        raise FormatError(f"{source}: {exc}") from None
+    return GraphDocument(graph=graph, scene=doc["scene"], message=doc["message"], params=doc["params"])
+
+
+def _graph(doc: dict) -> SceneGraph:
+    dims = doc["embedding_models"]
+    nodes = []
+    for raw in doc["nodes"]:
+        where = f"node {raw['id']}"
+        embeddings = {}
+        for model, text in raw.get("embeddings", {}).items():
+            if model not in dims:
+                raise FormatError(f"{where}: embedding model {model!r} is not listed in embedding_models")
+            vec = _decode(text, "<f4", f"{where}: embedding {model!r}")
+            if len(vec) != dims[model]:
+                raise FormatError(f"{where}: embedding {model!r} has {len(vec)} values, but embedding_models "
+                                  f"gives {dims[model]} dimensions")
+            embeddings[model] = vec
+        members = _decode(raw["members"], "<u4", f"{where}: members") if "members" in raw else np.zeros(0, np.uint32)
+        nodes.append(Node(
+            id=raw["id"], level=raw["level"], parent=raw["parent"], centroid=raw["centroid"], radius=raw["radius"],
+            bbox_min=raw["bbox"]["min"], bbox_max=raw["bbox"]["max"], n_gaussians=raw["n_gaussians"],
+            members=members, embeddings=embeddings,
+            best_views=tuple(ViewRef(v["view"], v["score"], v["name"]) for v in raw["best_views"]),
+            label=raw.get("label"), caption=raw.get("caption"), score=raw.get("score"), attrs=raw.get("attrs", {}),
+            children=tuple(raw["children"]),
+        ))
+    edges = [Edge(e[0], e[1], kind, e[2] if len(e) > 2 else {}) for kind in EDGE_KINDS for e in doc["edges"][kind]]
+    graph = SceneGraph(nodes, edges, embedding_dims=dims, attrs=doc["attrs"])
+    n_hier = int((graph.table.parent >= 0).sum())
+    listed = {(e[0], e[1]) for e in doc["edges"]["hier"]}
+    if len(listed) != n_hier:
+        raise FormatError(f"edges.hier lists {len(listed)} distinct edges, but the nodes' parents give {n_hier}: "
+                          "every parent -> child pair must be listed once")
+    return graph
+
+
+def read_json(path: str | Path) -> GraphDocument:
+    """`from_json` of a file (missing or unreadable file -> `FormatError`)."""
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise FormatError(f"cannot read {path}: {exc.strerror}") from None
+    return from_json(data, source=str(path))
+
+
+# -- other formats -------------------------------------------------------------------------------------
+def _networkx(graph: SceneGraph, with_embeddings: bool, with_members: bool):
+    g = graph.to_networkx()
+    for _, data in g.nodes(data=True):
+        if not with_embeddings:
+            del data["embeddings"]
+        if not with_members:
+            del data["members"]
+    return g
+
+
+def to_node_link(graph: SceneGraph, *, with_embeddings: bool = False, with_members: bool = False) -> str:
+    """networkx node-link JSON of `SceneGraph.to_networkx` (embeddings and members as float / int lists
+    when asked for, left out otherwise)."""
+    import networkx as nx
+
+    data = nx.node_link_data(_networkx(graph, with_embeddings, with_members), edges="edges")
+    return json.dumps(_canonical(data), ensure_ascii=False, allow_nan=False) + "\n"
+
+
+def to_graphml(graph: SceneGraph, *, with_embeddings: bool = False, with_members: bool = False) -> str:
+    """GraphML (see the module docstring for how non-scalar attributes are encoded)."""
+    import networkx as nx
+
+    t = graph.table
+    g = nx.DiGraph(attrs=json.dumps(_canonical(dict(graph.attrs))),
+                   embedding_dims=json.dumps(dict(sorted(graph.embedding_dims.items()))),
+                   lego_graph_encoding=GRAPHML_NOTE)
+    emb_rows = {m: {int(i): k for k, i in enumerate(eids)} for m, (eids, _) in t.embeddings.items()}
+    for node in graph:
+        data: dict[str, Any] = {"level": node.level, "radius": node.radius, "n_gaussians": node.n_gaussians,
+                                "children": json.dumps(list(node.children)),
+                                "best_views": json.dumps([[v.view, v.score, v.name] for v in node.best_views]),
+                                "attrs": json.dumps(_canonical(dict(node.attrs)))}
+        if node.parent is not None:
+            data["parent"] = node.parent
+        for name in ("centroid", "bbox_min", "bbox_max"):
+            for axis, value in zip("xyz", getattr(node, name).tolist()):
+                data[f"{name}_{axis}"] = value
+        for name in ("label", "caption", "score"):
+            if getattr(node, name) is not None:
+                data[name] = getattr(node, name)
+        if with_embeddings:
+            for model, rows in emb_rows.items():
+                if node.id in rows:
+                    data[f"embedding:{model}"] = _b64(t.embeddings[model][1][rows[node.id]], "<f4")
+        if with_members and len(node.members):
+            data["members"] = _b64(node.members, "<u4")
+        g.add_node(node.id, **data)
+    for e in graph.edges:
+        g.add_edge(e.src, e.dst, kind=e.kind, attrs=json.dumps(_canonical(dict(e.attrs))))
+    return "\n".join(nx.generate_graphml(g)) + "\n"
+
+
+def render(graph: SceneGraph, fmt: str = "json", *, scene: str | None = None, message: str = "",
+           params: dict | None = None, with_embeddings: bool = False, with_members: bool = False) -> str:
+    """The graph as text in one of `EXPORT_FORMATS` (the version metadata goes only into ``json``)."""
+    if fmt == "json":
+        return to_json(graph, scene=scene, message=message, params=params,
+                       with_embeddings=with_embeddings, with_members=with_members)
+    if fmt == "node-link":
+        return to_node_link(graph, with_embeddings=with_embeddings, with_members=with_members)
+    if fmt == "graphml":
+        return to_graphml(graph, with_embeddings=with_embeddings, with_members=with_members)
+    raise FormatError(f"unknown export format {fmt!r}; choose one of {', '.join(EXPORT_FORMATS)}")
+
+
+def write_atomic(path: str | Path, text: str) -> None:
+    """Write `text` (UTF-8) to `path` through a temporary file in the same folder, so a failure
+    leaves no partial file and an existing file is replaced only when the new one is complete."""
+    path = Path(path)
+    if not path.parent.is_dir():
+        raise FormatError(f"cannot write {path}: directory {path.parent} does not exist")
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8", newline="") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
