@@ -105,3 +105,37 @@ def test_parse_prints_the_chain():
     assert code == 2 and err.startswith("Error: the query 'find the' names no object")
     code, _, err = run("parse", "mug", "--parser", "nope")
     assert code == 2 and "unknown query parser" in err
+
+
+def test_an_unreachable_llm_falls_back_with_a_warning_line(monkeypatch):
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]  # closed again: nothing listens there
+    monkeypatch.setenv("LEGO_LLM_BASE_URL", f"http://127.0.0.1:{port}/v1")
+    code, out, err = run("parse", TEXT, "--parser", "openai", "--json")
+    assert code == 0 and json.loads(out)["objects"] == ["rolling pin", "pitcher", "handle"]
+    assert "Warning: LLM query parser" in err and "cannot connect" in err and "using the rules parser" in err
+
+
+def _has_command(name: str) -> bool:
+    import typer.main
+
+    return name in typer.main.get_command(app).commands
+
+
+@pytest.mark.skipif(not _has_command("import"), reason="`lego-query import` is not registered yet")
+def test_queries_on_a_graph_imported_from_json(tmp_path):
+    from lego_graph.export import to_json
+
+    doc = tmp_path / "kitchen.json"
+    doc.write_text(to_json(kitchen(), scene="kitchen", message="from JSON", with_embeddings=True))
+    db = tmp_path / "imported.db"
+    code, _, err = run("import", doc, "--db", db)
+    assert code == 0, err
+    code, out, err = run(db, TEXT, "--json")
+    assert code == 0, err
+    assert json.loads(out)["results"][0]["node"] == 11
+    code, out, err = run("query", db, "handle", "--json")
+    assert [r["node"] for r in json.loads(out)["results"]] == [13, 14]
