@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import base64
 import binascii
+import errno
 import json
 import os
 import tempfile
@@ -50,7 +51,7 @@ import numpy as np
 from lego_graph.errors import FormatError, GraphValidationError
 from lego_graph.model import EDGE_KINDS, Edge, Node, SceneGraph, ViewRef
 
-__all__ = ["FORMAT", "FORMAT_VERSION", "EXPORT_FORMATS", "GraphDocument", "schema", "to_json", "from_json",
+__all__ = ["FORMAT", "FORMAT_VERSION", "EXPORT_FORMATS", "GraphDocument", "schema", "node_records", "to_json", "from_json",
            "read_json", "to_node_link", "to_graphml", "render", "write_atomic"]
 
 FORMAT = "lego-graph"
@@ -127,49 +128,56 @@ def _edge_list(graph: SceneGraph, kind: str, pairs: np.ndarray) -> list[list]:
     return out
 
 
-def to_json(graph: SceneGraph, *, scene: str | None = None, message: str = "", params: dict | None = None,
-            with_embeddings: bool = False, with_members: bool = False) -> str:
-    """The graph in the canonical ``lego-graph`` JSON format (see the module docstring)."""
+def node_records(graph: SceneGraph, ids=None, *, with_embeddings: bool = False,
+                 with_members: bool = False) -> list[dict[str, Any]]:
+    """The format's node objects of the nodes `ids` (all, in id order, when None)."""
     t = graph.table
-    n = len(t.ids)
-    ids, level, parent = t.ids.tolist(), t.level.tolist(), t.parent.tolist()
-    centroid, radius = t.centroid.tolist(), t.radius.tolist()
-    bmin, bmax, ng = t.bbox_min.tolist(), t.bbox_max.tolist(), t.n_gaussians.tolist()
-    score = t.score.tolist()
+    rows = np.arange(len(t.ids)) if ids is None else graph.rows(np.asarray(ids, np.int64).reshape(-1))
+    ids, level, parent = t.ids[rows].tolist(), t.level[rows].tolist(), t.parent[rows].tolist()
+    centroid, radius = t.centroid[rows].tolist(), t.radius[rows].tolist()
+    bmin, bmax, ng = t.bbox_min[rows].tolist(), t.bbox_max[rows].tolist(), t.n_gaussians[rows].tolist()
+    score = t.score[rows].tolist()
     m_off, v_off = t.member_offsets, t.view_offsets
     view_ids, view_scores = t.view_ids.tolist(), t.view_scores.tolist()
     emb_rows: dict[str, dict[int, int]] = {}
     if with_embeddings:
-        emb_rows = {m: {int(i): k for k, i in enumerate(eids)} for m, (eids, _) in t.embeddings.items()}
+        emb_rows = {m: {int(i): k for k, i in enumerate(eids)} for m, (eids, _) in sorted(t.embeddings.items())}
     kids = t.parent >= 0
     child_lists: dict[int, list[int]] = {}
     for p, c in zip(t.parent[kids].tolist(), t.ids[kids].tolist()):
         child_lists.setdefault(p, []).append(c)
-    nodes = []
-    for r in range(n):
+    records = []
+    for k, r in enumerate(rows.tolist()):
         node: dict[str, Any] = {
-            "id": ids[r], "level": level[r], "parent": None if parent[r] < 0 else parent[r],
-            "children": sorted(child_lists.get(ids[r], [])), "centroid": centroid[r], "radius": radius[r],
-            "bbox": {"min": bmin[r], "max": bmax[r]}, "n_gaussians": ng[r],
+            "id": ids[k], "level": level[k], "parent": None if parent[k] < 0 else parent[k],
+            "children": sorted(child_lists.get(ids[k], [])), "centroid": centroid[k], "radius": radius[k],
+            "bbox": {"min": bmin[k], "max": bmax[k]}, "n_gaussians": ng[k],
         }
         if t.label[r] is not None:
             node["label"] = t.label[r]
         if t.caption[r] is not None:
             node["caption"] = t.caption[r]
-        if score[r] == score[r]:  # not NaN
-            node["score"] = score[r]
-        node["best_views"] = [{"view": view_ids[k], "score": view_scores[k], "name": t.view_names[k]}
-                              for k in range(v_off[r], v_off[r + 1])]
+        if score[k] == score[k]:  # not NaN
+            node["score"] = score[k]
+        node["best_views"] = [{"view": view_ids[j], "score": view_scores[j], "name": t.view_names[j]}
+                              for j in range(v_off[r], v_off[r + 1])]
         if t.attrs[r]:
             node["attrs"] = _canonical(dict(t.attrs[r]))
-        if with_embeddings:
-            emb = {m: _b64(t.embeddings[m][1][rows[ids[r]]], "<f4") for m, rows in sorted(emb_rows.items())
-                   if ids[r] in rows}
-            if emb:
-                node["embeddings"] = emb
+        emb = {m: _b64(t.embeddings[m][1][at[ids[k]]], "<f4") for m, at in emb_rows.items() if ids[k] in at}
+        if emb:
+            node["embeddings"] = emb
         if with_members and m_off[r + 1] > m_off[r]:
             node["members"] = _b64(t.members[m_off[r]:m_off[r + 1]], "<u4")
-        nodes.append(node)
+        records.append(node)
+    return records
+
+
+def to_json(graph: SceneGraph, *, scene: str | None = None, message: str = "", params: dict | None = None,
+            with_embeddings: bool = False, with_members: bool = False) -> str:
+    """The graph in the canonical ``lego-graph`` JSON format (see the module docstring)."""
+    t = graph.table
+    kids = t.parent >= 0
+    nodes = node_records(graph, with_embeddings=with_embeddings, with_members=with_members)
     doc = {
         "format": FORMAT, "version": FORMAT_VERSION, "scene": scene, "message": message,
         "params": _canonical(dict(params or {})), "attrs": _canonical(dict(graph.attrs)),
@@ -369,7 +377,7 @@ def write_atomic(path: str | Path, text: str) -> None:
     leaves no partial file and an existing file is replaced only when the new one is complete."""
     path = Path(path)
     if not path.parent.is_dir():
-        raise FormatError(f"cannot write {path}: directory {path.parent} does not exist")
+        raise FileNotFoundError(errno.ENOENT, "the folder to write into does not exist", str(path.parent))
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "w", encoding="utf-8", newline="") as f:

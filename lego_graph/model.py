@@ -550,6 +550,15 @@ class SceneGraph:
         """``[E, 2]`` int64 node ids of the adj edges, src < dst."""
         return self._t.ids[self._adj_pairs]
 
+    @property
+    def edge_attributes(self) -> Mapping[tuple[int, int, str], Mapping[str, Any]]:
+        """``(src, dst, kind) -> attributes`` of the edges that have any."""
+        return MappingProxyType(self._edge_attrs)
+
+    def rows(self, node_ids) -> np.ndarray:
+        """Rows of `table` holding the given node ids (`NodeNotFound` for an unknown id)."""
+        return self._rows(node_ids)
+
     def edge_attrs(self, src: int, dst: int, kind: EdgeKind) -> Mapping[str, Any]:
         key = (min(src, dst), max(src, dst), kind) if kind == "adj" else (src, dst, kind)
         return self._edge_attrs.get(key, MappingProxyType({}))

@@ -67,7 +67,7 @@ from lego_graph.errors import (
 from lego_graph.index import IndexParams, NodeIndex
 from lego_graph.model import NodeTable, SceneGraph
 
-__all__ = ["SCHEMA_VERSION", "MIGRATIONS", "CHUNK_BYTES", "Version", "Deleted", "Store", "open"]
+__all__ = ["SCHEMA_VERSION", "MIGRATIONS", "CHUNK_BYTES", "Version", "Deleted", "Store", "open", "check_name"]
 
 DB_FORMAT = "lego-graph-db"
 CHUNK_BYTES = 256 << 20  # SQLite refuses blobs over 1e9 bytes; 1M x 512 float32 embeddings are 2 GB
@@ -162,7 +162,8 @@ def _json(value: Any, what: str) -> str:
         raise StoreError(f"{what} must be JSON-serialisable (no NaN/infinity): {exc}") from None
 
 
-def _check_name(name: Any, what: str) -> str:
+def check_name(name: Any, what: str) -> str:
+    """`name` if it can name a scene or tag (refs stay unambiguous), else `InvalidName`."""
     if not isinstance(name, str) or not _NAME.match(name) or name == "latest" or name.isdigit():
         raise InvalidName(
             f"{what} {name!r} is not allowed: use letters, digits and _ . + - (not starting with . + -), "
@@ -428,7 +429,7 @@ class Store:
         seconds to minutes; a rich status shows on stderr unless `quiet`), then everything is
         written in one transaction.
         """
-        _check_name(scene, "scene name")
+        check_name(scene, "scene name")
         if not isinstance(graph, SceneGraph):
             raise StoreError(f"commit needs a SceneGraph, got {type(graph).__name__}")
         if not isinstance(message, str):
@@ -500,7 +501,7 @@ class Store:
         out["caption"] = json.dumps(list(t.caption), ensure_ascii=False)
         out["view_names"] = json.dumps(list(t.view_names), ensure_ascii=False)
         by_kind: dict[str, list] = {}
-        for src, dst, kind in sorted(graph._edge_attrs):
+        for src, dst, kind in sorted(graph.edge_attributes):
             by_kind.setdefault(kind, []).append([src, dst, dict(graph.edge_attrs(src, dst, kind))])
         try:
             out["edge_attrs"] = {k: json.dumps(v, allow_nan=False, ensure_ascii=False, sort_keys=True)
@@ -593,7 +594,7 @@ class Store:
     # -- tags, diff, delete, vacuum ------------------------------------------------------------------
     def tag(self, ref: Any, name: str) -> Version:
         """Name a version; `TagExists` if the scene already has a tag `name`."""
-        _check_name(name, "tag name")
+        check_name(name, "tag name")
         with self._write():
             vid = self._resolve_id(ref)
             scene = self.conn.execute("SELECT scene FROM versions WHERE id = ?", [vid]).fetchone()[0]

@@ -1,0 +1,245 @@
+"""`lego-query` database commands: versions, show, diff, tag, export, import, delete, vacuum.
+
+They only parse options, call `lego_graph.store` / `lego_graph.export` and format: rich tables on
+stderr by default, JSON on stdout with ``--json``. Every refusal (missing database, not a database,
+newer schema, unknown ref or tag, duplicate tag, bad JSON file, wrong embedding size) is a
+`LegoGraphError`, printed as ``Error: ...`` with exit code 2, and nothing is written: read commands
+open the database without creating it, `export` writes its file only when complete, `import`
+validates the whole file before it opens (or creates) the database and removes a database it
+created when the commit fails.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from lego_cli._common import JsonOpt, QuietOpt, err_console, print_json
+
+__all__ = ["register"]
+
+DbArg = Annotated[Path, typer.Argument(help="The scene-graph database file.")]
+RefArg = Annotated[str, typer.Argument(help="A version: an id, a tag, latest, scene@latest or scene@tag.")]
+_SHOWN = 20  # list items shown in tables before "... and N more"
+
+
+def _escape(text: object) -> str:
+    from rich.markup import escape
+
+    return escape(str(text))
+
+
+def _table(title: str, columns: list[str], rows: list[list], right: tuple[str, ...] = ()) -> None:
+    from rich.table import Table
+
+    table = Table(title=_escape(title))
+    for col in columns:
+        table.add_column(col, justify="right" if col in right else "left")
+    for row in rows:
+        table.add_row(*(_escape("" if v is None else v) for v in row))
+    err_console().print(table)
+
+
+def _say(text: str) -> None:
+    err_console().print(_escape(text))
+
+
+def _ids(values, limit: int = _SHOWN) -> str:
+    values = list(values)
+    shown = ", ".join(str(v) for v in values[:limit])
+    return shown + (f" ... and {len(values) - limit} more" if len(values) > limit else "") if values else "-"
+
+
+def _version_rows(versions) -> list[list]:
+    return [[v.id, v.scene, v.parent, v.created[:19].replace("T", " "), ", ".join(v.tags), v.stats.get("n_nodes"),
+             ", ".join(f"{m} ({d})" for m, d in v.models.items()), v.message] for v in versions]
+
+
+def _version_columns() -> list[str]:
+    return ["id", "scene", "parent", "created (UTC)", "tags", "nodes", "models", "message"]
+
+
+def register(app: typer.Typer) -> None:
+    @app.command("versions")
+    def versions_cmd(db: DbArg, scene: Annotated[str | None, typer.Option(
+            "--scene", help="Only this scene's versions.")] = None, json_out: JsonOpt = False) -> None:
+        """List the versions in a database (of one scene), oldest first."""
+        from lego_graph import store
+
+        with store.open(db) as database:
+            found = database.versions(scene)
+        if json_out:
+            print_json([v.to_dict() for v in found])
+        elif not found:
+            _say(f"{db} has no versions yet")
+        else:
+            _table(f"versions in {db}", _version_columns(), _version_rows(found), right=("id", "parent", "nodes"))
+
+    @app.command("show")
+    def show_cmd(db: DbArg, ref: RefArg, node: Annotated[int | None, typer.Argument(
+            help="A node id: show this node instead of the version.")] = None, json_out: JsonOpt = False) -> None:
+        """Show a version (metadata, node counts per level) or one of its nodes."""
+        from lego_graph import store
+
+        with store.open(db) as database:
+            version = database.resolve(ref)
+            graph = database.checkout(version.id) if node is not None else None
+        if node is None:
+            if json_out:
+                print_json(version.to_dict())
+                return
+            _table(f"version {version.id} of {version.scene}", _version_columns(), _version_rows([version]),
+                   right=("id", "parent", "nodes"))
+            levels = version.stats.get("levels", {})
+            _table("nodes per level (1 = coarsest)", ["level", "nodes"], [[lv, n] for lv, n in levels.items()],
+                   right=("level", "nodes"))
+            if version.params:
+                _table("build parameters", ["name", "value"], [[k, v] for k, v in version.params.items()])
+            return
+        from lego_graph.errors import NodeNotFound
+        from lego_graph.export import node_records
+
+        if node not in graph:
+            raise NodeNotFound(f"version {version.id} has no node {node} ({len(graph)} nodes; ids "
+                               f"{int(graph.ids.min()) if len(graph) else '-'}..{int(graph.ids.max()) if len(graph) else '-'})")
+        record = node_records(graph, [node])[0]
+        record["adj"] = list(graph.neighbours(node, "adj"))
+        record["ancestors"] = graph.ancestors(node)
+        record["embedding_models"] = sorted(graph.node(node).embeddings)
+        if json_out:
+            print_json({"version": version.id, "scene": version.scene, "node": record})
+            return
+        rows = [[k, v] for k, v in record.items() if k not in ("best_views",)]
+        rows.append(["best_views", "; ".join(f"view {v['view']} ({v['name']}) S={v['score']:.3g}"
+                                             for v in record["best_views"]) or "-"])
+        _table(f"node {node} of {version.scene}@{version.id}", ["field", "value"], rows)
+
+    @app.command("diff")
+    def diff_cmd(db: DbArg, a: Annotated[str, typer.Argument(help="The older version (ref).")],
+                 b: Annotated[str, typer.Argument(help="The newer version (ref).")],
+                 threshold: Annotated[float, typer.Option(
+                     "--threshold", help="Membership IoU in (0, 1] needed to match a node of A with one of B.")] = 0.5,
+                 json_out: JsonOpt = False) -> None:
+        """Nodes and edges added, removed and changed from A to B (nodes matched by Gaussian-membership IoU)."""
+        from lego_graph import store
+
+        with store.open(db) as database:
+            d = database.diff(a, b, threshold)
+        if json_out:
+            print_json(d.to_dict())
+            return
+        s = d.summary()
+        _table(f"diff {d.a} -> {d.b} (IoU >= {d.threshold:g})", ["what", "added", "removed", "changed", "unchanged"],
+               [["nodes", s["nodes"]["added"], s["nodes"]["removed"], s["nodes"]["changed"], s["nodes"]["unchanged"]],
+                *[[f"{k} edges", v["added"], v["removed"], "", ""] for k, v in s["edges"].items()]],
+               right=("added", "removed", "changed", "unchanged"))
+        _say(f"added (ids in {d.b}): {_ids(d.added.tolist())}")
+        _say(f"removed (ids in {d.a}): {_ids(d.removed.tolist())}")
+        changed = [f"{x}->{y} ({', '.join(f)})" for (x, y), f in sorted(d.changed.items())]
+        _say(f"changed: {_ids(changed, 10)}")
+
+    @app.command("tag")
+    def tag_cmd(db: DbArg, ref: RefArg, name: Annotated[str, typer.Argument(help="The tag name (unique in the scene).")],
+                json_out: JsonOpt = False) -> None:
+        """Name a version with a tag (refused if the scene already has that tag)."""
+        from lego_graph import store
+
+        with store.open(db) as database:
+            version = database.tag(ref, name)
+        if json_out:
+            print_json(version.to_dict())
+        else:
+            _say(f"tagged version {version.id} of {version.scene} as {name} ({version.scene}@{name})")
+
+    @app.command("export")
+    def export_cmd(db: DbArg, ref: RefArg,
+                   out: Annotated[Path, typer.Option("--out", "-o", help="The file to write.")],
+                   fmt: Annotated[str, typer.Option(
+                       "--format", "-f", help="json (the lego-graph format), node-link (networkx JSON) or graphml.")] = "json",
+                   with_embeddings: Annotated[bool, typer.Option(
+                       "--with-embeddings", help="Include the node embeddings (base64 float32).")] = False,
+                   with_members: Annotated[bool, typer.Option(
+                       "--with-members", help="Include each node's Gaussian ids (base64 uint32).")] = False,
+                   json_out: JsonOpt = False) -> None:
+        """Write a version to a file (json, node-link or graphml); the file appears only when complete."""
+        from lego_graph import export, store
+
+        if fmt not in export.EXPORT_FORMATS:
+            raise typer.BadParameter(f"choose one of {', '.join(export.EXPORT_FORMATS)}", param_hint="--format")
+        with store.open(db) as database:
+            version = database.resolve(ref)
+            graph = database.checkout(version.id)
+        text = export.render(graph, fmt, scene=version.scene, message=version.message, params=dict(version.params),
+                             with_embeddings=with_embeddings, with_members=with_members)
+        export.write_atomic(out, text)
+        info = {"version": version.id, "scene": version.scene, "format": fmt, "out": str(out),
+                "bytes": len(text.encode("utf-8")), "nodes": len(graph)}
+        if json_out:
+            print_json(info)
+        else:
+            _say(f"wrote {version.scene}@{version.id} ({len(graph)} nodes) to {out} as {fmt}")
+
+    @app.command("import")
+    def import_cmd(file: Annotated[Path, typer.Argument(help="A lego-graph JSON file (see `export`).")],
+                   db: Annotated[Path, typer.Option("--db", help="The database (created if it does not exist).")],
+                   scene: Annotated[str | None, typer.Option(
+                       "--scene", help="Scene name (default: the file's).")] = None,
+                   message: Annotated[str | None, typer.Option(
+                       "--message", "-m", help="Version message (default: the file's).")] = None,
+                   json_out: JsonOpt = False, quiet: QuietOpt = False) -> None:
+        """Validate a lego-graph JSON file and commit it as a new version (nothing is written if it is bad)."""
+        from lego_graph import export, store
+        from lego_graph.errors import FormatError
+
+        doc = export.read_json(file)
+        name = scene if scene is not None else doc.scene
+        if name is None:
+            raise FormatError(f"{file} names no scene: pass --scene NAME")
+        store.check_name(name, "scene name")
+        created = not db.exists()
+        database = store.open(db, create=True)
+        try:
+            version = database.commit(name, doc.graph, doc.message if message is None else message, doc.params,
+                                      quiet=quiet)
+        except BaseException:
+            database.close()
+            if created:
+                for suffix in ("", "-wal", "-shm"):
+                    Path(f"{db}{suffix}").unlink(missing_ok=True)
+            raise
+        database.close()
+        if json_out:
+            print_json(version.to_dict())
+        else:
+            _say(f"imported {file} as version {version.id} of {version.scene} ({len(doc.graph)} nodes) into {db}")
+
+    @app.command("delete")
+    def delete_cmd(db: DbArg, ref: RefArg, reparent: Annotated[bool, typer.Option(
+            "--reparent", help="Re-parent the versions whose parent it is onto its own parent.")] = False,
+            json_out: JsonOpt = False) -> None:
+        """Delete a version (refused while another version names it as parent, unless --reparent)."""
+        from lego_graph import store
+
+        with store.open(db) as database:
+            done = database.delete(ref, reparent=reparent)
+        if json_out:
+            print_json({"deleted": done.version.to_dict(), "reparented": list(done.reparented), "tags": list(done.tags)})
+            return
+        _say(f"deleted version {done.version.id} of {done.version.scene}"
+             + (f" and its tags {', '.join(done.tags)}" if done.tags else "")
+             + (f"; re-parented {_ids(done.reparented)} onto {done.version.parent}" if done.reparented else "")
+             + " (run `vacuum` to reclaim the space)")
+
+    @app.command("vacuum")
+    def vacuum_cmd(db: DbArg, json_out: JsonOpt = False) -> None:
+        """Reclaim the space of deleted versions (rewrites the file)."""
+        from lego_graph import store
+
+        with store.open(db) as database:
+            sizes = database.vacuum()
+        if json_out:
+            print_json(sizes)
+        else:
+            _say(f"{db}: {sizes['before']:,} -> {sizes['after']:,} bytes")
