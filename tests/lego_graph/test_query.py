@@ -335,3 +335,34 @@ def test_unit_with_cos_helper_is_exact():
     q = WordEncoder().encode(["handle"])[0]
     assert float(unit_with_cos(q, 0.3, 10) @ q) == pytest.approx(0.3, abs=1e-6)
     assert DIM == q.shape[0]
+
+
+@pytest.mark.slow  # loads torch and the sentence model: ~25 s on 2 busy cores
+def test_the_chain_with_a_real_sentence_encoder():
+    """The synthetic world's MiniLM (a real sentence model, resolved through its entry point): node
+    embeddings are label embeddings with 15 % of the parent's label (context) and noise, as its
+    simulated encoder makes them; the chain still finds the handle of the pitcher by the rolling pin."""
+    from lego_graph.encoders import known_text_encoders, resolve_text_encoder
+
+    if "synthetic-minilm" not in known_text_encoders():
+        pytest.skip("the synthetic-minilm encoder is not installed")
+    try:
+        enc = resolve_text_encoder("synthetic-minilm")
+    except EncoderUnavailable as exc:
+        pytest.skip(f"synthetic-minilm cannot load here: {exc}")
+    spec = [(1, 1, None, "rolling pin"), (2, 1, None, "pitcher"), (3, 1, None, "pitcher"), (4, 1, None, "mug"),
+            (5, 1, None, "cutting board"), (11, 2, 2, "handle"), (12, 2, 2, "spout"), (13, 2, 3, "handle"),
+            (14, 2, 4, "handle"), (15, 2, 3, "spout")]
+    labels = {i: lab for i, _, _, lab in spec}
+    rng = np.random.default_rng(0)
+    texts = enc.encode([f"a photo of a {lab}" for _, _, _, lab in spec])
+    by_id = dict(zip(labels, texts))
+    nodes = []
+    for i, level, parent, lab in spec:
+        v = by_id[i] + (0.15 * by_id[parent] if parent else 0) + 0.25 * rng.standard_normal(enc.dim) / np.sqrt(enc.dim)
+        nodes.append(Node(id=i, level=level, parent=parent, label=lab, embeddings={"synthetic-minilm": v}))
+    g = SceneGraph(nodes, [Edge(1, 2, "adj"), Edge(3, 4, "adj"), Edge(4, 5, "adj"), Edge(11, 12, "adj")])
+    r = query(g, "Find the handle of the pitcher beside the rolling pin")
+    assert r.model_id == "synthetic-minilm" and [s.node_id for s in r.best.path] == [1, 2, 11]
+    flat_handles = {h.node_id for h in query(g, "handle").results}
+    assert flat_handles <= {11, 13, 14} and len(flat_handles) >= 2  # flat cannot tell the three apart
