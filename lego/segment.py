@@ -141,7 +141,7 @@ class TreeConfig:
     min_samples: int | None = 5  # HDBSCAN's density smoothing (None = the minimum cluster size)
     cluster_selection_epsilon: float = 0.3  # merge clusters closer than this on the unit sphere
     allow_single_cluster: bool = True
-    max_points: int = 20_000  # parents larger than this cluster a random sample of this size
+    max_points: int = 5_000  # parents larger than this cluster a random sample of this size (bench_tree)
     seed: int = 0
 
     def validate(self) -> None:
