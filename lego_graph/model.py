@@ -715,6 +715,13 @@ class SceneGraph:
             "embedding_dims": dict(self._dims),
         }
 
+    def query(self, q: Any, **options: Any) -> Any:
+        """Answer a text, `Chain` or vector query on this graph: `lego_graph.query.query` (the
+        options are its keywords; imported on call, so the model does not load the query engine)."""
+        from lego_graph.query import query
+
+        return query(self, q, **options)
+
     # -- networkx ----------------------------------------------------------------------------------
     def to_networkx(self):
         """A `networkx.DiGraph`: node attributes are the Node fields (arrays as lists, embeddings as

@@ -37,7 +37,8 @@ The functions take a `SceneGraph` (in memory or checked out of a store) and, opt
 
 Results are `QueryResult` objects holding `Hit`s with their `Step` paths; ``to_json()`` gives the
 machine form printed by ``lego-query --json``. `query` is the entry point taking text (parsed into a
-chain; one object -> flat, several -> beam search), a `Chain`, or precomputed query vectors.
+chain; one object -> flat, several -> beam search), a `Chain`, or precomputed query vectors; it is
+also ``SceneGraph.query(q, **options)``.
 """
 
 from __future__ import annotations
@@ -50,7 +51,7 @@ from typing import Any, Literal
 import numpy as np
 
 from lego_graph.encoders import TextEncoder, encode_texts, resolve_text_encoder
-from lego_graph.errors import DimensionMismatch, LegoGraphError, ParseError, QueryError
+from lego_graph.errors import DimensionMismatch, LegoGraphError, NodeNotFound, ParseError, QueryError
 from lego_graph.index import NodeIndex, normalise_rows
 from lego_graph.model import SceneGraph
 from lego_graph.parsers.base import RELATIONS, Chain, QueryParser, get_parser
@@ -190,14 +191,11 @@ def node_index(graph: SceneGraph, model_id: str | None = None) -> NodeIndex:
 
 def _node_info(graph: SceneGraph, ids: np.ndarray) -> tuple[np.ndarray, list[str | None]]:
     """``(levels [m], labels [m])`` of node ids taken from the graph's columns."""
-    ids = np.asarray(ids, np.int64)
+    try:
+        rows = graph.rows(np.asarray(ids, np.int64))
+    except NodeNotFound as exc:
+        raise QueryError(f"the index does not belong to this graph ({exc}): use the index of the graph's version") from None
     table = graph.table
-    rows = np.searchsorted(table.ids, ids)
-    rows = np.minimum(rows, max(len(table.ids) - 1, 0))
-    if len(ids) and (not len(table.ids) or (table.ids[rows] != ids).any()):
-        missing = ids[table.ids[rows] != ids] if len(table.ids) else ids
-        raise QueryError(f"the index names nodes {missing[:5].tolist()} that are not in the graph: "
-                         f"use the index of this graph's version")
     return table.level[rows], [table.label[r] for r in rows]
 
 

@@ -119,13 +119,6 @@ def test_an_unreachable_llm_falls_back_with_a_warning_line(monkeypatch):
     assert "Warning: LLM query parser" in err and "cannot connect" in err and "using the rules parser" in err
 
 
-def _has_command(name: str) -> bool:
-    import typer.main
-
-    return name in typer.main.get_command(app).commands
-
-
-@pytest.mark.skipif(not _has_command("import"), reason="`lego-query import` is not registered yet")
 def test_queries_on_a_graph_imported_from_json(tmp_path):
     from lego_graph.export import to_json
 

@@ -254,6 +254,19 @@ def test_a_store_like_index_gives_the_same_answers_exact_or_approximate():
         assert [h.node_id for h in query(g, "handle", index=index).results] == [13, 14]
 
 
+def test_an_index_of_another_graph_is_refused():
+    foreign = NodeIndex(np.array([99]), np.ones((1, DIM), np.float32), np.array([1]))  # node 99 is not in the kitchen
+    with pytest.raises(QueryError, match="does not belong to this graph"):
+        flat(kitchen(), np.ones(DIM), index=foreign)
+
+
+def test_the_graph_method_is_the_entry_point():
+    g = kitchen()
+    text = "the handle of the pitcher beside the rolling pin"
+    assert g.query(text).to_json() == query(g, text).to_json()
+    assert g.query("handle", top=1).best.node_id == 13
+
+
 def test_node_index_is_cached_per_graph():
     g = kitchen()
     assert node_index(g) is node_index(g, MODEL)
