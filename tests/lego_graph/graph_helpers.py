@@ -65,3 +65,21 @@ def assert_same_graph(a: SceneGraph, b: SceneGraph) -> None:
     assert {k: dict(v) for k, v in a.edge_attributes.items()} == {k: dict(v) for k, v in b.edge_attributes.items()}
     assert dict(a.attrs) == dict(b.attrs)
     assert dict(a.embedding_dims) == dict(b.embedding_dims)
+
+
+def graph_digest(g: SceneGraph) -> str:
+    """A SHA-256 of everything `assert_same_graph` compares (for checks across processes)."""
+    import hashlib
+    import json
+
+    t = g.table
+    h = hashlib.sha256()
+    for name in ("ids", "level", "parent", "centroid", "radius", "bbox_min", "bbox_max", "n_gaussians",
+                 "member_offsets", "members", "view_offsets", "view_ids", "view_scores", "score"):
+        h.update(np.ascontiguousarray(getattr(t, name)).tobytes())
+    for model, (ids, mat) in sorted(t.embeddings.items()):
+        h.update(model.encode() + np.ascontiguousarray(ids).tobytes() + np.ascontiguousarray(mat).tobytes())
+    h.update(np.ascontiguousarray(g.adjacency()).tobytes())
+    h.update(json.dumps([t.view_names, t.label, t.caption, t.attrs, dict(g.attrs),
+                         sorted([list(k), dict(v)] for k, v in g.edge_attributes.items())]).encode())
+    return h.hexdigest()
