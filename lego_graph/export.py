@@ -28,8 +28,9 @@ field or node; nothing is returned (and so nothing is written) for a bad file.
 
 GraphML holds only scalar attributes: vectors are flattened (``centroid_x`` ...), lists and objects
 (children, best_views, attrs, edge attributes) are JSON-encoded strings, embeddings and members
-base64 strings as above, and absent values (no label) are left out; the graph attribute
-``lego_graph_encoding`` says so in the file.
+base64 strings as above, absent values (no label) are left out, and characters XML 1.0 cannot hold
+(control characters in a label) become U+FFFD; the graph attribute ``lego_graph_encoding`` says so
+in the file.
 """
 
 from __future__ import annotations
@@ -39,6 +40,7 @@ import binascii
 import errno
 import json
 import os
+import re
 import tempfile
 from dataclasses import dataclass, field
 from functools import lru_cache
@@ -59,7 +61,8 @@ FORMAT_VERSION = 1
 EXPORT_FORMATS = ("json", "node-link", "graphml")
 GRAPHML_NOTE = ("lists and objects (children, best_views, attrs, edge attrs) are JSON strings; centroid and bbox "
                 "are flattened to _x/_y/_z; embeddings (embedding:<model>) and members are base64 of little-endian "
-                "float32 / uint32; absent values are omitted")
+                "float32 / uint32; absent values are omitted; characters XML cannot hold are replaced by U+FFFD")
+_XML_INVALID = re.compile("[\x00-\x08\x0b\x0c\x0e-\x1f\ufffe\uffff\ud800-\udfff]")
 
 
 @dataclass
@@ -344,9 +347,11 @@ def to_graphml(graph: SceneGraph, *, with_embeddings: bool = False, with_members
         for name in ("centroid", "bbox_min", "bbox_max"):
             for axis, value in zip("xyz", getattr(node, name).tolist()):
                 data[f"{name}_{axis}"] = value
-        for name in ("label", "caption", "score"):
+        for name in ("label", "caption"):
             if getattr(node, name) is not None:
-                data[name] = getattr(node, name)
+                data[name] = _XML_INVALID.sub("\ufffd", getattr(node, name))
+        if node.score is not None:
+            data["score"] = node.score
         if with_embeddings:
             for model, rows in emb_rows.items():
                 if node.id in rows:
