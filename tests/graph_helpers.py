@@ -1,4 +1,5 @@
-"""A small hand-built scene graph and a full equality check of two graphs, for the lego_graph tests.
+"""A small hand-built scene graph and full equality checks of two graphs, for the lego_graph and
+lego-query tests (importable as `graph_helpers`: pytest puts tests/ on sys.path).
 
 The graph (levels 1 = coarsest; Gaussian ids in brackets)::
 
