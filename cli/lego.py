@@ -21,6 +21,7 @@ from lego_cli import export_cmds; export_cmds.register(app)  # noqa: E402, E702
 from lego_cli import mask_cmds; mask_cmds.register(app)  # noqa: E402, E702
 from lego_cli import synth_cmds; synth_cmds.register(app)  # noqa: E402, E702
 from lego_cli import scene_cmds; scene_cmds.register(app)  # noqa: E402, E702
+from lego_cli import build_cmds; build_cmds.register(app)  # noqa: E402, E702
 
 
 def main() -> None:

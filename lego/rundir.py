@@ -42,6 +42,13 @@ def _jsonable(obj: Any) -> Any:
     return obj
 
 
+def _read_json(path: Path) -> dict:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError):
+        return {}
+
+
 def digest_params(params: Any) -> str:
     """SHA-256 of a parameters object (dataclass, dict, list, scalars) in canonical JSON."""
     return hashlib.sha256(json.dumps(_jsonable(params), sort_keys=True).encode()).hexdigest()
@@ -101,13 +108,8 @@ class RunDir:
         return self.root / stage
 
     def manifest(self, stage: str) -> dict | None:
-        path = self.stage_dir(stage) / "manifest.json"
-        if not path.exists():
-            return None
-        try:
-            return json.loads(path.read_text())
-        except (OSError, json.JSONDecodeError):
-            return None  # a torn manifest means an unfinished stage: it reruns
+        """The finished stage's manifest, or None (never run, interrupted, or torn: it reruns)."""
+        return _read_json(self.stage_dir(stage) / "manifest.json") or None
 
     def run(
         self,
@@ -117,12 +119,15 @@ class RunDir:
         fn: Callable[[Path], list[str] | None],
         *,
         force: bool = False,
+        resume: bool = False,
     ) -> StageRecord:
         """Run ``fn(stage_dir)`` unless a finished manifest with the same digest exists.
 
         `inputs` maps names to digests of what the stage reads (upstream `StageRecord.digest`s,
         `digest_files(...)` of input files). `fn` writes into the stage folder and returns the
         names of the outputs it wrote. Returns the stage's record (``skipped`` when reused).
+        With `resume`, an interrupted run of the same digest keeps its folder (so `fn` can continue
+        from its own checkpoints); otherwise the folder is emptied first.
         """
         digest = hashlib.sha256(
             (digest_params(params) + json.dumps(inputs, sort_keys=True) + __version__).encode()
@@ -133,9 +138,12 @@ class RunDir:
             self.records.append(rec)
             return rec
         folder = self.stage_dir(stage)
-        if folder.exists():
+        pending = folder / "pending.json"
+        keep = resume and old is None and pending.exists() and _read_json(pending).get("digest") == digest
+        if folder.exists() and not keep:
             shutil.rmtree(folder)
-        folder.mkdir(parents=True)
+        folder.mkdir(parents=True, exist_ok=True)
+        pending.write_text(json.dumps({"digest": digest}))
         t0 = time.perf_counter()
         outputs = fn(folder) or []
         rec = StageRecord(stage, digest, params, inputs, list(outputs), time.perf_counter() - t0)
@@ -146,5 +154,6 @@ class RunDir:
             "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         }, indent=1))
         os.replace(tmp, folder / "manifest.json")
+        pending.unlink()
         self.records.append(rec)
         return rec

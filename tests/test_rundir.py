@@ -83,3 +83,21 @@ def test_digests_change_with_content(tmp_path):
     f.write_text("2")
     assert digest_files([tmp_path]) != d1
     assert digest_params({"a": 1, "b": [1, 2]}) == digest_params({"b": [1, 2], "a": 1})
+
+
+def test_resume_keeps_an_interrupted_stage_of_the_same_digest(tmp_path):
+    def broken(folder):
+        (folder / "checkpoint").write_text("half")
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        RunDir(tmp_path / "run").run("s", {"a": 1}, {}, broken, resume=True)
+    seen = []
+    RunDir(tmp_path / "run").run("s", {"a": 1}, {}, lambda f: seen.append((f / "checkpoint").exists()) or [],
+                                 resume=True)
+    assert seen == [True]
+    with pytest.raises(KeyboardInterrupt):
+        RunDir(tmp_path / "run2").run("s", {"a": 1}, {}, broken, resume=True)
+    RunDir(tmp_path / "run2").run("s", {"a": 2}, {}, lambda f: seen.append((f / "checkpoint").exists()) or [],
+                                  resume=True)
+    assert seen == [True, False]

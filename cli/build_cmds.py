@@ -1,0 +1,57 @@
+"""`lego build`: run the whole pipeline on a scene directory and commit the graph to a database."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from lego_cli._common import JsonOpt, QuietOpt, print_json
+
+
+def build(
+    scene_dir: Annotated[Path, typer.Argument(help="Scene directory (transforms.json / COLMAP / lego synth output).")],
+    db: Annotated[Optional[Path], typer.Option("--db", help="Database to commit the graph to (created if absent).")] = None,
+    scene: Annotated[Optional[str], typer.Option("--scene", help="Scene name in the database (default: folder name).")] = None,
+    masks: Annotated[str, typer.Option("--masks", help="files | files:DIR | synthetic | sam-onnx:DIR | classical.")] = "files",
+    encoder: Annotated[str, typer.Option("--encoder", help="clip-onnx:DIR | synthetic.")] = "synthetic",
+    run_dir: Annotated[Optional[Path], typer.Option("--run-dir", help="Stage outputs and manifests (default SCENE_DIR/lego-run).")] = None,
+    gaussians: Annotated[Optional[Path], typer.Option("--gaussians", help="Gaussian PLY to use instead of the scene's own.")] = None,
+    downscale: Annotated[int, typer.Option("--downscale", help="Integer image downscale factor.")] = 1,
+    iterations: Annotated[Optional[int], typer.Option("--iterations", help="Feature-learning iterations (default 10000).")] = None,
+    vocabulary: Annotated[Optional[Path], typer.Option("--vocabulary", help="Text file, one label per line: zero-shot node labels.")] = None,
+    message: Annotated[str, typer.Option("--message", "-m", help="Version message.")] = "",
+    json_out: JsonOpt = False,
+    quiet: QuietOpt = False,
+) -> None:
+    """Build the leveled, language-grounded scene graph of SCENE_DIR (Sec 3.1-3.3) and commit it."""
+    from dataclasses import replace
+
+    from lego.errors import ConfigError
+    from lego.pipeline import BuildOptions, build_scene
+
+    options = BuildOptions(masks=masks, encoder=encoder, downscale=downscale,
+                           gaussians=str(gaussians) if gaussians else None)
+    if iterations is not None:
+        options.features = replace(options.features, iterations=iterations)
+    if vocabulary is not None:
+        try:
+            options.vocabulary = [w.strip() for w in vocabulary.read_text().splitlines() if w.strip()]
+        except OSError as exc:
+            raise ConfigError(f"cannot read vocabulary {vocabulary}: {exc.strerror}") from None
+    result = build_scene(scene_dir, db=db, scene=scene, message=message, options=options, run_dir=run_dir,
+                         quiet=quiet or json_out)
+    if json_out:
+        print_json(result.to_json())
+        return
+    stats = result.graph.stats()
+    typer.echo(f"graph: {stats['n_nodes']} nodes at levels {stats['levels']}, edges {stats['n_edges']}", err=True)
+    if result.version is not None:
+        how = "unchanged, reusing" if result.reused_version else "committed"
+        typer.echo(f"{how} version {result.version.id} of scene {result.version.scene!r} in {db}", err=True)
+    typer.echo(f"run directory: {result.run_dir}", err=True)
+
+
+def register(app: typer.Typer) -> None:
+    app.command("build")(build)

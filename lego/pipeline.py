@@ -1,0 +1,307 @@
+"""The trainer's pipeline: scene directory -> leveled, language-grounded scene graph -> database.
+
+Stages (each writes ``<run>/<stage>/`` with a manifest, see `lego.rundir`; a rerun skips finished
+stages and a changed parameter reruns exactly what depends on it):
+
+1. ``contributions`` — top-K per-pixel contributions of every view (DESIGN.md decision 1);
+2. ``masks`` — per-view `MaskSet`s from the chosen source (files, SAM ONNX, synthetic, classical);
+3. ``levels`` — 3D-consistent structural levels of every mask (Sec 3.1);
+4. ``features`` — the identity feature field f [N, L, d] (Sec 3.2, Supp A.2), resumable;
+5. ``tree`` — top-down recursive HDBSCAN (Sec 3.2);
+6. ``grounding`` — optimal views, crops and language embeddings per segment (Sec 3.3);
+7. ``graph`` — nodes, hier and adj edges (Sec 3.3, Supp A.3), written as the JSON export format,
+   then committed to the database as a new version (unless the scene's latest version was built
+   from the very same run digest, which is then reused).
+
+The Gaussian field comes with the scene (``gaussians.ply`` or the INRIA layout) or from
+``BuildOptions.gaussians``; training an RGB field from images is not part of this pipeline.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from lego.errors import ConfigError, SceneError
+from lego.features import FeatureConfig
+from lego.levels import LevelParams
+from lego.rundir import RunDir, StageRecord, digest_files, digest_params
+from lego.segment import TreeConfig
+
+__all__ = ["BuildOptions", "BuildResult", "build_scene", "load_run"]
+
+
+@dataclass
+class BuildOptions:
+    """Every setting of a build (saved with the version's parameters)."""
+
+    masks: str = "files"  # files | files:DIR | synthetic | sam-onnx:DIR | classical
+    encoder: str = "synthetic"  # synthetic | clip-onnx:DIR
+    gaussians: str | None = None  # a PLY to use instead of the scene's own field
+    downscale: int = 1
+    top_k: int = 16  # contributors kept per pixel
+    levels: LevelParams = field(default_factory=LevelParams)
+    features: FeatureConfig = field(default_factory=FeatureConfig)
+    tree: TreeConfig = field(default_factory=TreeConfig)
+    min_opacity: float = 0.05  # Gaussians below this opacity do not enter clustering
+    tau: int = 3  # optimal views per segment (Sec 3.3)
+    crop_background: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    radius_quantile: float = 0.95
+    adjacency: str = "all-levels"
+    vocabulary: list[str] | None = None  # zero-shot labels for the nodes
+
+
+@dataclass
+class BuildResult:
+    run_dir: Path
+    graph: Any  # lego_graph.SceneGraph
+    version: Any | None  # lego_graph.store.Version, when committed to a database
+    reused_version: bool
+    stages: list[StageRecord]
+
+    def to_json(self) -> dict:
+        return {
+            "run_dir": str(self.run_dir),
+            "version": self.version.to_dict() if self.version is not None else None,
+            "reused_version": self.reused_version,
+            "graph": self.graph.stats(),
+            "stages": [{"stage": s.stage, "skipped": s.skipped, "seconds": round(s.seconds, 3)} for s in self.stages],
+        }
+
+
+def _progress(quiet: bool, text: str) -> None:
+    if not quiet:
+        from rich.console import Console
+
+        Console(stderr=True).print(f"[bold]{text}[/bold]")
+
+
+def _stems(record) -> list[str]:
+    return [Path(p).stem for p in record.image_paths]
+
+
+def _save_list(folder: Path, name: str, arrays: list[np.ndarray]) -> str:
+    np.savez(folder / name, **{f"v{i:04d}": a for i, a in enumerate(arrays)})
+    return name
+
+
+def _load_list(path: Path) -> list[np.ndarray]:
+    with np.load(path, allow_pickle=False) as z:
+        return [z[k] for k in sorted(z.files)]
+
+
+def _gaussians(record, options: BuildOptions):
+    from lego.scene.ply import read_ply
+
+    if options.gaussians is not None:
+        return read_ply(options.gaussians), Path(options.gaussians)
+    if record.gaussians is not None:
+        return record.gaussians, record.gaussians_path
+    if record.gaussians_path is not None:
+        return read_ply(record.gaussians_path), record.gaussians_path
+    raise SceneError(
+        f"{record.root} has no Gaussian field: put gaussians.ply (or point_cloud/iteration_*/point_cloud.ply) "
+        "in the scene directory, or pass --gaussians PLY"
+    )
+
+
+def build_scene(
+    scene_dir: str | Path,
+    *,
+    db: str | Path | None = None,
+    scene: str | None = None,
+    message: str = "",
+    options: BuildOptions | None = None,
+    run_dir: str | Path | None = None,
+    quiet: bool = False,
+) -> BuildResult:
+    """Run every stage on `scene_dir` and (with `db`) commit the graph as a new version of `scene`."""
+    from lego.scene.loaders import load_scene
+
+    options = options or BuildOptions()
+    scene_dir = Path(scene_dir)
+    options.levels.validate()
+    options.features.validate()
+    options.tree.validate()
+    if options.tau < 1:
+        raise ConfigError(f"tau must be >= 1, got {options.tau}")
+    record = load_scene(scene_dir, downscale=options.downscale)
+    gaussians, ply_path = _gaussians(record, options)
+    run = RunDir(run_dir if run_dir is not None else scene_dir / "lego-run")
+    stems = _stems(record)
+    cams = record.cameras
+    geometry = digest_params({
+        "viewmats": cams.viewmats, "Ks": cams.Ks, "sizes": [cams.widths, cams.heights],
+        "ply": digest_files([ply_path]) if ply_path is not None else digest_params(gaussians.means),
+    })
+    images = digest_files([Path(p) for p in record.image_paths])
+
+    # 1. contributions -----------------------------------------------------------------------------
+    def contributions_stage(folder: Path) -> list[str]:
+        from lego.render.rasterize import render_contributions
+
+        out = []
+        for v, c in enumerate(render_contributions(gaussians, cams, top_k=options.top_k, quiet=quiet)):
+            c.save(folder / f"{stems[v]}.npz")
+            out.append(f"{stems[v]}.npz")
+        return out
+
+    _progress(quiet, "contributions")
+    s_contrib = run.run("contributions", {"top_k": options.top_k}, {"geometry": geometry}, contributions_stage)
+
+    def contributions():
+        from lego.render.contributions import Contributions
+
+        return [Contributions.load(run.stage_dir("contributions") / f"{s}.npz") for s in stems]
+
+    # 2. masks -------------------------------------------------------------------------------------
+    def masks_stage(folder: Path) -> list[str]:
+        from lego.masks.sources import masks_for_scene, save_scene_masks
+
+        masksets = masks_for_scene(record, options.masks, quiet=quiet, cache_dir=run.root / "mask-cache")
+        save_scene_masks(record, masksets, folder)
+        return [f"{s}.npz" for s in stems]
+
+    mask_inputs = {"images": images}
+    if record.masks_dir is not None and Path(record.masks_dir).exists():
+        mask_inputs["files"] = digest_files([Path(record.masks_dir)])
+    _progress(quiet, "masks")
+    s_masks = run.run("masks", {"source": options.masks, "downscale": options.downscale}, mask_inputs, masks_stage)
+
+    def masks():
+        from lego.masks.maskset import MaskSet
+
+        return [MaskSet.load(run.stage_dir("masks") / f"{s}.npz") for s in stems]
+
+    # 3. levels ------------------------------------------------------------------------------------
+    def levels_stage(folder: Path) -> list[str]:
+        from lego.levels import assign_levels, save_histogram_png
+
+        ms = masks()
+        result = assign_levels(ms, contributions(), cams, gaussians.means, options.levels, quiet=quiet)
+        _save_list(folder, "levels.npz", result.levels)
+        _save_list(folder, "scales.npz", result.scales)
+        (folder / "levels.json").write_text(json.dumps({"n_levels": result.n_levels}))
+        outputs = ["levels.npz", "scales.npz", "levels.json"]
+        biggest = max(range(len(ms)), key=lambda v: len(ms[v]), default=None)
+        if biggest is not None and len(ms[biggest]):
+            mask = int(np.argmax(result.levels[biggest]))  # a fine mask: its region shows several peaks
+            if result.levels[biggest][mask] > 0:
+                save_histogram_png(result, biggest, mask, folder / "histogram.png")
+                outputs.append("histogram.png")
+        return outputs
+
+    _progress(quiet, "levels")
+    s_levels = run.run("levels", options.levels, {"masks": s_masks.digest, "contributions": s_contrib.digest},
+                       levels_stage)
+    n_levels = json.loads((run.stage_dir("levels") / "levels.json").read_text())["n_levels"]
+    if n_levels == 0:
+        raise SceneError(f"no mask of {scene_dir} survived level assignment: check the masks ({options.masks})")
+
+    # 4. features ----------------------------------------------------------------------------------
+    def features_stage(folder: Path) -> list[str]:
+        from lego.features import train_features
+        from lego.indicator import ViewSupervision
+
+        levels = _load_list(run.stage_dir("levels") / "levels.npz")
+        sup = [ViewSupervision.build(m, lv, n_levels) for m, lv in zip(masks(), levels)]
+        state = train_features(contributions(), sup, len(gaussians), n_levels, options.features,
+                               run_dir=folder, resume=True, quiet=quiet)
+        np.save(folder / "features.npy", state.features.detach().numpy().astype(np.float32))
+        return ["features.npy"]
+
+    _progress(quiet, f"features ({n_levels} levels)")
+    s_features = run.run("features", options.features, {"levels": s_levels.digest}, features_stage, resume=True)
+
+    # 5. tree --------------------------------------------------------------------------------------
+    def tree_stage(folder: Path) -> list[str]:
+        from lego.segment import build_tree, segmentable_gaussians
+
+        feats = np.load(run.stage_dir("features") / "features.npy", allow_pickle=False)
+        include = segmentable_gaussians(gaussians.opacities.numpy(), contributions(), min_opacity=options.min_opacity)
+        tree = build_tree(feats, max_level=n_levels, include=include, config=options.tree, quiet=quiet)
+        tree.save(folder / "tree.npz")
+        return ["tree.npz", "tree.json"]
+
+    _progress(quiet, "tree")
+    s_tree = run.run("tree", {"tree": options.tree, "min_opacity": options.min_opacity},
+                     {"features": s_features.digest}, tree_stage)
+
+    def tree():
+        from lego.segment import SegmentTree
+
+        return SegmentTree.load(run.stage_dir("tree") / "tree.npz")
+
+    # 6. grounding ---------------------------------------------------------------------------------
+    from lego.language.registry import resolve_encoder
+
+    encoder = resolve_encoder(options.encoder, scene_dir=scene_dir)
+
+    def grounding_stage(folder: Path) -> list[str]:
+        from lego.language.grounding import ground_segments
+
+        g = ground_segments(tree(), contributions(), masks(), record.image, encoder, tau=options.tau,
+                            background=options.crop_background, quiet=quiet)
+        g.save(folder / "grounding.npz")
+        return ["grounding.npz"]
+
+    _progress(quiet, "grounding")
+    s_ground = run.run(
+        "grounding", {"encoder": encoder.model_id, "tau": options.tau, "background": options.crop_background},
+        {"tree": s_tree.digest, "masks": s_masks.digest, "images": images}, grounding_stage,
+    )
+
+    # 7. graph -------------------------------------------------------------------------------------
+    def graph_stage(folder: Path) -> list[str]:
+        from lego.graph import build_graph
+        from lego.language.grounding import Grounding
+        from lego_graph.export import to_json, write_atomic
+
+        g = build_graph(tree(), gaussians.means, Grounding.load(folder.parent / "grounding" / "grounding.npz"),
+                        view_names=list(cams.names), radius_quantile=options.radius_quantile,
+                        adjacency=options.adjacency, vocabulary=options.vocabulary,
+                        encoder=encoder if options.vocabulary else None)
+        write_atomic(folder / "graph.json", to_json(g, with_embeddings=True, with_members=True))
+        return ["graph.json"]
+
+    _progress(quiet, "graph")
+    s_graph = run.run("graph", {"radius_quantile": options.radius_quantile, "adjacency": options.adjacency,
+                                "vocabulary": options.vocabulary},
+                      {"grounding": s_ground.digest, "tree": s_tree.digest}, graph_stage)
+    graph = load_run(run.root)
+
+    version, reused = None, False
+    if db is not None:
+        version, reused = _commit(db, scene or scene_dir.name, graph, message, options, s_graph.digest, run.root)
+    return BuildResult(run.root, graph, version, reused, list(run.records))
+
+
+def load_run(run_dir: str | Path):
+    """The scene graph a finished build left in `run_dir` (``graph/graph.json``)."""
+    from lego_graph.export import read_json
+
+    path = Path(run_dir) / "graph" / "graph.json"
+    if not path.exists():
+        raise SceneError(f"{run_dir} holds no finished build (missing {path}); run `lego build` first")
+    return read_json(path).graph
+
+
+def _commit(db, scene: str, graph, message: str, options: BuildOptions, digest: str, run_dir: Path):
+    from lego_graph import store as store_mod
+    from lego_graph.errors import RefNotFound
+
+    params = {"build": asdict(options), "run_digest": digest, "run_dir": str(run_dir)}
+    with store_mod.open(db, create=True) as st:
+        try:
+            latest = st.resolve(f"{scene}@latest")
+        except RefNotFound:
+            latest = None
+        if latest is not None and latest.params.get("run_digest") == digest:
+            return latest, True
+        return st.commit(scene, graph, message or f"lego build ({options.masks}, {options.encoder})", params,
+                         parent=latest.id if latest is not None else None), False
