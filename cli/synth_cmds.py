@@ -40,7 +40,7 @@ def register(app: typer.Typer) -> None:
         from lego.synthetic.io import synthesize
 
         summary = synthesize(out, preset, seed, resolution=resolution, clean=clean, overwrite=overwrite,
-                             quiet=quiet or json_out, backend=backend, contributions=contributions)
+                             quiet=quiet, backend=backend, contributions=contributions)
         if json_out:
             print_json(asdict(summary))
         elif not quiet:

@@ -3,7 +3,8 @@
 One row per chosen view (a far ring view, a near ring view, and the close-up and the detail view
 that show the deepest object largest): the image and its simulated SAM masks by granularity
 (`lego.masks.overlay.draw_overlay`: whole red, part green, subpart blue), then the ground-truth
-node map at every depth (one stable colour per node, white lines between nodes, background dark).
+node map at every depth (one stable colour per node, white lines between nodes, background dark,
+the labels of the largest nodes that begin at that depth written on them).
 Reading a row left to right shows the view dependence the level stage must undo: the same flower
 is a "part" in the far row and a "whole" in the detail row.
 """
@@ -66,6 +67,23 @@ def pick_views(truth: GroundTruth, kinds: Sequence[str], n_views: int = 4) -> li
     return picks[:n_views]
 
 
+def _label_nodes(pil, ids: np.ndarray, depth: int, truth: GroundTruth, scale: int, font, max_labels: int = 6) -> None:
+    """Write the labels of the largest nodes whose own depth is `depth` at their innermost pixel."""
+    from PIL import ImageDraw
+    from scipy.ndimage import distance_transform_edt
+
+    nodes, counts = np.unique(ids[ids >= 0], return_counts=True)
+    keep = [(c, n) for n, c in zip(nodes, counts) if truth.nodes[n].depth == depth and c >= max(30, 0.015 * ids.size)]
+    draw = ImageDraw.Draw(pil)
+    for _, n in sorted(keep, reverse=True)[:max_labels]:
+        inner = distance_transform_edt(np.pad(ids == n, 1))[1:-1, 1:-1]
+        y, x = np.unravel_index(int(np.argmax(inner)), inner.shape)
+        text = truth.nodes[n].label
+        w = draw.textlength(text, font=font)
+        x0 = min(max(2, (x + 0.5) * scale - w / 2), pil.width - w - 2)
+        draw.text((x0, (y + 0.5) * scale - 6), text, fill=(255, 255, 255), font=font, stroke_width=2, stroke_fill=(0, 0, 0))
+
+
 def contact_sheet(path: str | Path, truth: GroundTruth, images: Sequence[np.ndarray], masksets: Sequence[MaskSet],
                   kinds: Sequence[str], n_views: int = 4) -> Path:
     """Write the contact sheet PNG (module docstring) and return its path."""
@@ -73,6 +91,9 @@ def contact_sheet(path: str | Path, truth: GroundTruth, images: Sequence[np.ndar
 
     from lego.masks.overlay import draw_overlay
 
+    from PIL import ImageFont
+
+    font = ImageFont.load_default(size=11)
     colors = node_colors(len(truth))
     rows = []
     for v in pick_views(truth, kinds, n_views):
@@ -83,6 +104,7 @@ def contact_sheet(path: str | Path, truth: GroundTruth, images: Sequence[np.ndar
         for d in range(1, maps.shape[0]):
             pil = Image.fromarray(_level_panel(maps[d], colors))
             pil = pil.resize((pil.width * scale, pil.height * scale), Image.Resampling.NEAREST)
+            _label_nodes(pil, maps[d], d, truth, scale, font)
             draw = ImageDraw.Draw(pil)
             label = f"GT depth {d}" + (f" ({_DEPTH_NAMES[d]})" if d in _DEPTH_NAMES else "")
             draw.rectangle([0, 0, 6 * len(label) + 6, 13], fill=(0, 0, 0))
@@ -97,6 +119,15 @@ def contact_sheet(path: str | Path, truth: GroundTruth, images: Sequence[np.ndar
         rows.append(np.concatenate([np.asarray(header), row], axis=0))
     width = max(r.shape[1] for r in rows)
     rows = [np.pad(r, ((0, 6), (0, width - r.shape[1]), (0, 0)), constant_values=255) for r in rows]
+    title = Image.new("RGB", (width, 40), (255, 255, 255))
+    draw = ImageDraw.Draw(title)
+    meta = truth.meta
+    draw.text((4, 2), f"lego synth {meta.get('preset', '?')} (seed {meta.get('seed', '?')}): {len(truth.view_names)} views, "
+                      f"{truth.n_gaussians} Gaussians, {len(truth)} ground-truth nodes, max depth {truth.max_depth}",
+              fill=(0, 0, 0), font=ImageFont.load_default(size=14))
+    draw.text((4, 22), "each row: the view | simulated SAM masks by granularity (red whole, green part, blue subpart) | "
+                       "ground-truth node maps by tree depth (1 = objects), labelled where a node begins",
+              fill=(60, 60, 60), font=font)
     path = Path(path)
-    Image.fromarray(np.concatenate(rows, axis=0)).save(path)
+    Image.fromarray(np.concatenate([np.asarray(title)] + rows, axis=0)).save(path)
     return path

@@ -61,7 +61,7 @@ class MaskMatch:
     shares: dict[int, float]  # node at the matched depth -> share of the mask's pixels (-1 = background)
 
 
-@dataclass
+@dataclass(eq=False)
 class GroundTruth:
     """Nodes, relations, per-Gaussian node ids and per-view node maps of one synthetic scene."""
 
@@ -159,7 +159,8 @@ class GroundTruth:
 
     def match_mask(self, v: int, mask: np.ndarray) -> MaskMatch:
         """The node (any depth >= 1) whose visible region in view `v` has the highest IoU with
-        `mask` ``[H, W]`` bool, and the pixel shares of the nodes the mask covers at that depth."""
+        `mask` ``[H, W]`` bool, and the pixel shares of the nodes the mask covers at that depth.
+        Ties (a node whose only child has the same region) go to the shallower node."""
         maps = self.view_maps(v)
         if mask.shape != maps.shape[1:]:
             raise SceneError(f"mask is {mask.shape}, view {v} is {maps.shape[1:]}")

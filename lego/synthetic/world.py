@@ -17,12 +17,13 @@ node ids:
 Everything is a pure function of (preset, seed, overrides): one `numpy` generator per object is
 spawned from the seed, so the scene is reproducible bit for bit. Presets:
 
-- ``tabletop`` (the default, CI-sized): one table with 8-9 objects on it (two flowerpots of
+- ``tabletop`` (the default, CI-sized): one table with 9 objects on it (two flowerpots of
   different sizes, a pitcher, two mugs of which one stands on a cardboard box, a rolling pin, a
-  plush bear, a lamp or a teapot), ~30k Gaussians, ~37 views at 128 px.
-- ``room``: a 6 x 5 m room with three tables (each with a tabletop group), chairs beside them, a
-  bicycle, a floor lamp, a bear on a chair, a box on the floor; ~90k Gaussians, ~60 views at 160 px.
-- ``tiny``: a small table with a flowerpot, a pitcher and a mug, for tests (~5k Gaussians).
+  plush bear, a lamp or a teapot), ~27k Gaussians, 38-39 views at 128 px.
+- ``room``: a 6 x 5 m room with three tables (each with a tabletop group), two chairs beside each, a
+  bicycle, a floor lamp, a bear on a chair, a box on the floor; ~60k Gaussians, ~53 views at 160 px.
+- ``tiny``: a small table with a flowerpot, a pitcher and a mug, for tests (~4k Gaussians,
+  13 views at 48 px).
 
 There is no floor or wall: the background is a flat colour and ground-truth id -1.
 """
