@@ -222,20 +222,26 @@ def feature_losses(
     out = {"contrast": zero, "pos": zero, "norm3d": zero, "norm2d": zero}
     if B:
         F = rendered.transpose(0, 1)  # [S, P, d]
-        gram = torch.bmm(F, F.transpose(1, 2)).reshape(S, P * P)  # [S, P*P] F_i . F_j
-        flat = batch.i.long() * P + batch.j.long()  # [B]
-        dot = gram.index_select(1, flat)  # [S, B] (index_select: its backward is an index_add, no sort)
         norm = F.norm(dim=-1)  # [S, P]
-        ni, nj = norm[:, batch.i], norm[:, batch.j]  # [S, B]
-        cos = dot / (ni * nj).clamp_min(1e-12)
+        unit = F / norm.clamp_min(1e-12)[..., None]
+        i, j = batch.i.long(), batch.j.long()
+        # cos of every pair through the P x P Gram of unit features (one matrix product), then the
+        # B pairs by index_select (whose backward is an index_add, not the sort of advanced indexing)
+        cos = torch.bmm(unit, unit.transpose(1, 2)).reshape(S, P * P).index_select(1, i * P + j)  # [S, B]
         same = batch.same.bool()
         weight = batch.weight.to(cos.dtype) if config.reweight else torch.full_like(cos, 1.0 / B)
-        # (1 - 2 I) S(F_i, F_j): -cos for positives, +max(0, cos) for negatives (zero-clamp).
-        signed = torch.where(same, -cos, cos.clamp_min(0.0))
-        out["contrast"] = (weight * signed).sum(dim=1).mean()
+        with torch.no_grad():  # d/dcos of w (1 - 2 I) S(cos): -w if positive, w * [cos > 0] if negative
+            coef = torch.where(same, -weight, weight * (cos > 0))
+        # == sum w (1 - 2 I) S(F_i, F_j), with S = max(0, cos) on negatives (the zero-clamp)
+        out["contrast"] = (coef * cos).sum(dim=1).mean()
         if config.pos_loss:
-            sq = (ni.square() + nj.square() - 2.0 * dot).clamp_min(0.0)  # ||F_i - F_j||^2
-            out["pos"] = (sq * same).sum(dim=1).mean() / B
+            # sum_pos ||F_i - F_j||^2 = sum_i c_i ||F_i||^2 - 2 sum_pos ||F_i|| ||F_j|| cos_ij, where c_i
+            # counts the positive pairs of pixel i: the [S, B] work is one product, not a difference
+            # of gathered vectors
+            pos = same.to(cos.dtype)
+            count = torch.zeros_like(norm).index_add_(1, i, pos).index_add_(1, j, pos)  # [S, P]
+            cross = (pos * norm.index_select(1, i) * norm.index_select(1, j) * cos).sum(dim=1)
+            out["pos"] = (((count * norm.square()).sum(dim=1) - 2.0 * cross) / B).mean()
     if config.normalise:
         if primitive is not None and primitive.numel():
             out["norm3d"] = (1.0 - primitive.norm(dim=-1)).abs().mean()
