@@ -62,7 +62,7 @@ def _sphere(points: np.ndarray) -> tuple[np.ndarray, float]:
 
 def _closeup(centre, radius, fill, fov, boxes, skip, rng, elev_range=(22.0, 45.0)):
     """Eye position for a close-up of a sphere (centre, radius), avoiding the other objects' boxes."""
-    dist = max(radius / (fill * math.tan(math.radians(fov) / 2)), 2.5 * radius, 0.15)
+    dist = max(radius / (fill * math.tan(math.radians(fov) / 2)), 1.5 * radius, 0.15)
     start = rng.uniform(0, 2 * math.pi)
     elev = math.radians(rng.uniform(*elev_range))
     best, best_score = None, None

@@ -140,9 +140,10 @@ class SyntheticEncoder:
         self.text = MiniLMTextEncoder() if text is None else text
 
     @classmethod
-    def from_scene(cls, scene_dir: str | Path, mix: EncoderMix | None = None) -> "SyntheticEncoder":
-        """The encoder of a scene directory written by `lego synth` (reads its ground truth)."""
-        return cls(GroundTruth.load(scene_dir), mix)
+    def from_scene(cls, scene_dir: str | Path, mix: EncoderMix | None = None, downscale: int = 1) -> "SyntheticEncoder":
+        """The encoder of a scene directory written by `lego synth` (reads its ground truth); crops
+        are in the pixels of images loaded with ``load_scene(scene_dir, downscale=downscale)``."""
+        return cls(GroundTruth.load(scene_dir, downscale), mix)
 
     def _full_mask(self, crop: Crop) -> np.ndarray:
         if not isinstance(crop, Crop):

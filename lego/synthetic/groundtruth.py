@@ -73,6 +73,7 @@ class GroundTruth:
     scene_dir: Path | None = None  # where per-view maps are read from (gt/<stem>.npz)
     maps: dict[int, np.ndarray] = field(default_factory=dict)  # view -> [D+1, H, W] int32 (cache)
     meta: dict = field(default_factory=dict)  # preset, seed, map method, camera kinds, ...
+    downscale: int = 1  # maps read from files are subsampled to match images loaded with this factor
     path: np.ndarray = field(init=False, repr=False)  # [n_nodes, D+1] ancestor at each depth
     _areas: dict = field(init=False, repr=False)  # view -> [n_nodes] visible pixels (cache)
 
@@ -130,9 +131,14 @@ class GroundTruth:
             path = self.scene_dir / "gt" / f"{self.view_names[v]}.npz"
             try:
                 with np.load(path, allow_pickle=False) as z:
-                    self.maps[v] = z["maps"].astype(np.int32)
+                    maps = z["maps"].astype(np.int32)
             except (OSError, KeyError, ValueError) as exc:
                 raise SceneError(f"cannot read ground-truth maps {path}: {exc}") from None
+            k = self.downscale
+            if k > 1:  # the pixel nearest each downscaled pixel's centre; sizes floor-divided like Cameras
+                H, W = maps.shape[1] // k, maps.shape[2] // k
+                maps = np.ascontiguousarray(maps[:, k // 2 :: k, k // 2 :: k][:, :H, :W])
+            self.maps[v] = maps
         return self.maps[v]
 
     def view_map(self, v: int, depth: int) -> np.ndarray:
@@ -214,9 +220,12 @@ class GroundTruth:
                                 maps=maps.astype(np.int32))
 
     @classmethod
-    def load(cls, scene_dir: str | Path) -> "GroundTruth":
-        """Read the ground truth of a scene directory written by `lego synth` (maps load lazily)."""
+    def load(cls, scene_dir: str | Path, downscale: int = 1) -> "GroundTruth":
+        """Read the ground truth of a scene directory written by `lego synth` (maps load lazily;
+        `downscale` matches them to images loaded with ``load_scene(..., downscale=k)``)."""
         scene_dir = Path(scene_dir)
+        if isinstance(downscale, bool) or not isinstance(downscale, int) or downscale < 1:
+            raise SceneError(f"downscale must be an int >= 1, got {downscale!r}")
         path = scene_dir / "gt.json"
         try:
             meta = json.loads(path.read_text())
@@ -237,4 +246,4 @@ class GroundTruth:
         known = {"format", "max_depth", "background", "nodes", "relations", "objects", "views", "gaussians_file",
                  "maps_files"}
         return cls(nodes, relations, meta.get("objects", []), ids, list(meta.get("views", [])), scene_dir,
-                   meta={k: v for k, v in meta.items() if k not in known})
+                   meta={k: v for k, v in meta.items() if k not in known}, downscale=downscale)

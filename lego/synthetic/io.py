@@ -131,10 +131,11 @@ def _preset_json(world: World) -> dict:
     return {k: v for k, v in dataclasses.asdict(world.preset).items() if k not in ("name", "description")}
 
 
-def load_ground_truth(scene_dir: str | Path) -> GroundTruth:
+def load_ground_truth(scene_dir: str | Path, downscale: int = 1) -> GroundTruth:
     """The ground truth of a scene written by `lego synth`: nodes and labels, relations, per-Gaussian
-    node ids at every depth (`gaussians_at`), per-view maps (`view_map`, loaded lazily)."""
-    return GroundTruth.load(scene_dir)
+    node ids at every depth (`gaussians_at`), per-view maps (`view_map`, loaded lazily, subsampled
+    to match ``load_scene(scene_dir, downscale=k)``)."""
+    return GroundTruth.load(scene_dir, downscale)
 
 
 def load_masks(scene_dir: str | Path) -> list[MaskSet]:

@@ -58,6 +58,17 @@ def test_ground_truth_reads_back(tiny_scene):
     assert c.shape == (48, 48) and c.top_k == 16
 
 
+def test_ground_truth_matches_downscaled_loads(tiny_scene):
+    from lego.scene.loaders import load_scene
+
+    out, _ = tiny_scene
+    record = load_scene(out, downscale=3)
+    small = load_ground_truth(out, downscale=3)
+    full = load_ground_truth(out).view_maps(1)
+    assert small.view_maps(1).shape[1:] == (record.cameras.size(1)[1], record.cameras.size(1)[0]) == (16, 16)
+    assert np.array_equal(small.view_maps(1), full[:, 1::3, 1::3])
+
+
 def test_contact_sheet_is_written(tiny_scene):
     from PIL import Image
 
