@@ -3,7 +3,10 @@
 For 10k and 100k Gaussians: forward with top-16 contributions (no autograd), forward + backward of
 the RGB image (autograd through means, quats, scales, opacities, SH; checkpointed chunks), and the
 peak memory of each, measured in a fresh subprocess per case (peak RSS growth over the RSS before
-rendering, from ``getrusage`` / ``/proc/self/status``). Also reported: Gaussians in view, tile
+rendering, from ``getrusage`` / ``/proc/self/status``, in a second subprocess that runs with
+``MALLOC_MMAP_THRESHOLD_=65536`` so that freed work tensors go back to the system and the RSS peak
+tracks live memory rather than glibc's retained heap; that setting costs time, so timings come from
+the first subprocess, with the default allocator). Also reported: Gaussians in view, tile
 intersections, and how much of each pixel's weight the top 16 keep.
 
 The scene: Gaussians on the surfaces of a ground plane and five spheres (flattened along the surface
@@ -102,8 +105,9 @@ def worker(n: int, mode: str, repeats: int, chunk: int) -> dict:
             r.image.sum().backward()
         times.append(time.perf_counter() - t0)
         cpu.append(time.process_time() - c0)
-    out["seconds"] = sorted(times[1:])[len(times[1:]) // 2]
-    out["cpu_seconds"] = sorted(cpu[1:])[len(cpu[1:]) // 2]
+    timed = (times[1:] or times, cpu[1:] or cpu)  # repeats = 0: the memory run, one call
+    out["seconds"] = sorted(timed[0])[len(timed[0]) // 2]
+    out["cpu_seconds"] = sorted(timed[1])[len(timed[1]) // 2]
     out["first_call_seconds"] = times[0]
     out["peak_rss_growth_mb"] = max(0, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before) / 1024
     if mode == "forward":
@@ -134,10 +138,14 @@ def main() -> None:
         cases += [(100_000, mode, chunk) for chunk in (2**20, 2**24) for mode in ("forward", "fwd+bwd")]
     rows = []
     for n, mode, chunk in cases:
-        proc = subprocess.run([sys.executable, __file__, "--worker", str(n), mode, str(repeats), str(chunk)],
-                              capture_output=True, text=True, check=True)
-        rows.append(json.loads(proc.stdout.strip().splitlines()[-1]))
-        r = rows[-1]
+        def run(reps: int, env: dict) -> dict:
+            proc = subprocess.run([sys.executable, __file__, "--worker", str(n), mode, str(reps), str(chunk)],
+                                  capture_output=True, text=True, check=True, env=env)
+            return json.loads(proc.stdout.strip().splitlines()[-1])
+
+        r = run(repeats, dict(os.environ))
+        r["peak_rss_growth_mb"] = run(0, {"MALLOC_MMAP_THRESHOLD_": "65536", **os.environ})["peak_rss_growth_mb"]
+        rows.append(r)
         print(f"  done: {n} {mode} chunk={chunk}: {r['seconds']:.3f} s", file=sys.stderr)
 
     print(f"\nrasterize, one {W}x{H} view, torch backend, {rows[0]['threads']} threads, median of {repeats}, "

@@ -18,8 +18,9 @@ does, in three vectorised stages:
    nothing), exactly as the reference CUDA kernel.
 
 Vectorisation: tiles are sorted by list length and processed in groups whose padded work tensor
-``[tiles, 256, segment]`` holds at most ``chunk_elements`` values (the memory knob: peak memory is
-about ten such tensors, ~170 MB at the default 2**22 in float32). Each tile's list is consumed in
+``[tiles, 256, segment]`` holds at most ``chunk_elements`` values (the memory knob; at least one
+tile-segment). Peak memory is about ten such tensors (~170 MB at the default 2**22 in float32) plus
+O(N) per-Gaussian tensors; `bench/bench_render.py` measures it. Each tile's list is consumed in
 depth segments of ``segment`` Gaussians carrying the transmittance; a tile leaves its group as soon
 as all its pixels have stopped (the vectorised form of the kernel's early exit). The Gaussian
 quadratic form is evaluated as one batched matrix product: with tile-local pixel coordinates
@@ -33,7 +34,9 @@ here); transmittance for the background is ``1 - sum_i w_i`` (equal to the produ
 Autograd: everything returned except the top-K ids/weights is differentiable in means, quats,
 scales, opacities and colours/SH. When gradients are needed each (group, segment) step runs under
 `torch.utils.checkpoint`, so the backward pass recomputes it instead of storing every work tensor:
-memory stays bounded by ``chunk_elements`` at the cost of a second forward per step.
+the work memory stays bounded by ``chunk_elements`` (what autograd keeps beyond it is O(N + number of
+tile intersections): the projection, the SH colours, the per-step gather indices), at the cost of a
+second forward per step.
 """
 
 from __future__ import annotations

@@ -184,9 +184,13 @@ def _read_images_txt(path: Path) -> list[ColmapImage]:
 def _read_points_txt(path: Path) -> PointCloud:
     xyz, rgb = [], []
     for lineno, w in _text_rows(path):
-        if w:
-            _parse_text(path, lineno, lambda: (xyz.append([float(v) for v in w[1:4]]),
-                                               rgb.append([int(v) / 255.0 for v in w[4:7]])))
+        if not w:
+            continue
+        if len(w) < 8:
+            raise SceneError(f"{path} line {lineno}: expected 'POINT3D_ID X Y Z R G B ERROR TRACK[]'")
+        p, c = _parse_text(path, lineno, lambda: ([float(v) for v in w[1:4]], [int(v) / 255.0 for v in w[4:7]]))
+        xyz.append(p)
+        rgb.append(c)
     return PointCloud(xyz=np.asarray(xyz, dtype=np.float32).reshape(-1, 3),
                       rgb=np.asarray(rgb, dtype=np.float32).reshape(-1, 3))
 

@@ -29,12 +29,12 @@ import torch
 from lego.errors import SceneError
 from lego.scene.cameras import opengl_c2w_to_viewmat
 from lego.scene.frames import FrameSpec, ParsedScene
+from lego.scene.undistort import DISTORTION_KEYS
 
 __all__ = ["parse_transforms", "IMAGE_SUFFIXES"]
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".PNG", ".JPG", ".JPEG")
 _INTRINSIC_KEYS = ("fl_x", "fl_y", "cx", "cy", "camera_angle_x", "camera_angle_y")
-_DISTORTION = ("k1", "k2", "p1", "p2", "k3")  # lego.scene.undistort.DISTORTION_KEYS
 _PINHOLE_MODELS = {"PINHOLE", "SIMPLE_PINHOLE", "OPENCV", "SIMPLE_RADIAL", "RADIAL"}
 
 
@@ -103,7 +103,7 @@ def parse_transforms(path: Path) -> ParsedScene:
                 raise SceneError(f"{where}: image size w={size[0]} h={size[1]} must be positive")
         if "k4" in merged and _number(merged["k4"], "k4", where) != 0.0:
             raise SceneError(f"{where}: k4 (fisheye/rational distortion) is not supported")
-        coeffs = np.array([_number(merged.get(k, 0.0), k, where) for k in _DISTORTION])
+        coeffs = np.array([_number(merged.get(k, 0.0), k, where) for k in DISTORTION_KEYS])
         depth = frame.get("depth_file_path")
         frames.append(FrameSpec(
             label=frame["file_path"], candidates=_candidates(root, frame["file_path"]), viewmat=_pose(frame, where),
