@@ -13,8 +13,10 @@ were measured with ``bench/bench_index.py`` on 2 CPU cores (figures in its docst
   100k. ``nprobe`` is *calibrated* at build time: the smallest power of two whose recall@10 against
   exact search reaches ``target_recall`` on queries made from the indexed vectors themselves (each a
   sampled vector plus noise of norm 1, cosine ~0.7 to it). On clustered, CLIP-like embeddings that is
-  1-4 lists; on structureless uniform vectors it grows until the recall is met (slower, but never
-  silently wrong).
+  1-2 lists. When more than 1/8 of the lists would be needed (structureless vectors: uniform on the
+  sphere need all of them), the index falls back to exact search, which is then both faster (BLAS
+  beats scanning inverted lists; measured 6 ms vs 46 ms per query at 100k) and exact: never
+  silently wrong, never slower than exact.
 - Search can be restricted to some levels. A level set holding at most `exact_threshold` vectors
   is searched exactly over its rows (a sub-index built once per level set); a larger one searches
   the IVF with a bitmap selector and ``nprobe`` scaled by ``n / n_selected``.
@@ -44,6 +46,7 @@ __all__ = ["IndexParams", "NodeIndex", "normalise_rows"]
 
 _CALIBRATION_QUERIES = 256
 _CALIBRATION_K = 10
+_MAX_SCAN = 8  # IVF is kept only if the calibrated nprobe scans at most 1/8 of the lists
 
 
 def normalise_rows(x: np.ndarray) -> np.ndarray:
@@ -130,7 +133,10 @@ class NodeIndex:
             self._faiss = self._ivf(self._centroids, self._assign)
             if _state is None and not params.nprobe:
                 self.nprobe = self._calibrate()
-            self._faiss.nprobe = self.nprobe
+            if self.nprobe:
+                self._faiss.nprobe = self.nprobe
+            else:  # no cluster structure to exploit: exact search is faster than scanning most lists
+                self.kind, self._faiss, self._centroids, self._assign = "flat", None, None, None
         self._by_levels: dict[tuple[int, ...], _Restricted] = {}
         self._order = np.argsort(ids, kind="stable")
 
@@ -180,7 +186,9 @@ class NodeIndex:
         return ivf
 
     def _calibrate(self) -> int:
-        """The smallest power-of-two nprobe whose recall@10 on perturbed indexed vectors reaches the target."""
+        """The smallest nprobe (a power of two, or the limit) whose recall@10 on perturbed indexed vectors reaches the
+        target, or 0 when more than 1/`_MAX_SCAN` of the lists would be needed (an index of fewer
+        than `_MAX_SCAN` lists, too small for speed to matter, may use all of them)."""
         n, nlist = len(self.ids), len(self._centroids)
         rng = np.random.default_rng(self.params.seed + 1)
         rows = rng.choice(n, min(n, _CALIBRATION_QUERIES), replace=False)
@@ -188,14 +196,13 @@ class NodeIndex:
         q = normalise_rows(self.vectors[rows] + noise)
         k = min(_CALIBRATION_K, n)
         _, truth = faiss.knn(q, self.vectors, k, metric=faiss.METRIC_INNER_PRODUCT)
-        nprobe = 1
-        while nprobe < nlist:
+        limit = nlist // _MAX_SCAN if nlist >= _MAX_SCAN else nlist
+        for nprobe in sorted({1 << b for b in range(limit.bit_length()) if 1 << b < limit} | {limit}):
             self._index.nprobe = nprobe
             _, found = self._index.search(q, k)
             if _recall(found, truth) >= self.params.target_recall:
-                break
-            nprobe *= 2
-        return min(nprobe, nlist)
+                return nprobe
+        return 0
 
     def __len__(self) -> int:
         return len(self.ids)

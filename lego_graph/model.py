@@ -300,7 +300,8 @@ def _check_columns(t: NodeTable) -> None:
         raise GraphValidationError(f"node {int(t.ids[bad[0]])}: n_gaussians = {int(t.n_gaussians[bad[0]])} but "
                                    f"{int(counts[bad[0]])} member ids are given")
     if len(t.members) > 1:
-        step = np.diff(t.members.astype(np.int64)) <= 0
+        members = np.asarray(t.members)
+        step = members[1:] <= members[:-1]
         step[t.member_offsets[1:-1][(t.member_offsets[1:-1] > 0) & (t.member_offsets[1:-1] < len(t.members))] - 1] = False
         if step.any():
             r = int(np.searchsorted(t.member_offsets, np.argmax(step), side="right") - 1)
@@ -495,9 +496,12 @@ class SceneGraph:
     def _rows(self, node_ids, check: bool = True) -> np.ndarray:
         ids = self._t.ids
         q = np.asarray(node_ids, dtype=np.int64)
-        pos = np.searchsorted(ids, q)
-        pos = np.minimum(pos, max(len(ids) - 1, 0))
-        ok = (ids[pos] == q) if len(ids) else np.zeros(q.shape, bool)
+        if len(ids) and ids[0] == 0 and ids[-1] == len(ids) - 1:  # ids 0..n-1 (ascending, unique): rows = ids
+            ok = (q >= 0) & (q < len(ids))
+            pos = np.where(ok, q, 0)
+        else:
+            pos = np.minimum(np.searchsorted(ids, q), max(len(ids) - 1, 0))
+            ok = (ids[pos] == q) if len(ids) else np.zeros(q.shape, bool)
         if check and not ok.all():
             bad = q[~ok].reshape(-1)[0]
             raise NodeNotFound(f"node {int(bad)} is not in the graph ({len(ids)} nodes)")

@@ -95,10 +95,13 @@ def test_ivf_above_the_threshold_reaches_the_target_recall(clustered, ivf):
     assert np.allclose(found_scores[agree], truth_scores[agree], atol=1e-5)  # IVF-Flat scores are exact
 
 
-def test_uniform_vectors_need_more_lists_than_clustered_ones(clustered, ivf):
-    _, _, levels = clustered
+def test_structureless_vectors_fall_back_to_exact_search(clustered, ivf):
+    _, q, levels = clustered
     u = uniform_vectors(N, 32, seed=3)
-    assert NodeIndex(np.arange(N), u, levels, ivf.params).nprobe > ivf.nprobe
+    index = NodeIndex(np.arange(N), u, levels, ivf.params)  # needs more than 1/8 of the lists: exact instead
+    assert index.kind == "flat" and index.nprobe == 0 and ivf.nprobe * 8 <= 64
+    assert np.array_equal(index.search(q, 10)[0], NodeIndex(np.arange(N), u, levels).search(q, 10)[0])
+    assert NodeIndex.from_bytes(index.to_bytes(), u).kind == "flat"
 
 
 def test_explicit_ivf_parameters(clustered):

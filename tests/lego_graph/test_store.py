@@ -279,7 +279,7 @@ def test_the_stored_index_loads_without_rebuilding(db):
 
 def test_an_ivf_index_is_built_at_commit_and_stored(db):
     g = random_graph(400, 4, dim=16, seed=2)
-    v = db.commit("s", g, index_params=IndexParams(exact_threshold=100))
+    v = db.commit("s", g, index_params=IndexParams(exact_threshold=100, nprobe=2))
     index = db.index(v.id)
     assert index.kind == "ivf" and index.params.exact_threshold == 100
     ids, mat = g.embedding_matrix("synthetic-clip")
@@ -292,7 +292,7 @@ def test_an_ivf_index_is_built_at_commit_and_stored(db):
 ])
 def test_a_missing_or_corrupt_index_is_rebuilt_with_a_warning(db, damage, problem):
     g = random_graph(400, 4, dim=16, seed=2)
-    v = db.commit("s", g, index_params=IndexParams(exact_threshold=100))
+    v = db.commit("s", g, index_params=IndexParams(exact_threshold=100, nprobe=2))
     expected = db.index(v.id).search(g.embedding_matrix("synthetic-clip")[1][:5], 3)[0]
     with db._write():
         db.conn.execute(damage)
