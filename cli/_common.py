@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import json
 import sys
-from typing import Annotated, Any
+from typing import Annotated, Any, Callable
 
 import typer
 from typer.core import TyperGroup
@@ -19,7 +19,7 @@ from typer.core import TyperGroup
 from lego.errors import LegoError
 from lego_graph.errors import LegoGraphError
 
-__all__ = ["ErrorHandlingGroup", "new_app", "fail", "print_json", "err_console", "JsonOpt", "QuietOpt"]
+__all__ = ["ErrorHandlingGroup", "new_app", "default_command", "fail", "print_json", "err_console", "JsonOpt", "QuietOpt"]
 
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print machine-readable JSON on stdout.")]
 QuietOpt = Annotated[bool, typer.Option("--quiet", "-q", help="No progress output.")]
@@ -54,6 +54,20 @@ def new_app(help: str) -> typer.Typer:
         cls=ErrorHandlingGroup, help=help, no_args_is_help=True, add_completion=False,
         pretty_exceptions_enable=False, rich_markup_mode=None,
     )
+
+
+def default_command(app: typer.Typer, command: str, accepts: Callable[[str], bool]) -> None:
+    """Let ``APP ARG ...`` mean ``APP COMMAND ARG ...`` when ARG is no command name and `accepts` it
+    (e.g. an existing file); anything else still gets click's "No such command"."""
+    base = app.info.cls or ErrorHandlingGroup
+
+    class DefaultCommandGroup(base):
+        def resolve_command(self, ctx, args):
+            if args and args[0] not in self.commands and command in self.commands and accepts(args[0]):
+                return command, self.commands[command], list(args)
+            return super().resolve_command(ctx, args)
+
+    app.info.cls = DefaultCommandGroup
 
 
 def print_json(obj: Any) -> None:

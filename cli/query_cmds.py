@@ -6,8 +6,8 @@ unknown version, encoder unavailable, dimension mismatch, empty query) is a `Leg
 the app prints as ``Error: ...`` with exit code 2.
 
 The shorthand: when the first argument of `lego-query` is not a command name but an existing file,
-it is read as ``query FILE ...`` (a click-level default command, installed by `register` on the
-app's group class). A name that is neither a command nor a file still gets click's "No such command".
+it is read as ``query FILE ...`` (`lego_cli._common.default_command`). A name that is neither a
+command nor a file still gets click's "No such command".
 """
 
 from __future__ import annotations
@@ -19,9 +19,8 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
-from typer.core import TyperGroup
 
-from lego_cli._common import JsonOpt, err_console, print_json
+from lego_cli._common import JsonOpt, default_command, err_console, print_json
 
 __all__ = ["register", "parse_levels"]
 
@@ -49,18 +48,6 @@ def _warnings_as_lines() -> Iterator[None]:
         finally:
             for w in caught:
                 typer.echo(f"Warning: {w.message}", err=True)
-
-
-def _shorthand_group(base: type) -> type:
-    class QueryShorthandGroup(base):
-        """``lego-query DB TEXT ...`` = ``lego-query query DB TEXT ...`` when DB is an existing file."""
-
-        def resolve_command(self, ctx, args):
-            if args and args[0] not in self.commands and "query" in self.commands and Path(args[0]).is_file():
-                return "query", self.commands["query"], list(args)
-            return super().resolve_command(ctx, args)
-
-    return QueryShorthandGroup
 
 
 def _format_path(hit) -> str:
@@ -162,4 +149,4 @@ def register(app: typer.Typer) -> None:
         else:
             err_console().print(str(chain), markup=False, highlight=False)
 
-    app.info.cls = _shorthand_group(app.info.cls or TyperGroup)
+    default_command(app, "query", lambda arg: Path(arg).is_file())

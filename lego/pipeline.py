@@ -237,6 +237,12 @@ def build_scene(
 
         return SegmentTree.load(run.stage_dir("tree") / "tree.npz")
 
+    if len(tree()) < 2:
+        raise SceneError(
+            f"the segmentation of {scene_dir} found no segments below the whole scene (features trained for "
+            f"{options.features.iterations} iterations): train longer (--iterations) or check the masks"
+        )
+
     # 6. grounding ---------------------------------------------------------------------------------
     from lego.language.registry import resolve_encoder
 

@@ -1,0 +1,52 @@
+"""`lego demo`: synthesise the default scene, build and commit its graph, answer example queries."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from lego_cli._common import JsonOpt, QuietOpt, print_json
+
+
+def demo(
+    out: Annotated[Path, typer.Option("--out", help="Folder for the scene, run, database and pictures.")] = Path("demo-out"),
+    preset: Annotated[str, typer.Option("--preset", help="Synthetic preset: tabletop | room | tiny.")] = "tabletop",
+    seed: Annotated[int, typer.Option("--seed", help="Scene seed.")] = 0,
+    resolution: Annotated[Optional[int], typer.Option("--resolution", help="Image size (default: the preset's).")] = None,
+    iterations: Annotated[Optional[int], typer.Option("--iterations", help="Feature-learning iterations.")] = None,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing --out folder's scene.")] = False,
+    json_out: JsonOpt = False,
+    quiet: QuietOpt = False,
+) -> None:
+    """Run the whole system on the embedded synthetic default and show what it answers."""
+    from lego.demo import run_demo
+
+    result = run_demo(out, preset=preset, seed=seed, resolution=resolution, iterations=iterations,
+                      overwrite=overwrite, quiet=quiet or json_out)
+    if json_out:
+        print_json(result.to_json())
+        return
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title="Queries on the demo scene", show_lines=False)
+    for col in ("query", "mode", "answer (level)", "score", "ground truth (IoU)", "ok"):
+        table.add_column(col)
+    for a in result.answers:
+        if a.get("nodes") is None:
+            table.add_row(a["query"], a["mode"], "-", "-", "-", "no")
+            continue
+        gt = a["ground_truth"]
+        table.add_row(a["query"], a["mode"], f"{a['nodes']} ({a['level']})", f"{a['score']:.3f}",
+                      f"{gt['label']} ({gt['iou']:.2f})", "yes" if gt["iou"] >= 0.5 else "no")
+    console = Console()
+    console.print(table)
+    console.print(f"pictures: {', '.join(result.pictures)}")
+    console.print(f"wall time: {result.seconds['total']:.0f} s ({', '.join(f'{k} {v:.0f} s' for k, v in result.seconds.items() if k != 'total')})")
+    console.print(f'next: lego-query {result.db} "the handle of the mug"')
+
+
+def register(app: typer.Typer) -> None:
+    app.command("demo")(demo)

@@ -1,0 +1,152 @@
+"""`lego demo`: the whole system on the embedded default, in one command.
+
+Synthesise the default synthetic scene (`lego.synthetic`, tabletop preset), build its scene graph
+with the full pipeline (`lego.pipeline`), commit it to ``OUT/scene.db``, answer example queries —
+single phrases with the flat protocol of Supp B and compound instructions with Chain-of-Retrieval —
+and say for each whether the answer is the ground-truth node. Pictures: per-level segment renders
+(``segments.png``) and each query's answer highlighted in its best view (``query_<i>.png``).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = ["DemoResult", "run_demo", "highlight_node"]
+
+# Single phrases whose label several parts share (flat retrieval must pick among them) and one
+# unique object; compound queries come from the ground truth (lego.eval.queries).
+_FLAT_PHRASES = ("handle", "petal", "mug")
+
+
+@dataclass
+class DemoResult:
+    out: Path
+    db: Path
+    seconds: dict[str, float]
+    answers: list[dict[str, Any]] = field(default_factory=list)
+    pictures: list[str] = field(default_factory=list)
+
+    def to_json(self) -> dict[str, Any]:
+        return {"out": str(self.out), "db": str(self.db), "seconds": self.seconds, "answers": self.answers,
+                "pictures": self.pictures}
+
+
+def highlight_node(image: np.ndarray, contrib, members: np.ndarray, colour=(1.0, 0.2, 0.1)) -> np.ndarray:
+    """``[H, W, 3]``: `image` with the pixels whose heaviest contributor is one of `members` tinted."""
+    ids = contrib.ids[..., 0].numpy()
+    inside = np.isin(ids, members) & (ids >= 0)
+    out = image.copy()
+    out[inside] = 0.45 * out[inside] + 0.55 * np.asarray(colour, np.float32)
+    edge = inside ^ _erode(inside)
+    out[edge] = colour
+    return out
+
+
+def _erode(mask: np.ndarray) -> np.ndarray:
+    m = mask.copy()
+    m[1:] &= mask[:-1]
+    m[:-1] &= mask[1:]
+    m[:, 1:] &= mask[:, :-1]
+    m[:, :-1] &= mask[:, 1:]
+    return m
+
+
+def _ground_truth_match(truth, members: np.ndarray, universe: np.ndarray) -> tuple[int, float]:
+    """The ground-truth node (any depth) whose Gaussians have the highest IoU with `members`,
+    counted over `universe` (the Gaussians the segmentation kept)."""
+    inside = np.isin(universe, members)
+    n_pred = int(inside.sum())
+    best, best_iou = -1, 0.0
+    for depth in range(1, truth.max_depth + 1):
+        ids = truth.gaussian_ids[universe, depth]
+        fg = ids >= 0
+        size = np.bincount(ids[fg], minlength=len(truth.nodes))
+        inter = np.bincount(ids[fg & inside], minlength=len(truth.nodes))
+        iou = inter / np.maximum(n_pred + size - inter, 1)
+        iou[[n.id for n in truth.nodes if n.depth != depth]] = 0.0  # deeper maps repeat shallow leaves
+        node = int(np.argmax(iou))
+        if iou[node] > best_iou:
+            best, best_iou = node, float(iou[node])
+    return best, best_iou
+
+
+def run_demo(out: str | Path = "demo-out", *, preset: str = "tabletop", seed: int = 0,
+             resolution: int | None = None, iterations: int | None = None, n_compound: int = 4,
+             overwrite: bool = False, quiet: bool = False) -> DemoResult:
+    """Synthesise, build, commit and query the default scene (see the module docstring)."""
+    from PIL import Image
+
+    from lego.eval.queries import generate_queries
+    from lego.pipeline import BuildOptions, build_scene
+    from lego.render.contributions import Contributions
+    from lego.scene.loaders import load_scene
+    from lego.segment import SegmentTree
+    from lego.synthetic import load_ground_truth, synthesize
+    from lego.viz import save_segment_renders
+    from lego_graph import query as q
+    from lego_graph.encoders import resolve_text_encoder
+
+    out = Path(out)
+    seconds: dict[str, float] = {}
+    t0 = time.perf_counter()
+    synthesize(out / "scene", preset, seed, resolution=resolution, overwrite=overwrite, quiet=quiet)
+    seconds["synth"] = time.perf_counter() - t0
+
+    options = BuildOptions(masks="synthetic", encoder="synthetic")
+    if iterations is not None:
+        options.features = replace(options.features, iterations=iterations)
+    t1 = time.perf_counter()
+    db = out / "scene.db"
+    built = build_scene(out / "scene", db=db, scene=f"{preset}-{seed}", message="lego demo", options=options,
+                        run_dir=out / "run", quiet=quiet)
+    seconds["build"] = time.perf_counter() - t1
+
+    t2 = time.perf_counter()
+    graph, truth = built.graph, load_ground_truth(out / "scene")
+    model = q.default_model(graph)
+    encoder = resolve_text_encoder(model)
+    universe = np.unique(np.concatenate([n.members for n in graph.at_level(1)]))
+    record = load_scene(out / "scene")
+    stems = [Path(p).stem for p in record.image_paths]
+    result = DemoResult(out, db, seconds)
+    compound = [g.text for g in generate_queries(truth) if len(g.objects) == 3][:n_compound]
+    for i, text in enumerate([*_FLAT_PHRASES, *compound]):
+        res = q.query(graph, text, encoder=encoder, model_id=model)
+        if not res.results:
+            result.answers.append({"query": text, "mode": res.mode, "answer": None})
+            continue
+        hits = res.results if res.mode == "flat" else res.results[:1]
+        members = np.concatenate([graph.node(h.node_id).members for h in hits])
+        gt_node, iou = _ground_truth_match(truth, members, universe)
+        best = graph.node(res.best.node_id)
+        answer = {
+            "query": text, "mode": res.mode, "nodes": [h.node_id for h in hits], "level": best.level,
+            "score": round(res.best.score, 4),
+            "path": [{"object": s.object, "node": s.node_id, "score": round(s.score, 4)} for s in res.best.path],
+            "ground_truth": {"node": gt_node, "label": truth.nodes[gt_node].label if gt_node >= 0 else None,
+                             "iou": round(iou, 3)},
+        }
+        if best.best_views:
+            v = best.best_views[0].view
+            contrib = Contributions.load(out / "run" / "contributions" / f"{stems[v]}.npz")
+            img = record.image(v)
+            pic = out / f"query_{i}.png"
+            Image.fromarray((highlight_node(img, contrib, members) * 255).astype(np.uint8)).save(pic)
+            answer["picture"] = str(pic)
+            result.pictures.append(str(pic))
+        result.answers.append(answer)
+
+    tree = SegmentTree.load(out / "run" / "tree" / "tree.npz")
+    views = list(range(0, len(stems), max(1, len(stems) // 4)))[:4]
+    contribs = [Contributions.load(out / "run" / "contributions" / f"{stems[v]}.npz") for v in views]
+    images = [record.image(v) for v in views]
+    seg = save_segment_renders(out / "segments.png", tree, contribs, images=images)
+    result.pictures.insert(0, str(seg))
+    seconds["queries"] = time.perf_counter() - t2
+    seconds["total"] = time.perf_counter() - t0
+    return result
