@@ -21,9 +21,14 @@ until level L. Where the paper is silent (choices measured by ``bench/bench_tree
   children of a node partition it and every level is a partition of the clustered Gaussians (which
   the graph stage and the per-level metrics want). HDBSCAN labels boundary Gaussians, whose rendered
   features blend two entities, as noise more often than a segment would lose them.
-- **A node that does not split** (fewer than two clusters, or too small to hold two) gets no
-  children: it is a leaf, and `SegmentTree.labels` reports it at every deeper level (recursion
-  "until level L or no split").
+- **A node that does not split** (fewer than two clusters, or too small to hold two) at level k
+  gets a single copy child (same Gaussians) at level k, so that it is tried again on f_{k+1}:
+  the level stage grades levels per local region, so an object whose parts are graded at level 3
+  shows no split on f_2 but a clean one on f_3. Copy chains that never reach a split are removed at
+  the end, so a node that splits at no deeper level is a leaf, and `SegmentTree.labels` reports it
+  at every deeper level. ``carry_unsplit=False`` is the literal "until no split": the first level
+  without a split ends the branch (measured in the issue note: the copies raise the per-level mIoU
+  of the deeper levels).
 - **Minimum cluster size** is relative to the parent (``min_cluster_fraction`` of the clustered
   points) with an absolute floor (``min_cluster_size``); ``allow_single_cluster`` lets HDBSCAN answer
   "one cluster" for a node without parts instead of cutting a blob into density fragments, and
@@ -138,10 +143,11 @@ class TreeConfig:
 
     min_cluster_fraction: float = 0.02  # minimum cluster size, relative to the clustered parent
     min_cluster_size: int = 10  # absolute floor of the minimum cluster size
-    min_samples: int | None = 5  # HDBSCAN's density smoothing (None = the minimum cluster size)
+    min_samples: int | None = 25  # HDBSCAN's density smoothing (None = the minimum cluster size)
     cluster_selection_epsilon: float = 0.3  # merge clusters closer than this on the unit sphere
     allow_single_cluster: bool = True
     max_points: int = 5_000  # parents larger than this cluster a random sample of this size (bench_tree)
+    carry_unsplit: bool = True  # an unsplit node is tried again one level deeper (module docstring)
     seed: int = 0
 
     def validate(self) -> None:
@@ -255,6 +261,7 @@ def build_tree(
 
     rng = np.random.default_rng(config.seed)
     nodes = [SegmentNode(0, 0, None, np.arange(N, dtype=np.int64))]
+    copies = set()  # ids of single copy children (carry_unsplit)
     frontier = [(0, np.flatnonzero(include).astype(np.int64))]
     progress = Progress(TextColumn("tree level {task.fields[level]}"), BarColumn(), MofNCompleteColumn(),
                         console=Console(stderr=True), disable=quiet)
@@ -271,6 +278,24 @@ def build_tree(
                         child = members[labels == c]
                         nodes.append(SegmentNode(len(nodes), level, parent, child))
                         following.append((len(nodes) - 1, child))
+                elif config.carry_unsplit and members.size and level < max_level:
+                    nodes.append(SegmentNode(len(nodes), level, parent, members))
+                    copies.add(len(nodes) - 1)
+                    following.append((len(nodes) - 1, members))
                 progress.advance(task)
             frontier = following
-    return SegmentTree(nodes, N)
+    return SegmentTree(_drop_barren_copies(nodes, copies), N)
+
+
+def _drop_barren_copies(nodes: list[SegmentNode], copies: set[int]) -> list[SegmentNode]:
+    """Remove the copy children below which no node splits, renumbering the rest (order kept)."""
+    n_children = np.zeros(len(nodes), dtype=np.int64)
+    for node in nodes[1:]:
+        n_children[node.parent] += 1
+    split_below = n_children >= 2  # the node itself, or a descendant, splits
+    for node in reversed(nodes[1:]):
+        split_below[node.parent] |= split_below[node.id]
+    keep = [n.id not in copies or bool(split_below[n.id]) for n in nodes]
+    new_id = np.cumsum(keep) - 1
+    return [SegmentNode(int(new_id[n.id]), n.level, None if n.parent is None else int(new_id[n.parent]), n.gaussians)
+            for n in nodes if keep[n.id]]

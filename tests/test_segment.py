@@ -158,3 +158,18 @@ def test_segmentable_gaussians_are_shown_somewhere_and_opaque():
     assert segmentable_gaussians(opacities, [a, b], min_pixels=2).tolist() == [True, False, False, False, False]
     with pytest.raises(ConfigError, match="Gaussian 3"):
         segmentable_gaussians(opacities[:3], [a])
+
+
+def test_an_unsplit_node_is_tried_again_one_level_deeper():
+    rng = np.random.default_rng(10)
+    f, obj, part = hierarchical_features(rng)
+    # level 2 carries no split (it repeats level 1), level 3 holds the parts
+    f = np.stack([f[:, 0], f[:, 0] + 0.01 * rng.normal(size=f[:, 0].shape), f[:, 1]], axis=1).astype(np.float32)
+    tree = build_tree(f, quiet=True)
+    _check_nested(tree, np.ones(len(obj), bool))
+    assert len(tree.at_level(2)) == 3  # one copy child per object ...
+    for node in tree.at_level(2):
+        assert np.array_equal(node.gaussians, tree.nodes[node.parent].gaussians)
+    assert _same_partition(tree.labels(3), part)  # ... which splits into the parts at level 3
+    literal = build_tree(f, config=TreeConfig(carry_unsplit=False), quiet=True)
+    assert literal.depth == 1 and _same_partition(literal.labels(3), obj)
