@@ -8,7 +8,9 @@ of the paper), so a rig has (in this order, which is also the order of the view 
   fills the image, its elevation and its number of views); near rings look at a point shifted
   towards the camera so that their views show different objects;
 - one ``close-up`` per object (but those of the templates in `closeup_skip`): its bounding sphere
-  fills `closeup_fill` of the half image;
+  fills `closeup_fill` of the half image; objects with ``DEEP_LEVELS`` or more levels (flowerpot,
+  bear) get a second one from another azimuth, 1.25 times closer, since they are the ones whose
+  SAM granularity can shift;
 - one ``detail`` view per object with three or more levels, aimed at its part with the deepest
   subtree (the bouquet, the bear's head, ...) which fills `detail_fill` of the half image.
 
@@ -30,6 +32,7 @@ from lego.synthetic.groundtruth import GroundTruth
 __all__ = ["make_rig", "intrinsics", "RING_NAMES"]
 
 RING_NAMES = ("far", "mid", "near", "nearer", "nearest")
+DEEP_LEVELS = 4  # objects at least this deep get a second, closer close-up
 
 
 def intrinsics(resolution: int, fov_deg: float) -> torch.Tensor:
@@ -113,9 +116,11 @@ def make_rig(truth: GroundTruth, means: np.ndarray, leaf: np.ndarray, preset, se
         if o.template in preset.closeup_skip:
             continue
         c, rad = spheres[i]
-        eyes.append(_closeup(c, rad, preset.closeup_fill, fov, boxes, {i}, rng))
-        targets.append(c)
-        kinds.append("close-up")
+        deep = truth.subtree_depth(o.id) >= DEEP_LEVELS
+        for fill in (preset.closeup_fill, 1.25 * preset.closeup_fill)[: 1 + deep]:
+            eyes.append(_closeup(c, rad, fill, fov, boxes, {i}, rng))
+            targets.append(c)
+            kinds.append("close-up")
     for i, o in enumerate(objects):
         if truth.subtree_depth(o.id) < 3:
             continue

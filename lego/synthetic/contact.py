@@ -81,7 +81,8 @@ def _label_nodes(pil, ids: np.ndarray, depth: int, truth: GroundTruth, scale: in
         text = truth.nodes[n].label
         w = draw.textlength(text, font=font)
         x0 = min(max(2, (x + 0.5) * scale - w / 2), pil.width - w - 2)
-        draw.text((x0, (y + 0.5) * scale - 6), text, fill=(255, 255, 255), font=font, stroke_width=2, stroke_fill=(0, 0, 0))
+        y0 = min(max(15, (y + 0.5) * scale - 6), pil.height - 14)  # below the panel title, inside the panel
+        draw.text((x0, y0), text, fill=(255, 255, 255), font=font, stroke_width=2, stroke_fill=(0, 0, 0))
 
 
 def contact_sheet(path: str | Path, truth: GroundTruth, images: Sequence[np.ndarray], masksets: Sequence[MaskSet],

@@ -181,7 +181,7 @@ def synthesize(out: str | Path, preset: str = "tabletop", seed: int = 0, *, reso
 
     out = Path(out)
     _check_out(out, overwrite)
-    console = Console(stderr=True, quiet=quiet)
+    console = Console(stderr=True, quiet=quiet, markup=False, highlight=False)
     t0 = time.perf_counter()
     world = generate(preset, seed, resolution=resolution)
     t1 = time.perf_counter()

@@ -84,7 +84,7 @@ class SamNoise:
 class SamModel:
     """The granularity model of the simulated SAM (applies with and without noise)."""
 
-    whole_size: float = 0.35  # apparent size (sqrt of bbox image share) up to which "whole" is the object
+    whole_size: float = 0.3  # apparent size (sqrt of bbox image share) up to which "whole" is the object
     level_zoom: float = 2.0  # each further factor of apparent size starts one depth deeper
     min_pixels: int = 8  # smallest region emitted (also at least min_area_frac of the image)
     min_area_frac: float = 0.0005

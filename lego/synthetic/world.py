@@ -21,9 +21,9 @@ spawned from the seed, so the scene is reproducible bit for bit. Presets:
   different sizes, a pitcher, two mugs of which one stands on a cardboard box, a rolling pin, a
   plush bear, a lamp or a teapot), ~27k Gaussians, 38-39 views at 128 px.
 - ``room``: a 6 x 5 m room with three tables (each with a tabletop group), two chairs beside each, a
-  bicycle, a floor lamp, a bear on a chair, a box on the floor; ~60k Gaussians, ~53 views at 160 px.
-- ``tiny``: a small table with a flowerpot, a pitcher and a mug, for tests (~4k Gaussians,
-  13 views at 48 px).
+  bicycle, a floor lamp, a bear on a chair, a box on the floor; ~60k Gaussians, ~55 views at 160 px.
+- ``tiny``: a small table with a flowerpot, a pitcher and a mug, for tests (~3k Gaussians,
+  14 views at 48 px).
 
 There is no floor or wall: the background is a flat colour and ground-truth id -1.
 """
@@ -82,9 +82,9 @@ class Preset:
 PRESETS: dict[str, Preset] = {
     p.name: p
     for p in (
-        Preset("tabletop", 128, 1.0, 55.0, ((1.15, 32.0, 8), (0.8, 48.0, 8), (0.5, 62.0, 8)), 0.85, 0.9,
+        Preset("tabletop", 128, 1.0, 55.0, ((1.15, 32.0, 7), (0.8, 48.0, 7), (0.5, 62.0, 7)), 0.85, 0.9,
                description="one table with 8-9 objects (CI-sized)"),
-        Preset("room", 160, 0.75, 60.0, ((1.05, 35.0, 8), (0.7, 45.0, 8), (0.42, 55.0, 8)), 0.85, 0.9,
+        Preset("room", 160, 0.75, 60.0, ((1.05, 35.0, 7), (0.7, 45.0, 7), (0.42, 55.0, 7)), 0.85, 0.9,
                closeup_skip=("chair", "table"),
                description="a room: three tables with tabletop groups, chairs, a bicycle, a floor lamp"),
         Preset("tiny", 48, 0.25, 55.0, ((1.1, 35.0, 3), (0.7, 50.0, 3), (0.45, 62.0, 2)), 0.85, 0.9,

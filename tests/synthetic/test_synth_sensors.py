@@ -46,7 +46,7 @@ def _tags(truth, v, ms: MaskSet) -> set[tuple[int, int]]:
 
 def test_start_depth_follows_apparent_size():
     model = SamModel()
-    assert start_depth(0.1, 5, model) == 1 and start_depth(0.35, 5, model) == 1
+    assert start_depth(0.1, 5, model) == 1 and start_depth(0.3, 5, model) == 1
     assert start_depth(0.5, 5, model) == 2 and start_depth(0.9, 5, model) == 3
     assert start_depth(0.9, 4, model) == 2  # three depths stay available
     assert start_depth(0.9, 2, model) == 1
