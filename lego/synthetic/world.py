@@ -103,7 +103,7 @@ class World:
     leaf: np.ndarray  # [N] int64 leaf node id of every Gaussian
     truth: GroundTruth  # nodes, relations, per-Gaussian ids (no view maps until rendered)
     cameras: Cameras  # [V]
-    camera_kinds: list[str] = field(default_factory=list)  # [V] "ring-far" | ... | "close-up" | "detail"
+    camera_kinds: list[str] = field(default_factory=list)  # [V] "far" | "mid" | "near" | "close-up" | "detail"
 
 
 # -- layouts ---------------------------------------------------------------------------------------
