@@ -7,7 +7,7 @@ import os
 import numpy as np
 import pytest
 
-from conftest import hand_truth, paint
+from synth_helpers import hand_truth, paint
 from lego.errors import ConfigError
 from lego.language.encoders import Crop, Encoder
 from lego.synthetic import encoder as enc

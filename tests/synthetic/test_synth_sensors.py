@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from conftest import hand_truth, paint
+from synth_helpers import hand_truth, paint
 from lego.errors import ConfigError
 from lego.masks.maskset import MaskSet
 from lego.synthetic.sensors import (
