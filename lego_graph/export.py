@@ -51,7 +51,7 @@ from typing import Any
 import numpy as np
 
 from lego_graph.errors import FormatError, GraphValidationError
-from lego_graph.model import EDGE_KINDS, Edge, Node, SceneGraph, ViewRef
+from lego_graph.model import EDGE_KINDS, Edge, Node, SceneGraph
 
 __all__ = ["FORMAT", "FORMAT_VERSION", "EXPORT_FORMATS", "GraphDocument", "schema", "node_records", "to_json", "from_json",
            "read_json", "to_node_link", "to_graphml", "render", "write_atomic"]
@@ -260,7 +260,7 @@ def from_json(text: str | bytes, *, source: str = "the JSON document") -> GraphD
         raise FormatError(f"{source}: {_where(doc, list(error.absolute_path))}: {error.message}")
     try:
         graph = _graph(doc)
-    except GraphValidationError as exc:
+    except (GraphValidationError, FormatError) as exc:
         raise FormatError(f"{source}: {exc}") from None
     return GraphDocument(graph=graph, scene=doc["scene"], message=doc["message"], params=doc["params"])
 
@@ -284,7 +284,7 @@ def _graph(doc: dict) -> SceneGraph:
             id=raw["id"], level=raw["level"], parent=raw["parent"], centroid=raw["centroid"], radius=raw["radius"],
             bbox_min=raw["bbox"]["min"], bbox_max=raw["bbox"]["max"], n_gaussians=raw["n_gaussians"],
             members=members, embeddings=embeddings,
-            best_views=tuple(ViewRef(v["view"], v["score"], v["name"]) for v in raw["best_views"]),
+            best_views=tuple((v["view"], v["score"], v["name"]) for v in raw["best_views"]),
             label=raw.get("label"), caption=raw.get("caption"), score=raw.get("score"), attrs=raw.get("attrs", {}),
             children=tuple(raw["children"]),
         ))
