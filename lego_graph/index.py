@@ -2,21 +2,25 @@
 
 One `NodeIndex` per (version, embedding model). Vectors are unit rows, so inner product = cosine
 similarity (the score of Supp A.3 and Supp B). The paper is silent on indexing; the choices here
-were measured with ``bench/bench_index.py`` on 2 CPU cores (figures in its docstring):
+were measured with ``bench/bench_index.py`` (512-d, a loaded 2-core machine; clustered = CLIP-like
+vectors around 4000 centres, see `lego_graph.synthetic`):
 
-- At or below `IndexParams.exact_threshold` vectors (100k) the index is exact (`IndexFlatIP`): it
-  costs nothing to build and scans 100k 512-d vectors in a few milliseconds per query.
+- At or below `IndexParams.exact_threshold` vectors (100k) the index is exact (`IndexFlatIP`): no
+  build at all (so committing a 100k-node version costs no index time), ~8 ms per query batched
+  and ~30 ms one at a time at 100k.
 - Above it, IVF-Flat: a spherical k-means coarse quantiser with ``nlist`` ~ sqrt(n) lists (a power
   of two), trained on ``train_per_list`` sampled vectors per list; vectors are scored exactly within
-  the ``nprobe`` lists nearest the query. HNSW was rejected: M=32 took ~80 s per 100k vectors to
-  build here (M=16 ~35 s), i.e. minutes at 1M, against ~1-2 minutes for IVF at 1M and seconds at
-  100k. ``nprobe`` is *calibrated* at build time: the smallest power of two whose recall@10 against
-  exact search reaches ``target_recall`` on queries made from the indexed vectors themselves (each a
-  sampled vector plus noise of norm 1, cosine ~0.7 to it). On clustered, CLIP-like embeddings that is
-  1-2 lists. When more than 1/8 of the lists would be needed (structureless vectors: uniform on the
-  sphere need all of them), the index falls back to exact search, which is then both faster (BLAS
-  beats scanning inverted lists; measured 6 ms vs 46 ms per query at 100k) and exact: never
-  silently wrong, never slower than exact.
+  the ``nprobe`` lists nearest the query. Build: 6 s at 100k, 125 s at 1M (k-means and assigning
+  every vector to its list); at 1M clustered: recall@10 0.977, 1.1 ms per query batched, 1.8 ms
+  one at a time. HNSW was rejected for its build time: 59 s per 100k vectors with M=32,
+  efConstruction=80 (recall 1.0), 33 s with M=16, efConstruction=40 (recall 0.97 at efSearch 128),
+  so 10-20 minutes at 1M. ``nprobe`` is *calibrated* at build time: the smallest power of two
+  whose recall@10 against exact search reaches ``target_recall`` on queries made from the indexed
+  vectors themselves (each a sampled vector plus noise of norm 1, cosine ~0.7 to it). On clustered
+  embeddings that is 1-2 lists. When more than 1/8 of the lists would be needed (structureless
+  vectors: uniform on the sphere need all of them), the index falls back to exact search, which is
+  then both faster (BLAS beats scanning inverted lists: 8 ms vs 46 ms per query at 100k) and exact:
+  never silently wrong, never slower than exact.
 - Search can be restricted to some levels. A level set holding at most `exact_threshold` vectors
   is searched exactly over its rows (a sub-index built once per level set); a larger one searches
   the IVF with a bitmap selector and ``nprobe`` scaled by ``n / n_selected``.
@@ -24,8 +28,10 @@ were measured with ``bench/bench_index.py`` on 2 CPU cores (figures in its docst
 Serialisation (`to_bytes` / `from_bytes`) stores what is expensive to recompute, not the vectors,
 which the database already holds: ids, levels and parameters, plus for IVF the centroids, each
 vector's list and the calibrated ``nprobe``; loading re-fills the inverted lists from the embeddings
-without re-assigning them. The store keeps a SHA-256 `checksum` beside the blob and rebuilds the
-index from the embeddings when it is missing or does not match.
+without re-assigning them (2.5 MB at 100k, 22 MB at 1M, against 205 MB / 2 GB of vectors). The
+store builds each index at commit, before it takes the write lock, and keeps it with a SHA-256
+`checksum`: a query never waits for a build (an IVF adds ~2 minutes to committing a 1M-node version,
+nothing at or below 100k); a missing or corrupt index is rebuilt from the embeddings, with a warning.
 """
 
 from __future__ import annotations

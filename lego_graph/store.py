@@ -18,8 +18,10 @@ Layout (schema version `SCHEMA_VERSION`, kept in ``PRAGMA user_version`` and the
   ``adj`` pairs and edge attributes; ``hier`` edges are the parents, so only their attributes are
   stored), ``embeddings`` (per model: node ids and float32 vectors) and ``indexes`` (per model: a
   `NodeIndex` blob with its SHA-256).
-  Measured (``bench/bench_store.py``): one row per node needs ~1.5 s just to fetch 100k rows, so the
-  1 s checkout target rules it out; column blobs write and read at disk speed.
+  Measured (``bench/bench_store.py --rows``, 100k nodes): one row per node for the scalar columns
+  alone takes 0.8 s to insert and 0.5 s to fetch (before conversion to arrays), half the 1 s
+  checkout budget before a single embedding is read; column blobs write and read at disk speed
+  (the whole 273 MB version: commit ~2 s, checkout ~0.7 s on the same loaded 2-core machine).
 
 Guarantees: a version is written in one ``BEGIN IMMEDIATE`` transaction (``synchronous=FULL``) and
 becomes visible only when it commits; a process killed mid-commit leaves the database as it was
@@ -649,12 +651,14 @@ class Store:
         return [r[0] for r in self.conn.execute("PRAGMA integrity_check")]
 
     # -- indexes -------------------------------------------------------------------------------------
-    def index(self, ref: Any, model_id: str | None = None, *, params: IndexParams | None = None) -> NodeIndex:
+    def index(self, ref: Any, model_id: str | None = None, *, params: IndexParams | None = None,
+              graph: SceneGraph | None = None) -> NodeIndex:
         """The `NodeIndex` of a version's `model_id` embeddings (the only model when None).
 
         Loads the stored index and verifies its checksum; when it is missing, corrupt or does not fit
         the embeddings, warns, rebuilds it from the embeddings (with `params`, or those it was stored
         with, or the defaults) and stores the rebuilt one (skipped, with the warning, on a read-only file).
+        `graph`: the version's graph when already checked out, so its embeddings are not read again.
         """
         with self._read():
             version = self.resolve(ref)
@@ -666,13 +670,21 @@ class Store:
             if model_id not in version.models:
                 raise IndexError_(f"version {version.id} has no embeddings of model {model_id!r}; "
                                   f"it has: {self._list(sorted(version.models))}")
-            e = self._get("embeddings", version.id, {"model": model_id})
-            nodes = self._get("nodes", version.id, names=["ids", "level"])
+            if graph is None:
+                e = self._get("embeddings", version.id, {"model": model_id})
+                nodes = self._get("nodes", version.id, names=["ids", "level"])
             rows = self.conn.execute("SELECT checksum, nbytes, data, params FROM indexes WHERE version = ? AND model = ? "
                                      "ORDER BY chunk", [version.id, model_id]).fetchall()
-        ids = e.get("ids", np.zeros(0, np.int64))
-        vectors = e.get("vectors", np.zeros((0, version.models[model_id]), np.float32)).reshape(len(ids), -1)
-        levels = nodes["level"][np.searchsorted(nodes["ids"], ids)] if len(ids) else np.zeros(0, np.int64)
+        if graph is not None:
+            if len(graph) != version.stats.get("n_nodes") or dict(graph.embedding_dims) != dict(version.models):
+                raise IndexError_(f"the graph given is not version {version.id} ({len(graph)} nodes, "
+                                  f"the version has {version.stats.get('n_nodes')}): pass its checkout")
+            ids, vectors = graph.embedding_matrix(model_id)
+            levels = graph.level_of(ids)
+        else:
+            ids = e.get("ids", np.zeros(0, np.int64))
+            vectors = e.get("vectors", np.zeros((0, version.models[model_id]), np.float32)).reshape(len(ids), -1)
+            levels = nodes["level"][np.searchsorted(nodes["ids"], ids)] if len(ids) else np.zeros(0, np.int64)
         where = f"the index of version {version.id}, model {model_id!r}"
         stored, problem = None, "is missing"
         if rows:

@@ -307,6 +307,18 @@ def test_a_missing_or_corrupt_index_is_rebuilt_with_a_warning(db, damage, proble
         assert np.array_equal(again.search(g.embedding_matrix("synthetic-clip")[1][:5], 3)[0], expected)
 
 
+def test_index_of_a_checked_out_graph(db):
+    g = random_graph(300, 4, dim=16, seed=5)
+    v = db.commit("s", g, index_params=IndexParams(exact_threshold=100, nprobe=2))
+    back = db.checkout(v.id)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        index = db.index(v.id, graph=back)
+    assert index.kind == "ivf" and np.array_equal(index.ids, back.embedding_matrix("synthetic-clip")[0])
+    with pytest.raises(IndexError_, match="the graph given is not version 1"):
+        db.index(v.id, graph=table_graph())
+
+
 def test_index_model_choice(db):
     two = SceneGraph([Node(0, 1, embeddings={"a": [1.0, 0.0], "b": [0.0, 1.0, 0.0]})])
     v = db.commit("s", two)
