@@ -106,4 +106,4 @@ class QueryError(LegoGraphError):
 
 
 class InvalidName(LegoGraphError):
-    """A scene or tag name is not allowed (empty, with '@' or spaces, all digits, or 'latest')."""
+    """A scene or tag name is not allowed (empty, with '@', all digits, or 'latest')."""

@@ -76,7 +76,7 @@ CHUNK_BYTES = 256 << 20  # SQLite refuses blobs over 1e9 bytes; 1M x 512 float32
 _PAGE_SIZE = 65536  # large blobs read and write faster in large pages (set when the file is created)
 _BUSY_TIMEOUT_S = 60.0
 
-_NAME = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.+\-]*$")
+_BAD_NAME = re.compile(r"@|[\x00-\x1f\x7f]|^\s|\s$")  # '@' splits refs; control characters; edge spaces
 _ARRAY_TABLES = ("nodes", "members", "best_views", "edges", "embeddings")
 
 
@@ -166,10 +166,11 @@ def _json(value: Any, what: str) -> str:
 
 def check_name(name: Any, what: str) -> str:
     """`name` if it can name a scene or tag (refs stay unambiguous), else `InvalidName`."""
-    if not isinstance(name, str) or not _NAME.match(name) or name == "latest" or name.isdigit():
+    if not isinstance(name, str) or not name or len(name) > 200 or _BAD_NAME.search(name) \
+            or name == "latest" or name.isdigit():
         raise InvalidName(
-            f"{what} {name!r} is not allowed: use letters, digits and _ . + - (not starting with . + -), "
-            "not all digits and not 'latest'"
+            f"{what} {name!r} is not allowed: it must be 1-200 characters without '@', control characters or "
+            "leading/trailing spaces, not all digits and not 'latest'"
         )
     return name
 

@@ -149,7 +149,7 @@ def test_a_newer_schema(db, graph_file):
     (["export", "{db}", "7", "--out", "{dir}/e.json"], "there is no version 7"),
     (["export", "{db}", "1", "--out", "{dir}/no/e.json"], "Error: the folder to write into does not exist"),
     (["delete", "{db}", "latest@x"], "there is no scene 'latest'"),
-    (["tag", "{db}", "1", "bad name"], "Error: tag name 'bad name' is not allowed"),
+    (["tag", "{db}", "1", "bad@name"], "Error: tag name 'bad@name' is not allowed"),
     (["diff", "{db}", "1", "2", "--threshold", "0"], "the IoU threshold must be in (0, 1]"),
 ])
 def test_unknown_refs_and_bad_arguments(db, tmp_path, args, message):

@@ -160,13 +160,19 @@ def test_parents_default_to_the_scene_latest(db):
     assert [v.id for v in db.versions("kitchen")] == [1, 2, 4] and db.scenes() == ["garden", "kitchen"]
 
 
-@pytest.mark.parametrize("name", ["", "a b", "x@y", "latest", "42", "-x", "é"])
+@pytest.mark.parametrize("name", ["", "x@y", "latest", "42", " padded", "tab\there", "x" * 201, 7])
 def test_bad_scene_and_tag_names(db, name):
     with pytest.raises(InvalidName):
         db.commit(name, table_graph())
     db_version = db.commit("ok", table_graph())
     with pytest.raises(InvalidName):
         db.tag(db_version.id, name)
+
+
+def test_names_may_hold_spaces_and_unicode(db):
+    v = db.commit("salle à manger", table_graph())
+    db.tag(v.id, "v1.0 final")
+    assert db.resolve("salle à manger@v1.0 final").id == v.id == db.resolve("v1.0 final").id
 
 
 def test_rejected_commits_write_nothing(db):
