@@ -57,11 +57,12 @@ def rasterized_step(state, config, inputs, generator: torch.Generator) -> None:
     losses["total"].backward()
 
 
-def timed(fn, repeats: int) -> float:
-    t0 = time.perf_counter()
+def timed(fn, repeats: int) -> tuple[float, float]:
+    """(wall, CPU) seconds per call: on a shared machine the process CPU time is the steadier figure."""
+    t0, c0 = time.perf_counter(), time.process_time()
     for _ in range(repeats):
         fn()
-    return (time.perf_counter() - t0) / repeats
+    return (time.perf_counter() - t0) / repeats, (time.process_time() - c0) / repeats
 
 
 def main() -> None:
@@ -71,6 +72,7 @@ def main() -> None:
     parser.add_argument("--iterations", type=int, default=None, help="iterations of the training run(s)")
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
     parser.add_argument("--sweep", action="store_true", help="train and score each setting of SWEEP")
+    parser.add_argument("--speed-only", action="store_true", help="only the per-iteration timings")
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -105,11 +107,15 @@ def main() -> None:
     supervision = timed(supervision_only, repeats)
     raster_state = init_state(N, inputs.n_levels, config)
     rasterized = timed(lambda: rasterized_step(raster_state, config, inputs, g), 2 if args.quick else 5)
-    print(f"iteration, gathered top-K:     {gathered * 1e3:8.1f} ms  (of which pixel + pair sampling "
-          f"{supervision * 1e3:.1f} ms)")
-    print(f"iteration, full rasterisation: {rasterized * 1e3:8.1f} ms  -> gathered is {rasterized / gathered:.1f}x faster")
-    print(f"  projected {iterations} iterations: {gathered * iterations / 60:.1f} min gathered, "
-          f"{rasterized * iterations / 60:.1f} min rasterised")
+    print("per iteration                  wall ms    CPU ms")
+    print(f"gathered top-K                {gathered[0] * 1e3:8.1f}  {gathered[1] * 1e3:8.1f}")
+    print(f"  of which pixel + pair sampling {supervision[0] * 1e3:5.1f}  {supervision[1] * 1e3:8.1f}")
+    print(f"full rasterisation            {rasterized[0] * 1e3:8.1f}  {rasterized[1] * 1e3:8.1f}")
+    print(f"ratio rasterised / gathered   {rasterized[0] / gathered[0]:8.1f}x {rasterized[1] / gathered[1]:8.1f}x")
+    print(f"projected {iterations} iterations: {gathered[0] * iterations / 60:.1f} min wall "
+          f"({gathered[1] * iterations / 60:.1f} min CPU) gathered, {rasterized[0] * iterations / 60:.1f} min rasterised")
+    if args.speed_only:
+        return
 
     rows = SWEEP if args.sweep else {"default": {}}
     print(f"{'setting':16s} {'train s':>8s} {'mean 3D':>8s} {'mean 2D':>8s} {'per-level 3D mIoU'}")

@@ -16,8 +16,8 @@ Losses, per sampled level k over the pair batch B of the view (Sec 3.2 Eqs. 3-5,
 - ``L_pos = I_k(i,j) ||F_k^i - F_k^j||^2``;
 - ``L_3d = |1 - ||f_k|| |`` on primitive features, ``L_2d = |1 - ||F_k^i|| |`` on rendered ones.
 
-Where the paper is silent (each choice is measured by ``bench/bench_features.py`` on the synthetic
-world; the figures are in the issue note):
+Where the paper is silent (``bench/bench_features.py --sweep`` trains and scores each alternative
+on the synthetic world; the figures measured so far are in the issue note):
 
 - **Reductions.** L_contrast is summed over B with the normalised weights (so every level weighs 1,
   as Supp A.2 says), then averaged over the sampled levels. L_pos, which the paper writes without a
@@ -28,8 +28,12 @@ world; the figures are in the issue note):
   opacity kept by the top K) is at least ``l2d_min_weight`` (0.9). A pixel that is partly
   background (a silhouette) renders ``||F|| <= sum_t w < 1`` even when every contributor is a unit
   vector, so pushing it to unit length would fight L_3d by inflating its Gaussians.
-- **Loss weights** (the paper gives none): ``w_contrast = 1``, ``w_pos``, ``w_3d``, ``w_2d`` in
-  `FeatureConfig`; defaults from the sweep in the bench.
+- **Loss weights** (the paper gives none): ``w_contrast = w_pos = w_3d = w_2d = 1``. Measured on
+  the two-object test scene (`tests/test_features.py`, 1,500 iterations): with ``w_3d = w_2d = 0.1``
+  L_pos shrinks the rendered features (mean ``||F||`` about 0.3: a shorter F is a cheaper L_pos)
+  and the primitive features of a part stay loose (mean distance of a unit f_k to its part's mean
+  0.78, against 0.28 with 1); ``w_pos = 0.1`` or 1 made no visible difference there, and neither
+  did ``lr`` 0.003 or 0.01.
 - **Where L_3d applies**: to the Gaussians gathered in the iteration (the contributors of the
   sampled pixels in the sampled view) at the sampled levels. Those are exactly the primitives whose
   features the rendered losses move; a Gaussian never rendered carries no identity signal and its
@@ -106,14 +110,14 @@ class FeatureConfig:
     levels_per_iter: int = 4  # sampled levels per iteration (Supp B)
     pixels_per_iter: int = 1500  # sampled pixels per iteration (Supp B)
     uniform_fraction: float = 0.5  # share of uniformly sampled pixels, rest by p(i) (Supp A.2)
-    lr: float = 0.01  # Adam learning rate (not given by the paper; see the bench sweep)
+    lr: float = 0.01  # Adam learning rate (not given by the paper; module docstring)
     beta1: float = 0.9
     beta2: float = 0.999
     eps: float = 1e-8
     w_contrast: float = 1.0
-    w_pos: float = 1.0  # not given by the paper; see the bench sweep
-    w_3d: float = 1.0  # not given by the paper; see the bench sweep
-    w_2d: float = 1.0  # not given by the paper; see the bench sweep
+    w_pos: float = 1.0  # not given by the paper (module docstring)
+    w_3d: float = 1.0  # not given by the paper (module docstring)
+    w_2d: float = 1.0  # not given by the paper (module docstring)
     l2d_min_weight: float = 0.9  # L_2d only on pixels whose gathered weight reaches this (opaque)
     reweight: bool = True  # area re-weighting W; False = uniform 1/|B| per level (ablation)
     pos_loss: bool = True  # L_pos; False = ablation

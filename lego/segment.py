@@ -33,6 +33,9 @@ until level L. Where the paper is silent (choices measured by ``bench/bench_tree
   points) with an absolute floor (``min_cluster_size``); ``allow_single_cluster`` lets HDBSCAN answer
   "one cluster" for a node without parts instead of cutting a blob into density fragments, and
   ``cluster_selection_epsilon`` (distance on the unit sphere) merges clusters closer than it.
+  ``min_samples`` = 25 (HDBSCAN's density smoothing) keeps thin bridges of blended boundary
+  Gaussians between touching objects from chaining them into one cluster: on the tabletop scene's
+  trained features, level-1 3D mIoU 0.55 with 5, 0.80 with 25.
 - **Large parents**: HDBSCAN runs on a random sample of ``max_points`` Gaussians and the rest join
   the nearest cluster mean, so a million Gaussians finish in minutes.
 """

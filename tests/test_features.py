@@ -4,7 +4,6 @@ Adam, checkpoints and resumption, and training on a tiny two-object scene (with 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numpy as np
 import pytest
@@ -15,10 +14,12 @@ from lego.features import (
     CHECKPOINT_FILE, FeatureConfig, check_against_rasterizer, feature_losses, init_state, load_checkpoint,
     render_sampled, sample_levels, save_checkpoint, train_features, training_step,
 )
+from lego.indicator import PairBatch, ViewSupervision
+from lego.masks.maskset import MaskSet
 from lego.render.contributions import Contributions
 from lego.scene.cameras import Cameras, look_at
 from lego.scene.gaussians import Gaussians, rgb_to_sh_dc
-from lego.segment import build_tree, segmentable_gaussians
+from lego.segment import TreeConfig, build_tree, segmentable_gaussians
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -30,21 +31,10 @@ def _one_thread():
     torch.set_num_threads(threads)
 
 
-@dataclass
-class HandBatch:
-    """A PairBatch built by hand (the fields of lego.indicator.PairBatch)."""
-
-    pixels: torch.Tensor
-    levels: torch.Tensor
-    i: torch.Tensor
-    j: torch.Tensor
-    same: torch.Tensor
-    weight: torch.Tensor
-
-
 def _batch(P, levels, pairs, same, weight):
+    """A PairBatch built by hand."""
     i, j = zip(*pairs)
-    return HandBatch(torch.arange(P), torch.tensor(levels), torch.tensor(i), torch.tensor(j),
+    return PairBatch(torch.arange(P), torch.tensor(levels), torch.tensor(i), torch.tensor(j),
                      torch.tensor(same, dtype=torch.bool), torch.tensor(weight, dtype=torch.float32))
 
 
@@ -156,7 +146,7 @@ def test_a_step_moves_only_the_sampled_levels_of_the_gathered_gaussians():
     ids = [[p % 3, 3 + p % 2] for p in range(H * W)]  # Gaussians 0..4 contribute, 5 never
     c = _contrib(ids, [[0.6, 0.4]] * (H * W), H, W)
     config = FeatureConfig(n_levels=4, dim=3, levels_per_iter=2, pixels_per_iter=16)
-    sup = LabelSupervision(np.stack([np.arange(16).reshape(4, 4) % 2] * 4))
+    sup = label_supervision(np.stack([np.arange(16).reshape(4, 4) % 2] * 4))
     state = init_state(6, 4, config)
     before = state.features.clone()
     _, levels, _ = training_step(state, config, [c], [sup])
@@ -173,7 +163,7 @@ def test_adam_matches_torch_adam_when_every_entry_is_touched():
     # 1 x 2 image, both pixels see both Gaussians: with all levels sampled every entry is touched, so
     # the lazy and the dense update both equal torch.optim.Adam.
     c = _contrib([[0, 1], [1, 0]], [[0.7, 0.3], [0.6, 0.4]], 1, 2)
-    sup = LabelSupervision(np.array([[[0, 1]], [[0, 1]]]))
+    sup = label_supervision(np.array([[[0, 1]], [[0, 1]]]))
     for sparse in (True, False):
         config = FeatureConfig(n_levels=2, dim=2, levels_per_iter=2, pixels_per_iter=2, lr=0.05,
                                sparse_adam=sparse, uniform_fraction=1.0)
@@ -240,39 +230,17 @@ def test_train_rejects_mismatched_inputs(tiny_scene):
 # -- a tiny scene: two objects of two parts each ---------------------------------------------------
 
 
-class LabelSupervision:
-    """Pair supervision from per-pixel ground-truth labels ``[n_levels, H, W]`` (-1 = no mask), with
-    the PairBatch contract of lego.indicator: all pairs of the sampled pixels, I_k = equal labels,
-    area weights min(1 / (A_i A_j), tau) normalised per level."""
-
-    def __init__(self, labels: np.ndarray, tau: float = 1.0):
-        self.labels = torch.as_tensor(labels, dtype=torch.long).reshape(labels.shape[0], -1)  # [L, H*W]
-        self.n_levels, self.height, self.width = labels.shape
-        areas = torch.zeros_like(self.labels, dtype=torch.float32)
-        for k in range(self.n_levels):
-            lab = self.labels[k]
-            counts = torch.bincount(lab.clamp_min(0))
-            areas[k] = torch.where(lab >= 0, counts[lab.clamp_min(0)].float() / lab.numel(), torch.inf)
-        self.areas = areas
-        self.tau = tau
-
-    def sample_pixels(self, n, generator, uniform_fraction=0.5):
-        valid = (self.labels[0] >= 0).float()
-        n_uniform = round(n * uniform_fraction)
-        a = torch.multinomial(valid, min(n_uniform, int(valid.sum())), generator=generator)
-        rest = min(n - a.shape[0], int(valid.sum()))
-        if rest == 0:
-            return a
-        b = torch.multinomial((1.0 / self.areas).sum(0) * valid, rest, generator=generator)
-        return torch.cat([a, b])
-
-    def batch(self, pixels, levels, generator):
-        i, j = torch.triu_indices(len(pixels), len(pixels), 1)
-        lab = self.labels[levels - 1][:, pixels]  # [S, P]
-        area = self.areas[levels - 1][:, pixels]
-        same = (lab[:, i] == lab[:, j]) & (lab[:, i] >= 0)
-        w = (1.0 / (area[:, i] * area[:, j])).clamp_max(self.tau)
-        return HandBatch(pixels, levels, i, j, same, w / w.sum(1, keepdim=True))
+def label_supervision(labels: np.ndarray) -> ViewSupervision:
+    """The real dense-indicator supervision of a view whose masks are given as label maps
+    ``[n_levels, H, W]`` (-1 = no mask): one mask per label of each level, graded at that level."""
+    labels = np.asarray(labels)
+    masks, levels = [], []
+    for k, lab in enumerate(labels, start=1):
+        for u in np.unique(lab[lab >= 0]):
+            masks.append(lab == u)
+            levels.append(k)
+    ms = MaskSet(np.stack(masks), np.zeros(len(masks), np.int8), np.ones(len(masks), np.float32))
+    return ViewSupervision.build(ms, np.array(levels), labels.shape[0])
 
 
 def _box_gaussians(center, size, n, rng):
@@ -308,7 +276,7 @@ def make_tiny_scene(n_per_part: int = 60, size: int = 64, views: int = 4, seed: 
         top = c.ids[..., 0].long()
         seen = top >= 0
         lab = [torch.where(seen, torch.from_numpy(o)[top.clamp_min(0)], -1) for o in (obj, part)]
-        sups.append(LabelSupervision(torch.stack(lab).numpy()))
+        sups.append(label_supervision(torch.stack(lab).numpy()))
     return {"gaussians": g, "cameras": cams, "contributions": contribs, "supervision": sups, "n": N,
             "object": obj, "part": part}
 
@@ -333,7 +301,8 @@ def test_training_separates_objects_at_level_1_and_parts_at_level_2(tiny_scene):
                            quiet=True)
     assert state.last["contrast"] < 0
     include = segmentable_gaussians(tiny_scene["gaussians"].opacities.numpy(), tiny_scene["contributions"])
-    tree = build_tree(state.features, max_level=2, include=include, quiet=True)
+    # a few dozen Gaussians per part: HDBSCAN's density smoothing sized for them
+    tree = build_tree(state.features, max_level=2, include=include, config=TreeConfig(min_samples=5), quiet=True)
     assert len(tree.at_level(1)) == 2 and len(tree.at_level(2)) == 4
     for level in (1, 2):  # each level partitions the clustered Gaussians
         members = np.concatenate([n.gaussians for n in tree.at_level(level)])
@@ -368,3 +337,18 @@ def test_verify_option_records_checks(tiny_scene):
                            gaussians=tiny_scene["gaussians"], cameras=tiny_scene["cameras"], quiet=True)
     assert [c["iteration"] for c in state.checks] == [2, 4]
     assert all(c["mean_coverage"] > 0.5 for c in state.checks)
+
+
+@pytest.mark.slow
+def test_training_on_the_smallest_synthetic_scene(tmp_path):
+    """The synthetic world's `tiny` preset end to end (levels, indicator, features, tree): its objects
+    are found at level 1 and most of their parts at level 2 (3D mIoU against the ground truth)."""
+    from lego.eval.segments import load_segment_inputs, run_segmentation, score_tree
+    from lego.synthetic import synthesize
+
+    synthesize(tmp_path / "scene", "tiny", 0, quiet=True)
+    inputs = load_segment_inputs(tmp_path / "scene")
+    run = run_segmentation(inputs, FeatureConfig(iterations=2000))
+    metrics = score_tree(run.tree, inputs.truth, run.include, inputs.contributions)
+    assert metrics.levels[0].miou3d > 0.9
+    assert metrics.levels[1].miou3d > 0.6
