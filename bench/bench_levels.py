@@ -30,9 +30,6 @@ from pathlib import Path
 
 def prepare_scene(preset: str, seed: int, cache: Path, quiet: bool = True) -> Path:
     """The cached scene directory of (preset, seed), with ``contributions/`` (made on first use)."""
-    import torch
-
-    from lego.render.contributions import Contributions
     from lego.synthetic.render import render_world
     from lego.synthetic.sensors import SamModel, SamNoise, simulate_sam
     from lego.synthetic.world import generate
@@ -55,8 +52,93 @@ def prepare_scene(preset: str, seed: int, cache: Path, quiet: bool = True) -> Pa
         r.contributions.save(out / "contributions" / f"{name}.npz")
     done.write_text(f"{len(renders)} views, top-{renders[0].contributions.top_k}\n")
     print(f"[bench] prepared {out} in {time.perf_counter() - t0:.0f} s", file=sys.stderr)
-    del torch, Contributions
     return out
+
+
+SWEEP = [  # each changed alone from the defaults (the choices the paper leaves open)
+    {"lift": "gaussian"}, {"boundary": "erode"}, {"erosion_radius": 0}, {"erosion_radius": 1},
+    {"depth_margin": 0.1}, {"support_min_weight": 0.05}, {"support_min_weight": 0.0},
+    {"overlap_threshold": 0.3}, {"overlap_threshold": 0.7}, {"mutual_threshold": 0.3}, {"mutual_threshold": 0.7},
+    {"cut_masks_vote": True}, {"consensus_scale": False}, {"consensus_level": False},
+    {"bin_width": 0.05}, {"bin_width": 0.2}, {"smoothing": 0.5}, {"smoothing": 1.5}, {"smoothing": 2.0},
+    {"rel_prominence": 0.1}, {"rel_prominence": 0.3}, {"min_prominence": 2.0}, {"log_assignment": False},
+]
+
+
+def _row(name: str, m) -> str:
+    return (f"| {name:<34} | {m.view_consistency:.3f} | {m.view_consistency_pooled:.3f} | {m.level_agreement:.3f} "
+            f"| {m.depth_accuracy:.3f} | {m.n_levels} | {m.n_nodes} | {m.n_masks} |")
+
+
+HEADER = ("| method | view consistency | pooled | level AMI | depth acc. | levels | nodes | masks |\n"
+          "|---|---|---|---|---|---|---|---|")
+
+
+def bench_scene(scene: Path, sweep: bool) -> dict:
+    """Score the defaults, the paper-literal parameters and the baselines on one cached scene."""
+    from lego.eval.levels import evaluate_levels, load_level_inputs, match_masks
+    from lego.levels import LevelParams
+
+    masks, contribs, cameras, means, truth = load_level_inputs(scene)
+    matches = match_masks(masks, truth)
+    report = evaluate_levels(masks, contribs, cameras, means, truth, LevelParams(), matches=matches)
+    paper = evaluate_levels(masks, contribs, cameras, means, truth, LevelParams.paper(), matches=matches)
+    print(f"\n### {scene.name}: {report.n_views} views, {report.n_masks} masks ({report.n_matched} matched), "
+          f"{len(means)} Gaussians\n\n{HEADER}")
+    print(_row("LEGO (defaults)", report.metrics["lego"]))
+    print(_row("LEGO (paper-literal)", paper.metrics["lego"]))
+    print(_row("granularity (SAM tag + 1)", report.metrics["granularity"]))
+    print(_row(f"global scale ({len(report.thresholds) + 1} levels)", report.metrics["scale"]))
+    print(f"\nlevel assignment (defaults): {report.seconds:.2f} s for {report.n_masks} masks = "
+          f"{report.masks_per_second:.0f} masks/s; paper-literal {paper.seconds:.2f} s")
+    out = {"scene": scene.name, "defaults": report.to_json(), "paper": paper.to_json(), "sweep": [],
+           "indicator": bench_indicator(masks, contribs, cameras, means)}
+    if sweep:
+        print(f"\nsweep (LEGO only, one change from the defaults):\n\n{HEADER}")
+        for change in SWEEP:
+            r = evaluate_levels(masks, contribs, cameras, means, truth, replace(LevelParams(), **change),
+                                matches=matches)
+            print(_row(", ".join(f"{k}={v}" for k, v in change.items()), r.metrics["lego"]), flush=True)
+            out["sweep"].append({"change": change, "lego": r.to_json()["metrics"]["lego"]})
+    return out
+
+
+def bench_indicator(masks, contribs, cameras, means, pixels: int = 1500, levels: int = 4, repeats: int = 3) -> dict:
+    """Time `ViewSupervision.build` per view and `sample_pixels` + `batch` (Supp A.2: 1,500 pixels,
+    4 sampled levels) on every view of the scene, with LEGO's levels."""
+    import numpy as np
+    import torch
+
+    from lego.indicator import ViewSupervision
+    from lego.levels import assign_levels
+
+    out = assign_levels(masks, contribs, cameras, means, quiet=True)
+    L = max(out.n_levels, 1)
+    g = torch.Generator().manual_seed(0)
+    build, sample, batch, sizes, n_in = [], [], [], [], []
+    for v, ms in enumerate(masks):
+        t0 = time.perf_counter()
+        vs = ViewSupervision.build(ms, out.levels[v], L)
+        build.append(time.perf_counter() - t0)
+        for _ in range(repeats):
+            lv = torch.sort(torch.randperm(L, generator=g)[: min(levels, L)] + 1).values
+            t0 = time.perf_counter()
+            px = vs.sample_pixels(pixels, g)
+            t1 = time.perf_counter()
+            b = vs.batch(px, lv, g)
+            t2 = time.perf_counter()
+            sample.append(t1 - t0)
+            batch.append(t2 - t1)
+            sizes.append(b.i.numel())
+            n_in.append(b.n_in)
+    res = {"views": len(masks), "threads": torch.get_num_threads(), "build_ms": 1e3 * float(np.mean(build)),
+           "sample_ms": 1e3 * float(np.mean(sample)), "batch_ms": 1e3 * float(np.mean(batch)),
+           "batch_ms_p90": 1e3 * float(np.percentile(batch, 90)), "pairs_mean": float(np.mean(sizes)),
+           "q_in_mean": float(np.mean(n_in))}
+    print(f"\nindicator ({res['threads']} torch threads, {pixels} pixels, {min(levels, L)} levels, {len(batch)} batches): "
+          f"build {res['build_ms']:.1f} ms/view, sample {res['sample_ms']:.1f} ms, batch {res['batch_ms']:.1f} ms "
+          f"(p90 {res['batch_ms_p90']:.1f}), |B| {res['pairs_mean']:.0f} pairs (|Q_in| {res['q_in_mean']:.0f})")
+    return res
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -65,14 +147,20 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seeds", nargs="+", type=int, default=None, help="default: 0 1 2 (tabletop), 0 1 (room)")
     ap.add_argument("--cache", type=Path, default=Path(os.environ.get("TMPDIR", tempfile.gettempdir())) / "lego-bench-levels")
     ap.add_argument("--quick", action="store_true", help="tabletop seed 0 only")
+    ap.add_argument("--sweep", action="store_true", help="also one row per alternative parameter value")
     ap.add_argument("--prepare-only", action="store_true", help="only make the cached scenes")
+    ap.add_argument("--json", type=Path, default=None, help="also write every figure to this JSON file")
     args = ap.parse_args(argv)
     plan = [("tabletop", 0)] if args.quick else [
         (p, s) for p in args.presets for s in (args.seeds if args.seeds is not None else ([0, 1, 2] if p == "tabletop" else [0, 1]))
     ]
     args.cache.mkdir(parents=True, exist_ok=True)
-    for preset, seed in plan:
-        prepare_scene(preset, seed, args.cache, quiet=False)
+    scenes = [prepare_scene(preset, seed, args.cache, quiet=False) for preset, seed in plan]
+    if args.prepare_only:
+        return 0
+    results = [bench_scene(scene, args.sweep) for scene in scenes]
+    if args.json is not None:
+        args.json.write_text(json.dumps(results, indent=1, default=float))
     return 0
 
 

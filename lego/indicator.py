@@ -275,8 +275,9 @@ class ViewSupervision:
         (module doc for the empty-Q_in rule), with ``I_k`` and the normalised area weights of every
         sampled level.
 
-        Pixels sharing a covering pattern are interchangeable, so the sets are counted per pair of
-        patterns (``U x U``) and only the pairs that enter B are materialised.
+        Pixels sharing a covering pattern are interchangeable: the sets are counted per pair of
+        patterns (``U x U``), only the pairs that enter B are materialised, and ``I_k`` and the
+        weights are gathered from per-pattern-pair tables.
         """
         pixels = self._check_pixels(pixels)
         kidx = self._level_index(levels)
@@ -289,35 +290,40 @@ class ViewSupervision:
         start = torch.cumsum(size, 0) - size
         ga, gb = torch.triu_indices(U, U)  # pattern pairs a <= b
         count = torch.where(ga == gb, size[ga] * (size[ga] - 1) // 2, size[ga] * size[gb])  # pixel pairs each
-        m = table[ga, gb] & qmask
+        code = table[ga, gb]  # [G]
+        m = code & qmask
         kind = torch.where(m == qmask, 1, torch.where(m == 0, 2, 0))  # 0 in, 1 pos, 2 neg
         n_set = [int(count[kind == c].sum()) for c in range(3)]
         take = n_set[0] // 2 if n_set[0] else P
+        area = self.pattern_area[ug][:, kidx]  # [U, S]
+        w_gp = (1.0 / (area[ga] * area[gb])).clamp_max(self.tau_max).T.contiguous()  # [S, G], 0 if uncovered
+        same_gp = ((code[None, :] >> kidx[:, None]) & 1).bool()  # [S, G]
 
-        def pairs_of(c: int, k: int | None) -> tuple[Tensor, Tensor]:
+        def pairs_of(c: int, k: int | None) -> tuple[Tensor, Tensor, Tensor]:
             sel = torch.nonzero((kind == c) & (count > 0)).reshape(-1)
             cnt = count[sel]
-            cum = torch.cumsum(cnt, 0)
-            n = int(cum[-1]) if cnt.numel() else 0
-            v = torch.arange(n) if k is None or k >= n else _sample_distinct(n, k, generator)
-            gp = torch.searchsorted(cum, v, right=True)  # which pattern pair
-            r = v - (cum - cnt)[gp]  # offset inside it
-            a, b = ga[sel][gp], gb[sel][gp]
-            return _pair_offsets(a, b, r, start, size)
+            n = int(cnt.sum())
+            if k is None or k >= n:  # every pair of these pattern pairs
+                gp = torch.repeat_interleave(torch.arange(sel.numel()), cnt)
+                r = torch.arange(n) - torch.repeat_interleave(torch.cumsum(cnt, 0) - cnt, cnt)
+            else:
+                v = _sample_distinct(n, k, generator)
+                cum = torch.cumsum(cnt, 0)
+                gp = torch.searchsorted(cum, v, right=True)
+                r = v - (cum - cnt)[gp]
+            gp = sel[gp]
+            s1, s2 = _pair_offsets(ga[gp], gb[gp], r, start, size)
+            return gp, s1, s2
 
         parts = [pairs_of(0, None), pairs_of(1, take), pairs_of(2, take)]
-        s1 = torch.cat([p[0] for p in parts])
-        s2 = torch.cat([p[1] for p in parts])
-        x, y = order[s1], order[s2]
-        i, j = torch.minimum(x, y), torch.maximum(x, y)
-        code = table[inv[i], inv[j]]
-        same = ((code[None, :] >> kidx[:, None]) & 1).bool()  # [S, B]
-        a = self.pattern_area[ug][inv][:, kidx]  # [P, S]
-        raw = (1.0 / (a[i] * a[j])).clamp_max(self.tau_max).T  # [S, B], 0 for uncovered pixels
+        gp = torch.cat([p[0] for p in parts])
+        x, y = order[torch.cat([p[1] for p in parts])], order[torch.cat([p[2] for p in parts])]
+        raw = w_gp[:, gp]  # [S, B]
         total = raw.sum(1, keepdim=True)
         weight = torch.where(total > 0, raw / total.clamp_min(1e-300), torch.zeros_like(raw)).float()
-        return PairBatch(pixels=pixels, levels=torch.as_tensor(levels).long(), i=i, j=j, same=same,
-                         weight=weight, n_in=n_set[0], n_pos=n_set[1], n_neg=n_set[2])
+        return PairBatch(pixels=pixels, levels=torch.as_tensor(levels).long(), i=torch.minimum(x, y),
+                         j=torch.maximum(x, y), same=same_gp[:, gp], weight=weight, n_in=n_set[0],
+                         n_pos=n_set[1], n_neg=n_set[2])
 
 
 def _sample_distinct(n: int, k: int, generator: torch.Generator) -> Tensor:
@@ -336,12 +342,14 @@ def _pair_offsets(a: Tensor, b: Tensor, r: Tensor, start: Tensor, size: Tensor) 
     a < b: the product ``size[a] x size[b]``, row-major. a == b: the r-th unordered pair (c, d),
     c < d, of the group, enumerated as (0,1), (0,2), (1,2), (0,3), ...
     """
-    nb = size[b]
-    diag = a == b
-    row = torch.floor((1.0 + torch.sqrt(1.0 + 8.0 * r.double())) / 2.0).long()
-    row = row - (row * (row - 1) // 2 > r).long()  # one-step corrections of the float root
-    row = row + ((row + 1) * row // 2 <= r).long()
-    col = r - row * (row - 1) // 2
-    first = torch.where(diag, col, r // nb.clamp_min(1))
-    second = torch.where(diag, row, r % nb.clamp_min(1))
+    nb = size[b].clamp_min(1)
+    first, second = r // nb, r % nb
+    diag = torch.nonzero(a == b).reshape(-1)
+    if diag.numel():
+        rd = r[diag]
+        row = torch.floor((1.0 + torch.sqrt(1.0 + 8.0 * rd.double())) / 2.0).long()
+        row = row - (row * (row - 1) // 2 > rd).long()  # one-step corrections of the float root
+        row = row + ((row + 1) * row // 2 <= rd).long()
+        first[diag] = rd - row * (row - 1) // 2
+        second[diag] = row
     return start[a] + first, start[b] + second

@@ -5,49 +5,70 @@ Level convention (used everywhere in the project, the database included): levels
 whole scene) and is never a mask level. In a `LevelAssignment` a mask with level 0 was *dropped*
 (too few liftable pixels), and every consumer ignores it.
 
-The stage, as the paper describes it, with the choices it leaves open (each measured on the
-synthetic world by ``bench/bench_levels.py``; the figures are in the issue note):
+The stage as the paper describes it, with the choices it leaves open. Each choice was measured on
+the synthetic world (``bench/bench_levels.py --sweep``; figures in the issue note);
+`LevelParams.paper` gives the literal reading of the paper, the defaults add the measured fixes
+marked *deviation* below.
 
 1. **Mask lifting** (Sec 3.1, "Mask Lifting and 3D Scale Estimation"). Each mask's pixels are lifted
-   to 3D and its scale is ``s_i = 2 * sqrt(sum_d std_d(P_i)^2)`` (population std over the lifted
-   points). The paper's pixel-to-point map F comes from MASt3R-SfM; here it is one of
-   (``LevelParams.lift``):
+   to 3D and its scale is ``s_i = 2 * sqrt(sum_d std_d(P_i)^2)`` (population std of the lifted
+   points). The paper's pixel-to-point map F comes from MASt3R-SfM; here it is (``lift``):
 
    - ``"depth"`` (default): the rendered expected depth through the camera,
-     ``X = R^T (depth * K^-1 [u + 0.5, v + 0.5, 1] - t)``: one point per pixel, on the rendered
-     surface, continuous — the closest analogue of a per-pixel point map;
-   - ``"gaussian"``: the centre of the pixel's heaviest Gaussian: never a "flying" point between a
-     foreground and a background surface, but quantised to the Gaussians and offset from the surface
-     by large Gaussians.
+     ``X = R^T (depth * K^-1 [u + 0.5, v + 0.5, 1] - t)``: one point per pixel on the rendered
+     surface, the closest analogue of a point map. Measured: per-node spread of ln s 0.181
+     (uncut masks), unbiased;
+   - ``"gaussian"``: the centre of the pixel's heaviest Gaussian: never a "flying" point, but
+     quantised to the Gaussians. Measured: spread 0.219, biased ~8 % small.
 
-   Before lifting, masks are eroded by a disk of ``erosion_radius`` pixels (the image border does not
-   erode), so boundary pixels, whose expected depth mixes foreground and background and whose SAM
-   boundary is jittered, do not inflate the std. A mask whose erosion leaves fewer than
-   ``min_points`` liftable pixels is lifted un-eroded (thin and far-away parts would otherwise
-   vanish); one with fewer than ``min_points`` liftable pixels even then is dropped (level 0).
-   Liftable pixels have rendered opacity ``alpha >= min_alpha``.
+   Boundary pixels (mixed foreground/background depth, SAM jitter) must not inflate the std: masks
+   are eroded by a disk of ``erosion_radius`` px (the image border does not erode). Plain erosion
+   (``boundary="erode"``, what peers do) shrinks every mask by the same number of *pixels*, which is
+   a larger 3D fraction in far views — a view-dependent bias (measured: ln s 23 % small, spread
+   0.304). So by default (``boundary="core"``) the eroded core only fixes the mask's camera-depth
+   range (widened by ``depth_margin``) and the full mask's pixels inside that range are lifted:
+   flying and jittered-in pixels at other depths go, boundary pixels on the same surface stay. A
+   mask whose core has fewer than ``min_points`` liftable pixels uses the whole mask as its core; a
+   mask with fewer than ``min_points`` liftable pixels (``alpha >= min_alpha``) is dropped.
 
-2. **Co-visible neighbours** N(m_i): masks of every view that share 3D region with m_i, through the
-   Gaussians each mask sees. Two sparse mask x Gaussian incidence matrices are built from the top-K
-   contributions of the (eroded) mask pixels: ``hits[i, g]`` = number of m_i's pixels whose heaviest
-   Gaussian is g, and ``support[i, g]`` = 1 if g carries weight >= ``support_min_weight`` at one of
-   m_i's pixels (top-K, not only the heaviest, so that a far view whose pixel spans several Gaussians
-   still "sees" all of them). The directed containment ``c(i -> j)`` is the share of m_i's pixels
-   that land on a Gaussian m_j sees, one sparse product ``(hits / rowsum) @ support.T``; the overlap
-   is normalised by the *smaller* side, ``overlap = max(c(i -> j), c(j -> i))``, so a part is a
-   neighbour of the whole that contains it (and of the same part seen from another view), but
-   siblings side by side are not. ``m_j in N(m_i)`` iff ``overlap >= overlap_threshold``.
+2. **Co-visible neighbours** N(m_i): masks of every view sharing 3D region with m_i, through the
+   Gaussians each mask sees. Two sparse mask x Gaussian incidence matrices come from the top-K
+   contributions of the lifted pixels: ``hits[i, g]`` = pixels of m_i whose heaviest Gaussian is g,
+   ``support[i, g]`` = 1 if g has weight >= ``support_min_weight`` at one of m_i's pixels (any of the
+   top K: far pixels span several Gaussians, and a little weight behind the visible surface lets
+   views from different sides meet; 0.05 -> 0.01 raised the share of part masks found inside a
+   mask of their parent from 0.39 to 0.53, siblings wrongly overlapping 0.4 % -> 1.7 %). The
+   containment ``c(i -> j)`` = share of m_i's hits on Gaussians m_j sees is one sparse product
+   ``(hits / rowsum) @ support.T``; the overlap is normalised by the *smaller* side,
+   ``overlap = max(c(i -> j), c(j -> i))``: a part neighbours the whole that contains it and the
+   same part seen from another view, but not its siblings. ``m_j in N(m_i)`` iff
+   ``overlap >= overlap_threshold``. The *mutual group* of m_i is the masks with both
+   ``c(i -> j)`` and ``c(j -> i) >= mutual_threshold``: the same 3D region seen from other views.
 
-3. **Local peaks** (Sec 3.1, "Local Peak-based Mask Level Assignment"). The histogram of
-   ``ln s`` over ``N(m_i) U {m_i}`` (log bins of width ``bin_width``: hierarchy levels are scale
-   *ratios*, so log bins give every level the same resolution), smoothed by a Gaussian of
-   ``smoothing`` bins (the paper says "histogram"; with tens of masks a raw histogram has spurious
-   one-count peaks; the kernel is scaled so that an isolated mask still counts 1), then ``scipy.signal.find_peaks`` with prominence
+3. **Local peaks** (Sec 3.1, "Local Peak-based Mask Level Assignment"). The histogram of ``ln s``
+   over ``N(m_i) U {m_i}``: log bins of width ``bin_width`` (levels are scale *ratios*, log bins
+   give each the same resolution), smoothed by a Gaussian of ``smoothing`` bins (the paper says
+   "histogram"; with tens of masks a raw one has one-count peaks; the kernel is scaled so that an
+   isolated mask still counts 1), then ``scipy.signal.find_peaks`` with prominence
    ``>= max(min_prominence, rel_prominence * max)``: the number of peaks adapts to the region. At
    most ``max_levels`` peaks are kept (the most prominent), sorted coarse to fine, and
-   ``l_i = argmin_l |ln s_i - ln p_l|`` (in log scale by default: a mask between two peaks goes to
-   the one it is closer to in *ratio*; ``log_assignment=False`` uses the paper's literal linear
-   ``|s_i - p_l|``).
+   ``l_i = argmin_l |ln s_i - ln p_l|`` (log by default: a mask between two peaks goes to the one
+   nearer in *ratio*; ``log_assignment=False`` is the paper's literal ``|s_i - p_l|``).
+
+Deviations (defaults; all off in `LevelParams.paper`), each measured:
+
+- **Cut masks do not vote** (``cut_masks_vote=False``): a mask touching the image border sees only
+  part of its region, so its s_i is a lower bound (measured: median ln error -0.37 against the
+  node's 3D scale, uncut masks -0.00). It stays out of the other masks' histograms; it still gets a
+  level.
+- **Consensus scale** (``consensus_scale=True``): the scale used in the histograms and in the argmin
+  is the median of s over m_i's mutual group (uncut members, m_i itself if it is uncut or alone).
+  The same part's visible extent changes with the viewpoint (a flower seen from the side shows its
+  stem); the median over the views that see the same region is a 3D, view-independent estimate.
+  ``LevelAssignment.scales`` keeps each mask's own s_i.
+- **Consensus level** (``consensus_level=True``): after the per-mask argmin, each mask takes the
+  most common level of its mutual group (its own level on ties): "the collective consensus of its
+  co-visible neighbours" (Sec 3.1) applied to the level itself.
 
 Two baselines on the same masks, for measurement (`lego.eval.levels`): `granularity_levels`
 (level = SAM's tag + 1, as LangSplat / THGS) and `scale_levels` with `global_scale_thresholds`
@@ -56,7 +77,7 @@ Two baselines on the same masks, for measurement (`lego.eval.levels`): `granular
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -81,7 +102,10 @@ __all__ = [
     "lift_masks",
     "mask_incidence",
     "covisibility",
+    "mutual_groups",
+    "consensus_scales",
     "local_peaks",
+    "consensus_levels",
     "granularity_levels",
     "scale_levels",
     "global_scale_thresholds",
@@ -100,15 +124,26 @@ class LevelParams:
     boundary: str = "core"  # "core": drop pixels outside the eroded core's depth range | "erode": lift the eroded mask
     depth_margin: float = 0.05  # "core": the core's depth range widened by this share of its far end
     min_alpha: float = 0.5  # a pixel is liftable when its rendered opacity is at least this
-    min_points: int = 8  # fewer liftable pixels (even un-eroded) -> the mask is dropped (level 0)
-    support_min_weight: float = 0.05  # a Gaussian is "seen" by a mask if its weight w at one mask pixel >= this
+    min_points: int = 8  # fewer liftable pixels -> the mask is dropped (level 0)
+    support_min_weight: float = 0.01  # a Gaussian is "seen" by a mask if its weight w at one mask pixel >= this
     overlap_threshold: float = 0.5  # m_j in N(m_i) iff max(c(i->j), c(j->i)) >= this
-    bin_width: float = 0.1  # width of a histogram bin in ln(scale) (0.1 = 10.5% steps)
+    mutual_threshold: float = 0.5  # mutual group: c(i->j) >= this and c(j->i) >= this
+    cut_masks_vote: bool = False  # masks touching the image border vote in other masks' histograms
+    consensus_scale: bool = True  # use the median scale of the mutual group (deviation, module doc)
+    consensus_level: bool = True  # each mask takes its mutual group's most common level (deviation)
+    bin_width: float = 0.1  # width of a histogram bin in ln(scale) (0.1 = 10.5 % steps)
     smoothing: float = 1.0  # std of the Gaussian smoothing of the histogram, in bins (0 = raw histogram)
     min_prominence: float = 0.5  # a peak's prominence must be >= this many masks ...
-    rel_prominence: float = 0.1  # ... and >= this share of the histogram's maximum
+    rel_prominence: float = 0.2  # ... and >= this share of the histogram's maximum
     max_levels: int = MAX_LEVELS  # at most this many peaks (levels) per region
     log_assignment: bool = True  # l_i = argmin |ln s_i - ln p_l| (True) or |s_i - p_l| (False, literal)
+
+    @classmethod
+    def paper(cls, **changes) -> "LevelParams":
+        """The literal reading of Sec 3.1: each mask's own s_i, every mask votes, no consensus step,
+        linear ``argmin |s_i - p_l|``; the choices the paper leaves open keep their defaults."""
+        return replace(cls(cut_masks_vote=True, consensus_scale=False, consensus_level=False,
+                           log_assignment=False), **changes)
 
     def validate(self) -> None:
         """Raise `ConfigError` naming the first invalid field."""
@@ -116,25 +151,21 @@ class LevelParams:
             raise ConfigError(f"LevelParams.lift must be 'depth' or 'gaussian', got {self.lift!r}")
         if self.boundary not in ("core", "erode"):
             raise ConfigError(f"LevelParams.boundary must be 'core' or 'erode', got {self.boundary!r}")
-        if not self.depth_margin >= 0:
-            raise ConfigError(f"LevelParams.depth_margin must be >= 0, got {self.depth_margin!r}")
-        if not isinstance(self.erosion_radius, (int, np.integer)) or self.erosion_radius < 0:
-            raise ConfigError(f"LevelParams.erosion_radius must be an integer >= 0, got {self.erosion_radius!r}")
-        if not isinstance(self.min_points, (int, np.integer)) or self.min_points < 2:
-            raise ConfigError(f"LevelParams.min_points must be an integer >= 2, got {self.min_points!r}")
-        if not isinstance(self.max_levels, (int, np.integer)) or not 1 <= self.max_levels <= MAX_LEVELS:
-            raise ConfigError(f"LevelParams.max_levels must be an integer in 1..{MAX_LEVELS}, got {self.max_levels!r}")
-        for name, lo, hi in (
-            ("min_alpha", 0.0, 1.0), ("support_min_weight", 0.0, 1.0), ("overlap_threshold", 0.0, 1.0),
-            ("rel_prominence", 0.0, 1.0),
-        ):
+        for name, lo in (("erosion_radius", 0), ("min_points", 2), ("max_levels", 1)):
             v = getattr(self, name)
-            if not lo <= v <= hi:
-                raise ConfigError(f"LevelParams.{name} must be in [{lo}, {hi}], got {v!r}")
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
+                raise ConfigError(f"LevelParams.{name} must be an integer >= {lo}, got {v!r}")
+        if self.max_levels > MAX_LEVELS:
+            raise ConfigError(f"LevelParams.max_levels must be at most {MAX_LEVELS}, got {self.max_levels}")
+        for name in ("min_alpha", "support_min_weight", "overlap_threshold", "mutual_threshold", "rel_prominence"):
+            v = getattr(self, name)
+            if not 0.0 <= v <= 1.0:
+                raise ConfigError(f"LevelParams.{name} must be in [0, 1], got {v!r}")
+        for name in ("depth_margin", "smoothing", "min_prominence"):
+            if not getattr(self, name) >= 0:
+                raise ConfigError(f"LevelParams.{name} must be >= 0, got {getattr(self, name)!r}")
         if not self.bin_width > 0:
             raise ConfigError(f"LevelParams.bin_width must be > 0, got {self.bin_width!r}")
-        if not self.smoothing >= 0 or not self.min_prominence >= 0:
-            raise ConfigError("LevelParams.smoothing and min_prominence must be >= 0")
 
     def to_dict(self) -> dict:
         return {f.name: getattr(self, f.name) for f in fields(self)}
@@ -152,10 +183,14 @@ class LevelDiagnostics:
     index: np.ndarray  # [T] int64
     offsets: np.ndarray  # [V + 1] int64
     n_points: np.ndarray  # [T] int64 lifted points behind s_i (0 = dropped)
+    cut: np.ndarray  # [T] bool the mask touches the image border
     n_neighbours: np.ndarray  # [T] int64 |N(m_i)| (without m_i)
+    n_mutual: np.ndarray  # [T] int64 size of the mutual group (without m_i)
     peaks: list[np.ndarray]  # [T] peak scales p_1 > ... > p_L (linear units), empty for dropped masks
+    argmin_levels: np.ndarray  # [T] int64 l_i before the consensus-level step
     neighbours: sp.csr_matrix  # [T, T] bool co-visibility, no diagonal
-    log_scales: np.ndarray  # [T] ln s_i (nan for dropped masks)
+    log_scales: np.ndarray  # [T] ln of the scale used in histograms and argmin (nan = dropped)
+    voters: np.ndarray  # [T] bool the mask counts in the other masks' histograms
     bin_edges: np.ndarray  # [B + 1] ln-scale histogram edges shared by all regions
     params: LevelParams = field(default_factory=LevelParams)
 
@@ -170,12 +205,12 @@ class LevelDiagnostics:
 
     def histogram(self, t: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Region histogram of pooled mask t: (bin centres ln s [B], raw counts [B], smoothed [B])."""
-        region = np.append(self.neighbours.indices[self.neighbours.indptr[t]:self.neighbours.indptr[t + 1]], t)
+        nb = self.neighbours.indices[self.neighbours.indptr[t]:self.neighbours.indptr[t + 1]]
+        region = np.append(nb[self.voters[nb]], t)
         ls = self.log_scales[region]
         raw, _ = np.histogram(ls[np.isfinite(ls)], bins=self.bin_edges)
         raw = raw.astype(np.float64)
-        smooth = _smooth(raw, self.params.smoothing)
-        return 0.5 * (self.bin_edges[1:] + self.bin_edges[:-1]), raw, smooth
+        return 0.5 * (self.bin_edges[1:] + self.bin_edges[:-1]), raw, _smooth(raw, self.params.smoothing)
 
 
 @dataclass
@@ -183,7 +218,7 @@ class LevelAssignment:
     """Levels of every mask of every view (see the level convention in the module docstring)."""
 
     levels: list[np.ndarray]  # per view, [M_v] int64 level 1..L (0 = mask dropped)
-    scales: list[np.ndarray]  # per view, [M_v] float64 s_i (nan for dropped masks)
+    scales: list[np.ndarray]  # per view, [M_v] float64 s_i of the mask itself (nan for dropped masks)
     n_levels: int  # L actually used (max level present; 0 if every mask was dropped)
     diagnostics: LevelDiagnostics
 
@@ -192,10 +227,11 @@ class LevelAssignment:
 class MaskLift:
     """One view's masks lifted to 3D (output of `lift_masks`)."""
 
-    pixels: sp.csr_matrix  # [M, H*W] bool: the pixels each mask was lifted from (eroded, liftable)
+    pixels: sp.csr_matrix  # [M, H*W] bool: the pixels each mask was lifted from
     n_points: np.ndarray  # [M] int64 (0 = dropped)
     scales: np.ndarray  # [M] float64 s_i = 2 sqrt(sum_d std_d^2), nan for dropped masks
     centroids: np.ndarray  # [M, 3] float64 mean lifted point, nan for dropped masks
+    cut: np.ndarray  # [M] bool the mask touches the image border
 
 
 # -- 1. lifting ------------------------------------------------------------------------------------
@@ -207,7 +243,7 @@ def _disk(radius: int) -> np.ndarray:
 
 
 def _pixel_points(contrib: Contributions, viewmat: Tensor, K: Tensor, means: Tensor, lift: str):
-    """World points [H*W, 3] float64 of every pixel, and which pixels are usable [H*W] bool."""
+    """World points [H*W, 3] float64 of every pixel, and which pixels have one [H*W] bool."""
     H, W = contrib.shape
     if lift == "depth":
         depth = contrib.depth.reshape(-1).double().numpy()
@@ -217,26 +253,17 @@ def _pixel_points(contrib: Contributions, viewmat: Tensor, K: Tensor, means: Ten
         y = (v.reshape(-1) + 0.5 - Kd[1, 2]) / Kd[1, 1]
         cam = np.stack([x, y, np.ones_like(x)], 1) * depth[:, None]
         Vm = viewmat.double().numpy()
-        R, t = Vm[:3, :3], Vm[:3, 3]
-        points = (cam - t) @ R  # R^T (x - t) for row vectors
-        ok = depth > 0
-    else:
-        top = contrib.ids[..., 0].reshape(-1).long()
-        ok = (top >= 0).numpy()
-        points = means.detach().double()[top.clamp_min(0)].cpu().numpy()
-    return points, ok
+        points = (cam - Vm[:3, 3]) @ Vm[:3, :3]  # R^T (x - t) for row vectors
+        return points, depth > 0
+    top = contrib.ids[..., 0].reshape(-1).numpy()
+    return means.detach().double().cpu().numpy()[np.maximum(top, 0)], top >= 0
 
 
-def _row_range(rows_mask: np.ndarray, values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Min and max of `values` ``[n]`` over the set entries of each row of ``[M, n]`` (inf, -inf if none)."""
-    M = rows_mask.shape[0]
-    rows, cols = np.nonzero(rows_mask)
+def _row_range(rows: np.ndarray, values: np.ndarray, M: int) -> tuple[np.ndarray, np.ndarray]:
+    """Min and max of `values` per row id in `rows` (both ``[n]``) over ``M`` rows (inf, -inf if none)."""
     lo, hi = np.full(M, np.inf), np.full(M, -np.inf)
-    if rows.size:
-        first = np.flatnonzero(np.r_[True, rows[1:] != rows[:-1]])
-        v = values[cols]
-        lo[rows[first]] = np.minimum.reduceat(v, first)
-        hi[rows[first]] = np.maximum.reduceat(v, first)
+    np.minimum.at(lo, rows, values)
+    np.maximum.at(hi, rows, values)
     return lo, hi
 
 
@@ -248,39 +275,41 @@ def lift_masks(masks: MaskSet, contrib: Contributions, viewmat: Tensor, K: Tenso
     world-to-camera (OpenCV); K ``[3, 3]``; means ``[N, 3]`` Gaussian centres (``lift="gaussian"``).
     """
     M = len(masks)
+    H, W = masks.shape
     points, ok = _pixel_points(contrib, viewmat, K, means, params.lift)
     ok &= contrib.alpha.reshape(-1).numpy() >= params.min_alpha
-    full = masks.masks.reshape(M, -1) & ok[None]
-    use = full
+    fr, fc = np.nonzero(masks.masks.reshape(M, -1) & ok[None])  # liftable pixels of each mask
+    rows, cols = fr, fc
     if params.erosion_radius > 0 and M:
         eroded = binary_erosion(masks.masks, structure=_disk(params.erosion_radius)[None], border_value=1)
-        eroded = eroded.reshape(M, -1) & ok[None]
-        enough = eroded.sum(1) >= params.min_points
+        er, ec = np.nonzero(eroded.reshape(M, -1) & ok[None])
+        enough = np.bincount(er, minlength=M) >= params.min_points
+        cr = np.concatenate([er[enough[er]], fr[~enough[fr]]])  # the core: eroded, or whole if too small
+        cc = np.concatenate([ec[enough[er]], fc[~enough[fr]]])
         if params.boundary == "erode":
-            use = np.where(enough[:, None], eroded, full)
-        else:  # "core": keep the full mask's pixels whose camera depth lies in the eroded core's range
+            rows, cols = cr, cc
+        else:  # "core": keep the mask's pixels whose camera depth lies in the core's depth range
             Vm = viewmat.double().numpy()
             z = points @ Vm[2, :3] + Vm[2, 3]  # [H*W] camera depth of the lifted points
-            core = np.where(enough[:, None], eroded, full)
-            lo, hi = _row_range(core, z)  # [M] depth range of each core
+            lo, hi = _row_range(cr, z[cc], M)
             pad = params.depth_margin * hi
-            rows, cols = np.nonzero(full)
-            inside = (z[cols] >= (lo - pad)[rows]) & (z[cols] <= (hi + pad)[rows])
-            use = np.zeros_like(full)
-            use[rows[inside], cols[inside]] = True
-    n = use.sum(1).astype(np.int64)
+            inside = (z[fc] >= (lo - pad)[fr]) & (z[fc] <= (hi + pad)[fr])
+            rows, cols = fr[inside], fc[inside]
+    n = np.bincount(rows, minlength=M).astype(np.int64)
     keep = n >= params.min_points
-    use &= keep[:, None]
+    sel = keep[rows]
+    rows, cols = rows[sel], cols[sel]
     n = np.where(keep, n, 0)
-    E = sp.csr_matrix(use, dtype=np.float64)
+    E = sp.csr_matrix((np.ones(rows.size), (rows, cols)), shape=(M, H * W))
     centre = points[ok].mean(0) if ok.any() else np.zeros(3)
     P = points - centre  # centred in the view for a stable E[x^2] - E[x]^2
     nn = np.maximum(n, 1)[:, None]
     mean = (E @ P) / nn
     var = np.clip((E @ (P * P)) / nn - mean * mean, 0.0, None)
-    scales = np.where(keep, 2.0 * np.sqrt(var.sum(1)), np.nan)
-    centroids = np.where(keep[:, None], mean + centre, np.nan)
-    return MaskLift(E.astype(bool), n, scales, centroids)
+    m = masks.masks
+    cut = m[:, 0].any(1) | m[:, -1].any(1) | m[:, :, 0].any(1) | m[:, :, -1].any(1) if M else np.zeros(0, bool)
+    return MaskLift(E.astype(bool), n, np.where(keep, 2.0 * np.sqrt(var.sum(1)), np.nan),
+                    np.where(keep[:, None], mean + centre, np.nan), cut)
 
 
 # -- 2. co-visible neighbours ----------------------------------------------------------------------
@@ -295,14 +324,13 @@ def mask_incidence(pixels: sp.csr_matrix, contrib: Contributions, n_gaussians: i
     one of the mask's pixels, among the top-K contributors).
     """
     HW = pixels.shape[1]
-    ids = contrib.ids.reshape(HW, -1).long().numpy()
-    w = contrib.weights.reshape(HW, -1).float().numpy()
+    ids = contrib.ids.reshape(HW, -1).numpy()
+    w = contrib.weights.reshape(HW, -1).numpy()
     top = ids[:, 0]
     r = np.flatnonzero(top >= 0)
     heaviest = sp.csr_matrix((np.ones(r.size), (r, top[r])), shape=(HW, n_gaussians))
-    rr, kk = np.nonzero((ids >= 0) & (w >= min_weight))
+    rr, kk = np.nonzero((ids >= 0) & (w >= min_weight) & (w > 0))
     seen = sp.csr_matrix((np.ones(rr.size), (rr, ids[rr, kk])), shape=(HW, n_gaussians))
-    seen.sum_duplicates()
     E = pixels.astype(np.float64)
     hits = (E @ heaviest).tocsr()
     support = (E @ seen).tocsr()
@@ -311,20 +339,43 @@ def mask_incidence(pixels: sp.csr_matrix, contrib: Contributions, n_gaussians: i
 
 
 def covisibility(hits: sp.csr_matrix, support: sp.csr_matrix, threshold: float) -> tuple[sp.csr_matrix, sp.csr_matrix]:
-    """Overlaps and co-visible neighbours of pooled masks, by one sparse product (module doc, step 2).
+    """Containments and co-visible neighbours of pooled masks, by one sparse product (module doc, step 2).
 
-    hits ``[T, N]``, support ``[T, N]`` (pooled over views). Returns ``overlap [T, T]`` float64 with
-    ``overlap[i, j] = max(c(i -> j), c(j -> i))``, ``c(i -> j)`` = share of m_i's hits on Gaussians
-    m_j supports, and ``neighbours [T, T]`` bool (``overlap >= threshold``, diagonal removed).
+    hits ``[T, N]``, support ``[T, N]`` (pooled over views). Returns ``contain [T, T]`` float64,
+    ``contain[i, j] = c(i -> j)`` = share of m_i's hits on Gaussians m_j supports (diagonal 0), and
+    ``neighbours [T, T]`` bool: ``max(c(i -> j), c(j -> i)) >= threshold``.
     """
     rows = np.asarray(hits.sum(1)).reshape(-1)
     inv = np.divide(1.0, rows, out=np.zeros_like(rows), where=rows > 0)
     contain = (sp.diags(inv) @ hits @ support.astype(np.float64).T).tocsr()  # [T, T] c(i -> j)
+    contain.setdiag(0.0)
+    contain.eliminate_zeros()
     overlap = contain.maximum(contain.T).tocsr()
-    overlap.setdiag(0.0)
-    overlap.eliminate_zeros()
     nb = overlap >= threshold if threshold > 0 else overlap > 0
-    return overlap, sp.csr_matrix(nb, dtype=bool)
+    return contain, sp.csr_matrix(nb, dtype=bool)
+
+
+def mutual_groups(contain: sp.csr_matrix, threshold: float) -> sp.csr_matrix:
+    """``[T, T]`` bool: both ``c(i -> j)`` and ``c(j -> i) >= threshold`` (no diagonal)."""
+    big = contain >= threshold if threshold > 0 else contain > 0
+    return sp.csr_matrix(big.multiply(big.T), dtype=bool)
+
+
+def consensus_scales(log_scales: np.ndarray, mutual: sp.csr_matrix, voters: np.ndarray) -> np.ndarray:
+    """``[T]`` median ln s over each mask's mutual group, voters only (module doc, deviations).
+
+    The group is the mask's voting mutual partners plus the mask itself when it votes; a mask with
+    no voting member keeps its own scale. Dropped masks (nan) stay nan.
+    """
+    out = log_scales.copy()
+    for t in np.flatnonzero(np.isfinite(log_scales)):
+        g = mutual.indices[mutual.indptr[t]:mutual.indptr[t + 1]]
+        g = g[voters[g]]
+        if voters[t]:
+            g = np.append(g, t)
+        if g.size:
+            out[t] = np.median(log_scales[g])
+    return out
 
 
 # -- 3. local peaks --------------------------------------------------------------------------------
@@ -350,23 +401,23 @@ def _bin_edges(log_scales: np.ndarray, bin_width: float, smoothing: float) -> np
 
 
 def local_peaks(log_scales: np.ndarray, neighbours: sp.csr_matrix, params: LevelParams,
-                bin_edges: np.ndarray | None = None) -> tuple[np.ndarray, list[np.ndarray]]:
+                bin_edges: np.ndarray | None = None, voters: np.ndarray | None = None) -> tuple[np.ndarray, list[np.ndarray]]:
     """Peaks of every mask's region histogram and its level (module doc, step 3).
 
-    log_scales: ``[T]`` ln s_i (nan = dropped); neighbours ``[T, T]`` bool. Returns
-    ``levels [T]`` int64 (0 for dropped masks) and, per mask, the peak scales in ln, coarse to fine.
+    log_scales: ``[T]`` ln s (nan = dropped); neighbours ``[T, T]`` bool; voters ``[T]`` bool masks
+    that count in the *other* masks' histograms (default all). Returns ``levels [T]`` int64 (0 for
+    dropped masks) and, per mask, the peak scales in ln, coarse to fine.
     """
     T = log_scales.shape[0]
     if bin_edges is None:
         bin_edges = _bin_edges(log_scales, params.bin_width, params.smoothing)
+    voters = np.ones(T, bool) if voters is None else voters
     nb = bin_edges.size - 1
-    alive = np.isfinite(log_scales)
-    idx = np.flatnonzero(alive)
+    idx = np.flatnonzero(np.isfinite(log_scales))
     b = np.clip(((log_scales[idx] - bin_edges[0]) / params.bin_width).astype(np.int64), 0, nb - 1)
     onehot = sp.csr_matrix((np.ones(idx.size), (idx, b)), shape=(T, nb))
-    region = (neighbours.astype(np.float64) + sp.identity(T, format="csr")).tocsr()
-    counts = (region[idx] @ onehot).toarray()  # [T_alive, B]: scales of N(m_i) U {m_i}
-    counts = _smooth(counts, params.smoothing)
+    region = (neighbours.astype(np.float64) @ sp.diags(voters.astype(np.float64)) + sp.identity(T, format="csr")).tocsr()
+    counts = _smooth((region[idx] @ onehot).toarray(), params.smoothing)  # [T_alive, B]: N(m_i) U {m_i}
     centres = 0.5 * (bin_edges[1:] + bin_edges[:-1])
     levels = np.zeros(T, np.int64)
     peaks: list[np.ndarray] = [np.zeros(0)] * T
@@ -389,6 +440,19 @@ def local_peaks(log_scales: np.ndarray, neighbours: sp.csr_matrix, params: Level
     return levels, peaks
 
 
+def consensus_levels(levels: np.ndarray, mutual: sp.csr_matrix) -> np.ndarray:
+    """``[T]`` the most common level over each mask's mutual group and itself (its own on ties)."""
+    out = levels.copy()
+    for t in np.flatnonzero(levels > 0):
+        g = mutual.indices[mutual.indptr[t]:mutual.indptr[t + 1]]
+        g = g[levels[g] > 0]
+        if g.size:
+            counts = np.bincount(np.append(levels[g], levels[t]))
+            if counts[levels[t]] < counts.max():
+                out[t] = int(np.argmax(counts))
+    return out
+
+
 # -- the stage ---------------------------------------------------------------------------------------
 
 
@@ -408,7 +472,7 @@ def _check_inputs(masks: list[MaskSet], contributions: list[Contributions], came
         if contributions[v].shape != (h, w):
             raise MaskError(f"view {v} ({cameras.names[v]}): contributions are {contributions[v].shape} (H, W) "
                             f"but the camera is {h}x{w}; render them with the same cameras")
-        top_id = int(contributions[v].ids.max()) if contributions[v].ids.numel() else -1
+        top_id = int(contributions[v].ids.numpy().max()) if contributions[v].ids.numel() else -1
         if top_id >= N:
             raise MaskError(f"view {v} ({cameras.names[v]}): contributions name Gaussian "
                             f"{top_id} but only {N} means were given")
@@ -432,6 +496,9 @@ def assign_levels(masks: list[MaskSet], contributions: list[Contributions], came
     _check_inputs(masks, contributions, cameras, means)
     V = len(cameras)
     N = int(means.shape[0])
+    counts = np.array([len(m) for m in masks], np.int64)
+    offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+    T = int(offsets[-1])
     lifts, hits, support = [], [], []
     with _progress(quiet) as progress:
         task = progress.add_task("levels: lifting masks", total=V)
@@ -442,26 +509,30 @@ def assign_levels(masks: list[MaskSet], contributions: list[Contributions], came
             hits.append(h)
             support.append(s)
             progress.advance(task)
-        counts = np.array([len(m) for m in masks], np.int64)
-        offsets = np.concatenate([[0], np.cumsum(counts)])
-        T = int(offsets[-1])
+        progress.add_task("levels: neighbours and local peaks", total=None)
         H = sp.vstack(hits, format="csr") if T else sp.csr_matrix((0, N))
         S = sp.vstack(support, format="csr") if T else sp.csr_matrix((0, N), dtype=bool)
-        _, nbrs = covisibility(H, S, params.overlap_threshold)
+        contain, nbrs = covisibility(H, S, params.overlap_threshold)
+        mutual = mutual_groups(contain, params.mutual_threshold)
         scales = np.concatenate([lf.scales for lf in lifts]) if T else np.zeros(0)
-        log_scales = np.log(np.where(scales > 0, scales, np.nan)) if T else np.zeros(0)
-        # A zero scale (every lifted point identical) is a point: it joins the smallest bin.
-        finite = log_scales[np.isfinite(log_scales)]
-        floor = finite.min() if finite.size else 0.0
-        log_scales = np.where(np.isfinite(scales) & (scales <= 0), floor, log_scales)
-        edges = _bin_edges(log_scales, params.bin_width, params.smoothing)
-        progress.add_task("levels: local peaks", total=None)
-        pooled, peaks = local_peaks(log_scales, nbrs, params, edges)
-    n_points = np.concatenate([lf.n_points for lf in lifts]) if T else np.zeros(0, np.int64)
+        cut = np.concatenate([lf.cut for lf in lifts]) if T else np.zeros(0, bool)
+        # ln s; a zero scale (all lifted points identical) joins the smallest finite one
+        with np.errstate(divide="ignore"):
+            own = np.log(scales)
+        finite = own[np.isfinite(own)]
+        own = np.where(np.isfinite(scales) & ~np.isfinite(own), finite.min() if finite.size else 0.0, own)
+        voters = np.isfinite(own) & (params.cut_masks_vote | ~cut)
+        used = consensus_scales(own, mutual, voters) if params.consensus_scale else own
+        edges = _bin_edges(used, params.bin_width, params.smoothing)
+        argmin, peaks = local_peaks(used, nbrs, params, edges, voters)
+        pooled = consensus_levels(argmin, mutual) if params.consensus_level else argmin
     diag = LevelDiagnostics(
-        view=np.repeat(np.arange(V), counts), index=np.concatenate([np.arange(c) for c in counts]) if T else np.zeros(0, np.int64),
-        offsets=offsets, n_points=n_points, n_neighbours=np.diff(nbrs.indptr).astype(np.int64),
-        peaks=[np.exp(p) for p in peaks], neighbours=nbrs, log_scales=log_scales, bin_edges=edges, params=params,
+        view=np.repeat(np.arange(V), counts).astype(np.int64),
+        index=np.concatenate([np.arange(c) for c in counts]).astype(np.int64) if T else np.zeros(0, np.int64),
+        offsets=offsets, n_points=np.concatenate([lf.n_points for lf in lifts]) if T else np.zeros(0, np.int64),
+        cut=cut, n_neighbours=np.diff(nbrs.indptr).astype(np.int64), n_mutual=np.diff(mutual.indptr).astype(np.int64),
+        peaks=[np.exp(p) for p in peaks], argmin_levels=argmin, neighbours=nbrs, log_scales=used, voters=voters,
+        bin_edges=edges, params=params,
     )
     return LevelAssignment(
         levels=[pooled[offsets[v]:offsets[v + 1]] for v in range(V)],
@@ -502,24 +573,28 @@ def scale_levels(masks: list[MaskSet], scales: list[np.ndarray], thresholds) -> 
     return out
 
 
-def global_scale_thresholds(scales: list[np.ndarray], params: LevelParams = LevelParams()) -> np.ndarray:
-    """Thresholds for `scale_levels`: the peaks of the *scene-wide* ln-scale histogram (same bins,
-    smoothing and prominence rule as the local one, at most ``max_levels`` peaks), cut at the
-    geometric midpoints between consecutive peaks. The baseline thus differs from LEGO only by being
-    global instead of local. Returns the thresholds, descending (linear units).
+def global_scale_thresholds(scales: list[np.ndarray], n_levels: int, iterations: int = 100) -> np.ndarray:
+    """Thresholds for `scale_levels`: 1-D k-means of ln s over the whole scene with `n_levels`
+    clusters (initialised at quantiles), cut at the midpoints between consecutive centres. Given
+    LEGO's L, the baseline has as many levels as LEGO and differs only in being global.
+    Returns the thresholds, descending (linear units).
     """
-    params.validate()
-    s = np.concatenate([np.asarray(x, np.float64) for x in scales]) if scales else np.zeros(0)
-    s = s[np.isfinite(s) & (s > 0)]
-    if s.size == 0:
+    if isinstance(n_levels, bool) or not isinstance(n_levels, (int, np.integer)) or n_levels < 1:
+        raise ConfigError(f"n_levels must be an integer >= 1, got {n_levels!r}")
+    s = np.concatenate([np.asarray(x, np.float64).reshape(-1) for x in scales]) if scales else np.zeros(0)
+    ls = np.log(s[np.isfinite(s) & (s > 0)])
+    k = min(int(n_levels), np.unique(ls).size)
+    if k <= 1:
         return np.zeros(0)
-    ls = np.log(s)
-    T = ls.size
-    everyone = sp.csr_matrix(np.ones((1, T), bool))  # one region holding every mask
-    nb = sp.vstack([everyone, sp.csr_matrix((T - 1, T), dtype=bool)]).tocsr()
-    _, peaks = local_peaks(ls, nb, params)
-    p = peaks[0]
-    return np.exp(0.5 * (p[1:] + p[:-1]))
+    centres = np.quantile(ls, (np.arange(k) + 0.5) / k)
+    for _ in range(iterations):
+        label = np.argmin(np.abs(ls[:, None] - centres[None]), 1)
+        new = np.array([ls[label == c].mean() if (label == c).any() else centres[c] for c in range(k)])
+        if np.allclose(new, centres):
+            break
+        centres = new
+    centres = np.sort(centres)[::-1]
+    return np.exp(0.5 * (centres[1:] + centres[:-1]))
 
 
 # -- picture -----------------------------------------------------------------------------------------
@@ -541,15 +616,20 @@ def save_histogram_png(assignment: LevelAssignment, view: int, mask: int, path: 
     fig, ax = plt.subplots(figsize=(7, 3.2), dpi=110)
     ax.bar(x, raw, width=x * (np.exp(d.params.bin_width) - 1), align="center", color="#9bb7d4", label="masks")
     ax.plot(x, smooth, color="#1f4e79", lw=1.5, label="smoothed")
+    top = max(smooth.max(), raw.max(), 1.0)
     for lvl, p in enumerate(d.peaks[t], start=1):
         ax.axvline(p, color="#c0392b", ls="--", lw=1)
-        ax.text(p, ax.get_ylim()[1] * 0.95, f"p{lvl}", color="#c0392b", ha="center", va="top", fontsize=8)
+        ax.text(p, top * 1.05, f"p{lvl}", color="#c0392b", ha="center", va="bottom", fontsize=8)
     s = np.exp(d.log_scales[t])
     ax.axvline(s, color="#27ae60", lw=2, label=f"s_i = {s:.3g} -> level {assignment.levels[view][mask]}")
+    used = np.flatnonzero(smooth > 1e-3 * top)
+    ax.set_xlim(x[max(used[0] - 2, 0)], x[min(used[-1] + 2, x.size - 1)])
+    ax.set_ylim(0, top * 1.18)
     ax.set_xscale("log")
     ax.set_xlabel("3D scale s (scene units, log axis)")
     ax.set_ylabel("masks in N(m_i) U {m_i}")
-    ax.set_title(f"view {view}, mask {mask}: {int(d.n_neighbours[t])} co-visible neighbours, {len(d.peaks[t])} peaks")
+    ax.set_title(f"view {view}, mask {mask}: {int(d.n_neighbours[t])} co-visible neighbours, "
+                 f"{len(d.peaks[t])} peaks", fontsize=10)
     ax.legend(fontsize=7, loc="upper left")
     fig.tight_layout()
     path = Path(path)

@@ -277,16 +277,23 @@ def test_uncovered_pixels_get_zero_weight_and_no_masks_at_all():
 
 
 def test_pair_offsets_enumerate_every_pair_once():
-    size = torch.tensor([3000, 4])
-    start = torch.tensor([0, 3000])
-    n = 3000 * 2999 // 2
-    r = torch.arange(n)
+    size = torch.tensor([800, 4, 3_000_000])
+    start = torch.tensor([0, 800, 804])
+    n = 800 * 799 // 2
     zero = torch.zeros(n, dtype=torch.long)
-    s1, s2 = _pair_offsets(zero, zero, r, start, size)
-    assert (s1 < s2).all() and (s2 < 3000).all()
-    assert (s1 * 3000 + s2).unique().numel() == n
+    s1, s2 = _pair_offsets(zero, zero, torch.arange(n), start, size)
+    assert (s1 < s2).all() and (s2 < 800).all()
+    assert (s1 * 800 + s2).unique().numel() == n
     s1, s2 = _pair_offsets(torch.zeros(12, dtype=torch.long), torch.ones(12, dtype=torch.long), torch.arange(12), start, size)
-    assert set(zip(s1.tolist(), s2.tolist())) == {(a, 3000 + b) for a in range(3) for b in range(4)}
+    assert set(zip(s1.tolist(), s2.tolist())) == {(a, 800 + b) for a in range(3) for b in range(4)}
+    # a huge group: pairs (c, d) with c < d are numbered d (d - 1) / 2 + c; check around row starts
+    d = torch.tensor([2, 1000, 65_537, 2_999_999])
+    c = torch.stack([torch.zeros_like(d), d - 1], 1).reshape(-1)
+    dd = d.repeat_interleave(2)
+    r = dd * (dd - 1) // 2 + c
+    two = torch.full_like(r, 2)
+    s1, s2 = _pair_offsets(two, two, r, start, size)
+    assert torch.equal(s1 - 804, c) and torch.equal(s2 - 804, dd)
 
 
 def test_validation():

@@ -13,12 +13,16 @@ from lego.errors import ConfigError, MaskError
 from lego.levels import (
     LevelParams,
     assign_levels,
+    LevelAssignment,
+    consensus_levels,
+    consensus_scales,
     covisibility,
     global_scale_thresholds,
     granularity_levels,
     lift_masks,
     local_peaks,
     mask_incidence,
+    mutual_groups,
     save_histogram_png,
     scale_levels,
 )
@@ -127,7 +131,7 @@ def test_sparse_neighbours_equal_brute_force(near_far):
         hits.append(h)
         sup.append(s)
         pix.append((lf.pixels.toarray(), c2))
-    overlap, nbrs = covisibility(sp.vstack(hits).tocsr(), sp.vstack(sup).tocsr(), 0.5)
+    contain, nbrs = covisibility(sp.vstack(hits).tocsr(), sp.vstack(sup).tocsr(), 0.5)
     # brute force: Python sets per mask
     heavy, seen = [], []
     for P, c in pix:
@@ -142,11 +146,13 @@ def test_sparse_neighbours_equal_brute_force(near_far):
     for a in range(T):
         for b in range(T):
             if a != b:
-                cab = np.mean([g in seen[b] for g in heavy[a]])
-                cba = np.mean([g in seen[a] for g in heavy[b]])
-                ref[a, b] = max(cab, cba)
-    np.testing.assert_allclose(overlap.toarray(), ref, atol=1e-12)
-    assert (nbrs.toarray() == (ref >= 0.5)).all()
+                ref[a, b] = np.mean([g in seen[b] for g in heavy[a]])
+    np.testing.assert_allclose(contain.toarray(), ref, atol=1e-12)
+    assert (nbrs.toarray() == (np.maximum(ref, ref.T) >= 0.5)).all()
+    mutual = mutual_groups(contain, 0.5).toarray()
+    assert (mutual == ((ref >= 0.5) & (ref.T >= 0.5))).all()
+    # the far and near views of A1 are the same region seen twice: mutual; A1 and its whole A are not
+    assert mutual[1, 6] and not mutual[0, 1] and nbrs[0, 1]
 
 
 def test_local_peaks_count_adapts_and_is_capped():
@@ -192,10 +198,56 @@ def test_baselines():
     assert scale_levels([ms], scales, [3.0, 1.0])[0].tolist() == [1, 2, 3, 0]
     rng = np.random.default_rng(1)
     s = np.exp(np.concatenate([np.log(c) + rng.normal(0, 0.03, 20) for c in (4.0, 1.0, 0.25)]))
-    th = global_scale_thresholds([s])
+    th = global_scale_thresholds([s], 3)
     np.testing.assert_allclose(np.log(th), [np.log(2.0), np.log(0.5)], atol=0.1)
+    assert global_scale_thresholds([s], 1).size == 0
+    with pytest.raises(ConfigError):
+        global_scale_thresholds([s], 0)
     with pytest.raises(MaskError):
         scale_levels([ms], [np.ones(3)], [1.0])
+
+
+def test_consensus_scale_and_level():
+    ls = np.log(np.array([1.0, 2.0, 4.0, 0.5, 8.0]))
+    mutual = sp.csr_matrix(np.array([[0, 1, 1, 0, 0], [1, 0, 1, 0, 0], [1, 1, 0, 0, 0], [0, 0, 0, 0, 0],
+                                     [0, 0, 0, 0, 0]], bool))
+    voters = np.array([True, True, False, True, True])  # mask 2 is cut by the border
+    out = consensus_scales(ls, mutual, voters)
+    np.testing.assert_allclose(np.exp(out), [np.sqrt(2.0), np.sqrt(2.0), np.sqrt(2.0), 0.5, 8.0])
+    lv = np.array([2, 2, 3, 1, 0])
+    assert consensus_levels(lv, mutual).tolist() == [2, 2, 2, 1, 0]
+    tie = sp.csr_matrix(np.array([[0, 1], [1, 0]], bool))
+    assert consensus_levels(np.array([1, 2]), tie).tolist() == [1, 2]  # ties keep their own level
+
+
+def test_cut_masks_do_not_vote():
+    res = 64
+    vm, K = top_camera(0.0, 0.0, 1.0, 0.5, res)
+    X, contrib = plane_view(vm, K, res)
+    whole = rect_mask(X, -0.45, 0.45, -0.45, 0.45)
+    cut = rect_mask(X, 0.2, 0.9, -0.1, 0.1)  # runs off the right edge
+    ms = MaskSet(np.stack([whole, cut]), np.zeros(2), np.ones(2))
+    lf = lift_masks(ms, contrib, vm, K, plane_means(), LevelParams())
+    assert lf.cut.tolist() == [False, True]
+    cams = Cameras(vm[None], K[None], torch.tensor([res]), torch.tensor([res]))
+    out = assign_levels([ms], [contrib], cams, plane_means(), quiet=True)
+    assert out.diagnostics.voters.tolist() == [True, False]
+    _, raw, _ = out.diagnostics.histogram(0)
+    assert raw.sum() == 1  # the cut mask is a neighbour but does not count in the whole's histogram
+    voting = assign_levels([ms], [contrib], cams, plane_means(), LevelParams(cut_masks_vote=True), quiet=True)
+    assert voting.diagnostics.histogram(0)[1].sum() == 2
+
+
+def test_paper_preset_is_the_literal_reading(near_far):
+    p = LevelParams.paper()
+    assert (p.consensus_scale, p.consensus_level, p.cut_masks_vote, p.log_assignment) == (False, False, True, False)
+    assert LevelParams.paper(smoothing=2.0).smoothing == 2.0
+    cams, names, masks, contribs, means = near_far
+    out = assign_levels(masks, contribs, cams, means, p, quiet=True)
+    assert isinstance(out, LevelAssignment)
+    assert dict(zip(names[1], out.levels[1].tolist())) == {"A1": 2, "A11": 3}
+    d = out.diagnostics
+    assert np.array_equal(d.argmin_levels, np.concatenate(out.levels))  # no consensus step
 
 
 def test_histogram_picture(near_far, tmp_path):

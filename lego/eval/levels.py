@@ -14,8 +14,9 @@ scored. Masks a method drops (level 0) are not scored either; their count is rep
   since objects are the tree's depth-1 nodes). AMI ignores how levels are numbered.
 - ``depth_accuracy``: the share of scored masks whose level equals that depth, for reading.
 
-The baseline thresholds are `lego.levels.global_scale_thresholds` of the very scales LEGO lifted,
-so the scale baseline differs from LEGO only in being global.
+The scale baseline's thresholds are `lego.levels.global_scale_thresholds` (1-D k-means of ln s) of
+the very scales LEGO lifted, with as many levels as LEGO found: it differs from LEGO only in being
+global.
 """
 
 from __future__ import annotations
@@ -132,7 +133,7 @@ def evaluate_levels(masks, contributions, cameras, means, truth, params=None, mi
     t0 = time.perf_counter()
     out = assign_levels(masks, contributions, cameras, means, params, quiet=quiet)
     seconds = time.perf_counter() - t0
-    thresholds = global_scale_thresholds(out.scales, params)
+    thresholds = global_scale_thresholds(out.scales, max(out.n_levels, 1))
     lv = {
         "lego": out.levels,
         "granularity": granularity_levels(masks),
