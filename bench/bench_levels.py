@@ -92,7 +92,7 @@ def bench_scene(scene: Path, sweep: bool) -> dict:
     print(f"\nlevel assignment (defaults): {report.seconds:.2f} s for {report.n_masks} masks = "
           f"{report.masks_per_second:.0f} masks/s; paper-literal {paper.seconds:.2f} s")
     out = {"scene": scene.name, "defaults": report.to_json(), "paper": paper.to_json(), "sweep": [],
-           "indicator": bench_indicator(masks, contribs, cameras, means)}
+           "indicator": [bench_indicator(masks, contribs, cameras, means, threads=t) for t in (1, 2)]}
     if sweep:
         print(f"\nsweep (LEGO only, one change from the defaults):\n\n{HEADER}")
         for change in SWEEP:
@@ -103,11 +103,20 @@ def bench_scene(scene: Path, sweep: bool) -> dict:
     return out
 
 
-def bench_indicator(masks, contribs, cameras, means, pixels: int = 1500, levels: int = 4, repeats: int = 3) -> dict:
+def bench_indicator(masks, contribs, cameras, means, pixels: int = 1500, levels: int = 4, repeats: int = 3,
+                    threads: int = 2) -> dict:
     """Time `ViewSupervision.build` per view and `sample_pixels` + `batch` (Supp A.2: 1,500 pixels,
-    4 sampled levels) on every view of the scene, with LEGO's levels."""
+    4 sampled levels) on every view of the scene, with LEGO's levels, on `threads` torch threads.
+
+    On a shared, oversubscribed machine every torch op with 2 intra-op threads pays the pool's
+    wake-up latency (measured ~8 ms even for a 114-element gather), so the 1-thread figure is the
+    one that reflects the work; both are printed.
+    """
     import numpy as np
     import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
 
     from lego.indicator import ViewSupervision
     from lego.levels import assign_levels
@@ -131,7 +140,8 @@ def bench_indicator(masks, contribs, cameras, means, pixels: int = 1500, levels:
             batch.append(t2 - t1)
             sizes.append(b.i.numel())
             n_in.append(b.n_in)
-    res = {"views": len(masks), "threads": torch.get_num_threads(), "build_ms": 1e3 * float(np.mean(build)),
+    torch.set_num_threads(before)
+    res = {"views": len(masks), "threads": threads, "build_ms": 1e3 * float(np.mean(build)),
            "sample_ms": 1e3 * float(np.mean(sample)), "batch_ms": 1e3 * float(np.mean(batch)),
            "batch_ms_p90": 1e3 * float(np.percentile(batch, 90)), "pairs_mean": float(np.mean(sizes)),
            "q_in_mean": float(np.mean(n_in))}

@@ -327,13 +327,13 @@ class ViewSupervision:
 
 
 def _sample_distinct(n: int, k: int, generator: torch.Generator) -> Tensor:
-    """k distinct integers drawn uniformly from ``0..n-1`` in O(k log k) (k < n)."""
-    if 3 * k >= n:
-        return torch.randperm(n, generator=generator)[:k]
-    while True:  # distinct values of a with-replacement draw are a uniform subset; keep a uniform k of them
-        d = torch.unique(torch.randint(0, n, (k + k // 4 + 16,), generator=generator))
-        if d.numel() >= k:
-            return d[torch.randperm(d.numel(), generator=generator)[:k]]
+    """k distinct integers drawn uniformly from ``0..n-1`` (k < n), in O(k) expected time.
+
+    numpy's sampler without replacement (Floyd / partial shuffle, no sort), seeded from `generator`
+    so the result is a pure function of the generator's state.
+    """
+    seed = int(torch.randint(0, 2**62, (1,), generator=generator))
+    return torch.from_numpy(np.random.default_rng(seed).choice(n, k, replace=False).astype(np.int64))
 
 
 def _pair_offsets(a: Tensor, b: Tensor, r: Tensor, start: Tensor, size: Tensor) -> tuple[Tensor, Tensor]:

@@ -16,16 +16,17 @@ marked *deviation* below.
 
    - ``"depth"`` (default): the rendered expected depth through the camera,
      ``X = R^T (depth * K^-1 [u + 0.5, v + 0.5, 1] - t)``: one point per pixel on the rendered
-     surface, the closest analogue of a point map. Measured: per-node spread of ln s 0.181
-     (uncut masks), unbiased;
+     surface, the closest analogue of a point map. Measured (tabletop seed 0, masks not cut by the
+     border, against each node's 3D scale from its Gaussians): per-node spread of ln s 0.181,
+     median ln error -0.00;
    - ``"gaussian"``: the centre of the pixel's heaviest Gaussian: never a "flying" point, but
-     quantised to the Gaussians. Measured: spread 0.219, biased ~8 % small.
+     quantised to the Gaussians. Measured: spread 0.219, median ln error -0.09.
 
    Boundary pixels (mixed foreground/background depth, SAM jitter) must not inflate the std: masks
    are eroded by a disk of ``erosion_radius`` px (the image border does not erode). Plain erosion
    (``boundary="erode"``, what peers do) shrinks every mask by the same number of *pixels*, which is
-   a larger 3D fraction in far views — a view-dependent bias (measured: ln s 23 % small, spread
-   0.304). So by default (``boundary="core"``) the eroded core only fixes the mask's camera-depth
+   a larger 3D fraction in far views — a view-dependent bias (measured: median ln error -0.23,
+   spread 0.304; without erosion: +0.05, 0.185). So by default (``boundary="core"``) the eroded core only fixes the mask's camera-depth
    range (widened by ``depth_margin``) and the full mask's pixels inside that range are lifted:
    flying and jittered-in pixels at other depths go, boundary pixels on the same surface stay. A
    mask whose core has fewer than ``min_points`` liftable pixels uses the whole mask as its core; a
@@ -82,7 +83,6 @@ from pathlib import Path
 
 import numpy as np
 import scipy.sparse as sp
-import torch
 from scipy.ndimage import binary_erosion, gaussian_filter1d
 from scipy.signal import find_peaks
 from torch import Tensor
@@ -621,7 +621,8 @@ def save_histogram_png(assignment: LevelAssignment, view: int, mask: int, path: 
         ax.axvline(p, color="#c0392b", ls="--", lw=1)
         ax.text(p, top * 1.05, f"p{lvl}", color="#c0392b", ha="center", va="bottom", fontsize=8)
     s = np.exp(d.log_scales[t])
-    ax.axvline(s, color="#27ae60", lw=2, label=f"s_i = {s:.3g} -> level {assignment.levels[view][mask]}")
+    what = "consensus s" if d.params.consensus_scale else "s_i"
+    ax.axvline(s, color="#27ae60", lw=2, label=f"{what} = {s:.3g} -> level {assignment.levels[view][mask]}")
     used = np.flatnonzero(smooth > 1e-3 * top)
     ax.set_xlim(x[max(used[0] - 2, 0)], x[min(used[-1] + 2, x.size - 1)])
     ax.set_ylim(0, top * 1.18)
