@@ -86,15 +86,14 @@ def register(app: typer.Typer) -> None:
         from rich.table import Table
 
         table = Table(title=f"levels on {scene_dir}: {report.n_views} views, {report.n_masks} masks, "
-                            f"{report.n_matched} matched", caption="consistency: macro over nodes seen in >= 2 views "
-                            "(pooled over masks); AMI with ground-truth depth")
+                            f"{report.n_matched} matched", caption="consistency: macro mean over nodes seen in >= 2 "
+                            "views; AMI and acc.: against ground-truth depth (--json has more)")
         table.add_column("method", no_wrap=True)
-        for name in ("consistency", "pooled", "AMI", "acc.", "nodes", "masks", "drop", "L"):
+        for name in ("consistency", "AMI", "acc.", "nodes", "masks", "drop", "levels"):
             table.add_column(name, justify="right", no_wrap=True)
         for m in report.metrics.values():
-            table.add_row(m.method, f"{m.view_consistency:.3f}", f"{m.view_consistency_pooled:.3f}",
-                          f"{m.level_agreement:.3f}", f"{m.depth_accuracy:.3f}", str(m.n_nodes), str(m.n_masks),
-                          str(m.n_dropped), str(m.n_levels))
+            table.add_row(m.method, f"{m.view_consistency:.3f}", f"{m.level_agreement:.3f}", f"{m.depth_accuracy:.3f}",
+                          str(m.n_nodes), str(m.n_masks), str(m.n_dropped), str(m.n_levels))
         console = err_console()
         console.print(table)
         console.print(f"assignment: {report.seconds:.2f} s, {report.masks_per_second:.0f} masks/s, L = {report.n_levels}; "
