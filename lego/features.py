@@ -33,7 +33,9 @@ on the synthetic world; the figures measured so far are in the issue note):
   L_pos shrinks the rendered features (mean ``||F||`` about 0.3: a shorter F is a cheaper L_pos)
   and the primitive features of a part stay loose (mean distance of a unit f_k to its part's mean
   0.78, against 0.28 with 1); ``w_pos = 0.1`` or 1 made no visible difference there, and neither
-  did ``lr`` 0.003 or 0.01.
+  did ``lr`` 0.003 or 0.01. On the synthetic tabletop scene (2,000 iterations, mean 3D mIoU over
+  levels 1-5, `lego.eval.segments`): defaults 0.555; ``w_3d = w_2d = 0.1``: 0.168; ``lr = 0.03``:
+  0.495.
 - **Where L_3d applies**: to the Gaussians gathered in the iteration (the contributors of the
   sampled pixels in the sampled view) at the sampled levels. Those are exactly the primitives whose
   features the rendered losses move; a Gaussian never rendered carries no identity signal and its
