@@ -350,6 +350,6 @@ def test_training_on_the_smallest_synthetic_scene(tmp_path):
     inputs = load_segment_inputs(tmp_path / "scene")
     run = run_segmentation(inputs, FeatureConfig(iterations=2000))
     metrics = score_tree(run.tree, inputs.truth, run.include, inputs.contributions)
-    assert metrics.levels[0].miou3d > 0.9  # measured 0.95
-    # measured 0.57 over 13 depth-2 cells at 48 px; a tree whose objects did not split scores ~0.3
+    assert metrics.levels[0].miou3d > 0.9
+    # measured 0.57 over the 13 depth-2 cells at 48 px; the objects left unsplit would score 0.24
     assert metrics.levels[1].miou3d > 0.5
