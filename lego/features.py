@@ -35,7 +35,7 @@ on the synthetic world; the figures measured so far are in the issue note):
   0.78, against 0.28 with 1); ``w_pos = 0.1`` or 1 made no visible difference there, and neither
   did ``lr`` 0.003 or 0.01. On the synthetic tabletop scene (2,000 iterations, mean 3D mIoU over
   levels 1-5, `lego.eval.segments`): defaults 0.555; ``w_3d = w_2d = 0.1``: 0.168; ``lr = 0.03``:
-  0.495.
+  0.495; ``w_pos = 0.1``: 0.539; dense Adam: 0.523 (level 1: 0.71 against 0.91 lazy).
 - **Where L_3d applies**: to the Gaussians gathered in the iteration (the contributors of the
   sampled pixels in the sampled view) at the sampled levels. Those are exactly the primitives whose
   features the rendered losses move; a Gaussian never rendered carries no identity signal and its
