@@ -32,15 +32,16 @@ def demo(
     from rich.table import Table
 
     table = Table(title="Queries on the demo scene", show_lines=False)
-    for col in ("query", "mode", "answer (level)", "score", "ground truth (IoU)", "ok"):
+    for col in ("query", "mode", "answer: node (level)", "score", "ground truth (IoU)", "ok"):
         table.add_column(col)
     for a in result.answers:
-        if a.get("nodes") is None:
+        if a["nodes"] is None:
             table.add_row(a["query"], a["mode"], "-", "-", "-", "no")
             continue
-        gt = a["ground_truth"]
-        table.add_row(a["query"], a["mode"], f"{a['nodes']} ({a['level']})", f"{a['score']:.3f}",
-                      f"{gt['label']} ({gt['iou']:.2f})", "yes" if gt["iou"] >= 0.5 else "no")
+        gt = ", ".join(f"{g['label']} ({g['iou']:.2f})" for g in a["ground_truth"])
+        nodes = ", ".join(str(n) for n in a["nodes"])
+        table.add_row(a["query"], a["mode"], f"{nodes} ({a['level']})", f"{a['score']:.3f}", gt,
+                      "yes" if a["ok"] else "no")
     console = Console()
     console.print(table)
     console.print(f"pictures: {', '.join(result.pictures)}")

@@ -47,6 +47,19 @@ def highlight_node(image: np.ndarray, contrib, members: np.ndarray, colour=(1.0,
     return out
 
 
+def _save_captioned(path: Path, image: np.ndarray, caption: str, min_size: int = 384) -> None:
+    """Save `image` (float 0..1) enlarged with nearest neighbour to at least `min_size` px, caption on top."""
+    from PIL import Image, ImageDraw
+
+    scale = max(1, -(-min_size // min(image.shape[:2])))
+    im = Image.fromarray((np.clip(image, 0, 1) * 255).astype(np.uint8)).resize(
+        (image.shape[1] * scale, image.shape[0] * scale), Image.Resampling.NEAREST)
+    canvas = Image.new("RGB", (im.width, im.height + 18), "white")
+    canvas.paste(im, (0, 18))
+    ImageDraw.Draw(canvas).text((4, 3), caption, fill="black")
+    canvas.save(path)
+
+
 def _erode(mask: np.ndarray) -> np.ndarray:
     m = mask.copy()
     m[1:] &= mask[:-1]
@@ -75,12 +88,25 @@ def _ground_truth_match(truth, members: np.ndarray, universe: np.ndarray) -> tup
     return best, best_iou
 
 
+def _same_scene(scene: Path, preset: str, seed: int, resolution: int | None) -> bool:
+    """Is `scene` a finished `lego synth` output of this preset, seed and resolution (so a rerun reuses it)?"""
+    import json
+
+    from lego.synthetic import PRESETS
+
+    try:
+        gt = json.loads((scene / "gt.json").read_text())
+    except (OSError, json.JSONDecodeError):
+        return False
+    wanted = resolution or (PRESETS[preset].resolution if preset in PRESETS else None)
+    return (gt.get("preset") == preset and gt.get("seed") == seed
+            and gt.get("preset_settings", {}).get("resolution") == wanted)
+
+
 def run_demo(out: str | Path = "demo-out", *, preset: str = "tabletop", seed: int = 0,
              resolution: int | None = None, iterations: int | None = None, n_compound: int = 4,
              overwrite: bool = False, quiet: bool = False) -> DemoResult:
     """Synthesise, build, commit and query the default scene (see the module docstring)."""
-    from PIL import Image
-
     from lego.eval.queries import generate_queries
     from lego.pipeline import BuildOptions, build_scene
     from lego.render.contributions import Contributions
@@ -94,7 +120,8 @@ def run_demo(out: str | Path = "demo-out", *, preset: str = "tabletop", seed: in
     out = Path(out)
     seconds: dict[str, float] = {}
     t0 = time.perf_counter()
-    synthesize(out / "scene", preset, seed, resolution=resolution, overwrite=overwrite, quiet=quiet)
+    if overwrite or not _same_scene(out / "scene", preset, seed, resolution):
+        synthesize(out / "scene", preset, seed, resolution=resolution, overwrite=overwrite, quiet=quiet)
     seconds["synth"] = time.perf_counter() - t0
 
     options = BuildOptions(masks="synthetic", encoder="synthetic")
@@ -114,32 +141,38 @@ def run_demo(out: str | Path = "demo-out", *, preset: str = "tabletop", seed: in
     record = load_scene(out / "scene")
     stems = [Path(p).stem for p in record.image_paths]
     result = DemoResult(out, db, seconds)
-    compound = [g.text for g in generate_queries(truth) if len(g.objects) == 3][:n_compound]
-    for i, text in enumerate([*_FLAT_PHRASES, *compound]):
+    compound = [g for g in generate_queries(truth) if len(g.objects) == 3][:n_compound]
+    targets = {g.text: g.target for g in compound}
+    for i, text in enumerate([*_FLAT_PHRASES, *targets]):
         res = q.query(graph, text, encoder=encoder, model_id=model)
+        answer: dict[str, Any] = {"query": text, "mode": res.mode, "nodes": None, "ok": False}
+        result.answers.append(answer)
         if not res.results:
-            result.answers.append({"query": text, "mode": res.mode, "answer": None})
             continue
         hits = res.results if res.mode == "flat" else res.results[:1]
-        members = np.concatenate([graph.node(h.node_id).members for h in hits])
-        gt_node, iou = _ground_truth_match(truth, members, universe)
+        matches = [_ground_truth_match(truth, graph.node(h.node_id).members, universe) for h in hits]
         best = graph.node(res.best.node_id)
-        answer = {
-            "query": text, "mode": res.mode, "nodes": [h.node_id for h in hits], "level": best.level,
-            "score": round(res.best.score, 4),
+        answer.update({
+            "nodes": [h.node_id for h in hits], "level": best.level, "score": round(res.best.score, 4),
             "path": [{"object": s.object, "node": s.node_id, "score": round(s.score, 4)} for s in res.best.path],
-            "ground_truth": {"node": gt_node, "label": truth.nodes[gt_node].label if gt_node >= 0 else None,
-                             "iou": round(iou, 3)},
-        }
+            "ground_truth": [{"node": n, "label": truth.nodes[n].label if n >= 0 else None, "iou": round(iou, 3)}
+                             for n, iou in matches],
+        })
+        if text in targets:  # compound: the one right answer is known
+            target = targets[text]
+            answer["target"] = {"node": target, "label": truth.nodes[target].label}
+            answer["ok"] = matches[0][0] == target and matches[0][1] >= 0.5
+        else:  # a phrase: every returned node must be an instance of it
+            answer["ok"] = all(n >= 0 and truth.nodes[n].label == text and iou >= 0.5 for n, iou in matches)
         if best.best_views:
             v = best.best_views[0].view
             contrib = Contributions.load(out / "run" / "contributions" / f"{stems[v]}.npz")
-            img = record.image(v)
+            members = np.concatenate([graph.node(h.node_id).members for h in hits])
             pic = out / f"query_{i}.png"
-            Image.fromarray((highlight_node(img, contrib, members) * 255).astype(np.uint8)).save(pic)
+            _save_captioned(pic, highlight_node(record.image(v), contrib, members),
+                            f"{text!r} -> node {', '.join(map(str, answer['nodes']))} (view {stems[v]})")
             answer["picture"] = str(pic)
             result.pictures.append(str(pic))
-        result.answers.append(answer)
 
     tree = SegmentTree.load(out / "run" / "tree" / "tree.npz")
     views = list(range(0, len(stems), max(1, len(stems) // 4)))[:4]
