@@ -54,8 +54,9 @@ def evaluate_scene(scene_dir: str | Path, *, db: str | Path | None = None, ref: 
     }
     tree = SegmentTree.load(run / "tree" / "tree.npz")
     contributions = [Contributions.load(run / "contributions" / f"{s}.npz") for s in stems]
-    include = np.zeros(tree.n_gaussians, bool)
-    include[tree.nodes[0].gaussians] = True
+    include = np.zeros(tree.n_gaussians, bool)  # the clustered Gaussians: each level partitions them
+    for node in tree.at_level(1):
+        include[node.gaussians] = True
     segments = score_tree(tree, truth, include, contributions)
 
     if db is not None:
