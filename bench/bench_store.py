@@ -93,6 +93,7 @@ def main() -> None:
                 checkouts.append(t)
         validate, _ = seconds(SceneGraph.from_table, back.table, back.adjacency(), edge_attrs=back.edge_attributes)
         with store.open(path) as db:
+            first_index, _ = seconds(db.index, 1)  # builds (and stores) an index the commit deferred
             load_index, index = seconds(db.index, 1)
             diff_s, d = seconds(db.diff, 1, 2) if repeats > 1 else (float("nan"), None)
         print(f"commit   : median {statistics.median(commits):.2f} s  (each: {', '.join(f'{c:.2f}' for c in commits)})"
@@ -101,7 +102,8 @@ def main() -> None:
               f" of which validation {validate:.2f} s)  target <= 1 s")
         print(f"file     : {size / 1e6:.0f} MB for {repeats} versions = {size / 1e6 / repeats:.0f} MB per version"
               f" (embeddings alone {graph.table.embeddings['synthetic-clip'][1].nbytes / 1e6:.0f} MB)" if args.dim else "")
-        print(f"index    : {index.kind} index loaded in {load_index:.2f} s")
+        print(f"index    : {index.kind} index: first query of a version {first_index:.2f} s "
+              f"(builds it when the commit deferred it), then loaded in {load_index:.2f} s")
         if d is not None:
             print(f"diff     : version 1 -> 2 in {diff_s:.2f} s ({d.unchanged} nodes unchanged)")
         if args.rows:

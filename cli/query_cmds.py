@@ -123,7 +123,7 @@ def register(app: typer.Typer) -> None:
                 found = database.resolve(version)
                 graph = database.checkout(found.id)
                 model_id = model or default_model(graph)
-                index = database.index(found.id, model_id)
+                index = database.index(found.id, model_id, graph=graph, quiet=json_out)
             result = query(graph, text, mode="flat" if flat else "auto", model_id=model_id, index=index,
                            parser=the_parser, beam=beam, descend=descend, levels=chosen_levels, ratio=ratio, top=top)
         where = f"{found.scene}@{found.id}"

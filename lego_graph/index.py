@@ -5,9 +5,9 @@ similarity (the score of Supp A.3 and Supp B). The paper is silent on indexing; 
 were measured with ``bench/bench_index.py`` (512-d, a loaded 2-core machine; clustered = CLIP-like
 vectors around 4000 centres, see `lego_graph.synthetic`):
 
-- At or below `IndexParams.exact_threshold` vectors (100k) the index is exact (`IndexFlatIP`): no
-  build at all (so committing a 100k-node version costs no index time), ~8 ms per query batched
-  and ~30 ms one at a time at 100k.
+- At or below `IndexParams.exact_threshold` vectors (20k) the index is exact (`IndexFlatIP`): no
+  build at all, ~3 ms per query one at a time at 20k (an exact scan of 100k vectors costs 15-20 ms
+  per single query on one core: too slow for the query engine's 5 ms target at 100k nodes).
 - Above it, IVF-Flat: a spherical k-means coarse quantiser with ``nlist`` ~ sqrt(n) lists (a power
   of two), trained on ``train_per_list`` sampled vectors per list; vectors are scored exactly within
   the ``nprobe`` lists nearest the query. Build: 6 s at 100k, 125 s at 1M (k-means and assigning
@@ -29,9 +29,10 @@ Serialisation (`to_bytes` / `from_bytes`) stores what is expensive to recompute,
 which the database already holds: ids, levels and parameters, plus for IVF the centroids, each
 vector's list and the calibrated ``nprobe``; loading re-fills the inverted lists from the embeddings
 without re-assigning them (2.5 MB at 100k, 22 MB at 1M, against 205 MB / 2 GB of vectors). The
-store builds each index at commit, before it takes the write lock, and keeps it with a SHA-256
-`checksum`: a query never waits for a build (an IVF adds ~2 minutes to committing a 1M-node version,
-nothing at or below 100k); a missing or corrupt index is rebuilt from the embeddings, with a warning.
+store keeps each index with a SHA-256 `checksum`; it builds exact ones at commit and, by default,
+approximate ones at the first query of a version, which stores them (`Store.commit`'s
+``build_index``: an IVF costs ~4 s at 100k and ~2 minutes at 1M, which a commit need not pay for a
+version nobody queries); a missing or corrupt index is rebuilt from the embeddings, with a warning.
 """
 
 from __future__ import annotations
@@ -66,7 +67,7 @@ def normalise_rows(x: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True)
 class IndexParams:
-    exact_threshold: int = 100_000  # at or below: exact IndexFlatIP; above: IVF-Flat
+    exact_threshold: int = 20_000  # at or below: exact IndexFlatIP; above: IVF-Flat
     nlist: int = 0  # IVF lists; 0 = the power of two nearest sqrt(n)
     nprobe: int = 0  # lists searched per query; 0 = calibrated at build to reach target_recall
     target_recall: float = 0.95  # recall@10 against exact search that the calibration aims for

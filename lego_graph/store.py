@@ -424,14 +424,20 @@ class Store:
 
     # -- commit --------------------------------------------------------------------------------------
     def commit(self, scene: str, graph: SceneGraph, message: str = "", params: Mapping[str, Any] | None = None,
-               parent: Any = None, *, index_params: IndexParams = IndexParams(), quiet: bool = True) -> Version:
+               parent: Any = None, *, index_params: IndexParams = IndexParams(), build_index: str = "auto",
+               quiet: bool = True) -> Version:
         """Store `graph` as a new version of `scene` (created if new) and return it.
 
-        parent: a ref; None = the scene's latest version (none for its first). The new version's
-        indexes are built first (approximate ones above ``index_params.exact_threshold`` nodes take
-        seconds to minutes; a rich status shows on stderr unless `quiet`), then everything is
-        written in one transaction.
+        parent: a ref; None = the scene's latest version (none for its first). build_index: when the
+        version's vector indexes are built — ``"now"``: before the write (approximate ones, above
+        ``index_params.exact_threshold`` nodes, take seconds to minutes; a rich status shows on stderr
+        unless `quiet`); ``"auto"`` (default): exact ones now (they cost nothing), approximate ones
+        by the first `index` call, which stores them (so a commit stays fast and versions that are never
+        queried cost nothing); ``"lazy"``: all by the first `index` call. Everything is written in one
+        transaction.
         """
+        if build_index not in ("auto", "now", "lazy"):
+            raise StoreError(f"build_index must be 'auto', 'now' or 'lazy', got {build_index!r}")
         check_name(scene, "scene name")
         if not isinstance(graph, SceneGraph):
             raise StoreError(f"commit needs a SceneGraph, got {type(graph).__name__}")
@@ -442,7 +448,7 @@ class Store:
         text = self._text_columns(graph)
         dims = dict(graph.embedding_dims)
         self._check_models(dims)
-        indexes = self._build_indexes(graph, index_params, quiet)
+        indexes = self._build_indexes(graph, index_params, quiet, build_index)
         stats = _json(graph.stats(), "stats")
         with self._write():
             self._check_models(dims)
@@ -474,8 +480,11 @@ class Store:
             for model, (ids, mat) in t.embeddings.items():
                 self._put("embeddings", vid, {"model": model}, "ids", np.asarray(ids, np.int64))
                 self._put("embeddings", vid, {"model": model}, "vectors", np.asarray(mat, np.float32))
-            for model, index in indexes.items():
-                self._put_index(vid, model, index)
+            for model in t.embeddings:
+                if model in indexes:
+                    self._put_index(vid, model, indexes[model])
+                else:
+                    self._put_deferred_index(vid, model, index_params)
             version = self._version(self._rows("SELECT * FROM versions WHERE id = ?", [vid])[0])
         return version
 
@@ -536,12 +545,22 @@ class Store:
             raise StoreError(f"parent version {pid} belongs to scene {owner!r}, not {scene!r}")
         return pid
 
-    def _build_indexes(self, graph: SceneGraph, params: IndexParams, quiet: bool) -> dict[str, NodeIndex]:
+    def _build_indexes(self, graph: SceneGraph, params: IndexParams, quiet: bool, when: str) -> dict[str, NodeIndex]:
+        """The indexes to store with a new version now (see `commit`'s build_index)."""
         out = {}
         for model in graph.table.embeddings:
             ids, mat = graph.embedding_matrix(model)
-            out[model] = self._index_blob(ids, mat, graph.level_of(ids), params, quiet, model)
+            if when == "now" or (when == "auto" and params.kind_for(len(ids)) == "flat"):
+                out[model] = self._index_blob(ids, mat, graph.level_of(ids), params, quiet, model)
         return out
+
+    def _put_deferred_index(self, vid: int, model: str, params: IndexParams) -> None:
+        """A placeholder row: the index of (vid, model) is built by the first `index` call."""
+        self.conn.execute(
+            "INSERT INTO indexes (version, model, kind, params, checksum, nbytes, chunk, data) "
+            "VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+            [vid, model, _DEFERRED, json.dumps(dataclasses.asdict(params)), NodeIndex.checksum(b""), 0, 0, b""],
+        )
 
     @staticmethod
     def _index_blob(ids, vectors, levels, params: IndexParams, quiet: bool, model: str) -> NodeIndex:
@@ -653,13 +672,15 @@ class Store:
 
     # -- indexes -------------------------------------------------------------------------------------
     def index(self, ref: Any, model_id: str | None = None, *, params: IndexParams | None = None,
-              graph: SceneGraph | None = None) -> NodeIndex:
+              graph: SceneGraph | None = None, quiet: bool = True) -> NodeIndex:
         """The `NodeIndex` of a version's `model_id` embeddings (the only model when None).
 
         Loads the stored index and verifies its checksum; when it is missing, corrupt or does not fit
         the embeddings, warns, rebuilds it from the embeddings (with `params`, or those it was stored
         with, or the defaults) and stores the rebuilt one (skipped, with the warning, on a read-only file).
         `graph`: the version's graph when already checked out, so its embeddings are not read again.
+        An index whose build `commit` deferred is built (and stored) here without a warning; a rich
+        status shows on stderr while an approximate one builds unless `quiet`.
         """
         with self._read():
             version = self.resolve(ref)
@@ -674,7 +695,7 @@ class Store:
             if graph is None:
                 e = self._get("embeddings", version.id, {"model": model_id})
                 nodes = self._get("nodes", version.id, names=["ids", "level"])
-            rows = self.conn.execute("SELECT checksum, nbytes, data, params FROM indexes WHERE version = ? AND model = ? "
+            rows = self.conn.execute("SELECT checksum, nbytes, data, params, kind FROM indexes WHERE version = ? AND model = ? "
                                      "ORDER BY chunk", [version.id, model_id]).fetchall()
         if graph is not None:
             if len(graph) != version.stats.get("n_nodes") or dict(graph.embedding_dims) != dict(version.models):
@@ -688,7 +709,8 @@ class Store:
             levels = nodes["level"][np.searchsorted(nodes["ids"], ids)] if len(ids) else np.zeros(0, np.int64)
         where = f"the index of version {version.id}, model {model_id!r}"
         stored, problem = None, "is missing"
-        if rows:
+        deferred = bool(rows) and rows[0][4] == _DEFERRED
+        if rows and not deferred:
             blob = b"".join(r[2] for r in rows)
             if NodeIndex.checksum(blob) != rows[0][0] or len(blob) != rows[0][1]:
                 problem = "is corrupt (checksum mismatch)"
@@ -702,17 +724,20 @@ class Store:
                         stored, problem = None, "does not match the embeddings"
         if stored is not None and (params is None or stored.params == params):
             return stored
-        if stored is None:
+        if stored is None and not deferred:
             warnings.warn(f"{where} {problem}: rebuilding it from the embeddings", stacklevel=2)
         if params is None:
             params = _index_params(rows[0][3]) if rows else IndexParams()
-        index = NodeIndex(ids, vectors, levels, params)
+        index = self._index_blob(ids, vectors, levels, params, quiet, model_id)
         try:
             with self._write():
                 self._put_index(version.id, model_id, index)
         except sqlite3.OperationalError as exc:
             warnings.warn(f"{where} was rebuilt but cannot be stored ({exc})", stacklevel=2)
         return index
+
+
+_DEFERRED = "deferred"  # `indexes.kind` of a placeholder row: built by the first `Store.index` call
 
 
 def _index_params(text: str) -> IndexParams:

@@ -283,13 +283,39 @@ def test_the_stored_index_loads_without_rebuilding(db):
     assert db.conn.execute("SELECT kind, length(checksum) FROM indexes").fetchall() == [("flat", 64)]
 
 
-def test_an_ivf_index_is_built_at_commit_and_stored(db):
+def _stored_kinds(db) -> list[str]:
+    return [k for (k,) in db.conn.execute("SELECT kind FROM indexes ORDER BY version, chunk")]
+
+
+def test_an_ivf_index_is_built_at_commit_when_asked_and_stored(db):
     g = random_graph(400, 4, dim=16, seed=2)
-    v = db.commit("s", g, index_params=IndexParams(exact_threshold=100, nprobe=2))
+    v = db.commit("s", g, index_params=IndexParams(exact_threshold=100, nprobe=2), build_index="now")
+    assert _stored_kinds(db) == ["ivf"]
     index = db.index(v.id)
     assert index.kind == "ivf" and index.params.exact_threshold == 100
     ids, mat = g.embedding_matrix("synthetic-clip")
     assert index.search(mat[:20], 1)[0].ravel().tolist() == ids[:20].tolist()
+
+
+def test_by_default_an_ivf_index_is_built_by_the_first_query_without_a_warning(db):
+    g = random_graph(400, 4, dim=16, seed=2)
+    v = db.commit("s", g, index_params=IndexParams(exact_threshold=100, nprobe=2))
+    assert _stored_kinds(db) == ["deferred"]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        first = db.index(v.id)
+        assert _stored_kinds(db) == ["ivf"] and first.params.exact_threshold == 100
+        again = db.index(v.id)
+    mat = g.embedding_matrix("synthetic-clip")[1][:10]
+    assert np.array_equal(first.search(mat, 3)[0], again.search(mat, 3)[0])
+
+
+def test_lazy_builds_even_exact_indexes_on_first_use(db):
+    v = db.commit("kitchen", table_graph(), build_index="lazy")
+    assert _stored_kinds(db) == ["deferred"]
+    assert db.index(v.id).kind == "flat" and _stored_kinds(db) == ["flat"]
+    with pytest.raises(StoreError, match="build_index must be"):
+        db.commit("kitchen", table_graph(), build_index="later")
 
 
 @pytest.mark.parametrize("damage, problem", [
@@ -298,7 +324,7 @@ def test_an_ivf_index_is_built_at_commit_and_stored(db):
 ])
 def test_a_missing_or_corrupt_index_is_rebuilt_with_a_warning(db, damage, problem):
     g = random_graph(400, 4, dim=16, seed=2)
-    v = db.commit("s", g, index_params=IndexParams(exact_threshold=100, nprobe=2))
+    v = db.commit("s", g, index_params=IndexParams(exact_threshold=100, nprobe=2), build_index="now")
     expected = db.index(v.id).search(g.embedding_matrix("synthetic-clip")[1][:5], 3)[0]
     with db._write():
         db.conn.execute(damage)
@@ -315,7 +341,7 @@ def test_a_missing_or_corrupt_index_is_rebuilt_with_a_warning(db, damage, proble
 
 def test_index_of_a_checked_out_graph(db):
     g = random_graph(300, 4, dim=16, seed=5)
-    v = db.commit("s", g, index_params=IndexParams(exact_threshold=100, nprobe=2))
+    v = db.commit("s", g, index_params=IndexParams(exact_threshold=100, nprobe=2), build_index="now")
     back = db.checkout(v.id)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
