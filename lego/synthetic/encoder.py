@@ -70,6 +70,9 @@ def _load(path: str):
                                       "pip install 'lego-toolkit[train]'") from None
             if not (Path(path) / "modules.json").is_file():
                 raise ModelError(f"{path} is not a sentence-transformers model directory (no modules.json)")
+            from transformers.utils import logging as hf_logging
+
+            hf_logging.disable_progress_bar()  # its "Loading weights" bar would clutter our own progress
             try:
                 _models[path] = SentenceTransformer(path, device="cpu", local_files_only=True)
             except (OSError, ValueError) as exc:
