@@ -1,0 +1,90 @@
+"""End to end on a tiny synthetic scene: lego synth -> lego build (commit) -> lego-query, a rerun that
+reuses every stage and the version, and lego eval scene. Everything runs for real (rasterizer,
+levels, features, HDBSCAN, MiniLM, SQLite, FAISS); only the scene and the iteration count are small."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from typer.testing import CliRunner
+
+from lego_cli.lego import app as lego_app
+from lego_cli.lego_query import app as query_app
+
+ITERATIONS = "300"
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory):
+    root = tmp_path_factory.mktemp("pipeline")
+    scene, db, run = root / "scene", root / "scene.db", root / "run"
+    r = CliRunner().invoke(lego_app, ["synth", "--preset", "tiny", "--out", str(scene), "--quiet"])
+    assert r.exit_code == 0, r.output
+    r = CliRunner().invoke(lego_app, ["build", str(scene), "--db", str(db), "--run-dir", str(run), "--masks",
+                                      "synthetic", "--encoder", "synthetic", "--iterations", ITERATIONS, "--json"])
+    assert r.exit_code == 0, r.output
+    return scene, db, run, json.loads(r.stdout)
+
+
+def test_build_commits_a_version_with_every_stage(built):
+    _, _, run, out = built
+    assert out["version"]["id"] == 1 and not out["reused_version"]
+    assert [s["stage"] for s in out["stages"]] == [
+        "contributions", "masks", "levels", "features", "tree", "grounding", "graph"]
+    assert not any(s["skipped"] for s in out["stages"])
+    assert out["graph"]["n_nodes"] > 4 and out["graph"]["n_edges"]["hier"] > 0
+    assert out["version"]["models"] == {"synthetic-minilm": 384}
+    for stage in ("levels", "features", "tree"):
+        manifest = json.loads((run / stage / "manifest.json").read_text())
+        assert manifest["stage"] == stage and manifest["outputs"]
+
+
+def test_a_rerun_skips_every_stage_and_reuses_the_version(built):
+    scene, db, run, _ = built
+    r = CliRunner().invoke(lego_app, ["build", str(scene), "--db", str(db), "--run-dir", str(run), "--masks",
+                                      "synthetic", "--encoder", "synthetic", "--iterations", ITERATIONS, "--json"])
+    assert r.exit_code == 0, r.output
+    out = json.loads(r.stdout)
+    assert all(s["skipped"] for s in out["stages"]) and out["reused_version"] and out["version"]["id"] == 1
+
+
+def test_lego_query_answers_flat_and_compound_queries(built):
+    _, db, _, _ = built
+    flat = CliRunner().invoke(query_app, ["query", str(db), "mug", "--json"])
+    assert flat.exit_code == 0, flat.output
+    flat = json.loads(flat.stdout)
+    assert flat["mode"] == "flat" and flat["results"]
+    chain = CliRunner().invoke(query_app, [str(db), "the handle of the mug on the table", "--json"])
+    assert chain.exit_code == 0, chain.output
+    chain = json.loads(chain.stdout)
+    assert chain["mode"] == "chain" and chain["chain"]["objects"] == ["table", "mug", "handle"]
+    if chain["results"]:  # a path exists: it follows the parsed relations
+        path = chain["results"][0]["path"]
+        assert [s["object"] for s in path] == ["table", "mug", "handle"]
+
+
+def test_eval_scene_scores_every_stage(built):
+    scene, db, run, _ = built
+    r = CliRunner().invoke(lego_app, ["eval", str(scene), "--db", str(db), "--ref", "scene@latest", "--run-dir",
+                                      str(run), "--json"])
+    assert r.exit_code == 0, r.output
+    report = json.loads(r.stdout)
+    assert 0 <= report["levels"]["lego"]["view_consistency"] <= 1
+    assert report["segments"]["levels"][0]["level"] == 1
+    summary = report["queries"]["summary"]
+    assert summary["queries"] > 0 and 0 <= summary["cor"]["mIoU"] <= 1 and summary["parsed_as_generated"] == 1.0
+
+
+def test_build_refuses_a_scene_without_gaussians(tmp_path):
+    (tmp_path / "images").mkdir()
+    (tmp_path / "transforms.json").write_text(json.dumps({
+        "fl_x": 10, "fl_y": 10, "cx": 4, "cy": 4, "w": 8, "h": 8,
+        "frames": [{"file_path": "images/a.png", "transform_matrix": [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 2], [0, 0, 0, 1]]}],
+    }))
+    from PIL import Image
+
+    Image.new("RGB", (8, 8)).save(tmp_path / "images" / "a.png")
+    r = CliRunner().invoke(lego_app, ["build", str(tmp_path), "--db", str(tmp_path / "x.db")])
+    assert r.exit_code == 2 and "no Gaussian field" in r.output
+    assert not (tmp_path / "x.db").exists() and not (tmp_path / "lego-run").exists()
