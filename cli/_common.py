@@ -37,6 +37,10 @@ def fail(message: str, code: int = 2) -> None:
     raise typer.Exit(code)
 
 
+# Imported by trainer commands and absent from a query-only install (`pip install lego-toolkit`).
+_TRAINER_MODULES = {"torch", "scipy", "hdbscan", "PIL", "matplotlib", "sentence_transformers", "skimage"}
+
+
 class ErrorHandlingGroup(TyperGroup):
     """A Typer group that reports the project's exceptions as ``Error: ...`` with exit code 2."""
 
@@ -47,6 +51,11 @@ class ErrorHandlingGroup(TyperGroup):
             fail(str(exc))
         except FileNotFoundError as exc:
             fail(f"{exc.strerror}: {exc.filename}")
+        except ModuleNotFoundError as exc:
+            if (exc.name or "").split(".")[0] not in _TRAINER_MODULES:
+                raise
+            fail(f"this command needs the trainer's dependencies ({exc.name} is not installed): "
+                 "pip install torch==2.13.0 && pip install 'lego-toolkit[train]'")
 
 
 def new_app(help: str) -> typer.Typer:

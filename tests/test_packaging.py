@@ -63,6 +63,9 @@ def test_lego_graph_and_lego_query_run_without_torch():
         "from typer.testing import CliRunner\n"
         "r = CliRunner().invoke(lego_cli.lego_query.app, ['--help'])\n"
         "assert r.exit_code == 0, r.output\n"
+        "import lego_cli.lego\n"
+        "r = CliRunner().invoke(lego_cli.lego.app, ['build', '.'])\n"
+        "assert r.exit_code == 2 and \"needs the trainer's dependencies (torch\" in r.output, r.output\n"
     )
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr
