@@ -1,6 +1,6 @@
 """Benchmark: the mask sources' own CPU cost per view (lego.masks).
 
-    python bench/masks.py [--quick]
+    python bench/bench_masks.py [--quick]
 
 1. **SAM AMG host side.** `SamOnnxMaskGenerator.generate` with the tiny SAM-shaped ONNX pair of the
    tests (tests/fixtures/tiny_sam.py) on an H x W image with SAM's default 32 x 32 grid. The tiny

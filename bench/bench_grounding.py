@@ -1,6 +1,6 @@
 """Benchmark: optimal view scores (Sec 3.3) per view, and E_adj construction, on random data.
 
-    python bench/grounding.py [--quick]
+    python bench/bench_grounding.py [--quick]
 
 A tree of 8 x 8 x 8 segments (584 nodes) over N Gaussians; each view is H x W pixels with K
 contributors drawn mostly (90 %) from the segment laid out under the pixel, so most pixels are
