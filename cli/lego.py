@@ -17,15 +17,15 @@ app = new_app("LEGO trainer: multi-view images -> leveled, language-grounded 3D 
 from lego_cli._eval import eval_app  # noqa: E402
 
 app.add_typer(eval_app, name="eval")
+from lego_cli import synth_cmds; synth_cmds.register(app)  # noqa: E402, E702
+from lego_cli import build_cmds; build_cmds.register(app)  # noqa: E402, E702
+from lego_cli import demo_cmds; demo_cmds.register(app)  # noqa: E402, E702
 from lego_cli import eval_levels; eval_levels.register(eval_app)  # noqa: E402, E702
 from lego_cli import eval_segments; eval_segments.register(eval_app)  # noqa: E402, E702
 from lego_cli import eval_scene; eval_scene.register(eval_app)  # noqa: E402, E702
-from lego_cli import export_cmds; export_cmds.register(app)  # noqa: E402, E702
-from lego_cli import mask_cmds; mask_cmds.register(app)  # noqa: E402, E702
-from lego_cli import synth_cmds; synth_cmds.register(app)  # noqa: E402, E702
 from lego_cli import scene_cmds; scene_cmds.register(app)  # noqa: E402, E702
-from lego_cli import build_cmds; build_cmds.register(app)  # noqa: E402, E702
-from lego_cli import demo_cmds; demo_cmds.register(app)  # noqa: E402, E702
+from lego_cli import mask_cmds; mask_cmds.register(app)  # noqa: E402, E702
+from lego_cli import export_cmds; export_cmds.register(app)  # noqa: E402, E702
 
 
 def main() -> None:
