@@ -124,7 +124,11 @@ def run_demo(out: str | Path = "demo-out", *, preset: str = "tabletop", seed: in
         synthesize(out / "scene", preset, seed, resolution=resolution, overwrite=overwrite, quiet=quiet)
     seconds["synth"] = time.perf_counter() - t0
 
-    options = BuildOptions(masks="synthetic", encoder="synthetic")
+    truth = load_ground_truth(out / "scene")
+    # Zero-shot node labels from the names of the things in the scene (what a user would list in a
+    # --vocabulary file); they only make answers readable, queries never use them.
+    vocabulary = sorted({n.label for n in truth.nodes if n.depth > 0})
+    options = BuildOptions(masks="synthetic", encoder="synthetic", vocabulary=vocabulary)
     if iterations is not None:
         options.features = replace(options.features, iterations=iterations)
     t1 = time.perf_counter()
@@ -134,7 +138,7 @@ def run_demo(out: str | Path = "demo-out", *, preset: str = "tabletop", seed: in
     seconds["build"] = time.perf_counter() - t1
 
     t2 = time.perf_counter()
-    graph, truth = built.graph, load_ground_truth(out / "scene")
+    graph = built.graph
     model = q.default_model(graph)
     encoder = resolve_text_encoder(model)
     universe = np.unique(np.concatenate([n.members for n in graph.at_level(1)]))
