@@ -63,6 +63,7 @@ import dataclasses
 import json
 import os
 import pickle
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Sequence
@@ -208,6 +209,131 @@ def _check_batch(rendered: Tensor, batch: "PairBatch") -> None:
         raise ConfigError(f"PairBatch.i/j must index the {P} pixels of the batch")
 
 
+# -- the pair terms on the B pairs only ------------------------------------------------------------
+
+
+def _stable_order(keys: Tensor, bound: int) -> Tensor:
+    """``[B]`` int64 stable argsort of integer keys in ``0..bound-1``, sorted in the narrowest integer
+    type (torch sorts int16 keys about 4x faster than int64 ones)."""
+    dtype = torch.int16 if bound <= 2**15 else torch.int32 if bound <= 2**31 else torch.int64
+    return torch.argsort(keys.to(dtype), stable=True)
+
+
+def _crow(rows: Tensor, n: int) -> Tensor:
+    """``[n + 1]`` int32 CSR row offsets of a matrix with rows ``rows [B]`` (one per entry)."""
+    crow = torch.zeros(n + 1, dtype=torch.int32)
+    crow[1:] = torch.cumsum(torch.bincount(rows, minlength=n), 0)
+    return crow
+
+
+def _csr(rows: Tensor, cols: Tensor, values: Tensor, size: int) -> Tensor:
+    """A ``[size, size]`` CSR matrix on precomputed valid indices (rows grouped, columns ascending
+    within a row; torch's "CSR support is in beta" warning silenced)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        return torch.sparse_csr_tensor(rows, cols, values, (size, size), check_invariants=False)
+
+
+@dataclass
+class _PairIndex:
+    """What `_pair_terms` needs of a pair batch besides the features (none of it depends on them):
+    the pairs as a CSR pattern with rows i (columns j ascending) and as its transpose, with I_k and
+    the contrastive weights in the first pair order and I_k in the second."""
+
+    n_pixels: int  # P
+    rows_i: Tensor  # [P + 1] int32 CSR offsets, rows i
+    cols_i: Tensor  # [B] int32 column j of each pair, in "i order"
+    rows_j: Tensor  # [P + 1] int32, rows j
+    cols_j: Tensor  # [B] int32 column i of each pair, in "j order"
+    to_j: Tensor  # [B] int64 position in i order of each pair in j order
+    same: Tensor  # [S, B] float 0 / 1, I_k in i order
+    weight: Tensor  # [S, B] float w_k^{ij} in i order
+    same_j: Tensor  # [S, B] float 0 / 1, I_k in j order
+
+
+def _pair_index(batch: "PairBatch", n_pixels: int, config: FeatureConfig) -> _PairIndex:
+    """The `_PairIndex` of `batch` (``reweight=False``: uniform weights ``1/|B|``). Batches from
+    `ViewSupervision.batch` come sorted by (i, j) already; others are sorted here."""
+    i, j = batch.i.long(), batch.j.long()
+    P, B = n_pixels, i.shape[0]
+    key = i * P + j
+    same, weight = batch.same.to(torch.float32), batch.weight.to(torch.float32)
+    if B > 1 and not bool((key[1:] > key[:-1]).all()):
+        order = _stable_order(key, P * P)  # "i order": by i, then j
+        i, j = i.index_select(0, order), j.index_select(0, order)
+        same, weight = same.index_select(1, order), weight.index_select(1, order)
+    if not config.reweight:
+        weight = torch.full_like(same, 1.0 / B)
+    to_j = _stable_order(j, P)  # "j order": by j, then i (the sort is stable)
+    return _PairIndex(P, _crow(i, P), j.to(torch.int32), _crow(j, P),
+                      i.index_select(0, to_j).to(torch.int32), to_j, same, weight, same.index_select(1, to_j))
+
+
+def _pair_terms(F: Tensor, index: _PairIndex, with_pos: bool) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """``(contrast, pos, d contrast / dF, d pos / dF)`` of the pair batch for ``F [S, P, d]``
+    (level-major rendered features), in closed form, without autograd.
+
+    Per level k (then averaged over the S levels, module docstring):
+    ``contrast_k = sum_b c_b cos_b`` with ``c_b = -w_b`` on positive pairs and
+    ``w_b [cos_b > 0]`` on negative ones (the zero-clamp: ``c_b cos_b = w_b max(0, cos_b)``), and
+    ``pos_k = (1 / B) sum_b I_b ||F_i - F_j||^2``.
+
+    The batch is a sparse pattern of the ``P x P`` pixel pairs (B << P^2; a dense Gram would compute
+    ``P^2 / B`` times more cosines): the cosines are a sampled dense-dense product (SDDMM) of the
+    unit features on the pattern, the gradients sparse-dense products (SpMM) with per-pair
+    coefficients on the pattern and its transpose. With ``u = F / max(||F||, 1e-12)``,
+    ``X_p = sum_{pairs (p, q)} c u_q`` and ``[p] = (||F_p|| >= 1e-12)``:
+    ``d contrast_k / dF_p = (X_p - [p] (u_p . X_p) u_p) / max(||F_p||, 1e-12)``; with
+    ``Y_p = sum_{positive (p, q)} F_q`` and ``n_p`` the number of positive pairs of p:
+    ``d pos_k / dF_p = 2 (n_p F_p - Y_p) / B`` and ``pos_k = sum_p (n_p ||F_p||^2 - F_p . Y_p) / B``.
+    """
+    S, P, d = F.shape
+    B = index.cols_i.shape[0]
+    norm = F.norm(dim=-1)  # [S, P]
+    scale = norm.clamp_min(1e-12)
+    unit = F / scale[..., None]
+    zeros = F.new_zeros(B)
+    pattern = _csr(index.rows_i, index.cols_i, zeros, P)
+    cos = torch.stack([torch.sparse.sampled_addmm(pattern, unit[k], unit[k].T, beta=0.0).values()
+                       for k in range(S)])  # [S, B] in i order
+    same = index.same
+    h = cos.sign().clamp_min_(0.0)  # [cos > 0]
+    coef = h.sub_(same * h + same).mul_(index.weight)  # d/dcos of w (1 - 2 I) S(cos): -w or w [cos > 0]
+    contrast = torch.einsum("sb,sb->s", coef, cos).mean()
+
+    def both_ends(at_i: Tensor, at_j: Tensor, dense: Tensor) -> Tensor:  # [S, B] i / j order, [S, P, c]
+        return torch.stack([_csr(index.rows_i, index.cols_i, at_i[k], P) @ dense[k]
+                            + _csr(index.rows_j, index.cols_j, at_j[k], P) @ dense[k] for k in range(S)])
+
+    X = both_ends(coef, coef.index_select(1, index.to_j), unit)  # [S, P, d]
+    active = (norm >= 1e-12).to(F.dtype)[..., None]
+    grad_contrast = (X - active * (unit * X).sum(-1, keepdim=True) * unit) / (scale[..., None] * S)
+    if not with_pos:
+        return contrast, F.new_zeros(()), grad_contrast, torch.zeros_like(F)
+    Y = both_ends(same, index.same_j, torch.cat([F, F.new_ones(S, P, 1)], -1))  # [S, P, d + 1]
+    count, partner = Y[..., d], Y[..., :d]
+    value = ((count * norm.square()).sum(1) - (F * partner).sum((1, 2))).mean() / B
+    grad_pos = (count[..., None] * F - partner) * (2.0 / (B * S))
+    return contrast, value, grad_contrast, grad_pos
+
+
+class _PairLosses(torch.autograd.Function):
+    """L_contrast and L_pos of a pair batch, with the gradients of `_pair_terms` (computed together
+    with the values: the SpMMs that give L_pos are its gradient's)."""
+
+    @staticmethod
+    def forward(ctx, rendered: Tensor, index: _PairIndex, with_pos: bool):
+        F = rendered.detach().transpose(0, 1).contiguous()  # [S, P, d]
+        contrast, pos, grad_contrast, grad_pos = _pair_terms(F, index, with_pos)
+        ctx.save_for_backward(grad_contrast, grad_pos)
+        return contrast, pos
+
+    @staticmethod
+    def backward(ctx, g_contrast: Tensor, g_pos: Tensor):
+        grad_contrast, grad_pos = ctx.saved_tensors
+        return (g_contrast * grad_contrast + g_pos * grad_pos).transpose(0, 1), None, None
+
+
 def feature_losses(
     rendered: Tensor,  # [P, S, d] rendered features F of the batch pixels at the sampled levels
     batch: "PairBatch",  # pairs over the P pixels; same/weight [S, B]
@@ -218,36 +344,25 @@ def feature_losses(
     """The loss terms of Sec 3.2 / Supp A.2 (reductions as in the module docstring).
 
     Returns scalar tensors ``contrast``, ``pos``, ``norm3d``, ``norm2d`` and their weighted sum
-    ``total``. Switched-off terms (``pos_loss``/``normalise`` False) are zero tensors. With
-    ``reweight=False`` the batch's area weights are replaced by the uniform ``1/|B|`` per level.
+    ``total``, differentiable with respect to `rendered` and `primitive`. Switched-off terms
+    (``pos_loss``/``normalise`` False) are zero tensors. With ``reweight=False`` the batch's area
+    weights are replaced by the uniform ``1/|B|`` per level. The pair terms are computed on the B
+    pairs only (`_pair_terms`), never on a dense ``P x P`` Gram.
     """
     _check_batch(rendered, batch)
-    P, S, _ = rendered.shape
-    B = batch.i.shape[0]
+    index = _pair_index(batch, rendered.shape[0], config) if batch.i.shape[0] else None
+    return _losses(rendered, index, primitive, config, opaque)
+
+
+def _losses(rendered: Tensor, index: _PairIndex | None, primitive: Tensor | None, config: FeatureConfig,
+            opaque: Tensor | None) -> dict[str, Tensor]:
+    """`feature_losses` on a prepared `_PairIndex` (None: no pairs)."""
     zero = rendered.sum() * 0.0
     out = {"contrast": zero, "pos": zero, "norm3d": zero, "norm2d": zero}
-    if B:
-        F = rendered.transpose(0, 1)  # [S, P, d]
-        norm = F.norm(dim=-1)  # [S, P]
-        unit = F / norm.clamp_min(1e-12)[..., None]
-        i, j = batch.i.long(), batch.j.long()
-        # cos of every pair through the P x P Gram of unit features (one matrix product), then the
-        # B pairs by index_select (whose backward is an index_add, not the sort of advanced indexing)
-        cos = torch.bmm(unit, unit.transpose(1, 2)).reshape(S, P * P).index_select(1, i * P + j)  # [S, B]
-        same = batch.same.bool()
-        weight = batch.weight.to(cos.dtype) if config.reweight else torch.full_like(cos, 1.0 / B)
-        with torch.no_grad():  # d/dcos of w (1 - 2 I) S(cos): -w if positive, w * [cos > 0] if negative
-            coef = torch.where(same, -weight, weight * (cos > 0))
-        # == sum w (1 - 2 I) S(F_i, F_j), with S = max(0, cos) on negatives (the zero-clamp)
-        out["contrast"] = (coef * cos).sum(dim=1).mean()
+    if index is not None:
+        out["contrast"], pos = _PairLosses.apply(rendered, index, config.pos_loss)
         if config.pos_loss:
-            # sum_pos ||F_i - F_j||^2 = sum_i c_i ||F_i||^2 - 2 sum_pos ||F_i|| ||F_j|| cos_ij, where c_i
-            # counts the positive pairs of pixel i: the [S, B] work is one product, not a difference
-            # of gathered vectors
-            pos = same.to(cos.dtype)
-            count = torch.zeros_like(norm).index_add_(1, i, pos).index_add_(1, j, pos)  # [S, P]
-            cross = (pos * norm.index_select(1, i) * norm.index_select(1, j) * cos).sum(dim=1)
-            out["pos"] = (((count * norm.square()).sum(dim=1) - 2.0 * cross) / B).mean()
+            out["pos"] = pos
     if config.normalise:
         if primitive is not None and primitive.numel():
             out["norm3d"] = (1.0 - primitive.norm(dim=-1)).abs().mean()
@@ -263,6 +378,55 @@ def feature_losses(
     return out
 
 
+# -- gathering the sampled levels of the contributors ----------------------------------------------
+
+
+@dataclass
+class _GatherIndex:
+    """The contributors of a set of pixels (none of it depends on the features)."""
+
+    rows: Tensor  # [U] int64 distinct contributing Gaussians, ascending
+    local: Tensor  # [P, K] int64 index into `rows` of each contributor, -1 for none
+    weights: Tensor  # [P, K] float32 compositing weights
+    kept: Tensor  # [P] float32 gathered weight sum_t w[p, t] of each pixel
+
+
+def _gather_index(contributions: Contributions, pixels: Tensor, n_gaussians: int) -> _GatherIndex:
+    H, W = contributions.shape
+    K = contributions.top_k
+    ids = contributions.ids.reshape(H * W, K).index_select(0, pixels)  # [P, K] int32, -1 = none
+    weights = contributions.weights.reshape(H * W, K).index_select(0, pixels)  # [P, K]
+    rows, local = _distinct_rows(ids.reshape(-1), n_gaussians)
+    kept = torch.where(ids >= 0, weights, torch.zeros_like(weights)).sum(dim=1)
+    return _GatherIndex(rows, local.reshape(ids.shape), weights, kept)
+
+
+def _distinct_rows(ids: Tensor, n: int) -> tuple[Tensor, Tensor]:
+    """``(rows [U] int64 ascending, local [M] int64)``: the distinct ids >= 0 among ``ids [M]`` (ids
+    in ``-1..n-1``) and each entry's index in ``rows`` (-1 for -1), i.e. ``torch.unique`` with the
+    inverse, by a marker array over the n ids when that is cheaper than sorting the M entries."""
+    ids = ids.long()
+    if n > 8 * ids.numel():
+        valid = ids >= 0
+        rows, inverse = torch.unique(ids[valid], return_inverse=True)
+        return rows, torch.full_like(ids, -1).masked_scatter_(valid, inverse)
+    seen = torch.zeros(n + 1, dtype=torch.int64)
+    seen.index_fill_(0, ids + 1, 1)
+    seen[0] = 0
+    rank = torch.cumsum(seen, 0) - 1  # [n + 1] index among the distinct ids of the id one below
+    return torch.nonzero(seen[1:]).reshape(-1), torch.where(ids >= 0, rank.index_select(0, ids + 1), -1)
+
+
+def _render(features: Tensor, index: _GatherIndex, levels: Tensor) -> tuple[Tensor, Tensor]:
+    """``(rendered [P, S, d], leaf [U, S, d])`` of `render_sampled` from a prepared `_GatherIndex`."""
+    N, L, d = features.shape
+    S = levels.shape[0]
+    entries = (index.rows[:, None] * L + (levels - 1)[None, :]).reshape(-1)  # [U S] rows of features.view(N L, d)
+    leaf = features.detach().reshape(N * L, d).index_select(0, entries).reshape(-1, S, d).requires_grad_(True)
+    rendered = gather_features(leaf.reshape(-1, S * d), index.local, index.weights)  # [P, S*d]
+    return rendered.reshape(-1, S, d), leaf
+
+
 def render_sampled(
     features: Tensor,  # [N, L, d]
     contributions: Contributions,
@@ -273,52 +437,87 @@ def render_sampled(
 
     Returns ``(rendered [P, S, d], leaf [U, S, d], rows [U], kept [P])``: ``leaf`` is a
     differentiable copy of ``features[rows][:, levels - 1]`` for the U distinct contributing
-    Gaussians ``rows``, and ``rendered`` is computed from it with `gather_features`, so the gradient
-    lands on ``leaf`` only: the unsampled levels and the Gaussians that do not contribute get none.
-    ``kept`` is each pixel's gathered weight ``sum_t w[p, t]``.
+    Gaussians ``rows`` (ascending), and ``rendered`` is computed from it with `gather_features`, so
+    the gradient lands on ``leaf`` only: the unsampled levels and the Gaussians that do not contribute
+    get none. ``kept`` is each pixel's gathered weight ``sum_t w[p, t]``.
     """
-    H, W = contributions.shape
-    K = contributions.top_k
-    ids = contributions.ids.reshape(H * W, K)[pixels]  # [P, K]
-    weights = contributions.weights.reshape(H * W, K)[pixels]  # [P, K]
-    flat = ids.reshape(-1).long()
-    valid = flat >= 0
-    rows, inverse = torch.unique(flat[valid], return_inverse=True)  # [U], [nnz]
-    local = torch.full_like(flat, -1)
-    local[valid] = inverse
-    S, d = levels.shape[0], features.shape[2]
-    leaf = features[rows[:, None], (levels - 1)[None, :]].detach().requires_grad_(True)  # [U, S, d]
-    rendered = gather_features(leaf.reshape(-1, S * d), local.reshape(ids.shape), weights)  # [P, S*d]
-    kept = torch.where(ids >= 0, weights, torch.zeros_like(weights)).sum(dim=1)
-    return rendered.reshape(-1, S, d), leaf, rows, kept
+    index = _gather_index(contributions, pixels, features.shape[0])
+    rendered, leaf = _render(features, index, levels)
+    return rendered, leaf, index.rows, index.kept
 
 
 def _adam_update(state: FeatureState, rows: Tensor, levels: Tensor, grad: Tensor, config: FeatureConfig) -> None:
     """One Adam step on the entries ``(rows x levels)`` with gradient ``grad [U, S, d]``.
 
-    Lazy (``sparse_adam``): only these entries move, each with its own step count. Dense: the
-    gradient is scattered into a zero ``[N, L, d]`` tensor and every entry takes a step.
+    Lazy (``sparse_adam``): only these entries move, each with its own step count; they are read and
+    written as rows of the ``[N L, d]`` views of the state (a gather and a scatter per tensor).
+    Dense: the gradient is scattered into a zero ``[N L, d]`` tensor and every entry takes a step.
     """
+    N, L, d = state.features.shape
+    entries = (rows[:, None] * L + (levels - 1)[None, :]).reshape(-1)  # [U S]
+    grad = grad.reshape(-1, d)
+    views = [x.view(N * L, d) for x in (state.features, state.exp_avg, state.exp_avg_sq)]
+    steps = state.steps.view(N * L)
     if config.sparse_adam:
-        idx = (rows[:, None], (levels - 1)[None, :])
-        m, v = state.exp_avg[idx], state.exp_avg_sq[idx]
-        t = state.steps[idx] + 1  # [U, S]
+        f, m, v = (x.index_select(0, entries) for x in views)
+        t = steps.index_select(0, entries) + 1  # [U S]
     else:
-        full = torch.zeros_like(state.features)
-        full[rows[:, None], (levels - 1)[None, :]] = grad
-        grad = full
-        idx = (slice(None), slice(None))
-        m, v = state.exp_avg, state.exp_avg_sq
-        t = state.steps + 1
-    m = config.beta1 * m + (1.0 - config.beta1) * grad
-    v = config.beta2 * v + (1.0 - config.beta2) * grad.square()
-    tf = t.to(grad.dtype)[..., None]
-    m_hat = m / (1.0 - config.beta1 ** tf)
-    v_hat = v / (1.0 - config.beta2 ** tf)
-    state.features[idx] = state.features[idx] - config.lr * m_hat / (v_hat.sqrt() + config.eps)
-    state.exp_avg[idx] = m
-    state.exp_avg_sq[idx] = v
-    state.steps[idx] = t
+        grad = torch.zeros_like(views[0]).index_copy_(0, entries, grad)
+        f, m, v = (x.clone() for x in views)
+        t = steps + 1
+    m.mul_(config.beta1).add_(grad, alpha=1.0 - config.beta1)
+    v.mul_(config.beta2).addcmul_(grad, grad, value=1.0 - config.beta2)
+    tf = t.to(grad.dtype)[:, None]
+    denom = (v / (1.0 - config.beta2 ** tf)).sqrt_().add_(config.eps)  # sqrt(v_hat) + eps
+    f.addcdiv_(m, denom.mul_((1.0 - config.beta1 ** tf) / config.lr), value=-1.0)  # f -= lr m_hat / denom
+    if config.sparse_adam:
+        for x, new in zip(views, (f, m, v)):
+            x.index_copy_(0, entries, new)
+        steps.index_copy_(0, entries, t)
+    else:
+        for x, new in zip(views, (f, m, v)):
+            x.copy_(new)
+        steps.copy_(t)
+
+
+# -- one iteration ---------------------------------------------------------------------------------
+
+
+@dataclass
+class _Draw:
+    """The random part of one iteration, with everything derived from it that does not depend on the
+    features (so it can be prepared ahead, `_Prefetcher`)."""
+
+    view: int
+    batch: "PairBatch"
+    gather: _GatherIndex
+    pairs: _PairIndex | None  # None: no pairs
+    rng: Tensor  # the generator state after this draw
+
+
+def _draw(generator: torch.Generator, n_levels: int, n_gaussians: int, config: FeatureConfig,
+          contributions: Sequence[Contributions], supervision: Sequence["ViewSupervision"]) -> _Draw:
+    """Draw a view, its levels, pixels and pair batch from `generator` and index them."""
+    view = int(torch.randint(len(contributions), (1,), generator=generator))
+    levels = sample_levels(n_levels, config.levels_per_iter, generator)
+    sup = supervision[view]
+    pixels = sup.sample_pixels(config.pixels_per_iter, generator, config.uniform_fraction)
+    batch = sup.batch(pixels, levels, generator)
+    gather = _gather_index(contributions[view], batch.pixels, n_gaussians)
+    pairs = _pair_index(batch, batch.pixels.shape[0], config) if batch.i.shape[0] else None
+    return _Draw(view, batch, gather, pairs, generator.get_state())
+
+
+def _step(state: FeatureState, config: FeatureConfig, draw: _Draw) -> None:
+    """The feature-dependent part of an iteration: gather, losses, backward, Adam step."""
+    levels = draw.batch.levels.long()
+    rendered, leaf = _render(state.features, draw.gather, levels)
+    losses = _losses(rendered, draw.pairs, leaf, config, draw.gather.kept >= config.l2d_min_weight)
+    if losses["total"].requires_grad:
+        losses["total"].backward()
+        _adam_update(state, draw.gather.rows, levels, leaf.grad, config)
+    state.iteration += 1
+    state.last = {k: float(v.detach()) for k, v in losses.items()}
 
 
 def training_step(
@@ -331,21 +530,9 @@ def training_step(
 
     Returns ``(view, levels [S], pixels [P])`` of the iteration; the loss terms are in ``state.last``.
     """
-    g = state.generator
-    view = int(torch.randint(len(contributions), (1,), generator=g))
-    levels = sample_levels(state.n_levels, config.levels_per_iter, g)
-    sup = supervision[view]
-    pixels = sup.sample_pixels(config.pixels_per_iter, g, config.uniform_fraction)
-    batch = sup.batch(pixels, levels, g)
-    rendered, leaf, rows, kept = render_sampled(state.features, contributions[view], batch.pixels.long(),
-                                                batch.levels.long())
-    losses = feature_losses(rendered, batch, leaf, config, kept >= config.l2d_min_weight)
-    if losses["total"].requires_grad:
-        losses["total"].backward()
-        _adam_update(state, rows, batch.levels.long(), leaf.grad, config)
-    state.iteration += 1
-    state.last = {k: float(v.detach()) for k, v in losses.items()}
-    return view, batch.levels.long(), batch.pixels.long()
+    draw = _draw(state.generator, state.n_levels, state.n_gaussians, config, contributions, supervision)
+    _step(state, config, draw)
+    return draw.view, draw.batch.levels.long(), draw.batch.pixels.long()
 
 
 def check_against_rasterizer(

@@ -277,7 +277,10 @@ class ViewSupervision:
 
         Pixels sharing a covering pattern are interchangeable: the sets are counted per pair of
         patterns (``U x U``), only the pairs that enter B are materialised, and ``I_k`` and the
-        weights are gathered from per-pattern-pair tables.
+        weights are gathered from per-pattern-pair tables (the per-level normalisation too: the sum
+        over B of a level's raw weights is the pattern-pair weights times how often each pattern pair
+        occurs in B). The per-pair work is numpy (fewer, cheaper passes over the ``[B]`` arrays than
+        torch on a CPU); the random stream is the generator's alone.
         """
         pixels = self._check_pixels(pixels)
         kidx = self._level_index(levels)
@@ -285,71 +288,80 @@ class ViewSupervision:
         P = int(pixels.numel())
         ug, inv, table = self._pattern_table(pixels)
         U = int(ug.numel())
-        order = torch.argsort(inv, stable=True)  # pixels grouped by pattern
-        size = torch.bincount(inv, minlength=U)  # [U]
-        start = torch.cumsum(size, 0) - size
-        ga, gb = torch.triu_indices(U, U)  # pattern pairs a <= b
-        count = torch.where(ga == gb, size[ga] * (size[ga] - 1) // 2, size[ga] * size[gb])  # pixel pairs each
-        code = table[ga, gb]  # [G]
+        inv_np = inv.numpy()
+        order = np.argsort(inv_np, kind="stable")  # pixels grouped by pattern
+        size = np.bincount(inv_np, minlength=U)  # [U]
+        start = np.cumsum(size) - size
+        ga, gb = np.triu_indices(U)  # pattern pairs a <= b, row-major
+        count = np.where(ga == gb, size[ga] * (size[ga] - 1) // 2, size[ga] * size[gb])  # pixel pairs each
+        code = table.numpy()[ga, gb]  # [G]
         m = code & qmask
-        kind = torch.where(m == qmask, 1, torch.where(m == 0, 2, 0))  # 0 in, 1 pos, 2 neg
+        kind = np.where(m == qmask, 1, np.where(m == 0, 2, 0))  # 0 in, 1 pos, 2 neg
         n_set = [int(count[kind == c].sum()) for c in range(3)]
         take = n_set[0] // 2 if n_set[0] else P
-        area = self.pattern_area[ug][:, kidx]  # [U, S]
-        w_gp = (1.0 / (area[ga] * area[gb])).clamp_max(self.tau_max).T.contiguous()  # [S, G], 0 if uncovered
-        same_gp = ((code[None, :] >> kidx[:, None]) & 1).bool()  # [S, G]
 
-        def pairs_of(c: int, k: int | None) -> tuple[Tensor, Tensor, Tensor]:
-            sel = torch.nonzero((kind == c) & (count > 0)).reshape(-1)
+        small = P * P < 2**31  # pair numbers and pixel positions fit int32 (half the memory traffic)
+        ix = np.int32 if small else np.int64
+        gps, rs = [], []
+        for c, k in ((0, None), (1, take), (2, take)):
+            sel = np.flatnonzero((kind == c) & (count > 0)).astype(ix)
             cnt = count[sel]
+            first = (np.cumsum(cnt) - cnt).astype(ix)  # [n_sel] number of the first pair of each pattern pair
             n = int(cnt.sum())
+            which = np.repeat(np.arange(sel.size, dtype=ix), cnt)  # [n] pattern pair of each pair of the set
             if k is None or k >= n:  # every pair of these pattern pairs
-                gp = torch.repeat_interleave(torch.arange(sel.numel()), cnt)
-                r = torch.arange(n) - torch.repeat_interleave(torch.cumsum(cnt, 0) - cnt, cnt)
+                v = np.arange(n, dtype=ix)
             else:
-                v = _sample_distinct(n, k, generator)
-                cum = torch.cumsum(cnt, 0)
-                gp = torch.searchsorted(cum, v, right=True)
-                r = v - (cum - cnt)[gp]
-            gp = sel[gp]
-            s1, s2 = _pair_offsets(ga[gp], gb[gp], r, start, size)
-            return gp, s1, s2
+                v = _sample_distinct(n, k, generator).astype(ix)
+                which = which[v]
+            gps.append(sel[which])
+            rs.append(v - first[which])
+        gp, r = np.concatenate(gps), np.concatenate(rs)
+        s1, s2 = _pair_offsets(gp, r, ga, gb, start, size)
+        x, y = order.astype(ix)[s1], order.astype(ix)[s2]
+        i, j = np.minimum(x, y), np.maximum(x, y)
+        by_pixel = torch.argsort(torch.from_numpy(i * ix(P) + j), stable=True).numpy()  # B sorted by (i, j)
+        gp, i, j = gp[by_pixel], i[by_pixel].astype(np.int64), j[by_pixel].astype(np.int64)
+        area = self.pattern_area.numpy()[ug.numpy()][:, kidx.numpy()]  # [U, S]
+        w_gp = np.minimum(1.0 / (area[ga] * area[gb]), self.tau_max).T  # [S, G], 0 if uncovered
+        total = w_gp @ np.bincount(gp, minlength=ga.size).astype(np.float64)  # [S] sum of the raw weights over B
+        w_gp = np.where(total[:, None] > 0, w_gp / np.maximum(total, 1e-300)[:, None], 0.0).astype(np.float32)
+        same_gp = ((code[None, :] >> kidx.numpy()[:, None]) & 1).astype(bool)  # [S, G]
+        return PairBatch(pixels=pixels, levels=torch.as_tensor(levels).long(), i=torch.from_numpy(i),
+                         j=torch.from_numpy(j), same=torch.from_numpy(np.take(same_gp, gp, axis=1)),
+                         weight=torch.from_numpy(np.take(w_gp, gp, axis=1)),
+                         n_in=n_set[0], n_pos=n_set[1], n_neg=n_set[2])
 
-        parts = [pairs_of(0, None), pairs_of(1, take), pairs_of(2, take)]
-        gp = torch.cat([p[0] for p in parts])
-        x, y = order[torch.cat([p[1] for p in parts])], order[torch.cat([p[2] for p in parts])]
-        raw = w_gp[:, gp]  # [S, B]
-        total = raw.sum(1, keepdim=True)
-        weight = torch.where(total > 0, raw / total.clamp_min(1e-300), torch.zeros_like(raw)).float()
-        return PairBatch(pixels=pixels, levels=torch.as_tensor(levels).long(), i=torch.minimum(x, y),
-                         j=torch.maximum(x, y), same=same_gp[:, gp], weight=weight, n_in=n_set[0],
-                         n_pos=n_set[1], n_neg=n_set[2])
 
-
-def _sample_distinct(n: int, k: int, generator: torch.Generator) -> Tensor:
-    """k distinct integers drawn uniformly from ``0..n-1`` (k < n), in O(k) expected time.
+def _sample_distinct(n: int, k: int, generator: torch.Generator) -> np.ndarray:
+    """k distinct int64 drawn uniformly from ``0..n-1`` (k < n), in O(k) expected time.
 
     numpy's sampler without replacement (Floyd / partial shuffle, no sort), seeded from `generator`
     so the result is a pure function of the generator's state.
     """
     seed = int(torch.randint(0, 2**62, (1,), generator=generator))
-    return torch.from_numpy(np.random.default_rng(seed).choice(n, k, replace=False).astype(np.int64))
+    return np.random.default_rng(seed).choice(n, k, replace=False).astype(np.int64)
 
 
-def _pair_offsets(a: Tensor, b: Tensor, r: Tensor, start: Tensor, size: Tensor) -> tuple[Tensor, Tensor]:
-    """Positions (in pattern-sorted order) of the r-th pixel pair of pattern pair (a, b).
+def _pair_offsets(gp: np.ndarray, r: np.ndarray, ga: np.ndarray, gb: np.ndarray, start: np.ndarray,
+                  size: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Positions (in pattern-sorted order, r's dtype) of the r-th pixel pair of pattern pair
+    ``(ga[gp], gb[gp])``.
 
     a < b: the product ``size[a] x size[b]``, row-major. a == b: the r-th unordered pair (c, d),
-    c < d, of the group, enumerated as (0,1), (0,2), (1,2), (0,3), ...
+    c < d, of the group, enumerated as (0,1), (0,2), (1,2), (0,3), ... The float64 quotient and
+    root are exact after their integer corrections for r < 2^52.
     """
-    nb = size[b].clamp_min(1)
-    first, second = r // nb, r % nb
-    diag = torch.nonzero(a == b).reshape(-1)
-    if diag.numel():
+    dt = r.dtype
+    nb = np.maximum(size[gb], 1).astype(dt)[gp]  # per pattern pair first, then per pair
+    first = np.floor(r / nb).astype(dt)
+    second = r - first * nb
+    diag = np.flatnonzero((ga == gb)[gp])
+    if diag.size:
         rd = r[diag]
-        row = torch.floor((1.0 + torch.sqrt(1.0 + 8.0 * rd.double())) / 2.0).long()
-        row = row - (row * (row - 1) // 2 > rd).long()  # one-step corrections of the float root
-        row = row + ((row + 1) * row // 2 <= rd).long()
+        row = np.floor((1.0 + np.sqrt(1.0 + 8.0 * rd)) / 2.0).astype(dt)
+        row -= row * (row - 1) // 2 > rd  # one-step corrections of the float root
+        row += (row + 1) * row // 2 <= rd
         first[diag] = rd - row * (row - 1) // 2
         second[diag] = row
-    return start[a] + first, start[b] + second
+    return start[ga].astype(dt)[gp] + first, start[gb].astype(dt)[gp] + second

@@ -277,23 +277,30 @@ def test_uncovered_pixels_get_zero_weight_and_no_masks_at_all():
 
 
 def test_pair_offsets_enumerate_every_pair_once():
-    size = torch.tensor([800, 4, 3_000_000])
-    start = torch.tensor([0, 800, 804])
+    size = np.array([800, 4, 3_000_000])
+    start = np.array([0, 800, 804])
+    ga, gb = np.array([0, 0, 2, 0]), np.array([0, 1, 2, 2])  # pattern pairs (0, 0), (0, 1), (2, 2), (0, 2)
     n = 800 * 799 // 2
-    zero = torch.zeros(n, dtype=torch.long)
-    s1, s2 = _pair_offsets(zero, zero, torch.arange(n), start, size)
+    s1, s2 = _pair_offsets(np.zeros(n, np.int64), np.arange(n), ga, gb, start, size)
     assert (s1 < s2).all() and (s2 < 800).all()
-    assert (s1 * 800 + s2).unique().numel() == n
-    s1, s2 = _pair_offsets(torch.zeros(12, dtype=torch.long), torch.ones(12, dtype=torch.long), torch.arange(12), start, size)
+    assert np.unique(s1 * 800 + s2).size == n
+    s1, s2 = _pair_offsets(np.ones(12, np.int64), np.arange(12), ga, gb, start, size)
     assert set(zip(s1.tolist(), s2.tolist())) == {(a, 800 + b) for a in range(3) for b in range(4)}
+    # int32 pair numbers give the same positions, in int32
+    s1_32, s2_32 = _pair_offsets(np.ones(12, np.int32), np.arange(12, dtype=np.int32), ga, gb, start, size)
+    assert s1_32.dtype == np.int32 and np.array_equal(s1_32, s1) and np.array_equal(s2_32, s2)
     # a huge group: pairs (c, d) with c < d are numbered d (d - 1) / 2 + c; check around row starts
-    d = torch.tensor([2, 1000, 65_537, 2_999_999])
-    c = torch.stack([torch.zeros_like(d), d - 1], 1).reshape(-1)
-    dd = d.repeat_interleave(2)
+    d = np.array([2, 1000, 65_537, 2_999_999])
+    c = np.stack([np.zeros_like(d), d - 1], 1).reshape(-1)
+    dd = d.repeat(2)
     r = dd * (dd - 1) // 2 + c
-    two = torch.full_like(r, 2)
-    s1, s2 = _pair_offsets(two, two, r, start, size)
-    assert torch.equal(s1 - 804, c) and torch.equal(s2 - 804, dd)
+    s1, s2 = _pair_offsets(np.full(r.size, 2), r, ga, gb, start, size)
+    assert np.array_equal(s1 - 804, c) and np.array_equal(s2 - 804, dd)
+    # a huge product block (a < b): r = first * size[b] + second, around row starts
+    first = np.array([0, 1, 2, 799])
+    second = np.array([0, 2_999_999, 1, 2_999_998])
+    s1, s2 = _pair_offsets(np.full(4, 3), first * 3_000_000 + second, ga, gb, start, size)
+    assert np.array_equal(s1, first) and np.array_equal(s2 - 804, second)
 
 
 def test_validation():

@@ -76,4 +76,5 @@ def gather_features(features: Tensor, ids: Tensor, weights: Tensor) -> Tensor:
     """
     safe = ids.clamp_min(0).long()
     w = torch.where(ids >= 0, weights, torch.zeros_like(weights)).to(features.dtype)
-    return torch.einsum("pk,pkd->pd", w, features[safe])
+    rows = features.index_select(0, safe.reshape(-1)).reshape(*safe.shape, -1)  # backward: index_add, no sort
+    return torch.einsum("pk,pkd->pd", w, rows)
