@@ -59,10 +59,13 @@ uninterrupted one.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import os
 import pickle
+import queue
+import threading
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -535,6 +538,63 @@ def training_step(
     return draw.view, draw.batch.levels.long(), draw.batch.pixels.long()
 
 
+class _Prefetcher:
+    """Draws the next iterations (`_draw`) on a worker thread while the current one trains.
+
+    A draw consumes only the training generator, never the features, so iteration t + 1 can be drawn
+    while iteration t runs `_step`: on two cores the sampling (numpy / torch ops that release the
+    GIL) overlaps the gather, losses and Adam step. The worker draws from its own copy of the
+    generator, in order; each draw carries the generator state after it, which the trainer copies
+    into `FeatureState.generator`, so the results and checkpoints equal a sequential run's exactly.
+    """
+
+    def __init__(self, state: FeatureState, config: FeatureConfig, contributions: Sequence[Contributions],
+                 supervision: Sequence["ViewSupervision"], count: int, depth: int = 2):
+        generator = torch.Generator()
+        generator.set_state(state.generator.get_state())
+        self._args = (generator, state.n_levels, state.n_gaussians, config, contributions, supervision)
+        self._count = count
+        self._queue: queue.Queue = queue.Queue(maxsize=depth)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="lego-feature-draws", daemon=True)
+
+    def __enter__(self) -> "_Prefetcher":
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        while self._thread.is_alive():  # unblock a worker waiting on a full queue
+            try:
+                self._queue.get(timeout=0.05)
+            except queue.Empty:
+                pass
+        self._thread.join()
+
+    def _put(self, item: object) -> None:
+        while not self._stop.is_set():
+            try:
+                self._queue.put(item, timeout=0.05)
+                return
+            except queue.Full:
+                continue
+
+    def _run(self) -> None:
+        try:
+            for _ in range(self._count):
+                if self._stop.is_set():
+                    return
+                self._put(_draw(*self._args))
+        except BaseException as exc:  # re-raised in the training thread by `next`
+            self._put(exc)
+
+    def next(self) -> _Draw:
+        item = self._queue.get()
+        if isinstance(item, BaseException):
+            raise item
+        return item
+
+
 def check_against_rasterizer(
     features: Tensor,  # [N, D] per-Gaussian values (e.g. one level's f_k, or several levels flattened)
     gaussians: "Gaussians",
@@ -637,13 +697,15 @@ def train_features(
     quiet: bool = False,
     gaussians: "Gaussians | None" = None,  # only for verify_every
     cameras: "Cameras | None" = None,  # only for verify_every
+    prefetch: bool = True,  # draw the next iterations on a worker thread (`_Prefetcher`); same result
 ) -> FeatureState:
     """Train the identity feature field (Sec 3.2) for ``config.iterations`` iterations.
 
     With a ``run_dir``, the resolved config is saved there as ``features_config.json`` and a
     checkpoint ``features_checkpoint.pt`` every ``checkpoint_every`` iterations and at the end; a
     later call with ``resume=True`` continues from it (settings other than ``iterations``,
-    ``checkpoint_every`` and ``verify_every`` must match). Progress is a rich bar on stderr.
+    ``checkpoint_every`` and ``verify_every`` must match). Progress is a rich bar on stderr. The
+    result is that of calling `training_step` ``config.iterations`` times, with or without `prefetch`.
     """
     config = config or FeatureConfig()
     config.validate()
@@ -673,13 +735,23 @@ def train_features(
         TextColumn("features"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
         TextColumn("{task.fields[info]}"), console=Console(stderr=True), disable=quiet, transient=False,
     )
-    with progress:
+    remaining = max(config.iterations - state.iteration, 0)
+    draws = _Prefetcher(state, config, contributions, supervision, remaining) if prefetch else None
+    with progress, (draws or contextlib.nullcontext()):
         task = progress.add_task("features", total=config.iterations, completed=state.iteration, info="")
         while state.iteration < config.iterations:
-            view, levels, pixels = training_step(state, config, contributions, supervision)
+            if prefetch:
+                draw = draws.next()
+                _step(state, config, draw)
+                state.generator.set_state(draw.rng)
+            else:
+                draw = _draw(state.generator, state.n_levels, state.n_gaussians, config, contributions, supervision)
+                _step(state, config, draw)
             if config.verify_every and state.iteration % config.verify_every == 0:
+                view, levels = draw.view, draw.batch.levels.long()
                 values = state.features[:, levels - 1].reshape(state.n_gaussians, -1)
-                check = check_against_rasterizer(values, gaussians, cameras, view, contributions[view], pixels)
+                check = check_against_rasterizer(values, gaussians, cameras, view, contributions[view],
+                                                 draw.batch.pixels.long())
                 state.checks.append({"iteration": state.iteration, "view": view, **check})
                 if not quiet:
                     progress.console.print(f"gathered vs rasterised at iteration {state.iteration}: {check}")

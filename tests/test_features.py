@@ -219,6 +219,15 @@ def test_resumed_training_equals_uninterrupted(tmp_path, tiny_scene):
         train_features(contribs, sups, N, 2, FeatureConfig(iterations=20, lr=0.5), run_dir=tmp_path, quiet=True)
 
 
+def test_prefetched_draws_give_the_sequential_result(tiny_scene):
+    contribs, sups, N = tiny_scene["contributions"], tiny_scene["supervision"], tiny_scene["n"]
+    config = FeatureConfig(iterations=9, pixels_per_iter=64)
+    ahead = train_features(contribs, sups, N, 2, config, quiet=True, prefetch=True)
+    inline = train_features(contribs, sups, N, 2, config, quiet=True, prefetch=False)
+    assert torch.equal(ahead.features, inline.features)
+    assert torch.equal(ahead.generator.get_state(), inline.generator.get_state())
+
+
 def test_train_rejects_mismatched_inputs(tiny_scene):
     with pytest.raises(ConfigError, match="one supervision per view"):
         train_features(tiny_scene["contributions"], tiny_scene["supervision"][:1], tiny_scene["n"], 2, quiet=True)
