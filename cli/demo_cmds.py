@@ -15,7 +15,8 @@ def demo(
     preset: Annotated[str, typer.Option("--preset", help="Synthetic preset: tabletop | room | tiny.")] = "tabletop",
     seed: Annotated[int, typer.Option("--seed", help="Scene seed.")] = 0,
     resolution: Annotated[Optional[int], typer.Option("--resolution", help="Image size (default: the preset's).")] = None,
-    iterations: Annotated[Optional[int], typer.Option("--iterations", help="Feature-learning iterations.")] = None,
+    iterations: Annotated[Optional[int], typer.Option("--iterations", help="Feature-learning iterations (default "
+                                                            "5000, half of a full build's: lego.demo.DEMO_ITERATIONS).")] = None,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing --out folder's scene.")] = False,
     json_out: JsonOpt = False,
     quiet: QuietOpt = False,

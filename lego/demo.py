@@ -16,11 +16,17 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["DemoResult", "run_demo", "highlight_node"]
+__all__ = ["DEMO_ITERATIONS", "DemoResult", "run_demo", "highlight_node"]
 
 # Single phrases whose label several parts share (flat retrieval must pick among them) and one
 # unique object; compound queries come from the ground truth (lego.eval.queries).
 _FLAT_PHRASES = ("handle", "petal", "mug")
+
+# Feature iterations of the demo (the pipeline's default is the paper's 10,000). Measured on tabletop
+# seed 0, 2 cores (`lego build --iterations N` then `lego eval scene`): 5,000 iterations train in
+# 160 s and score as 10,000 do (mean per-level 3D mIoU 0.552; CoR mIoU 0.49 vs 0.50, flat 0.36 vs 0.37),
+# 3,000 lose 2 points of mIoU; 5,000 keep `lego demo` under 5 minutes.
+DEMO_ITERATIONS = 5_000
 
 
 @dataclass
@@ -129,8 +135,7 @@ def run_demo(out: str | Path = "demo-out", *, preset: str = "tabletop", seed: in
     # --vocabulary file); they only make answers readable, queries never use them.
     vocabulary = sorted({n.label for n in truth.nodes if n.depth > 0})
     options = BuildOptions(masks="synthetic", encoder="synthetic", vocabulary=vocabulary)
-    if iterations is not None:
-        options.features = replace(options.features, iterations=iterations)
+    options.features = replace(options.features, iterations=DEMO_ITERATIONS if iterations is None else iterations)
     t1 = time.perf_counter()
     db = out / "scene.db"
     built = build_scene(out / "scene", db=db, scene=f"{preset}-{seed}", message="lego demo", options=options,

@@ -50,6 +50,7 @@ class BuildOptions:
     tree: TreeConfig = field(default_factory=TreeConfig)
     min_opacity: float = 0.05  # Gaussians below this opacity do not enter clustering
     tau: int = 3  # optimal views per segment (Sec 3.3)
+    complete_views_first: bool = True  # rank views where the segment is cut by the border last (deviation)
     crop_background: tuple[float, float, float] = (1.0, 1.0, 1.0)
     radius_quantile: float = 0.95
     adjacency: str = "all-levels"
@@ -252,13 +253,15 @@ def build_scene(
         from lego.language.grounding import ground_segments
 
         g = ground_segments(tree(), contributions(), masks(), record.image, encoder, tau=options.tau,
-                            background=options.crop_background, quiet=quiet)
+                            background=options.crop_background, complete_first=options.complete_views_first,
+                            quiet=quiet)
         g.save(folder / "grounding.npz")
         return ["grounding.npz"]
 
     _progress(quiet, "grounding")
     s_ground = run.run(
-        "grounding", {"encoder": encoder.model_id, "tau": options.tau, "background": options.crop_background},
+        "grounding", {"encoder": encoder.model_id, "tau": options.tau, "background": options.crop_background,
+                      "complete_first": options.complete_views_first},
         {"tree": s_tree.digest, "masks": s_masks.digest, "images": images}, grounding_stage,
     )
 

@@ -80,7 +80,7 @@ def _grounding() -> Grounding:
     emb = np.array([[0.6, 0.8, 0], [0, 0, 1]], np.float32)  # nodes 1 and 3; node 2 was never seen
     choice = ViewChoice(view=1, score=0.5, visibility=1.0, coverage=0.5, iou=1.0, mask=2, box=(0, 0, 4, 2))
     zeros = np.zeros((4, 2), np.float32)
-    scores = ViewScores(zeros, zeros, zeros, zeros, np.full((4, 2), -1, np.int32))
+    scores = ViewScores(zeros, zeros, zeros, zeros, np.full((4, 2), -1, np.int32), np.zeros((4, 2), bool))
     return Grounding("table", 3, np.array([1, 3]), emb, {1: (choice,), 2: (), 3: ()}, scores)
 
 

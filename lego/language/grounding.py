@@ -19,6 +19,13 @@ is silent:
 - **m\\***: the SAM mask of v (any granularity) with the highest IoU with ``m_c^v``.
 - **tau** = 3 (`ground_segments(tau=...)`); views with S = 0 are never chosen, so a segment seen in
   fewer views gets fewer crops, and one seen in none gets no embedding (reported, not invented).
+- *Deviation* — **complete views first** (``complete_first=True``): a view where ``m_c^v`` touches
+  the image border shows only part of the segment, yet the coverage factor favours exactly such
+  close-ups, and there m* is the mask of the visible part (a plush bear seen from up close: its
+  head), so the crop names the part. The top-tau views are taken by S among the views where
+  ``m_c^v`` does not touch the border, and only then among the others. Measured on tabletop seed 0
+  (5,000 iterations; `lego eval scene`): see the issue note; ``complete_first=False`` is the paper's
+  ranking by S alone.
 - **Crops**: the bounding box of m*, pixels outside m* filled with white (``background``), as LaGa
   does rather than LangSplat's black: a cut-out object on white is the common "isolated product
   photo" in CLIP's web training data, while black reads as a dark scene; the paper does not say.
@@ -41,7 +48,8 @@ from lego.segment import SegmentTree
 
 __all__ = ["ViewChoice", "ViewScores", "Grounding", "project_segments", "view_scores", "ground_segments"]
 
-_FORMAT = "lego-grounding/1"
+_FORMAT = "lego-grounding/2"
+_SCORE_FIELDS = ("score", "visibility", "coverage", "iou", "best_mask", "cut")
 
 
 @dataclass(frozen=True)
@@ -66,11 +74,15 @@ class ViewScores:
     coverage: np.ndarray  # [n_nodes, V] float32
     iou: np.ndarray  # [n_nodes, V] float32, with m*
     best_mask: np.ndarray  # [n_nodes, V] int32, index of m* in view v's MaskSet, -1 = none
+    cut: np.ndarray  # [n_nodes, V] bool, m_c^v touches the image border
 
-    def top_views(self, tau: int) -> np.ndarray:
-        """``[n_nodes, tau]`` int64 view indices by decreasing S, -1 where fewer views have S > 0."""
+    def top_views(self, tau: int, complete_first: bool = True) -> np.ndarray:
+        """``[n_nodes, tau]`` int64 view indices by decreasing S (views where the segment is cut by the
+        border after the others when `complete_first`), -1 where fewer views have S > 0."""
         tau = min(int(tau), self.score.shape[1])
-        order = np.argsort(-self.score, axis=1, kind="stable")[:, :tau]
+        key = -self.score.astype(np.float64) + (2.0 * self.cut if complete_first else 0.0)  # S <= 1
+        key[self.score <= 0] = 3.0  # never chosen: after every other view
+        order = np.argsort(key, axis=1, kind="stable")[:, :tau]
         return np.where(np.take_along_axis(self.score, order, 1) > 0, order, -1)
 
 
@@ -102,7 +114,7 @@ class Grounding:
             view=col(lambda n, c: c.view, np.int64), mask=col(lambda n, c: c.mask, np.int64),
             box=col(lambda n, c: c.box, np.int64).reshape(-1, 4),
             factors=col(lambda n, c: (c.score, c.visibility, c.coverage, c.iou), np.float64).reshape(-1, 4),
-            **{f"scores_{k}": getattr(self.scores, k) for k in ("score", "visibility", "coverage", "iou", "best_mask")},
+            **{f"scores_{k}": getattr(self.scores, k) for k in _SCORE_FIELDS},
         )
 
     @classmethod
@@ -115,7 +127,7 @@ class Grounding:
                 for n, v, m, box, f in zip(z["view_node"], z["view"], z["mask"], z["box"], z["factors"]):
                     views[int(n)].append(ViewChoice(int(v), float(f[0]), float(f[1]), float(f[2]), float(f[3]),
                                                     int(m), tuple(int(b) for b in box)))
-                scores = ViewScores(**{k: z[f"scores_{k}"] for k in ("score", "visibility", "coverage", "iou", "best_mask")})
+                scores = ViewScores(**{k: z[f"scores_{k}"] for k in _SCORE_FIELDS})
                 return cls(str(z["model_id"]), int(z["dim"]), z["node_ids"], z["embeddings"],
                            {n: tuple(cs) for n, cs in views.items()}, scores)
         except (OSError, ValueError, KeyError) as exc:
@@ -195,6 +207,7 @@ def view_scores(tree: SegmentTree, contributions: Sequence[Contributions], masks
     V, n = len(contributions), len(tree)
     out = {k: np.zeros((n, V), np.float32) for k in ("score", "visibility", "coverage", "iou")}
     best_mask = np.full((n, V), -1, np.int32)
+    cut = np.zeros((n, V), bool)
     levels = _level_labels(tree)
     sizes = np.array([max(len(node.gaussians), 1) for node in tree.nodes], np.float64)
     with _progress(quiet) as progress:
@@ -212,6 +225,9 @@ def view_scores(tree: SegmentTree, contributions: Sequence[Contributions], masks
             seen_mask[ids[ids >= 0]] = True  # (np.unique would sort P*K ids: 10x slower)
             visible = np.flatnonzero(seen_mask)
             m_idx, p_idx = np.nonzero(ms.masks.reshape(len(ms), -1))
+            border = np.ones((H, W), bool)
+            border[1:-1, 1:-1] = False
+            border = border.reshape(-1)
             area_m = ms.areas.astype(np.float64)
             for node_ids, lab in levels.values():
                 nl = len(node_ids)
@@ -219,6 +235,8 @@ def view_scores(tree: SegmentTree, contributions: Sequence[Contributions], masks
                 vis = np.bincount(seen[seen >= 0], minlength=nl) / sizes[node_ids]
                 pix = _project_flat(ids, weights, lab, min_weight)
                 area_c = np.bincount(pix[pix >= 0], minlength=nl).astype(np.float64)
+                rim = pix[border]
+                cut[node_ids, v] = np.bincount(rim[rim >= 0], minlength=nl) > 0
                 iou = np.zeros(nl)
                 if len(ms):
                     keys = pix[p_idx]
@@ -235,7 +253,7 @@ def view_scores(tree: SegmentTree, contributions: Sequence[Contributions], masks
                 out["iou"][node_ids, v] = iou
                 out["score"][node_ids, v] = vis * cov * iou
             progress.advance(task)
-    return ViewScores(best_mask=best_mask, **out)
+    return ViewScores(best_mask=best_mask, cut=cut, **out)
 
 
 def _box(mask: np.ndarray) -> tuple[int, int, int, int]:
@@ -246,7 +264,7 @@ def _box(mask: np.ndarray) -> tuple[int, int, int, int]:
 def ground_segments(tree: SegmentTree, contributions: Sequence[Contributions], masks: Sequence[MaskSet],
                     images: Callable[[int], np.ndarray] | Sequence[np.ndarray], encoder: Encoder, *,
                     tau: int = 3, background: Sequence[float] = (1.0, 1.0, 1.0), min_weight: float = 0.5,
-                    scores: ViewScores | None = None, batch_size: int = 64, quiet: bool = True) -> Grounding:
+                    complete_first: bool = True, scores: ViewScores | None = None, batch_size: int = 64, quiet: bool = True) -> Grounding:
     """Embed every non-root segment of `tree` (Sec 3.3): optimal views, m* crops, mean embedding.
 
     images: view index -> ``[H, W, 3]`` float32 0..1 (e.g. ``SceneRecord.image``) or a sequence of
@@ -263,7 +281,7 @@ def ground_segments(tree: SegmentTree, contributions: Sequence[Contributions], m
     elif scores.score.shape != (len(tree), len(masks)):
         raise ConfigError(f"scores are for {scores.score.shape[0]} nodes x {scores.score.shape[1]} views, "
                           f"the tree has {len(tree)} nodes and there are {len(masks)} views")
-    top = scores.top_views(tau)
+    top = scores.top_views(tau, complete_first)
     load = images if callable(images) else images.__getitem__
     node_of_view: dict[int, list[int]] = {}
     for node, v in zip(*np.nonzero(top >= 0)):

@@ -21,7 +21,7 @@ import torch
 from fixtures.tiny_clip import tiny_clip_dir  # noqa: F401 (fixture)
 from lego.errors import ConfigError, MaskError, RunDirError
 from lego.language.clip_onnx import ClipEncoder
-from lego.language.grounding import Grounding, ground_segments, project_segments, view_scores
+from lego.language.grounding import Grounding, ViewScores, ground_segments, project_segments, view_scores
 from lego.masks.maskset import MaskSet
 from lego.render.contributions import Contributions
 from lego.segment import SegmentNode, SegmentTree
@@ -97,6 +97,18 @@ def test_view_scores_by_hand():
     np.testing.assert_array_equal(s.best_mask[1:, 1], [-1, 0, -1, 0])
     assert (s.score[0] == 0).all()  # the root is never scored
     np.testing.assert_array_equal(s.top_views(3)[1:], [[0, -1], [1, 0], [0, -1], [1, 0]])
+    # every pixel of these 2 x 4 views is on the border: a segment is cut wherever it is projected
+    np.testing.assert_array_equal(s.cut[1:], s.coverage[1:] > 0)
+
+
+def test_complete_views_rank_before_views_that_cut_the_segment():
+    score = np.array([[0, 0, 0], [0.5, 0.2, 0.1], [0.5, 0.2, 0.0]], np.float32)
+    cut = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 1]], bool)  # node 1: its best view is a close-up
+    zeros = np.zeros_like(score)
+    s = ViewScores(score, zeros, zeros, zeros, np.zeros(score.shape, np.int32), cut)
+    np.testing.assert_array_equal(s.top_views(2)[1:], [[1, 2], [0, 1]])  # node 2: all cut, S order
+    np.testing.assert_array_equal(s.top_views(3)[1:], [[1, 2, 0], [0, 1, -1]])
+    np.testing.assert_array_equal(s.top_views(2, complete_first=False)[1:], [[0, 1], [0, 1]])
 
 
 def test_grounding_crops_views_and_mean_embedding():

@@ -1,0 +1,28 @@
+"""`lego demo` on the tiny preset: synthesise, build, commit, answer, draw; a second run reuses the scene."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from typer.testing import CliRunner
+
+from lego_cli.lego import app
+
+
+def test_demo_answers_and_draws_on_the_tiny_scene(tmp_path):
+    out = tmp_path / "demo"
+    r = CliRunner().invoke(app, ["demo", "--preset", "tiny", "--iterations", "300", "--out", str(out), "--json"])
+    assert r.exit_code == 0, r.output
+    result = json.loads(r.stdout)
+    assert Path(result["db"]).is_file() and Path(result["db"]).parent == out
+    assert {"synth", "build", "queries", "total"} <= set(result["seconds"])
+    answered = [a for a in result["answers"] if a["nodes"]]
+    assert answered, result["answers"]
+    for a in answered:
+        assert a["mode"] in ("flat", "chain") and isinstance(a["ok"], bool) and a["ground_truth"]
+    assert result["pictures"][0].endswith("segments.png")
+    assert all(Path(p).is_file() for p in result["pictures"])
+    again = CliRunner().invoke(app, ["demo", "--preset", "tiny", "--iterations", "300", "--out", str(out), "--json"])
+    assert again.exit_code == 0, again.output
+    assert json.loads(again.stdout)["seconds"]["synth"] < result["seconds"]["synth"]  # the scene was reused
