@@ -30,27 +30,13 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "tests"))
 
+from fixtures.coco_rle import encode_counts  # noqa: E402
 from fixtures.tiny_sam import make_model_dir  # noqa: E402
 from lego.masks.classical import classical_masks  # noqa: E402
 from lego.masks.files import read_sam_json  # noqa: E402
 from lego.masks.maskset import MaskSet  # noqa: E402
 from lego.masks.sam_onnx import (  # noqa: E402
     SamAmgSettings, SamOnnxMaskGenerator, build_point_grid, preprocess_shape)
-
-
-def encode_counts(counts: list[int]) -> str:
-    """pycocotools' rleToString (as in tests/masks/test_mask_files.py)."""
-    out = []
-    for i, x in enumerate(counts):
-        if i > 2:
-            x -= counts[i - 2]
-        more = True
-        while more:
-            c = x & 0x1F
-            x >>= 5
-            more = (x != -1) if c & 0x10 else (x != 0)
-            out.append(chr((c | 0x20 if more else c) + 48))
-    return "".join(out)
 
 
 def timed(fn, repeats: int) -> tuple[float, object]:

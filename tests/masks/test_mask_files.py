@@ -9,6 +9,7 @@ import pytest
 import torch
 from PIL import Image
 
+from fixtures.coco_rle import encode_counts
 from lego.errors import MaskError
 from lego.masks.files import (
     decode_coco_rle,
@@ -21,23 +22,6 @@ from lego.masks.files import (
     rle_string_to_counts,
 )
 from lego.masks.maskset import MaskSet
-
-
-def encode_counts(counts: list[int]) -> str:
-    """pycocotools' rleToString, written from its documented algorithm (the inverse of the decoder)."""
-    out = []
-    for i, x in enumerate(counts):
-        if i > 2:
-            x -= counts[i - 2]
-        more = True
-        while more:
-            c = x & 0x1F
-            x >>= 5
-            more = (x != -1) if c & 0x10 else (x != 0)
-            if more:
-                c |= 0x20
-            out.append(chr(c + 48))
-    return "".join(out)
 
 
 def random_masks(seed=0, M=5, H=7, W=9) -> MaskSet:
