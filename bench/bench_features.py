@@ -1,9 +1,10 @@
 """Benchmark: identity feature training (lego.features) on the synthetic default scene.
 
 Speed: the time of one iteration with features gathered through the precomputed top-K
-contributions (DESIGN.md decision 1) and of the same iteration with features rendered by a full
-rasterisation (`lego.render.rasterize.rasterize(colors=...)`, forward and backward), their ratio,
-and the wall time of a whole training run. With ``--sweep``, the settings the paper leaves open
+contributions (DESIGN.md decision 1), alone and inside the training loop (which draws the next
+iterations on a worker thread, `lego.features._Prefetcher`), and of the same iteration with features
+rendered by a full rasterisation (`lego.render.rasterize.rasterize(colors=...)`, forward and
+backward), their ratios, and the wall time of a whole training run. With ``--sweep``, the settings the paper leaves open
 (loss weights, learning rate, lazy vs dense Adam, the L_2d pixel rule) are each trained and scored
 by the mean per-level 3D mIoU (`lego.eval.segments.score_tree`).
 
@@ -77,7 +78,7 @@ def main() -> None:
     if args.threads:
         torch.set_num_threads(args.threads)
     from lego.eval.segments import load_segment_inputs, run_segmentation, score_tree
-    from lego.features import FeatureConfig, init_state, sample_levels, training_step
+    from lego.features import FeatureConfig, init_state, sample_levels, train_features, training_step
 
     scene = args.scene
     if scene is None:
@@ -105,15 +106,21 @@ def main() -> None:
                   sample_levels(inputs.n_levels, config.levels_per_iter, g), g)
 
     supervision = timed(supervision_only, repeats)
+    loop_config = dataclasses.replace(config, iterations=repeats * 3)
+    loop = timed(lambda: train_features(inputs.contributions, inputs.supervision, N, inputs.n_levels, loop_config,
+                                        quiet=True), 1)
+    loop = (loop[0] / loop_config.iterations, loop[1] / loop_config.iterations)
     raster_state = init_state(N, inputs.n_levels, config)
     rasterized = timed(lambda: rasterized_step(raster_state, config, inputs, g), 2 if args.quick else 5)
     print("per iteration                  wall ms    CPU ms")
-    print(f"gathered top-K                {gathered[0] * 1e3:8.1f}  {gathered[1] * 1e3:8.1f}")
+    print(f"gathered top-K, one step      {gathered[0] * 1e3:8.1f}  {gathered[1] * 1e3:8.1f}")
     print(f"  of which pixel + pair sampling {supervision[0] * 1e3:5.1f}  {supervision[1] * 1e3:8.1f}")
-    print(f"full rasterisation            {rasterized[0] * 1e3:8.1f}  {rasterized[1] * 1e3:8.1f}")
-    print(f"ratio rasterised / gathered   {rasterized[0] / gathered[0]:8.1f}x {rasterized[1] / gathered[1]:8.1f}x")
-    print(f"projected {iterations} iterations: {gathered[0] * iterations / 60:.1f} min wall "
-          f"({gathered[1] * iterations / 60:.1f} min CPU) gathered, {rasterized[0] * iterations / 60:.1f} min rasterised")
+    print(f"gathered, training loop       {loop[0] * 1e3:8.1f}  {loop[1] * 1e3:8.1f}   (next draws prefetched)")
+    print(f"full rasterisation, one step  {rasterized[0] * 1e3:8.1f}  {rasterized[1] * 1e3:8.1f}")
+    print(f"ratio rasterised / step       {rasterized[0] / gathered[0]:8.1f}x {rasterized[1] / gathered[1]:8.1f}x")
+    print(f"ratio rasterised / loop       {rasterized[0] / loop[0]:8.1f}x {rasterized[1] / loop[1]:8.1f}x")
+    print(f"projected {iterations} iterations: {loop[0] * iterations / 60:.1f} min wall "
+          f"({loop[1] * iterations / 60:.1f} min CPU) in the loop, {rasterized[0] * iterations / 60:.1f} min rasterised")
     if args.speed_only:
         return
 

@@ -10,9 +10,9 @@ vectors around 4000 centres, see `lego_graph.synthetic`):
   per single query on one core: too slow for the query engine's 5 ms target at 100k nodes).
 - Above it, IVF-Flat: a spherical k-means coarse quantiser with ``nlist`` ~ sqrt(n) lists (a power
   of two), trained on ``train_per_list`` sampled vectors per list; vectors are scored exactly within
-  the ``nprobe`` lists nearest the query. Build: 6 s at 100k, 125 s at 1M (k-means and assigning
-  every vector to its list); at 1M clustered: recall@10 0.977, 1.1 ms per query batched, 1.8 ms
-  one at a time. HNSW was rejected for its build time: 59 s per 100k vectors with M=32,
+  the ``nprobe`` lists nearest the query. Build (2 idle cores): 1.3 s at 100k, 30 s at 1M
+  (k-means and assigning every vector to its list); at 1M clustered: recall@10 0.977, 0.2 ms per
+  query batched, 1.4 ms one at a time (exact: 13.7 and 132 ms). HNSW was rejected for its build time: 59 s per 100k vectors with M=32,
   efConstruction=80 (recall 1.0), 33 s with M=16, efConstruction=40 (recall 0.97 at efSearch 128),
   so 10-20 minutes at 1M. ``nprobe`` is *calibrated* at build time: the smallest power of two
   whose recall@10 against exact search reaches ``target_recall`` on queries made from the indexed
