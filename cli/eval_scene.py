@@ -13,7 +13,7 @@ from lego_cli._common import JsonOpt, default_command, print_json
 def scene(
     scene_dir: Annotated[Path, typer.Argument(help="A synthetic scene directory that `lego build` has run on.")],
     db: Annotated[Optional[Path], typer.Option("--db", help="Database holding the built graph (default: the run's graph).")] = None,
-    ref: Annotated[Optional[str], typer.Option("--ref", help="Version to score (default SCENE@latest).")] = None,
+    ref: Annotated[Optional[str], typer.Option("--ref", help="Version to score (default: the latest of the scene named like SCENE_DIR, or of the database's only scene).")] = None,
     run_dir: Annotated[Optional[Path], typer.Option("--run-dir", help="The build's run directory (default SCENE_DIR/lego-run).")] = None,
     queries: Annotated[Optional[int], typer.Option("--queries", help="At most this many generated queries.")] = None,
     beam: Annotated[Optional[int], typer.Option("--beam", help="Beam width of Chain-of-Retrieval.")] = None,

@@ -1,4 +1,5 @@
-"""`lego demo` on the tiny preset: synthesise, build, commit, answer, draw; a second run reuses the scene."""
+"""`lego demo` on the tiny preset: synthesise, build, commit, answer, draw; a second run reuses the scene;
+`lego eval scene` scores the result."""
 
 from __future__ import annotations
 
@@ -26,3 +27,8 @@ def test_demo_answers_and_draws_on_the_tiny_scene(tmp_path):
     again = CliRunner().invoke(app, ["demo", "--preset", "tiny", "--iterations", "300", "--out", str(out), "--json"])
     assert again.exit_code == 0, again.output
     assert json.loads(again.stdout)["seconds"]["synth"] < result["seconds"]["synth"]  # the scene was reused
+    # the demo's database holds one scene, "tiny-0", which `lego eval scene` finds without --ref
+    scored = CliRunner().invoke(app, ["eval", "scene", str(out / "scene"), "--db", str(out / "scene.db"),
+                                      "--run-dir", str(out / "run"), "--queries", "5", "--json"])
+    assert scored.exit_code == 0, scored.output
+    assert json.loads(scored.stdout)["queries"]["summary"]["queries"] <= 5

@@ -21,8 +21,9 @@ __all__ = ["evaluate_scene"]
 def evaluate_scene(scene_dir: str | Path, *, db: str | Path | None = None, ref: str | None = None,
                    run_dir: str | Path | None = None, n_queries: int | None = None,
                    beam: int | None = None) -> dict[str, Any]:
-    """Scores of the build of `scene_dir` (graph from `db` at `ref`, default the scene's latest
-    version; without `db`, the run directory's own graph)."""
+    """Scores of the build of `scene_dir` (graph from `db` at `ref`, default the latest version of the
+    scene named after the folder, or of the database's only scene; without `db`, the run directory's
+    own graph)."""
     from lego.eval.levels import match_masks, score_levels
     from lego.eval.queries import evaluate_queries, generate_queries
     from lego.eval.segments import score_tree
@@ -41,6 +42,16 @@ def evaluate_scene(scene_dir: str | Path, *, db: str | Path | None = None, ref: 
     for stage in ("masks", "levels", "contributions", "tree"):
         if not (run / stage / "manifest.json").exists():
             raise SceneError(f"{run} has no finished {stage!r} stage: run `lego build {scene_dir}` first")
+    if db is not None:  # first, so that a wrong ref fails before the scoring work
+        from lego_graph import store
+
+        with store.open(db) as st:
+            if ref is None:  # the scene named after the folder, else the database's only scene
+                scenes = st.scenes()
+                ref = f"{scene_dir.name if scene_dir.name in scenes or len(scenes) != 1 else scenes[0]}@latest"
+            graph = st.checkout(ref)
+    else:
+        graph = load_run(run)
     truth = load_ground_truth(scene_dir)
     record = load_scene(scene_dir)
     stems = [Path(p).stem for p in record.image_paths]
@@ -59,13 +70,6 @@ def evaluate_scene(scene_dir: str | Path, *, db: str | Path | None = None, ref: 
         include[node.gaussians] = True
     segments = score_tree(tree, truth, include, contributions)
 
-    if db is not None:
-        from lego_graph import store
-
-        with store.open(db) as st:
-            graph = st.checkout(ref or f"{scene_dir.name}@latest")
-    else:
-        graph = load_run(run)
     queries = generate_queries(truth, limit=n_queries)
     answers = evaluate_queries(graph, truth, queries, beam=beam)
     return {
