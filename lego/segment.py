@@ -32,7 +32,11 @@ until level L. Where the paper is silent (choices measured by ``bench/bench_tree
 - **Minimum cluster size** is relative to the parent (``min_cluster_fraction`` of the clustered
   points) with an absolute floor (``min_cluster_size``); ``allow_single_cluster`` lets HDBSCAN answer
   "one cluster" for a node without parts instead of cutting a blob into density fragments, and
-  ``cluster_selection_epsilon`` (distance on the unit sphere) merges clusters closer than it.
+  ``cluster_selection_epsilon`` (distance on the unit sphere) merges clusters closer than it: 0.1.
+  Measured on trained tabletop features (three runs: seeds 0 and 1 at 5,000 iterations, seed 0 at
+  10,000), mean 3D mIoU of levels 1-5: 0.552 / 0.589 / 0.527 with 0.3, 0.624 / 0.615 / 0.629 with
+  0.1 (level 1: 0.72 / 0.79 / 0.61 -> 0.95 / 0.93 / 0.95: every object its own cluster); any value
+  in 0-0.2 gives the same trees, 0.25 and more start merging touching objects.
   ``min_samples`` = 25 (HDBSCAN's density smoothing) keeps thin bridges of blended boundary
   Gaussians between touching objects from chaining them into one cluster: on the tabletop scene's
   trained features, level-1 3D mIoU 0.55 with 5, 0.80 with 25.
@@ -147,7 +151,7 @@ class TreeConfig:
     min_cluster_fraction: float = 0.02  # minimum cluster size, relative to the clustered parent
     min_cluster_size: int = 10  # absolute floor of the minimum cluster size
     min_samples: int | None = 25  # HDBSCAN's density smoothing (None = the minimum cluster size)
-    cluster_selection_epsilon: float = 0.3  # merge clusters closer than this on the unit sphere
+    cluster_selection_epsilon: float = 0.1  # merge clusters closer than this on the unit sphere
     allow_single_cluster: bool = True
     max_points: int = 5_000  # parents larger than this cluster a random sample of this size (bench_tree)
     carry_unsplit: bool = True  # an unsplit node is tried again one level deeper (module docstring)
