@@ -24,8 +24,9 @@ is silent:
   close-ups, and there m* is the mask of the visible part (a plush bear seen from up close: its
   head), so the crop names the part. The top-tau views are taken by S among the views where
   ``m_c^v`` does not touch the border, and only then among the others. Measured on tabletop seed 0
-  (5,000 iterations; `lego eval scene`): see the issue note; ``complete_first=False`` is the paper's
-  ranking by S alone.
+  (5,000 iterations, `lego eval scene`, 92 compound queries): the plush bear goes from "head"
+  (cos 0.98; "plush bear" 0.45) to "plush bear" (0.92), CoR accuracy 0.554 -> 0.576 (mIoU 0.492 ->
+  0.493); ``complete_first=False`` is the paper's ranking by S alone.
 - **Crops**: the bounding box of m*, pixels outside m* filled with white (``background``), as LaGa
   does rather than LangSplat's black: a cut-out object on white is the common "isolated product
   photo" in CLIP's web training data, while black reads as a dark scene; the paper does not say.
