@@ -38,7 +38,8 @@ SWEEP: dict[str, dict] = {
 
 def rasterized_step(state, config, inputs, generator: torch.Generator) -> None:
     """The iteration of `lego.features.training_step` with F from a full rasterisation (timing only)."""
-    from lego.features import feature_losses, render_sampled, sample_levels
+    from lego.feature_losses import feature_losses
+    from lego.features import render_sampled, sample_levels
     from lego.render.rasterize import rasterize
 
     cams, g = inputs.record.cameras, inputs.record.gaussians

@@ -8,7 +8,8 @@ is frozen, so the rendered feature of pixel p at level k is the gather
 one training view, 4 sampled levels and 1,500 sampled pixels; only the sampled levels are gathered
 and only they receive gradients.
 
-Losses, per sampled level k over the pair batch B of the view (Sec 3.2 Eqs. 3-5, Supp A.2 Eq. 11):
+Losses, per sampled level k over the pair batch B of the view (Sec 3.2 Eqs. 3-5, Supp A.2 Eq. 11;
+computed in `lego.feature_losses`):
 
 - ``L_contrast = sum_{(i,j) in B} w_k^{ij} (1 - 2 I_k(i,j)) S(F_k^i, F_k^j)`` with ``S = cos`` for
   positive pairs and ``max(0, cos)`` for negative pairs (the zero-clamp), and the area weights
@@ -66,7 +67,6 @@ import os
 import pickle
 import queue
 import threading
-import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Sequence
@@ -75,6 +75,7 @@ import torch
 from torch import Tensor
 
 from lego.errors import ConfigError, RunDirError
+from lego.feature_losses import PairIndex, batch_losses, pair_index
 from lego.render.contributions import Contributions, gather_features
 
 if TYPE_CHECKING:  # the indicator module is the level stage's; only its types are used here
@@ -87,7 +88,6 @@ __all__ = [
     "FeatureState",
     "init_state",
     "sample_levels",
-    "feature_losses",
     "render_sampled",
     "training_step",
     "train_features",
@@ -196,189 +196,6 @@ def sample_levels(n_levels: int, count: int, generator: torch.Generator) -> Tens
     """``[S]`` int64 sorted distinct 1-based levels, S = min(count, n_levels), drawn uniformly."""
     perm = torch.randperm(n_levels, generator=generator)[: min(count, n_levels)]
     return perm.sort().values + 1
-
-
-def _check_batch(rendered: Tensor, batch: "PairBatch") -> None:
-    P, S = rendered.shape[0], rendered.shape[1]
-    B = batch.i.shape[0]
-    if batch.levels.shape != (S,):
-        raise ConfigError(f"PairBatch.levels must be [{S}] for {S} rendered levels, got {list(batch.levels.shape)}")
-    if batch.j.shape != (B,) or batch.same.shape != (S, B) or batch.weight.shape != (S, B):
-        raise ConfigError(
-            f"PairBatch shapes disagree: i {list(batch.i.shape)}, j {list(batch.j.shape)}, "
-            f"same {list(batch.same.shape)}, weight {list(batch.weight.shape)} (expected [B], [B], [S, B], [S, B])"
-        )
-    if B and (int(batch.i.min()) < 0 or int(batch.j.min()) < 0 or int(batch.i.max()) >= P or int(batch.j.max()) >= P):
-        raise ConfigError(f"PairBatch.i/j must index the {P} pixels of the batch")
-
-
-# -- the pair terms on the B pairs only ------------------------------------------------------------
-
-
-def _stable_order(keys: Tensor, bound: int) -> Tensor:
-    """``[B]`` int64 stable argsort of integer keys in ``0..bound-1``, sorted in the narrowest integer
-    type (torch sorts int16 keys about 4x faster than int64 ones)."""
-    dtype = torch.int16 if bound <= 2**15 else torch.int32 if bound <= 2**31 else torch.int64
-    return torch.argsort(keys.to(dtype), stable=True)
-
-
-def _crow(rows: Tensor, n: int) -> Tensor:
-    """``[n + 1]`` int32 CSR row offsets of a matrix with rows ``rows [B]`` (one per entry)."""
-    crow = torch.zeros(n + 1, dtype=torch.int32)
-    crow[1:] = torch.cumsum(torch.bincount(rows, minlength=n), 0)
-    return crow
-
-
-def _csr(rows: Tensor, cols: Tensor, values: Tensor, size: int) -> Tensor:
-    """A ``[size, size]`` CSR matrix on precomputed valid indices (rows grouped, columns ascending
-    within a row; torch's "CSR support is in beta" warning silenced)."""
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", UserWarning)
-        return torch.sparse_csr_tensor(rows, cols, values, (size, size), check_invariants=False)
-
-
-@dataclass
-class _PairIndex:
-    """What `_pair_terms` needs of a pair batch besides the features (none of it depends on them):
-    the pairs as a CSR pattern with rows i (columns j ascending) and as its transpose, with I_k and
-    the contrastive weights in the first pair order and I_k in the second."""
-
-    n_pixels: int  # P
-    rows_i: Tensor  # [P + 1] int32 CSR offsets, rows i
-    cols_i: Tensor  # [B] int32 column j of each pair, in "i order"
-    rows_j: Tensor  # [P + 1] int32, rows j
-    cols_j: Tensor  # [B] int32 column i of each pair, in "j order"
-    to_j: Tensor  # [B] int64 position in i order of each pair in j order
-    same: Tensor  # [S, B] float 0 / 1, I_k in i order
-    weight: Tensor  # [S, B] float w_k^{ij} in i order
-    same_j: Tensor  # [S, B] float 0 / 1, I_k in j order
-
-
-def _pair_index(batch: "PairBatch", n_pixels: int, config: FeatureConfig) -> _PairIndex:
-    """The `_PairIndex` of `batch` (``reweight=False``: uniform weights ``1/|B|``). Batches from
-    `ViewSupervision.batch` come sorted by (i, j) already; others are sorted here."""
-    i, j = batch.i.long(), batch.j.long()
-    P, B = n_pixels, i.shape[0]
-    key = i * P + j
-    same, weight = batch.same.to(torch.float32), batch.weight.to(torch.float32)
-    if B > 1 and not bool((key[1:] > key[:-1]).all()):
-        order = _stable_order(key, P * P)  # "i order": by i, then j
-        i, j = i.index_select(0, order), j.index_select(0, order)
-        same, weight = same.index_select(1, order), weight.index_select(1, order)
-    if not config.reweight:
-        weight = torch.full_like(same, 1.0 / B)
-    to_j = _stable_order(j, P)  # "j order": by j, then i (the sort is stable)
-    return _PairIndex(P, _crow(i, P), j.to(torch.int32), _crow(j, P),
-                      i.index_select(0, to_j).to(torch.int32), to_j, same, weight, same.index_select(1, to_j))
-
-
-def _pair_terms(F: Tensor, index: _PairIndex, with_pos: bool) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """``(contrast, pos, d contrast / dF, d pos / dF)`` of the pair batch for ``F [S, P, d]``
-    (level-major rendered features), in closed form, without autograd.
-
-    Per level k (then averaged over the S levels, module docstring):
-    ``contrast_k = sum_b c_b cos_b`` with ``c_b = -w_b`` on positive pairs and
-    ``w_b [cos_b > 0]`` on negative ones (the zero-clamp: ``c_b cos_b = w_b max(0, cos_b)``), and
-    ``pos_k = (1 / B) sum_b I_b ||F_i - F_j||^2``.
-
-    The batch is a sparse pattern of the ``P x P`` pixel pairs (B << P^2; a dense Gram would compute
-    ``P^2 / B`` times more cosines): the cosines are a sampled dense-dense product (SDDMM) of the
-    unit features on the pattern, the gradients sparse-dense products (SpMM) with per-pair
-    coefficients on the pattern and its transpose. With ``u = F / max(||F||, 1e-12)``,
-    ``X_p = sum_{pairs (p, q)} c u_q`` and ``[p] = (||F_p|| >= 1e-12)``:
-    ``d contrast_k / dF_p = (X_p - [p] (u_p . X_p) u_p) / max(||F_p||, 1e-12)``; with
-    ``Y_p = sum_{positive (p, q)} F_q`` and ``n_p`` the number of positive pairs of p:
-    ``d pos_k / dF_p = 2 (n_p F_p - Y_p) / B`` and ``pos_k = sum_p (n_p ||F_p||^2 - F_p . Y_p) / B``.
-    """
-    S, P, d = F.shape
-    B = index.cols_i.shape[0]
-    norm = F.norm(dim=-1)  # [S, P]
-    scale = norm.clamp_min(1e-12)
-    unit = F / scale[..., None]
-    zeros = F.new_zeros(B)
-    pattern = _csr(index.rows_i, index.cols_i, zeros, P)
-    cos = torch.stack([torch.sparse.sampled_addmm(pattern, unit[k], unit[k].T, beta=0.0).values()
-                       for k in range(S)])  # [S, B] in i order
-    same = index.same
-    h = cos.sign().clamp_min_(0.0)  # [cos > 0]
-    coef = h.sub_(same * h + same).mul_(index.weight)  # d/dcos of w (1 - 2 I) S(cos): -w or w [cos > 0]
-    contrast = torch.einsum("sb,sb->s", coef, cos).mean()
-
-    def both_ends(at_i: Tensor, at_j: Tensor, dense: Tensor) -> Tensor:  # [S, B] i / j order, [S, P, c]
-        return torch.stack([_csr(index.rows_i, index.cols_i, at_i[k], P) @ dense[k]
-                            + _csr(index.rows_j, index.cols_j, at_j[k], P) @ dense[k] for k in range(S)])
-
-    X = both_ends(coef, coef.index_select(1, index.to_j), unit)  # [S, P, d]
-    active = (norm >= 1e-12).to(F.dtype)[..., None]
-    grad_contrast = (X - active * (unit * X).sum(-1, keepdim=True) * unit) / (scale[..., None] * S)
-    if not with_pos:
-        return contrast, F.new_zeros(()), grad_contrast, torch.zeros_like(F)
-    Y = both_ends(same, index.same_j, torch.cat([F, F.new_ones(S, P, 1)], -1))  # [S, P, d + 1]
-    count, partner = Y[..., d], Y[..., :d]
-    value = ((count * norm.square()).sum(1) - (F * partner).sum((1, 2))).mean() / B
-    grad_pos = (count[..., None] * F - partner) * (2.0 / (B * S))
-    return contrast, value, grad_contrast, grad_pos
-
-
-class _PairLosses(torch.autograd.Function):
-    """L_contrast and L_pos of a pair batch, with the gradients of `_pair_terms` (computed together
-    with the values: the SpMMs that give L_pos are its gradient's)."""
-
-    @staticmethod
-    def forward(ctx, rendered: Tensor, index: _PairIndex, with_pos: bool):
-        F = rendered.detach().transpose(0, 1).contiguous()  # [S, P, d]
-        contrast, pos, grad_contrast, grad_pos = _pair_terms(F, index, with_pos)
-        ctx.save_for_backward(grad_contrast, grad_pos)
-        return contrast, pos
-
-    @staticmethod
-    def backward(ctx, g_contrast: Tensor, g_pos: Tensor):
-        grad_contrast, grad_pos = ctx.saved_tensors
-        return (g_contrast * grad_contrast + g_pos * grad_pos).transpose(0, 1), None, None
-
-
-def feature_losses(
-    rendered: Tensor,  # [P, S, d] rendered features F of the batch pixels at the sampled levels
-    batch: "PairBatch",  # pairs over the P pixels; same/weight [S, B]
-    primitive: Tensor | None,  # [U, S, d] primitive features f_k the L_3d term applies to
-    config: FeatureConfig,
-    opaque: Tensor | None = None,  # [P] bool, the pixels L_2d applies to; None = all
-) -> dict[str, Tensor]:
-    """The loss terms of Sec 3.2 / Supp A.2 (reductions as in the module docstring).
-
-    Returns scalar tensors ``contrast``, ``pos``, ``norm3d``, ``norm2d`` and their weighted sum
-    ``total``, differentiable with respect to `rendered` and `primitive`. Switched-off terms
-    (``pos_loss``/``normalise`` False) are zero tensors. With ``reweight=False`` the batch's area
-    weights are replaced by the uniform ``1/|B|`` per level. The pair terms are computed on the B
-    pairs only (`_pair_terms`), never on a dense ``P x P`` Gram.
-    """
-    _check_batch(rendered, batch)
-    index = _pair_index(batch, rendered.shape[0], config) if batch.i.shape[0] else None
-    return _losses(rendered, index, primitive, config, opaque)
-
-
-def _losses(rendered: Tensor, index: _PairIndex | None, primitive: Tensor | None, config: FeatureConfig,
-            opaque: Tensor | None) -> dict[str, Tensor]:
-    """`feature_losses` on a prepared `_PairIndex` (None: no pairs)."""
-    zero = rendered.sum() * 0.0
-    out = {"contrast": zero, "pos": zero, "norm3d": zero, "norm2d": zero}
-    if index is not None:
-        out["contrast"], pos = _PairLosses.apply(rendered, index, config.pos_loss)
-        if config.pos_loss:
-            out["pos"] = pos
-    if config.normalise:
-        if primitive is not None and primitive.numel():
-            out["norm3d"] = (1.0 - primitive.norm(dim=-1)).abs().mean()
-        lengths = rendered.norm(dim=-1)  # [P, S]
-        if opaque is not None:
-            lengths = lengths[opaque]
-        if lengths.numel():
-            out["norm2d"] = (1.0 - lengths).abs().mean()
-    out["total"] = (
-        config.w_contrast * out["contrast"] + config.w_pos * out["pos"]
-        + config.w_3d * out["norm3d"] + config.w_2d * out["norm2d"]
-    )
-    return out
 
 
 # -- gathering the sampled levels of the contributors ----------------------------------------------
@@ -494,7 +311,7 @@ class _Draw:
     view: int
     batch: "PairBatch"
     gather: _GatherIndex
-    pairs: _PairIndex | None  # None: no pairs
+    pairs: PairIndex | None  # None: no pairs
     rng: Tensor  # the generator state after this draw
 
 
@@ -507,7 +324,7 @@ def _draw(generator: torch.Generator, n_levels: int, n_gaussians: int, config: F
     pixels = sup.sample_pixels(config.pixels_per_iter, generator, config.uniform_fraction)
     batch = sup.batch(pixels, levels, generator)
     gather = _gather_index(contributions[view], batch.pixels, n_gaussians)
-    pairs = _pair_index(batch, batch.pixels.shape[0], config) if batch.i.shape[0] else None
+    pairs = pair_index(batch, batch.pixels.shape[0], config) if batch.i.shape[0] else None
     return _Draw(view, batch, gather, pairs, generator.get_state())
 
 
@@ -515,7 +332,7 @@ def _step(state: FeatureState, config: FeatureConfig, draw: _Draw) -> None:
     """The feature-dependent part of an iteration: gather, losses, backward, Adam step."""
     levels = draw.batch.levels.long()
     rendered, leaf = _render(state.features, draw.gather, levels)
-    losses = _losses(rendered, draw.pairs, leaf, config, draw.gather.kept >= config.l2d_min_weight)
+    losses = batch_losses(rendered, draw.pairs, leaf, config, draw.gather.kept >= config.l2d_min_weight)
     if losses["total"].requires_grad:
         losses["total"].backward()
         _adam_update(state, draw.gather.rows, levels, leaf.grad, config)

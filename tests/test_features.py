@@ -11,9 +11,10 @@ import torch
 
 from lego.errors import ConfigError, RunDirError
 from lego.features import (
-    CHECKPOINT_FILE, FeatureConfig, check_against_rasterizer, feature_losses, init_state, load_checkpoint,
+    CHECKPOINT_FILE, FeatureConfig, check_against_rasterizer, init_state, load_checkpoint,
     render_sampled, sample_levels, save_checkpoint, train_features, training_step,
 )
+from lego.feature_losses import feature_losses
 from lego.indicator import PairBatch, ViewSupervision
 from lego.masks.maskset import MaskSet
 from lego.render.contributions import Contributions
