@@ -19,6 +19,9 @@ is silent:
 - **m\\***: the SAM mask of v (any granularity) with the highest IoU with ``m_c^v``.
 - **tau** = 3 (`ground_segments(tau=...)`); views with S = 0 are never chosen, so a segment seen in
   fewer views gets fewer crops, and one seen in none gets no embedding (reported, not invented).
+  Measured (CoR mIoU of `lego eval scene`, 5,000 iterations): tabletop seed 0 0.615 / 0.667 /
+  0.690 / 0.671 for tau = 1 / 3 / 5 / 8, seed 1 0.695 / 0.644 / 0.640 for 3 / 5 / 8: no larger
+  tau is better on both.
 - *Deviation* — **complete views first** (``complete_first=True``): a view where ``m_c^v`` touches
   the image border shows only part of the segment, yet the coverage factor favours exactly such
   close-ups, and there m* is the mask of the visible part (a plush bear seen from up close: its
