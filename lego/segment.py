@@ -36,7 +36,8 @@ until level L. Where the paper is silent (choices measured by ``bench/bench_tree
   Measured on trained tabletop features (three runs: seeds 0 and 1 at 5,000 iterations, seed 0 at
   10,000), mean 3D mIoU of levels 1-5: 0.552 / 0.589 / 0.527 with 0.3, 0.624 / 0.615 / 0.629 with
   0.1 (level 1: 0.72 / 0.79 / 0.61 -> 0.95 / 0.93 / 0.95: every object its own cluster); any value
-  in 0-0.2 gives the same trees, 0.25 and more start merging touching objects.
+  in 0-0.2 gives the same trees, 0.25 and more start merging touching objects. Room seed 0
+  (5,000 iterations): 0.314 with 0.3, 0.340 with 0.1.
   ``min_samples`` = 25 (HDBSCAN's density smoothing) keeps thin bridges of blended boundary
   Gaussians between touching objects from chaining them into one cluster: on the tabletop scene's
   trained features, level-1 3D mIoU 0.55 with 5, 0.80 with 25.
