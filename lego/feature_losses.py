@@ -71,7 +71,6 @@ class PairIndex:
     the pairs as a CSR pattern with rows i (columns j ascending) and as its transpose, with I_k and
     the contrastive weights in the first pair order and I_k in the second."""
 
-    n_pixels: int  # P
     rows_i: Tensor  # [P + 1] int32 CSR offsets, rows i
     cols_i: Tensor  # [B] int32 column j of each pair, in "i order"
     rows_j: Tensor  # [P + 1] int32, rows j
@@ -96,8 +95,8 @@ def pair_index(batch: "PairBatch", n_pixels: int, config: FeatureConfig) -> Pair
     if not config.reweight:
         weight = torch.full_like(same, 1.0 / B)
     to_j = _stable_order(j, P)  # "j order": by j, then i (the sort is stable)
-    return PairIndex(P, _crow(i, P), j.to(torch.int32), _crow(j, P),
-                      i.index_select(0, to_j).to(torch.int32), to_j, same, weight, same.index_select(1, to_j))
+    return PairIndex(_crow(i, P), j.to(torch.int32), _crow(j, P), i.index_select(0, to_j).to(torch.int32),
+                     to_j, same, weight, same.index_select(1, to_j))
 
 
 def _pair_terms(F: Tensor, index: PairIndex, with_pos: bool) -> tuple[Tensor, Tensor, Tensor, Tensor]:

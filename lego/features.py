@@ -557,13 +557,12 @@ def train_features(
     with progress, (draws or contextlib.nullcontext()):
         task = progress.add_task("features", total=config.iterations, completed=state.iteration, info="")
         while state.iteration < config.iterations:
-            if prefetch:
+            if draws is not None:
                 draw = draws.next()
-                _step(state, config, draw)
-                state.generator.set_state(draw.rng)
+                state.generator.set_state(draw.rng)  # the worker drew from its own copy of the generator
             else:
                 draw = _draw(state.generator, state.n_levels, state.n_gaussians, config, contributions, supervision)
-                _step(state, config, draw)
+            _step(state, config, draw)
             if config.verify_every and state.iteration % config.verify_every == 0:
                 view, levels = draw.view, draw.batch.levels.long()
                 values = state.features[:, levels - 1].reshape(state.n_gaussians, -1)

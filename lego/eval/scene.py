@@ -48,7 +48,8 @@ def evaluate_scene(scene_dir: str | Path, *, db: str | Path | None = None, ref: 
         with store.open(db) as st:
             if ref is None:  # the scene named after the folder, else the database's only scene
                 scenes = st.scenes()
-                ref = f"{scene_dir.name if scene_dir.name in scenes or len(scenes) != 1 else scenes[0]}@latest"
+                name = scenes[0] if len(scenes) == 1 and scene_dir.name not in scenes else scene_dir.name
+                ref = f"{name}@latest"
             graph = st.checkout(ref)
     else:
         graph = load_run(run)
