@@ -28,16 +28,20 @@ __all__ = ["PairIndex", "pair_index", "feature_losses", "batch_losses"]
 
 def _check_batch(rendered: Tensor, batch: "PairBatch") -> None:
     P, S = rendered.shape[0], rendered.shape[1]
-    B = batch.i.shape[0]
+    B, G = batch.i.shape[0], batch.group_same.shape[-1]
     if batch.levels.shape != (S,):
         raise ConfigError(f"PairBatch.levels must be [{S}] for {S} rendered levels, got {list(batch.levels.shape)}")
-    if batch.j.shape != (B,) or batch.same.shape != (S, B) or batch.weight.shape != (S, B):
+    if batch.j.shape != (B,) or batch.group.shape != (B,) or batch.group_same.shape != (S, G) \
+            or batch.group_weight.shape != (S, G):
         raise ConfigError(
-            f"PairBatch shapes disagree: i {list(batch.i.shape)}, j {list(batch.j.shape)}, "
-            f"same {list(batch.same.shape)}, weight {list(batch.weight.shape)} (expected [B], [B], [S, B], [S, B])"
+            f"PairBatch shapes disagree: i {list(batch.i.shape)}, j {list(batch.j.shape)}, group "
+            f"{list(batch.group.shape)}, group_same {list(batch.group_same.shape)}, group_weight "
+            f"{list(batch.group_weight.shape)} (expected [B], [B], [B], [S, G], [S, G])"
         )
     if B and (int(batch.i.min()) < 0 or int(batch.j.min()) < 0 or int(batch.i.max()) >= P or int(batch.j.max()) >= P):
         raise ConfigError(f"PairBatch.i/j must index the {P} pixels of the batch")
+    if B and (int(batch.group.min()) < 0 or int(batch.group.max()) >= G):
+        raise ConfigError(f"PairBatch.group must index the {G} groups of the batch")
 
 
 # -- the pair terms on the B pairs only ------------------------------------------------------------
@@ -68,35 +72,36 @@ def _csr(rows: Tensor, cols: Tensor, values: Tensor, size: int) -> Tensor:
 @dataclass
 class PairIndex:
     """What `_pair_terms` needs of a pair batch besides the features (none of it depends on them):
-    the pairs as a CSR pattern with rows i (columns j ascending) and as its transpose, with I_k and
-    the contrastive weights in the first pair order and I_k in the second."""
+    the pairs as a CSR pattern with rows i (columns j ascending) and as its transpose; the
+    contrastive coefficients of each pair and I_k in both orders."""
 
     rows_i: Tensor  # [P + 1] int32 CSR offsets, rows i
     cols_i: Tensor  # [B] int32 column j of each pair, in "i order"
     rows_j: Tensor  # [P + 1] int32, rows j
     cols_j: Tensor  # [B] int32 column i of each pair, in "j order"
     to_j: Tensor  # [B] int64 position in i order of each pair in j order
+    positive: Tensor  # [S, B] float -I_k w_k: the coefficient of cos on positive pairs
+    negative: Tensor  # [S, B] float (1 - I_k) w_k: the coefficient on negative pairs where cos > 0
     same: Tensor  # [S, B] float 0 / 1, I_k in i order
-    weight: Tensor  # [S, B] float w_k^{ij} in i order
     same_j: Tensor  # [S, B] float 0 / 1, I_k in j order
 
 
 def pair_index(batch: "PairBatch", n_pixels: int, config: FeatureConfig) -> PairIndex:
-    """The `PairIndex` of `batch` (``reweight=False``: uniform weights ``1/|B|``). Batches from
-    `ViewSupervision.batch` come sorted by (i, j) already; others are sorted here."""
-    i, j = batch.i.long(), batch.j.long()
+    """The `PairIndex` of `batch` (``reweight=False``: uniform weights ``1/|B|``); the pairs of a
+    `PairBatch` are sorted by (i, j), the "i order"."""
+    i, j, group = batch.i.long(), batch.j.long(), batch.group.long()
     P, B = n_pixels, i.shape[0]
-    key = i * P + j
-    same, weight = batch.same.to(torch.float32), batch.weight.to(torch.float32)
-    if B > 1 and not bool((key[1:] > key[:-1]).all()):
-        order = _stable_order(key, P * P)  # "i order": by i, then j
-        i, j = i.index_select(0, order), j.index_select(0, order)
-        same, weight = same.index_select(1, order), weight.index_select(1, order)
-    if not config.reweight:
-        weight = torch.full_like(same, 1.0 / B)
+    same = batch.group_same.to(torch.float32)  # [S, G]
+    weight = batch.group_weight.to(torch.float32) if config.reweight else torch.full_like(same, 1.0 / B)
+    positive = same * weight
     to_j = _stable_order(j, P)  # "j order": by j, then i (the sort is stable)
-    return PairIndex(_crow(i, P), j.to(torch.int32), _crow(j, P), i.index_select(0, to_j).to(torch.int32),
-                     to_j, same, weight, same.index_select(1, to_j))
+
+    def per_pair(table: Tensor, groups: Tensor = group) -> Tensor:  # [S, G] -> [S, B]
+        return table.index_select(1, groups)
+
+    return PairIndex(_crow(i, P), j.to(torch.int32), _crow(j, P), i.index_select(0, to_j).to(torch.int32), to_j,
+                     per_pair(-positive), per_pair(weight - positive), per_pair(same),
+                     per_pair(same, group.index_select(0, to_j)))
 
 
 def _pair_terms(F: Tensor, index: PairIndex, with_pos: bool) -> tuple[Tensor, Tensor, Tensor, Tensor]:
@@ -122,14 +127,11 @@ def _pair_terms(F: Tensor, index: PairIndex, with_pos: bool) -> tuple[Tensor, Te
     norm = F.norm(dim=-1)  # [S, P]
     scale = norm.clamp_min(1e-12)
     unit = F / scale[..., None]
-    zeros = F.new_zeros(B)
-    pattern = _csr(index.rows_i, index.cols_i, zeros, P)
+    pattern = _csr(index.rows_i, index.cols_i, F.new_zeros(B), P)
     cos = torch.stack([torch.sparse.sampled_addmm(pattern, unit[k], unit[k].T, beta=0.0).values()
                        for k in range(S)])  # [S, B] in i order
-    same = index.same
-    h = cos.sign().clamp_min_(0.0)  # [cos > 0]
-    coef = h.sub_(same * h + same).mul_(index.weight)  # d/dcos of w (1 - 2 I) S(cos): -w or w [cos > 0]
-    contrast = torch.einsum("sb,sb->s", coef, cos).mean()
+    coef = torch.addcmul(index.positive, cos > 0, index.negative)  # d/dcos of w (1 - 2 I) S(cos): -w or w [cos > 0]
+    contrast = torch.dot(coef.reshape(-1), cos.reshape(-1)) / S
 
     def both_ends(at_i: Tensor, at_j: Tensor, dense: Tensor) -> Tensor:  # [S, B] i / j order, [S, P, c]
         return torch.stack([_csr(index.rows_i, index.cols_i, at_i[k], P) @ dense[k]
@@ -140,7 +142,7 @@ def _pair_terms(F: Tensor, index: PairIndex, with_pos: bool) -> tuple[Tensor, Te
     grad_contrast = (X - active * (unit * X).sum(-1, keepdim=True) * unit) / (scale[..., None] * S)
     if not with_pos:
         return contrast, F.new_zeros(()), grad_contrast, torch.zeros_like(F)
-    Y = both_ends(same, index.same_j, torch.cat([F, F.new_ones(S, P, 1)], -1))  # [S, P, d + 1]
+    Y = both_ends(index.same, index.same_j, torch.cat([F, F.new_ones(S, P, 1)], -1))  # [S, P, d + 1]
     count, partner = Y[..., d], Y[..., :d]
     value = ((count * norm.square()).sum(1) - (F * partner).sum((1, 2))).mean() / B
     grad_pos = (count[..., None] * F - partner) * (2.0 / (B * S))

@@ -64,17 +64,44 @@ _CHUNK = 2048  # patterns processed at once in `build` (bounds memory at [chunk,
 
 @dataclass
 class PairBatch:
-    """The pixel pairs of one view and iteration, with their supervision (Supp A.2)."""
+    """The pixel pairs of one view and iteration, with their supervision (Supp A.2).
+
+    Pairs come in groups (from `ViewSupervision.batch`: the pairs of one pair of covering patterns)
+    whose members share ``I_k`` and ``w_k``; the supervision is stored per group and gathered per
+    pair on demand (`same`, `weight`). `of_pairs` builds a batch with one group per pair.
+    """
 
     pixels: Tensor  # [P] int64 flat pixel indices y * W + x
     levels: Tensor  # [S] int64 sampled levels (1-based)
-    i: Tensor  # [B] int64 index into `pixels`
+    i: Tensor  # [B] int64 index into `pixels`; the pairs are sorted by (i, j)
     j: Tensor  # [B] int64 index into `pixels` (i < j)
-    same: Tensor  # [S, B] bool, I_k(i, j) for each sampled level k
-    weight: Tensor  # [S, B] float32 w_k^{ij} = min(1 / (A_i A_j), tau_max), normalised to sum 1 per level
+    group: Tensor  # [B] int64 group of each pair
+    group_same: Tensor  # [S, G] bool, I_k(i, j) of the pairs of each group at each sampled level k
+    group_weight: Tensor  # [S, G] float32 w_k^{ij} = min(1 / (A_i A_j), tau_max) of one pair of each
+    # group, normalised so that the weights of the B pairs sum to 1 per level
     n_in: int = 0  # |Q_in| among all unique pairs
     n_pos: int = 0  # |Q_pos|
     n_neg: int = 0  # |Q_neg|
+
+    @classmethod
+    def of_pairs(cls, pixels: Tensor, levels: Tensor, i: Tensor, j: Tensor, same: Tensor, weight: Tensor,
+                 **counts: int) -> "PairBatch":
+        """A batch with the supervision given per pair: ``same [S, B]`` bool, ``weight [S, B]`` (the
+        pairs are put in (i, j) order)."""
+        i, j = torch.minimum(i, j).long(), torch.maximum(i, j).long()
+        order = torch.argsort(i * max(int(pixels.shape[0]), 1) + j, stable=True)
+        return cls(pixels, levels, i[order], j[order], torch.arange(i.shape[0]), same[:, order], weight[:, order],
+                   **counts)
+
+    @property
+    def same(self) -> Tensor:
+        """``[S, B]`` bool I_k(i, j) of each pair."""
+        return self.group_same.index_select(1, self.group)
+
+    @property
+    def weight(self) -> Tensor:
+        """``[S, B]`` float32 w_k^{ij} of each pair (summing to 1 per level)."""
+        return self.group_weight.index_select(1, self.group)
 
 
 @dataclass
@@ -277,9 +304,9 @@ class ViewSupervision:
 
         Pixels sharing a covering pattern are interchangeable: the sets are counted per pair of
         patterns (``U x U``), only the pairs that enter B are materialised, and ``I_k`` and the
-        weights are gathered from per-pattern-pair tables (the per-level normalisation too: the sum
-        over B of a level's raw weights is the pattern-pair weights times how often each pattern pair
-        occurs in B). The per-pair work is numpy (fewer, cheaper passes over the ``[B]`` arrays than
+        weights are kept per pattern pair (`PairBatch.group`; the per-level normalisation too: the
+        sum over B of a level's raw weights is the pattern-pair weights times how often each pattern
+        pair occurs in B). The per-pair work is numpy (fewer, cheaper passes over the ``[B]`` arrays than
         torch on a CPU); the random stream is the generator's alone.
         """
         pixels = self._check_pixels(pixels)
@@ -328,8 +355,8 @@ class ViewSupervision:
         w_gp = np.where(total[:, None] > 0, w_gp / np.maximum(total, 1e-300)[:, None], 0.0).astype(np.float32)
         same_gp = ((code[None, :] >> kidx.numpy()[:, None]) & 1).astype(bool)  # [S, G]
         return PairBatch(pixels=pixels, levels=torch.as_tensor(levels).long(), i=torch.from_numpy(i),
-                         j=torch.from_numpy(j), same=torch.from_numpy(np.take(same_gp, gp, axis=1)),
-                         weight=torch.from_numpy(np.take(w_gp, gp, axis=1)),
+                         j=torch.from_numpy(j), group=torch.from_numpy(gp.astype(np.int64)),
+                         group_same=torch.from_numpy(same_gp), group_weight=torch.from_numpy(w_gp),
                          n_in=n_set[0], n_pos=n_set[1], n_neg=n_set[2])
 
 

@@ -35,8 +35,8 @@ def _one_thread():
 def _batch(P, levels, pairs, same, weight):
     """A PairBatch built by hand."""
     i, j = zip(*pairs)
-    return PairBatch(torch.arange(P), torch.tensor(levels), torch.tensor(i), torch.tensor(j),
-                     torch.tensor(same, dtype=torch.bool), torch.tensor(weight, dtype=torch.float32))
+    return PairBatch.of_pairs(torch.arange(P), torch.tensor(levels), torch.tensor(i), torch.tensor(j),
+                              torch.tensor(same, dtype=torch.bool), torch.tensor(weight, dtype=torch.float32))
 
 
 def _rendered(*vectors):  # one level: [P, 1, d]
