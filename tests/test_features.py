@@ -92,6 +92,29 @@ def test_ablation_switches():
     assert full["norm2d"].item() == pytest.approx(1.0 / 3)
 
 
+def test_pair_order_and_grouping_do_not_change_the_losses():
+    F = _rendered([1.0, 0.0], [0.0, 2.0], [0.6, 0.8], [-0.8, 0.6])
+    pairs, same, weight = [(0, 1), (0, 2), (1, 2), (2, 3)], [[True, False, True, False]], [[0.4, 0.1, 0.3, 0.2]]
+    reference = _batch(4, [1], pairs, same, weight)
+    # the same pairs shuffled, two with their ends swapped: of_pairs puts them back in (i, j) order
+    order = [3, 1, 0, 2]
+    shuffled = _batch(4, [1], [pairs[k][::-1] if k % 2 else pairs[k] for k in order],
+                      [[same[0][k] for k in order]], [[weight[0][k] for k in order]])
+    assert torch.equal(shuffled.i, reference.i) and torch.equal(shuffled.j, reference.j)
+    # pairs 0 and 2 share a group (same I_k and w_k): supervision stored once per group
+    grouped = PairBatch(torch.arange(4), torch.tensor([1]), reference.i, reference.j, torch.tensor([0, 1, 0, 2]),
+                        torch.tensor([[True, False, False]]), torch.tensor([[0.35, 0.1, 0.2]]))
+    assert torch.equal(grouped.same, torch.tensor([[True, False, True, False]]))
+    per_pair = _batch(4, [1], pairs, grouped.same.tolist(), grouped.weight.tolist())
+    for a, b in ((reference, shuffled), (grouped, per_pair)):
+        Fa, Fb = F.clone().requires_grad_(True), F.clone().requires_grad_(True)
+        la, lb = feature_losses(Fa, a, None, FeatureConfig()), feature_losses(Fb, b, None, FeatureConfig())
+        la["total"].backward()
+        lb["total"].backward()
+        assert la["total"].item() == pytest.approx(lb["total"].item())
+        torch.testing.assert_close(Fa.grad, Fb.grad)
+
+
 def test_levels_are_averaged_and_each_level_uses_its_own_indicator():
     # two levels over the same pixels: level 1 says same, level 2 says different
     F = torch.tensor([[[1.0, 0.0], [1.0, 0.0]], [[0.6, 0.8], [0.0, 1.0]]])  # [P=2, S=2, d=2]
@@ -108,6 +131,10 @@ def test_malformed_batch_is_rejected():
         feature_losses(F, bad, None, FeatureConfig())
     with pytest.raises(ConfigError, match="levels"):
         feature_losses(F, _batch(2, [1, 2], [(0, 1)], [[True]], [[1.0]]), None, FeatureConfig())
+    stray = PairBatch(torch.arange(2), torch.tensor([1]), torch.tensor([0]), torch.tensor([1]), torch.tensor([3]),
+                      torch.tensor([[True]]), torch.tensor([[1.0]]))
+    with pytest.raises(ConfigError, match="groups"):
+        feature_losses(F, stray, None, FeatureConfig())
 
 
 def test_config_validation():
