@@ -68,8 +68,13 @@ Deviations (defaults; all off in `LevelParams.paper`), each measured:
   stem); the median over the views that see the same region is a 3D, view-independent estimate.
   ``LevelAssignment.scales`` keeps each mask's own s_i.
 - **Consensus level** (``consensus_level=True``): after the per-mask argmin, each mask takes the
-  most common level of its mutual group (its own level on ties): "the collective consensus of its
-  co-visible neighbours" (Sec 3.1) applied to the level itself.
+  most common level of its mutual group: "the collective consensus of its co-visible neighbours"
+  (Sec 3.1) applied to the level itself. A tie goes to the level of the best-observed tied member
+  (most lifted points), so the group agrees: most inconsistent nodes of the room preset were small
+  parts seen in exactly two views whose masks, mutual but with different region peaks, kept their
+  own levels (view consistency room 0.889 / 0.867 -> 0.930 / 0.919, tabletop 0.942 / 0.945 / 0.932
+  -> 0.949 / 0.959 / 0.951; downstream, ``lego demo`` + ``lego eval scene``: 3D mIoU 0.624 ->
+  0.620 and CoR 0.667 -> 0.641 on seed 0, 0.616 -> 0.628 and 0.662 -> 0.686 on seed 1).
 
 Measured and not the default: ``shared_regions=True`` builds m_i's histogram over the union of
 N(m_j) U {m_j} for m_j in its mutual group (`shared_regions`), so that two views of one small part,
@@ -462,16 +467,17 @@ def local_peaks(log_scales: np.ndarray, neighbours: sp.csr_matrix, params: Level
     return levels, peaks
 
 
-def consensus_levels(levels: np.ndarray, mutual: sp.csr_matrix) -> np.ndarray:
-    """``[T]`` the most common level over each mask's mutual group and itself (its own on ties)."""
+def consensus_levels(levels: np.ndarray, mutual: sp.csr_matrix, strength: np.ndarray) -> np.ndarray:
+    """``[T]`` the most common level over each mask's mutual group and itself; on a tie, the level of
+    the tied member of largest ``strength [T]`` (then lowest index), so that the members of a group
+    agree (a mask keeping its own level would leave every two-view tie split)."""
     out = levels.copy()
     for t in np.flatnonzero(levels > 0):
         g = mutual.indices[mutual.indptr[t]:mutual.indptr[t + 1]]
-        g = g[levels[g] > 0]
-        if g.size:
-            counts = np.bincount(np.append(levels[g], levels[t]))
-            if counts[levels[t]] < counts.max():
-                out[t] = int(np.argmax(counts))
+        g = np.append(g[levels[g] > 0], t)
+        counts = np.bincount(levels[g])
+        tied = g[counts[levels[g]] == counts.max()]
+        out[t] = levels[tied[np.lexsort((tied, -strength[tied]))[0]]]
     return out
 
 
@@ -548,11 +554,12 @@ def assign_levels(masks: list[MaskSet], contributions: list[Contributions], came
         edges = _bin_edges(used, params.bin_width, params.smoothing)
         regions = shared_regions(nbrs, mutual) if params.shared_regions else nbrs
         argmin, peaks = local_peaks(used, regions, params, edges, voters)
-        pooled = consensus_levels(argmin, mutual) if params.consensus_level else argmin
+        n_points = np.concatenate([lf.n_points for lf in lifts]) if T else np.zeros(0, np.int64)
+        pooled = consensus_levels(argmin, mutual, n_points) if params.consensus_level else argmin
     diag = LevelDiagnostics(
         view=np.repeat(np.arange(V), counts).astype(np.int64),
         index=np.concatenate([np.arange(c) for c in counts]).astype(np.int64) if T else np.zeros(0, np.int64),
-        offsets=offsets, n_points=np.concatenate([lf.n_points for lf in lifts]) if T else np.zeros(0, np.int64),
+        offsets=offsets, n_points=n_points,
         cut=cut, n_neighbours=np.diff(nbrs.indptr).astype(np.int64), n_mutual=np.diff(mutual.indptr).astype(np.int64),
         peaks=[np.exp(p) for p in peaks], argmin_levels=argmin, neighbours=nbrs, log_scales=used, voters=voters,
         bin_edges=edges, params=params,

@@ -216,9 +216,12 @@ def test_consensus_scale_and_level():
     out = consensus_scales(ls, mutual, voters)
     np.testing.assert_allclose(np.exp(out), [np.sqrt(2.0), np.sqrt(2.0), np.sqrt(2.0), 0.5, 8.0])
     lv = np.array([2, 2, 3, 1, 0])
-    assert consensus_levels(lv, mutual).tolist() == [2, 2, 2, 1, 0]
+    assert consensus_levels(lv, mutual, np.ones(5)).tolist() == [2, 2, 2, 1, 0]
     tie = sp.csr_matrix(np.array([[0, 1], [1, 0]], bool))
-    assert consensus_levels(np.array([1, 2]), tie).tolist() == [1, 2]  # ties keep their own level
+    # a two-view tie goes to the better observed mask (more lifted points), for both masks
+    assert consensus_levels(np.array([1, 2]), tie, np.array([10, 50])).tolist() == [2, 2]
+    assert consensus_levels(np.array([1, 2]), tie, np.array([50, 10])).tolist() == [1, 1]
+    assert consensus_levels(np.array([1, 2]), tie, np.array([7, 7])).tolist() == [1, 1]  # then the lower index
 
 
 def test_shared_regions_give_two_views_of_a_part_the_same_peaks():
