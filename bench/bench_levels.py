@@ -59,7 +59,7 @@ SWEEP = [  # each changed alone from the defaults (the choices the paper leaves 
     {"lift": "gaussian"}, {"boundary": "erode"}, {"erosion_radius": 0}, {"erosion_radius": 1},
     {"depth_margin": 0.1}, {"support_min_weight": 0.05}, {"support_min_weight": 0.0},
     {"overlap_threshold": 0.3}, {"overlap_threshold": 0.7}, {"mutual_threshold": 0.3}, {"mutual_threshold": 0.7},
-    {"cut_masks_vote": True}, {"consensus_scale": False}, {"consensus_level": False}, {"shared_regions": True},
+    {"cut_masks_vote": True}, {"consensus_scale": False}, {"consensus_level": False},
     {"bin_width": 0.05}, {"bin_width": 0.2}, {"smoothing": 0.5}, {"smoothing": 1.5}, {"smoothing": 2.0},
     {"rel_prominence": 0.1}, {"rel_prominence": 0.3}, {"min_prominence": 2.0}, {"log_assignment": False},
 ]

@@ -76,15 +76,10 @@ Deviations (defaults; all off in `LevelParams.paper`), each measured:
   -> 0.949 / 0.959 / 0.951; downstream, ``lego demo`` + ``lego eval scene``: 3D mIoU 0.624 ->
   0.620 and CoR 0.667 -> 0.641 on seed 0, 0.616 -> 0.628 and 0.662 -> 0.686 on seed 1).
 
-Measured and not the default: ``shared_regions=True`` builds m_i's histogram over the union of
-N(m_j) U {m_j} for m_j in its mutual group (`shared_regions`), so that two views of one small part,
-whose own neighbourhoods differ by a coarse mask, see the same peaks (the typical inconsistency of
-a petal seen in two views: same peak scale, one more coarse peak in one region). ``bench_levels``:
-view consistency room 0.889 / 0.867 -> 0.920 / 0.907 (seeds 0, 1), tabletop 0.942 / 0.945 / 0.932
--> 0.937 / 0.950 / 0.946; but downstream, on the default scene (``lego demo`` then ``lego eval
-scene``), the level-2 3D mIoU fell from 0.656 to 0.470 (mean over levels 0.624 -> 0.587) and CoR
-mIoU from 0.667 to 0.644: the wider regions add coarse peaks that move object-part masks down a
-level. View consistency alone is not the objective downstream, so it stays off.
+Tried and not kept: widening m_i's histogram region to the neighbourhoods of its whole mutual group
+(so two views of a part see the same peaks). Before the tie rule above it raised room view
+consistency 0.889 -> 0.920 but cut the default scene's level-2 3D mIoU 0.656 -> 0.470; with the
+tie rule it adds nothing (room 0.930 -> 0.929, tabletop 0.949 -> 0.936, level AMI lower).
 
 Two baselines on the same masks, for measurement (`lego.eval.levels`): `granularity_levels`
 (level = SAM's tag + 1, as LangSplat / THGS) and `scale_levels` with `global_scale_thresholds`
@@ -118,7 +113,6 @@ __all__ = [
     "mask_incidence",
     "covisibility",
     "mutual_groups",
-    "shared_regions",
     "consensus_scales",
     "local_peaks",
     "consensus_levels",
@@ -147,7 +141,6 @@ class LevelParams:
     cut_masks_vote: bool = False  # masks touching the image border vote in other masks' histograms
     consensus_scale: bool = True  # use the median scale of the mutual group (deviation, module doc)
     consensus_level: bool = True  # each mask takes its mutual group's most common level (deviation)
-    shared_regions: bool = False  # True: a mask's region spans its mutual group's neighbours (measured, module doc)
     bin_width: float = 0.1  # width of a histogram bin in ln(scale) (0.1 = 10.5 % steps)
     smoothing: float = 1.0  # std of the Gaussian smoothing of the histogram, in bins (0 = raw histogram)
     min_prominence: float = 0.5  # a peak's prominence must be >= this many masks ...
@@ -378,16 +371,6 @@ def mutual_groups(contain: sp.csr_matrix, threshold: float) -> sp.csr_matrix:
     return sp.csr_matrix(big.multiply(big.T), dtype=bool)
 
 
-def shared_regions(neighbours: sp.csr_matrix, mutual: sp.csr_matrix) -> sp.csr_matrix:
-    """``[T, T]`` bool (no diagonal): the masks in N(m_j) U {m_j} for m_j in m_i's mutual group and
-    m_i itself: the region of every view that sees the same 3D region as m_i (``shared_regions``)."""
-    eye = sp.identity(neighbours.shape[0], dtype=bool, format="csr")
-    region = sp.csr_matrix((mutual + eye).astype(np.float64) @ (neighbours + eye).astype(np.float64), dtype=bool)
-    region.setdiag(False)
-    region.eliminate_zeros()
-    return region
-
-
 def consensus_scales(log_scales: np.ndarray, mutual: sp.csr_matrix, voters: np.ndarray) -> np.ndarray:
     """``[T]`` median ln s over each mask's mutual group, voters only (module doc, deviations).
 
@@ -552,8 +535,7 @@ def assign_levels(masks: list[MaskSet], contributions: list[Contributions], came
         voters = np.isfinite(own) & (params.cut_masks_vote | ~cut)
         used = consensus_scales(own, mutual, voters) if params.consensus_scale else own
         edges = _bin_edges(used, params.bin_width, params.smoothing)
-        regions = shared_regions(nbrs, mutual) if params.shared_regions else nbrs
-        argmin, peaks = local_peaks(used, regions, params, edges, voters)
+        argmin, peaks = local_peaks(used, nbrs, params, edges, voters)
         n_points = np.concatenate([lf.n_points for lf in lifts]) if T else np.zeros(0, np.int64)
         pooled = consensus_levels(argmin, mutual, n_points) if params.consensus_level else argmin
     diag = LevelDiagnostics(

@@ -25,7 +25,6 @@ from lego.levels import (
     mutual_groups,
     save_histogram_png,
     scale_levels,
-    shared_regions,
 )
 from lego.masks.maskset import MaskSet
 from lego.render.contributions import Contributions
@@ -222,21 +221,6 @@ def test_consensus_scale_and_level():
     assert consensus_levels(np.array([1, 2]), tie, np.array([10, 50])).tolist() == [2, 2]
     assert consensus_levels(np.array([1, 2]), tie, np.array([50, 10])).tolist() == [1, 1]
     assert consensus_levels(np.array([1, 2]), tie, np.array([7, 7])).tolist() == [1, 1]  # then the lower index
-
-
-def test_shared_regions_give_two_views_of_a_part_the_same_peaks():
-    # masks 0 and 1: one petal (scale 0.1) in two views (mutual); mask 2: its flower (0.3), a
-    # neighbour of both; mask 3: the whole plant (1.0), a neighbour of mask 0 only
-    ls = np.log([0.1, 0.1, 0.3, 1.0])
-    nb = sp.csr_matrix(np.array([[0, 1, 1, 1], [1, 0, 1, 0], [1, 1, 0, 0], [1, 0, 0, 0]], bool))
-    mutual = sp.csr_matrix(np.array([[0, 1, 0, 0], [1, 0, 0, 0], [0, 0, 0, 0], [0, 0, 0, 0]], bool))
-    params = LevelParams(min_prominence=0.1, rel_prominence=0.0)
-    own, _ = local_peaks(ls, nb, params)
-    assert own[0] != own[1]  # own regions: 3 peaks for mask 0, 2 for mask 1
-    region = shared_regions(nb, mutual)
-    assert region.toarray().tolist() == [[0, 1, 1, 1], [1, 0, 1, 1], [1, 1, 0, 0], [1, 0, 0, 0]]
-    shared, peaks = local_peaks(ls, region, params)
-    assert shared[0] == shared[1] == 3 and np.allclose(peaks[0], peaks[1])
 
 
 def test_cut_masks_do_not_vote():
