@@ -48,6 +48,7 @@ def demo(
     console.print(f"pictures: {', '.join(result.pictures)}")
     console.print(f"wall time: {result.seconds['total']:.0f} s ({', '.join(f'{k} {v:.0f} s' for k, v in result.seconds.items() if k != 'total')})")
     console.print(f'next: lego-query {result.db} "the handle of the mug"')
+    console.print(f"score it: lego eval scene {result.out / 'scene'} --db {result.db} --run-dir {result.out / 'run'}")
 
 
 def register(app: typer.Typer) -> None:
