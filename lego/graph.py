@@ -15,10 +15,18 @@ model id) from `lego.language.grounding`. Edges:
   Found with a KD-tree: node i queries the ball of radius 2 r_i around its centroid, which holds
   every intersecting j with r_j <= r_i; the larger node of each intersecting pair finds it.
 
-Geometry choices (the paper is silent): centroid = mean of the member Gaussians' means; radius =
-the `radius_quantile` (default 0.95) quantile of their distances to the centroid, so a few stray
-Gaussians (floaters absorbed into a segment) do not inflate the sphere and with it the adjacency;
-bbox = exact min/max of the member means.
+Geometry (the paper says "bounding spheres" and nothing more): the sphere encloses the segment's
+*body* — its member Gaussians minus the small spatially separate fragments that feature clustering
+absorbs from other objects (a few dozen Gaussians of a bear's arm inside a mug segment). The body
+is the union of the connected components (two members linked when closer than `LINK_FACTOR` = 2
+times the segment's median nearest-neighbour spacing) that hold at least ``min_fragment`` (default
+0.05) of the members; centroid = mean of the body's means, radius = the largest distance of a body
+member to it (the enclosing sphere), bbox = min/max over the body. ``min_fragment=0`` encloses
+every member. Measured on the synthetic tabletop (``lego demo`` graph, then ``lego eval scene``),
+against the 0.95 distance quantile of all members used before: level-1 adjacency finds 17 of the 19
+ground-truth "on"/"next to" object pairs (0.95 quantile: 15; enclosing every member: 19, with 26
+false pairs instead of 2), the graph has 1,378 adjacency edges instead of 1,982, and CoR mIoU is
+0.641 -> 0.641 on seed 0 and 0.686 -> 0.732 on seed 1.
 
 Optional zero-shot labels: with a vocabulary, each embedded node gets the vocabulary entry of
 highest cosine with E_c as ``label`` and that cosine as ``score``.
@@ -36,18 +44,45 @@ from lego.language.grounding import Grounding
 from lego.segment import SegmentTree
 from lego_graph.model import NodeTable, SceneGraph
 
-__all__ = ["ADJACENCY_MODES", "node_geometry", "adjacency_pairs", "load_vocabulary", "label_nodes", "build_graph"]
+__all__ = ["ADJACENCY_MODES", "LINK_FACTOR", "segment_body", "node_geometry", "adjacency_pairs", "load_vocabulary", "label_nodes", "build_graph"]
 
 ADJACENCY_MODES = ("all-levels", "same-level")
 
 
-def node_geometry(means: np.ndarray, members: Sequence[np.ndarray], radius_quantile: float = 0.95):
-    """Per node: ``(centroid [n, 3], radius [n], bbox_min [n, 3], bbox_max [n, 3])`` float64.
+LINK_FACTOR = 2.0  # body connectivity: members closer than this times the median NN spacing link
+
+
+def segment_body(pts: np.ndarray, min_fragment: float) -> np.ndarray:
+    """``[n]`` bool: the members of a segment's body (module docstring) among its points ``[n, 3]``."""
+    from scipy.sparse import csr_matrix
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+
+    n = len(pts)
+    if n <= 3 or min_fragment <= 0:
+        return np.ones(n, bool)
+    tree = cKDTree(pts)
+    spacing, _ = tree.query(pts, k=2)
+    link = LINK_FACTOR * float(np.median(spacing[:, 1]))
+    k = min(9, n)
+    dist, nb = tree.query(pts, k=k, distance_upper_bound=link * (1 + 1e-9) + 1e-12)  # [n, k], self first
+    rows = np.repeat(np.arange(n), k)
+    ok = np.isfinite(dist.reshape(-1))
+    graph = csr_matrix((np.ones(int(ok.sum())), (rows[ok], nb.reshape(-1)[ok])), shape=(n, n))
+    _, label = connected_components(graph, directed=False)
+    size = np.bincount(label)
+    body = size[label] >= min_fragment * n
+    return body if body.any() else label == np.argmax(size)
+
+
+def node_geometry(means: np.ndarray, members: Sequence[np.ndarray], min_fragment: float = 0.05):
+    """Per node: ``(centroid [n, 3], radius [n], bbox_min [n, 3], bbox_max [n, 3])`` float64 of the
+    sphere enclosing the node's body (`segment_body`).
 
     means: ``[N, 3]`` Gaussian centres; members[i]: the Gaussian ids of node i (non-empty).
     """
-    if not 0 < radius_quantile <= 1:
-        raise ConfigError(f"radius_quantile must be in (0, 1], got {radius_quantile}")
+    if not 0 <= min_fragment < 1:
+        raise ConfigError(f"min_fragment must be in [0, 1), got {min_fragment}")
     n = len(members)
     centroid, bmin, bmax = np.zeros((n, 3)), np.zeros((n, 3)), np.zeros((n, 3))
     radius = np.zeros(n)
@@ -55,8 +90,9 @@ def node_geometry(means: np.ndarray, members: Sequence[np.ndarray], radius_quant
         pts = means[ids].astype(np.float64)
         if not len(pts):
             raise RunDirError(f"segment {i} has no Gaussians: a segment tree node must hold at least one")
+        pts = pts[segment_body(pts, min_fragment)]
         centroid[i] = pts.mean(0)
-        radius[i] = np.quantile(np.linalg.norm(pts - centroid[i], axis=1), radius_quantile)
+        radius[i] = np.linalg.norm(pts - centroid[i], axis=1).max()
         bmin[i], bmax[i] = pts.min(0), pts.max(0)
     return centroid, radius, bmin, bmax
 
@@ -139,7 +175,7 @@ def label_nodes(embeddings: np.ndarray, vocabulary: Sequence[str], encoder, prom
 
 
 def build_graph(tree: SegmentTree, means: np.ndarray, grounding: Grounding | None = None, *,
-                view_names: Sequence[str] | None = None, radius_quantile: float = 0.95,
+                view_names: Sequence[str] | None = None, min_fragment: float = 0.05,
                 adjacency: str = "all-levels", vocabulary: str | Path | Sequence[str] | None = None,
                 encoder=None, prompt: str = "{}", attrs: dict[str, Any] | None = None) -> SceneGraph:
     """The scene graph of `tree` (Sec 3.3, Supp A.3). See the module docstring for the rules.
@@ -156,7 +192,7 @@ def build_graph(tree: SegmentTree, means: np.ndarray, grounding: Grounding | Non
     ids = np.array([x.id for x in nodes], np.int64)
     level = np.array([x.level for x in nodes], np.int64)
     parent = np.array([-1 if x.parent == 0 else x.parent for x in nodes], np.int64)
-    centroid, radius, bmin, bmax = node_geometry(means, [x.gaussians for x in nodes], radius_quantile)
+    centroid, radius, bmin, bmax = node_geometry(means, [x.gaussians for x in nodes], min_fragment)
     parent_row = np.where(parent >= 0, parent - 1, -1)  # tree ids are rows + 1 here (root left out)
     adj = ids[adjacency_pairs(centroid, radius, level, parent_row, adjacency)]
 
@@ -197,5 +233,5 @@ def build_graph(tree: SegmentTree, means: np.ndarray, grounding: Grounding | Non
         view_names=[view_names[c.view] if view_names is not None else "" for c in flat],
         label=labels, caption=[None] * n, score=scores, attrs=node_attrs,
     )
-    graph_attrs = {"radius_quantile": radius_quantile, "adjacency": adjacency, **(attrs or {})}
+    graph_attrs = {"min_fragment": min_fragment, "adjacency": adjacency, **(attrs or {})}
     return SceneGraph.from_table(table, adj, attrs=graph_attrs)

@@ -52,7 +52,7 @@ class BuildOptions:
     tau: int = 3  # optimal views per segment (Sec 3.3)
     complete_views_first: bool = True  # rank views where the segment is cut by the border last (deviation)
     crop_background: tuple[float, float, float] = (1.0, 1.0, 1.0)
-    radius_quantile: float = 0.95
+    min_fragment: float = 0.05  # the graph's spheres enclose the segment's body (lego.graph)
     adjacency: str = "all-levels"
     vocabulary: list[str] | None = None  # zero-shot labels for the nodes
 
@@ -272,14 +272,14 @@ def build_scene(
         from lego_graph.export import to_json, write_atomic
 
         g = build_graph(tree(), gaussians.means, Grounding.load(folder.parent / "grounding" / "grounding.npz"),
-                        view_names=list(cams.names), radius_quantile=options.radius_quantile,
+                        view_names=list(cams.names), min_fragment=options.min_fragment,
                         adjacency=options.adjacency, vocabulary=options.vocabulary,
                         encoder=encoder if options.vocabulary else None)
         write_atomic(folder / "graph.json", to_json(g, with_embeddings=True, with_members=True))
         return ["graph.json"]
 
     _progress(quiet, "graph")
-    s_graph = run.run("graph", {"radius_quantile": options.radius_quantile, "adjacency": options.adjacency,
+    s_graph = run.run("graph", {"min_fragment": options.min_fragment, "adjacency": options.adjacency,
                                 "vocabulary": options.vocabulary},
                       {"grounding": s_ground.digest, "tree": s_tree.digest}, graph_stage)
     graph = load_run(run.root)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from lego.errors import ConfigError
-from lego.graph import adjacency_pairs, build_graph, label_nodes, load_vocabulary, node_geometry
+from lego.graph import adjacency_pairs, build_graph, label_nodes, load_vocabulary, node_geometry, segment_body
 from lego.language.grounding import Grounding, ViewChoice, ViewScores
 from lego.segment import SegmentNode, SegmentTree
 
@@ -39,20 +39,29 @@ def test_adjacency_touching_spheres_and_degenerate_inputs():
         adjacency_pairs(c, r, lv, par, "all")
 
 
-def test_geometry_radius_is_robust_to_outliers():
-    means = np.zeros((22, 3))
-    means[19] = [100, 0, 0]
-    means[20:] = [[0, 0, 0], [2, 0, 0]]
-    core = np.arange(20)
-    c, r, lo, hi = node_geometry(means, [core, np.array([20, 21])], radius_quantile=0.95)
-    np.testing.assert_allclose(c, [[5, 0, 0], [1, 0, 0]])
-    # distances 5 (x19) and 95: the 0.95 quantile interpolates at 18.05 -> 5 + 0.05 * 90
-    np.testing.assert_allclose(r, [9.5, 1.0])  # both points of the second node lie at distance 1
-    np.testing.assert_allclose(node_geometry(means, [core], radius_quantile=1.0)[1], [95])
-    np.testing.assert_allclose(lo, [[0, 0, 0], [0, 0, 0]])
-    np.testing.assert_allclose(hi, [[100, 0, 0], [2, 0, 0]])
-    with pytest.raises(ConfigError, match="radius_quantile"):
-        node_geometry(means, [core], radius_quantile=0)
+def test_geometry_encloses_the_body_and_leaves_out_stray_fragments():
+    grid = np.stack(np.meshgrid(np.arange(10.0), np.arange(10.0), [0.0]), -1).reshape(-1, 3)  # 100 pts, spacing 1
+    stray = np.array([[50.0, 0, 0], [51.0, 0, 0], [50.0, 1, 0]])  # 3 % of the node, far away
+    twin = grid + [30.0, 0, 0]  # a second lobe as large as the first: part of the body
+    means = np.concatenate([grid, stray, twin])
+    body_and_stray = np.arange(103)
+    c, r, lo, hi = node_geometry(means, [body_and_stray, np.arange(100)])
+    np.testing.assert_allclose(c, [[4.5, 4.5, 0], [4.5, 4.5, 0]])
+    np.testing.assert_allclose(r, [np.hypot(4.5, 4.5)] * 2)  # the enclosing sphere of the grid alone
+    np.testing.assert_allclose(hi[0], [9, 9, 0])
+    assert segment_body(means[body_and_stray], 0.05).sum() == 100
+    # min_fragment=0 encloses every member, the stray fragment too
+    c0, r0, _, hi0 = node_geometry(means, [body_and_stray], min_fragment=0.0)
+    assert r0[0] > 40 and hi0[0][0] == 51
+    # two lobes of one segment (its body has two fragments) are both enclosed
+    both = np.concatenate([np.arange(100), np.arange(103, 203)])
+    _, r2, lo2, hi2 = node_geometry(means, [both])
+    np.testing.assert_allclose([lo2[0][0], hi2[0][0]], [0, 39])
+    assert r2[0] > 19
+    tiny = node_geometry(means, [np.array([100, 101])])  # too few points to have fragments
+    np.testing.assert_allclose(tiny[0], [[50.5, 0, 0]])
+    with pytest.raises(ConfigError, match="min_fragment"):
+        node_geometry(means, [body_and_stray], min_fragment=1.0)
 
 
 class TableEncoder:
@@ -86,7 +95,7 @@ def _grounding() -> Grounding:
 
 def test_build_graph_nodes_edges_views_and_embeddings():
     tree, means = _tree_and_means()
-    g = build_graph(tree, means, _grounding(), view_names=["a.png", "b.png"], radius_quantile=1.0)
+    g = build_graph(tree, means, _grounding(), view_names=["a.png", "b.png"], min_fragment=0.0)
     assert list(g.ids) == [1, 2, 3] and g.levels == [1, 2]
     n1, n2, n3 = g.node(1), g.node(2), g.node(3)
     assert (n1.parent, n2.parent, n3.parent) == (None, None, 1)
@@ -104,7 +113,7 @@ def test_build_graph_nodes_edges_views_and_embeddings():
     # node 2 = {0.5, 3.5}: centroid 2, radius 1.5 reaches node 1's sphere (2 <= 1 + 1.5), not node 3 (x=-1)
     means2 = means.copy()
     means2[2] = [0.5, 0, 0]
-    g2 = build_graph(tree, means2, _grounding(), radius_quantile=1.0)
+    g2 = build_graph(tree, means2, _grounding(), min_fragment=0.0)
     assert {(e.src, e.dst) for e in g2.edges_of("adj")} == {(1, 2)}
 
 
