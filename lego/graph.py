@@ -18,8 +18,8 @@ model id) from `lego.language.grounding`. Edges:
 Geometry (the paper says "bounding spheres" and nothing more): the sphere encloses the segment's
 *body* — its member Gaussians minus the small spatially separate fragments that feature clustering
 absorbs from other objects (a few dozen Gaussians of a bear's arm inside a mug segment). The body
-is the union of the connected components (two members linked when closer than `LINK_FACTOR` = 2
-times the segment's median nearest-neighbour spacing) that hold at least ``min_fragment`` (default
+is the union of the connected components (a member linked to those of its 8 nearest closer than
+`LINK_FACTOR` = 2 times the segment's median nearest-neighbour spacing) that hold at least ``min_fragment`` (default
 0.05) of the members; centroid = mean of the body's means, radius = the largest distance of a body
 member to it (the enclosing sphere), bbox = min/max over the body. ``min_fragment=0`` encloses
 every member. Measured on the synthetic tabletop (``lego demo`` graph, then ``lego eval scene``),
@@ -61,13 +61,11 @@ def segment_body(pts: np.ndarray, min_fragment: float) -> np.ndarray:
     n = len(pts)
     if n <= 3 or min_fragment <= 0:
         return np.ones(n, bool)
-    tree = cKDTree(pts)
-    spacing, _ = tree.query(pts, k=2)
-    link = LINK_FACTOR * float(np.median(spacing[:, 1]))
     k = min(9, n)
-    dist, nb = tree.query(pts, k=k, distance_upper_bound=link * (1 + 1e-9) + 1e-12)  # [n, k], self first
+    dist, nb = cKDTree(pts).query(pts, k=k)  # [n, k]: each member and its 8 nearest
+    link = LINK_FACTOR * float(np.median(dist[:, 1]))
+    ok = (dist <= link * (1 + 1e-9) + 1e-12).reshape(-1)
     rows = np.repeat(np.arange(n), k)
-    ok = np.isfinite(dist.reshape(-1))
     graph = csr_matrix((np.ones(int(ok.sum())), (rows[ok], nb.reshape(-1)[ok])), shape=(n, n))
     _, label = connected_components(graph, directed=False)
     size = np.bincount(label)
