@@ -44,7 +44,8 @@ from lego.language.grounding import Grounding
 from lego.segment import SegmentTree
 from lego_graph.model import NodeTable, SceneGraph
 
-__all__ = ["ADJACENCY_MODES", "LINK_FACTOR", "segment_body", "node_geometry", "adjacency_pairs", "load_vocabulary", "label_nodes", "build_graph"]
+__all__ = ["ADJACENCY_MODES", "LINK_FACTOR", "segment_body", "node_geometry", "adjacency_pairs", "load_vocabulary",
+           "label_nodes", "build_graph"]
 
 ADJACENCY_MODES = ("all-levels", "same-level")
 

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from lego.errors import ConfigError
-from lego.graph import adjacency_pairs, build_graph, label_nodes, load_vocabulary, node_geometry, segment_body
+from lego.graph import (adjacency_pairs, build_graph, label_nodes, load_vocabulary, node_geometry,
+                        segment_body)
 from lego.language.grounding import Grounding, ViewChoice, ViewScores
 from lego.segment import SegmentNode, SegmentTree
 
