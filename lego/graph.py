@@ -14,6 +14,19 @@ model id) from `lego.language.grounding`. Edges:
   grandchild just as trivially. ``adjacency="same-level"`` keeps only pairs of one level.
   Found with a KD-tree: node i queries the ball of radius 2 r_i around its centroid, which holds
   every intersecting j with r_j <= r_i; the larger node of each intersecting pair finds it.
+  *Deviation* — **a margin** (``sphere_margin``, default 0.2): the test grows both radii by that
+  share, ``|c_i - c_j| <= 1.2 (r_i + r_j)``; the stored radii are the spheres themselves. The
+  spheres enclose only the segment's clustered Gaussians (the surface some view shows, without stray
+  fragments), so two objects standing a few centimetres apart, what a person calls "beside", have
+  spheres that miss by a few per cent of their radii (a plush bear and a teapot 10 cm apart: by
+  1.5 cm). Measured on tabletop seeds 0 / 1 / 2 / 3 (``lego demo``, 5,000 iterations, then
+  ``lego eval scene``): level-1 edges find 17/19, 17/17, 12/16, 13/15 of the ground-truth
+  "on"/"next to" object pairs with no margin and 19/19, 17/17, 16/16, 15/15 with 0.2 (false pairs
+  2 / 1 / 3 / 8 -> 4 / 4 / 5 / 11); CoR mIoU (with the grounding's ``min_iou`` 0.2) 0.620 / 0.764 /
+  0.400 / 0.468 with no margin, 0.693 / 0.782 / 0.447 / 0.534 with 0.1, **0.685 / 0.782 / 0.549 /
+  0.534** with 0.2, 0.665 / 0.782 / 0.549 / 0.534 with 0.3. Room seed 0, both deviations against
+  neither: CoR 0.182 -> 0.222, flat 0.204 -> 0.215.
+  ``sphere_margin=0`` is the paper's rule.
 
 Geometry (the paper says "bounding spheres" and nothing more): the sphere encloses the segment's
 *body* — its member Gaussians minus the small spatially separate fragments that feature clustering
@@ -175,7 +188,7 @@ def label_nodes(embeddings: np.ndarray, vocabulary: Sequence[str], encoder, prom
 
 def build_graph(tree: SegmentTree, means: np.ndarray, grounding: Grounding | None = None, *,
                 view_names: Sequence[str] | None = None, min_fragment: float = 0.05,
-                adjacency: str = "all-levels", vocabulary: str | Path | Sequence[str] | None = None,
+                adjacency: str = "all-levels", sphere_margin: float = 0.2, vocabulary: str | Path | Sequence[str] | None = None,
                 encoder=None, prompt: str = "{}", attrs: dict[str, Any] | None = None) -> SceneGraph:
     """The scene graph of `tree` (Sec 3.3, Supp A.3). See the module docstring for the rules.
 
@@ -193,7 +206,9 @@ def build_graph(tree: SegmentTree, means: np.ndarray, grounding: Grounding | Non
     parent = np.array([-1 if x.parent == 0 else x.parent for x in nodes], np.int64)
     centroid, radius, bmin, bmax = node_geometry(means, [x.gaussians for x in nodes], min_fragment)
     parent_row = np.where(parent >= 0, parent - 1, -1)  # tree ids are rows + 1 here (root left out)
-    adj = ids[adjacency_pairs(centroid, radius, level, parent_row, adjacency)]
+    if not 0 <= sphere_margin <= 1:
+        raise ConfigError(f"sphere_margin must be in 0..1 (a share of the radius), got {sphere_margin}")
+    adj = ids[adjacency_pairs(centroid, radius * (1 + sphere_margin), level, parent_row, adjacency)]
 
     if grounding is not None and len(grounding.node_ids) and not (
             (grounding.node_ids >= 1) & (grounding.node_ids <= n)).all():
@@ -232,5 +247,5 @@ def build_graph(tree: SegmentTree, means: np.ndarray, grounding: Grounding | Non
         view_names=[view_names[c.view] if view_names is not None else "" for c in flat],
         label=labels, caption=[None] * n, score=scores, attrs=node_attrs,
     )
-    graph_attrs = {"min_fragment": min_fragment, "adjacency": adjacency, **(attrs or {})}
+    graph_attrs = {"min_fragment": min_fragment, "adjacency": adjacency, "sphere_margin": sphere_margin, **(attrs or {})}
     return SceneGraph.from_table(table, adj, attrs=graph_attrs)

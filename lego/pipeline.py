@@ -52,8 +52,10 @@ class BuildOptions:
     tau: int = 3  # optimal views per segment (Sec 3.3)
     complete_views_first: bool = True  # rank views where the segment is cut by the border last (deviation)
     crop_background: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    min_crop_iou: float = 0.2  # a view grounds a segment only if IoU(m_c^v, m*) >= this (deviation)
     min_fragment: float = 0.05  # the graph's spheres enclose the segment's body (lego.graph)
     adjacency: str = "all-levels"
+    sphere_margin: float = 0.2  # E_adj when the spheres, radii grown by this share, intersect (deviation)
     vocabulary: list[str] | None = None  # zero-shot labels for the nodes
 
 
@@ -131,6 +133,9 @@ def build_scene(
     options.tree.validate()
     if options.tau < 1:
         raise ConfigError(f"tau must be >= 1, got {options.tau}")
+    for name in ("min_crop_iou", "sphere_margin"):
+        if not 0 <= getattr(options, name) <= 1:
+            raise ConfigError(f"{name} must be in 0..1, got {getattr(options, name)}")
     record = load_scene(scene_dir, downscale=options.downscale)
     gaussians, ply_path = _gaussians(record, options)
     run = RunDir(run_dir if run_dir is not None else scene_dir / "lego-run")
@@ -254,14 +259,14 @@ def build_scene(
 
         g = ground_segments(tree(), contributions(), masks(), record.image, encoder, tau=options.tau,
                             background=options.crop_background, complete_first=options.complete_views_first,
-                            quiet=quiet)
+                            min_iou=options.min_crop_iou, quiet=quiet)
         g.save(folder / "grounding.npz")
         return ["grounding.npz"]
 
     _progress(quiet, "grounding")
     s_ground = run.run(
         "grounding", {"encoder": encoder.model_id, "tau": options.tau, "background": options.crop_background,
-                      "complete_first": options.complete_views_first},
+                      "complete_first": options.complete_views_first, "min_iou": options.min_crop_iou},
         {"tree": s_tree.digest, "masks": s_masks.digest, "images": images}, grounding_stage,
     )
 
@@ -273,13 +278,14 @@ def build_scene(
 
         g = build_graph(tree(), gaussians.means, Grounding.load(folder.parent / "grounding" / "grounding.npz"),
                         view_names=list(cams.names), min_fragment=options.min_fragment,
-                        adjacency=options.adjacency, vocabulary=options.vocabulary,
+                        sphere_margin=options.sphere_margin, adjacency=options.adjacency, vocabulary=options.vocabulary,
                         encoder=encoder if options.vocabulary else None)
         write_atomic(folder / "graph.json", to_json(g, with_embeddings=True, with_members=True))
         return ["graph.json"]
 
     _progress(quiet, "graph")
     s_graph = run.run("graph", {"min_fragment": options.min_fragment, "adjacency": options.adjacency,
+                                "sphere_margin": options.sphere_margin,
                                 "vocabulary": options.vocabulary},
                       {"grounding": s_ground.digest, "tree": s_tree.digest}, graph_stage)
     graph = load_run(run.root)

@@ -118,6 +118,18 @@ def test_build_graph_nodes_edges_views_and_embeddings():
     assert {(e.src, e.dst) for e in g2.edges_of("adj")} == {(1, 2)}
 
 
+def test_sphere_margin_grows_the_adjacency_test_not_the_spheres():
+    tree, means = _tree_and_means()
+    # nodes 1 (x=0, r=1) and 2 (x=3, r=0.5) miss by 1.5: radii grown by 90% still miss, by 100% they touch
+    for margin, adjacent in ((0.0, False), (0.9, False), (1.0, True)):
+        g = build_graph(tree, means, _grounding(), min_fragment=0.0, sphere_margin=margin)
+        assert ((1, 2) in {(e.src, e.dst) for e in g.edges_of("adj")}) == adjacent
+        assert (g.node(1).radius, g.node(2).radius) == pytest.approx((1.0, 0.5))
+        assert g.attrs["sphere_margin"] == margin
+    with pytest.raises(ConfigError, match="sphere_margin"):
+        build_graph(tree, means, _grounding(), sphere_margin=-0.1)
+
+
 def test_labels_from_a_vocabulary_file(tmp_path):
     vocab = tmp_path / "vocab.txt"
     vocab.write_text("# labels\nred mug\n\ngreen leaf\nblue box\nred mug\n")

@@ -88,3 +88,14 @@ def test_build_refuses_a_scene_without_gaussians(tmp_path):
     r = CliRunner().invoke(lego_app, ["build", str(tmp_path), "--db", str(tmp_path / "x.db")])
     assert r.exit_code == 2 and "no Gaussian field" in r.output
     assert not (tmp_path / "x.db").exists() and not (tmp_path / "lego-run").exists()
+
+
+@pytest.mark.parametrize("change", [{"tau": 0}, {"min_crop_iou": 1.5}, {"sphere_margin": -0.2}])
+def test_build_refuses_bad_options_before_writing_anything(tmp_path, change):
+    from lego.errors import ConfigError
+    from lego.pipeline import BuildOptions, build_scene
+
+    name = next(iter(change))
+    with pytest.raises(ConfigError, match=name):
+        build_scene(tmp_path / "missing-scene", db=tmp_path / "x.db", options=BuildOptions(**change))
+    assert not any(tmp_path.iterdir())

@@ -30,6 +30,17 @@ is silent:
   (5,000 iterations, `lego eval scene`, 92 compound queries): the plush bear goes from "head"
   (cos 0.98; "plush bear" 0.45) to "plush bear" (0.92), CoR accuracy 0.554 -> 0.576 (mIoU 0.492 ->
   0.493); ``complete_first=False`` is the paper's ranking by S alone.
+- *Deviation* — **the crop must show the segment** (``min_iou``, default 0.2): a view is used
+  only where IoU(m_c^v, m*) >= 0.2, and a segment with no such view gets no embedding. The crop is
+  cut by m*, not by the segment, so where the best-aligned mask barely overlaps the segment the crop
+  shows something else: a node of a few dozen Gaussians scattered over three objects (feature
+  clustering's leftovers under a table leg) had IoU 0.07 with its m*, the flowerpot, was labelled
+  "pot" and answered "the flowerpot next to the mug". S alone would pick such a view, since it is
+  the only one. Measured with the graph's ``sphere_margin`` 0.2 (`lego.graph`), CoR mIoU of
+  `lego eval scene` on tabletop seeds 0 / 1 / 2 / 3 (5,000 iterations): 0.655 / 0.751 / 0.534 /
+  0.534 with no minimum, 0.685 / 0.782 / 0.536 / 0.534 with 0.1, **0.685 / 0.782 / 0.549 / 0.534**
+  with 0.2, 0.686 / 0.782 / 0.549 / 0.525 with 0.3 (flat mIoU on seed 0: 0.452 / 0.463 / 0.463 /
+  0.427). ``min_iou=0`` is the paper's rule.
 - **Crops**: the bounding box of m*, pixels outside m* filled with white (``background``), as LaGa
   does rather than LangSplat's black: a cut-out object on white is the common "isolated product
   photo" in CLIP's web training data, while black reads as a dark scene; the paper does not say.
@@ -80,14 +91,16 @@ class ViewScores:
     best_mask: np.ndarray  # [n_nodes, V] int32, index of m* in view v's MaskSet, -1 = none
     cut: np.ndarray  # [n_nodes, V] bool, m_c^v touches the image border
 
-    def top_views(self, tau: int, complete_first: bool = True) -> np.ndarray:
+    def top_views(self, tau: int, complete_first: bool = True, min_iou: float = 0.0) -> np.ndarray:
         """``[n_nodes, tau]`` int64 view indices by decreasing S (views where the segment is cut by the
-        border after the others when `complete_first`), -1 where fewer views have S > 0."""
+        border after the others when `complete_first`), -1 where fewer views are eligible: S > 0 and
+        IoU(m_c^v, m*) >= `min_iou`."""
         tau = min(int(tau), self.score.shape[1])
+        eligible = (self.score > 0) & (self.iou >= min_iou)
         key = -self.score.astype(np.float64) + (2.0 * self.cut if complete_first else 0.0)  # S <= 1
-        key[self.score <= 0] = 3.0  # never chosen: after every other view
+        key[~eligible] = 3.0  # never chosen: after every other view
         order = np.argsort(key, axis=1, kind="stable")[:, :tau]
-        return np.where(np.take_along_axis(self.score, order, 1) > 0, order, -1)
+        return np.where(np.take_along_axis(eligible, order, 1), order, -1)
 
 
 @dataclass
@@ -268,7 +281,7 @@ def _box(mask: np.ndarray) -> tuple[int, int, int, int]:
 def ground_segments(tree: SegmentTree, contributions: Sequence[Contributions], masks: Sequence[MaskSet],
                     images: Callable[[int], np.ndarray] | Sequence[np.ndarray], encoder: Encoder, *,
                     tau: int = 3, background: Sequence[float] = (1.0, 1.0, 1.0), min_weight: float = 0.5,
-                    complete_first: bool = True, scores: ViewScores | None = None, batch_size: int = 64, quiet: bool = True) -> Grounding:
+                    complete_first: bool = True, min_iou: float = 0.2, scores: ViewScores | None = None, batch_size: int = 64, quiet: bool = True) -> Grounding:
     """Embed every non-root segment of `tree` (Sec 3.3): optimal views, m* crops, mean embedding.
 
     images: view index -> ``[H, W, 3]`` float32 0..1 (e.g. ``SceneRecord.image``) or a sequence of
@@ -285,7 +298,9 @@ def ground_segments(tree: SegmentTree, contributions: Sequence[Contributions], m
     elif scores.score.shape != (len(tree), len(masks)):
         raise ConfigError(f"scores are for {scores.score.shape[0]} nodes x {scores.score.shape[1]} views, "
                           f"the tree has {len(tree)} nodes and there are {len(masks)} views")
-    top = scores.top_views(tau, complete_first)
+    if not 0.0 <= min_iou <= 1.0:
+        raise ConfigError(f"min_iou (least IoU of a segment with its crop's mask) must be in 0..1, got {min_iou!r}")
+    top = scores.top_views(tau, complete_first, min_iou)
     load = images if callable(images) else images.__getitem__
     node_of_view: dict[int, list[int]] = {}
     for node, v in zip(*np.nonzero(top >= 0)):

@@ -111,6 +111,16 @@ def test_complete_views_rank_before_views_that_cut_the_segment():
     np.testing.assert_array_equal(s.top_views(2, complete_first=False)[1:], [[0, 1], [0, 1]])
 
 
+def test_views_whose_mask_misses_the_segment_are_not_used():
+    s = view_scores(_tree(), [VIEW0, VIEW1], [MASKS0, MASKS1])
+    # IoU with m*: node 2 = 2/3 (view 0) and 1 (view 1); node 4 = 1/3 (view 0) and 1 (view 1)
+    np.testing.assert_array_equal(s.top_views(2, min_iou=0.5)[1:], [[0, -1], [1, 0], [0, -1], [1, -1]])
+    np.testing.assert_array_equal(s.top_views(2, min_iou=0.8)[1:], [[-1, -1], [1, -1], [0, -1], [1, -1]])
+    g = ground_segments(_tree(), [VIEW0, VIEW1], [MASKS0, MASKS1], IMAGES, ColourEncoder(), min_iou=0.8)
+    np.testing.assert_array_equal(g.node_ids, [2, 3, 4])  # node 1 (IoU 3/4 at best) gets no embedding
+    assert g.views[1] == () and [c.view for c in g.views[4]] == [1]
+
+
 def test_grounding_crops_views_and_mean_embedding():
     enc = ColourEncoder()
     g = ground_segments(_tree(), [VIEW0, VIEW1], [MASKS0, MASKS1], IMAGES, enc, tau=3)
@@ -172,3 +182,5 @@ def test_bad_inputs_are_refused():
         ground_segments(tree, [VIEW0], [MASKS0], IMAGES, ColourEncoder(), tau=0)
     with pytest.raises(ConfigError, match="background"):
         ground_segments(tree, [VIEW0], [MASKS0], IMAGES, ColourEncoder(), background=(0, 0, 255))
+    with pytest.raises(ConfigError, match="min_iou"):
+        ground_segments(tree, [VIEW0], [MASKS0], IMAGES, ColourEncoder(), min_iou=1.5)
