@@ -33,7 +33,9 @@ The functions take a `SceneGraph` (in memory or checked out of a store) and, opt
   Option (the paper is silent): ``descend=D > 1`` makes a hier step transitive, reaching the nodes
   within D hops straight down (descendants) or straight up (ancestors) -- a part can lie several
   levels below its object, and "the pitcher with a handle" steps up from the handle. D = 1 is the
-  paper's behaviour and the default.
+  paper's behaviour and the default: on the synthetic tabletop (`lego eval scene`, seeds 0 / 1 / 2 /
+  3) CoR mIoU is 0.685 / 0.782 / 0.549 / 0.534 with D = 1, 0.685 / 0.785 / 0.588 / 0.530 with
+  D = 2 and 0.652 / 0.785 / 0.588 / 0.530 with D = 3: too small and uneven a gain to leave the paper.
 
 Results are `QueryResult` objects holding `Hit`s with their `Step` paths; ``to_json()`` gives the
 machine form printed by ``lego-query --json``. `query` is the entry point taking text (parsed into a
