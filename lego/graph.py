@@ -188,8 +188,8 @@ def label_nodes(embeddings: np.ndarray, vocabulary: Sequence[str], encoder, prom
 
 def build_graph(tree: SegmentTree, means: np.ndarray, grounding: Grounding | None = None, *,
                 view_names: Sequence[str] | None = None, min_fragment: float = 0.05,
-                adjacency: str = "all-levels", sphere_margin: float = 0.2, vocabulary: str | Path | Sequence[str] | None = None,
-                encoder=None, prompt: str = "{}", attrs: dict[str, Any] | None = None) -> SceneGraph:
+                adjacency: str = "all-levels", sphere_margin: float = 0.2,
+                vocabulary: str | Path | Sequence[str] | None = None, encoder=None, prompt: str = "{}", attrs: dict[str, Any] | None = None) -> SceneGraph:
     """The scene graph of `tree` (Sec 3.3, Supp A.3). See the module docstring for the rules.
 
     means: ``[N, 3]`` Gaussian centres (``Gaussians.means``); grounding: embeddings and optimal views
@@ -247,5 +247,6 @@ def build_graph(tree: SegmentTree, means: np.ndarray, grounding: Grounding | Non
         view_names=[view_names[c.view] if view_names is not None else "" for c in flat],
         label=labels, caption=[None] * n, score=scores, attrs=node_attrs,
     )
-    graph_attrs = {"min_fragment": min_fragment, "adjacency": adjacency, "sphere_margin": sphere_margin, **(attrs or {})}
+    graph_attrs = {"min_fragment": min_fragment, "adjacency": adjacency, "sphere_margin": sphere_margin,
+                   **(attrs or {})}
     return SceneGraph.from_table(table, adj, attrs=graph_attrs)

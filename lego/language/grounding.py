@@ -281,7 +281,8 @@ def _box(mask: np.ndarray) -> tuple[int, int, int, int]:
 def ground_segments(tree: SegmentTree, contributions: Sequence[Contributions], masks: Sequence[MaskSet],
                     images: Callable[[int], np.ndarray] | Sequence[np.ndarray], encoder: Encoder, *,
                     tau: int = 3, background: Sequence[float] = (1.0, 1.0, 1.0), min_weight: float = 0.5,
-                    complete_first: bool = True, min_iou: float = 0.2, scores: ViewScores | None = None, batch_size: int = 64, quiet: bool = True) -> Grounding:
+                    complete_first: bool = True, min_iou: float = 0.2, scores: ViewScores | None = None,
+                    batch_size: int = 64, quiet: bool = True) -> Grounding:
     """Embed every non-root segment of `tree` (Sec 3.3): optimal views, m* crops, mean embedding.
 
     images: view index -> ``[H, W, 3]`` float32 0..1 (e.g. ``SceneRecord.image``) or a sequence of
