@@ -189,7 +189,8 @@ def label_nodes(embeddings: np.ndarray, vocabulary: Sequence[str], encoder, prom
 def build_graph(tree: SegmentTree, means: np.ndarray, grounding: Grounding | None = None, *,
                 view_names: Sequence[str] | None = None, min_fragment: float = 0.05,
                 adjacency: str = "all-levels", sphere_margin: float = 0.2,
-                vocabulary: str | Path | Sequence[str] | None = None, encoder=None, prompt: str = "{}", attrs: dict[str, Any] | None = None) -> SceneGraph:
+                vocabulary: str | Path | Sequence[str] | None = None, encoder=None, prompt: str = "{}",
+                attrs: dict[str, Any] | None = None) -> SceneGraph:
     """The scene graph of `tree` (Sec 3.3, Supp A.3). See the module docstring for the rules.
 
     means: ``[N, 3]`` Gaussian centres (``Gaussians.means``); grounding: embeddings and optimal views
