@@ -197,6 +197,8 @@ def build_graph(tree: SegmentTree, means: np.ndarray, grounding: Grounding | Non
     (nodes it did not embed have no embedding); view_names: image name per view, for `ViewRef.name`;
     vocabulary + encoder: zero-shot labels (the encoder must be the grounding's model).
     """
+    if not 0 <= sphere_margin <= 1:
+        raise ConfigError(f"sphere_margin must be in 0..1 (a share of the radius), got {sphere_margin}")
     means = np.asarray(means.detach().cpu().numpy() if hasattr(means, "detach") else means, np.float64)
     if means.ndim != 2 or means.shape[1] != 3 or len(means) != tree.n_gaussians:
         raise ConfigError(f"means must be [{tree.n_gaussians}, 3] (one per Gaussian of the tree), got {list(means.shape)}")
@@ -207,8 +209,6 @@ def build_graph(tree: SegmentTree, means: np.ndarray, grounding: Grounding | Non
     parent = np.array([-1 if x.parent == 0 else x.parent for x in nodes], np.int64)
     centroid, radius, bmin, bmax = node_geometry(means, [x.gaussians for x in nodes], min_fragment)
     parent_row = np.where(parent >= 0, parent - 1, -1)  # tree ids are rows + 1 here (root left out)
-    if not 0 <= sphere_margin <= 1:
-        raise ConfigError(f"sphere_margin must be in 0..1 (a share of the radius), got {sphere_margin}")
     adj = ids[adjacency_pairs(centroid, radius * (1 + sphere_margin), level, parent_row, adjacency)]
 
     if grounding is not None and len(grounding.node_ids) and not (
