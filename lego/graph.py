@@ -29,17 +29,15 @@ model id) from `lego.language.grounding`. Edges:
   ``sphere_margin=0`` is the paper's rule.
 
 Geometry (the paper says "bounding spheres" and nothing more): the sphere encloses the segment's
-*body* — its member Gaussians minus the small spatially separate fragments that feature clustering
-absorbs from other objects (a few dozen Gaussians of a bear's arm inside a mug segment). The body
-is the union of the connected components (a member linked to those of its 8 nearest closer than
-`LINK_FACTOR` = 2 times the segment's median nearest-neighbour spacing) that hold at least ``min_fragment`` (default
-0.05) of the members; centroid = mean of the body's means, radius = the largest distance of a body
-member to it (the enclosing sphere), bbox = min/max over the body. ``min_fragment=0`` encloses
-every member. Measured on the synthetic tabletop (``lego demo`` graph, then ``lego eval scene``),
-against the 0.95 distance quantile of all members used before: level-1 adjacency finds 17 of the 19
-ground-truth "on"/"next to" object pairs (0.95 quantile: 15; enclosing every member: 19, with 26
-false pairs instead of 2), the graph has 1,378 adjacency edges instead of 1,982, and CoR mIoU is
-0.641 -> 0.641 on seed 0 and 0.686 -> 0.732 on seed 1.
+*body* (`lego.segment.segment_body`: its member Gaussians minus the small spatially separate
+fragments, those holding less than ``min_fragment``, default 0.05, of the members); centroid = mean
+of the body's means, radius = the largest distance of a body member to it (the enclosing sphere),
+bbox = min/max over the body. ``min_fragment=0`` encloses every member. Measured on the synthetic
+tabletop (``lego demo`` graph, then ``lego eval scene``, before the tree's strays rejoined their
+siblings), against the 0.95 distance quantile of all members used before: level-1 adjacency finds
+17 of the 19 ground-truth "on"/"next to" object pairs (0.95 quantile: 15; enclosing every member:
+19, with 26 false pairs instead of 2), the graph has 1,378 adjacency edges instead of 1,982, and CoR
+mIoU is 0.641 -> 0.641 on seed 0 and 0.686 -> 0.732 on seed 1.
 
 Optional zero-shot labels: with a vocabulary, each embedded node gets the vocabulary entry of
 highest cosine with E_c as ``label`` and that cosine as ``score``.
@@ -54,37 +52,13 @@ import numpy as np
 
 from lego.errors import ConfigError, RunDirError
 from lego.language.grounding import Grounding
-from lego.segment import SegmentTree
+from lego.segment import SegmentTree, segment_body
 from lego_graph.model import NodeTable, SceneGraph
 
-__all__ = ["ADJACENCY_MODES", "LINK_FACTOR", "segment_body", "node_geometry", "adjacency_pairs", "load_vocabulary",
+__all__ = ["ADJACENCY_MODES", "node_geometry", "adjacency_pairs", "load_vocabulary",
            "label_nodes", "build_graph"]
 
 ADJACENCY_MODES = ("all-levels", "same-level")
-
-
-LINK_FACTOR = 2.0  # body connectivity: members closer than this times the median NN spacing link
-
-
-def segment_body(pts: np.ndarray, min_fragment: float) -> np.ndarray:
-    """``[n]`` bool: the members of a segment's body (module docstring) among its points ``[n, 3]``."""
-    from scipy.sparse import csr_matrix
-    from scipy.sparse.csgraph import connected_components
-    from scipy.spatial import cKDTree
-
-    n = len(pts)
-    if n <= 3 or min_fragment <= 0:
-        return np.ones(n, bool)
-    k = min(9, n)
-    dist, nb = cKDTree(pts).query(pts, k=k)  # [n, k]: each member and its 8 nearest
-    link = LINK_FACTOR * float(np.median(dist[:, 1]))
-    ok = (dist <= link * (1 + 1e-9) + 1e-12).reshape(-1)
-    rows = np.repeat(np.arange(n), k)
-    graph = csr_matrix((np.ones(int(ok.sum())), (rows[ok], nb.reshape(-1)[ok])), shape=(n, n))
-    _, label = connected_components(graph, directed=False)
-    size = np.bincount(label)
-    body = size[label] >= min_fragment * n
-    return body if body.any() else label == np.argmax(size)
 
 
 def node_geometry(means: np.ndarray, members: Sequence[np.ndarray], min_fragment: float = 0.05):

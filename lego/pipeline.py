@@ -230,7 +230,8 @@ def build_scene(
 
         feats = np.load(run.stage_dir("features") / "features.npy", allow_pickle=False)
         include = segmentable_gaussians(gaussians.opacities.numpy(), contributions(), min_opacity=options.min_opacity)
-        tree = build_tree(feats, max_level=n_levels, include=include, config=options.tree, quiet=quiet)
+        tree = build_tree(feats, max_level=n_levels, include=include, means=gaussians.means, config=options.tree,
+                          quiet=quiet)
         tree.save(folder / "tree.npz")
         return ["tree.npz", "tree.json"]
 

@@ -41,6 +41,19 @@ until level L. Where the paper is silent (choices measured by ``bench/bench_tree
   ``min_samples`` = 25 (HDBSCAN's density smoothing) keeps thin bridges of blended boundary
   Gaussians between touching objects from chaining them into one cluster: on the tabletop scene's
   trained features, level-1 3D mIoU 0.55 with 5, 0.80 with 25.
+- *Deviation* — **strays rejoin a sibling** (``stray_fragment`` = 0.05, with ``means``): after a
+  parent is split, each child's Gaussians outside its spatial body (`segment_body`: fragments of less
+  than 5 % of the child, far from the rest) move to the child of the nearest body Gaussian among the
+  siblings. Feature clustering knows nothing of space: Gaussians whose rendered features blend two
+  entities (seen at silhouettes, rarely the heaviest contributor) land in a cluster of another object
+  on the far side of the table, and there they enlarge the node (a box label's node held 34 label
+  Gaussians, 15 of the wall behind it and 25 strays from a flowerpot, a bear and a teapot: IoU 0.46
+  with the label). The paper clusters features only; ``stray_fragment=0`` (or no ``means``) is its
+  rule. Measured with ``lego demo --seed S`` (5,000 iterations) then ``lego eval scene``, off -> on:
+  mean 3D mIoU of levels 1-5 on tabletop seeds 0-5 0.620 / 0.628 / 0.615 / 0.564 / 0.558 / 0.648 ->
+  0.653 / 0.674 / 0.640 / 0.607 / 0.605 / 0.693 (every level up on every seed), room seed 0 0.372 ->
+  0.457; CoR mIoU 0.685 / 0.782 / 0.549 / 0.534 / 0.537 / 0.675 -> 0.735 / 0.787 / 0.550 / 0.549 /
+  0.576 / 0.727, room 0.222 -> 0.321. 0.1 on seed 0: 3D mIoU 0.656, CoR 0.726.
 - **Large parents**: HDBSCAN runs on a random sample of ``max_points`` Gaussians and the rest join
   the nearest cluster mean, so a million Gaussians finish in minutes.
 """
@@ -60,7 +73,8 @@ from lego.errors import ConfigError, RunDirError
 if TYPE_CHECKING:
     from lego.render.contributions import Contributions
 
-__all__ = ["SegmentNode", "SegmentTree", "TreeConfig", "build_tree", "segmentable_gaussians", "TREE_FILE"]
+__all__ = ["SegmentNode", "SegmentTree", "TreeConfig", "build_tree", "segmentable_gaussians", "segment_body",
+           "LINK_FACTOR", "TREE_FILE"]
 
 TREE_FILE = "segment_tree.npz"  # name of the tree in a run directory (with segment_tree.json beside it)
 
@@ -156,6 +170,7 @@ class TreeConfig:
     allow_single_cluster: bool = True
     max_points: int = 5_000  # parents larger than this cluster a random sample of this size (bench_tree)
     carry_unsplit: bool = True  # an unsplit node is tried again one level deeper (module docstring)
+    stray_fragment: float = 0.05  # with means: a child's fragments below this share rejoin a sibling (0 = off)
     seed: int = 0
 
     def validate(self) -> None:
@@ -167,6 +182,8 @@ class TreeConfig:
             raise ConfigError(f"TreeConfig.min_samples must be >= 1 or None, got {self.min_samples}")
         if self.cluster_selection_epsilon < 0:
             raise ConfigError(f"TreeConfig.cluster_selection_epsilon must be >= 0, got {self.cluster_selection_epsilon}")
+        if not 0.0 <= self.stray_fragment < 1.0:
+            raise ConfigError(f"TreeConfig.stray_fragment must be in [0, 1), got {self.stray_fragment}")
         if self.max_points < 2 * self.min_cluster_size:
             raise ConfigError(f"TreeConfig.max_points must be >= 2 * min_cluster_size, got {self.max_points}")
 
@@ -197,6 +214,34 @@ def segmentable_gaussians(
             raise ConfigError(f"contributions name Gaussian {top.max()} but the scene has {N}")
         shown += np.bincount(top, minlength=N)
     return (shown >= min_pixels) & (opacities >= min_opacity)
+
+
+LINK_FACTOR = 2.0  # body connectivity: members closer than this times the median NN spacing link
+
+
+def segment_body(pts: np.ndarray, min_fragment: float) -> np.ndarray:
+    """``[n]`` bool: the members of a segment's *body* among its points ``[n, 3]``: the union of the
+    spatially connected components that hold at least `min_fragment` of the points (all points when
+    it is 0). A point links to those of its 8 nearest closer than `LINK_FACTOR` times the segment's
+    median nearest-neighbour spacing. What is left out are the small separate fragments that feature
+    clustering absorbs from other objects (a few dozen Gaussians of a bear's arm in a mug segment)."""
+    from scipy.sparse import csr_matrix
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+
+    n = len(pts)
+    if n <= 3 or min_fragment <= 0:
+        return np.ones(n, bool)
+    k = min(9, n)
+    dist, nb = cKDTree(pts).query(pts, k=k)  # [n, k]: each member and its 8 nearest
+    link = LINK_FACTOR * float(np.median(dist[:, 1]))
+    ok = (dist <= link * (1 + 1e-9) + 1e-12).reshape(-1)
+    rows = np.repeat(np.arange(n), k)
+    graph = csr_matrix((np.ones(int(ok.sum())), (rows[ok], nb.reshape(-1)[ok])), shape=(n, n))
+    _, label = connected_components(graph, directed=False)
+    size = np.bincount(label)
+    body = size[label] >= min_fragment * n
+    return body if body.any() else label == np.argmax(size)
 
 
 def _normalised(x: np.ndarray) -> np.ndarray:
@@ -234,16 +279,35 @@ def _split(x: np.ndarray, config: TreeConfig, rng: np.random.Generator) -> np.nd
     return rank[labels]
 
 
+def _rejoin_strays(labels: np.ndarray, points: np.ndarray, min_fragment: float) -> np.ndarray:
+    """``[n]`` labels with each cluster's strays (members outside its `segment_body`) moved to the
+    cluster of their nearest body member among the siblings. labels ``[n]``; points ``[n, 3]``."""
+    from scipy.spatial import cKDTree
+
+    body = np.zeros(labels.shape[0], dtype=bool)
+    for c in range(int(labels.max()) + 1):
+        idx = np.flatnonzero(labels == c)
+        body[idx] = segment_body(points[idx], min_fragment)
+    if body.all() or not body.any():
+        return labels
+    _, nearest = cKDTree(points[body]).query(points[~body], k=1)
+    out = labels.copy()
+    out[~body] = labels[body][nearest]
+    return out
+
+
 def build_tree(
     features,  # [N, L, d] identity features (numpy array or torch tensor)
     *,
     max_level: int | None = None,  # deepest level to build (the levels in use); default L
     include: np.ndarray | None = None,  # [N] bool Gaussians that enter clustering; default all
+    means: np.ndarray | None = None,  # [N, 3] Gaussian centres: strays rejoin a sibling (module docstring)
     config: TreeConfig | None = None,
     quiet: bool = False,
 ) -> SegmentTree:
     """Top-down recursive HDBSCAN (Sec 3.2): root = all Gaussians (level 0); the children of each
-    level-(k-1) node are the clusters of its Gaussians on normalised f_k, until `max_level`.
+    level-(k-1) node are the clusters of its Gaussians on normalised f_k, until `max_level`; with
+    `means`, each split's spatial strays rejoin a sibling (module docstring).
 
     Nodes are numbered breadth first (all level-k nodes before level k+1), children largest first.
     """
@@ -263,6 +327,10 @@ def build_tree(
     include = np.asarray(include, dtype=bool)
     if include.shape != (N,):
         raise ConfigError(f"include must be [{N}] bool, got shape {include.shape}")
+    if means is not None:
+        means = np.asarray(means.detach().cpu().numpy() if hasattr(means, "detach") else means, dtype=np.float64)
+        if means.shape != (N, 3):
+            raise ConfigError(f"means must be [{N}, 3] (one centre per Gaussian), got shape {means.shape}")
 
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
@@ -281,6 +349,8 @@ def build_tree(
             following = []
             for parent, members in frontier:
                 labels = _split(_normalised(features[members, level - 1]), config, rng) if members.size else None
+                if labels is not None and means is not None and config.stray_fragment > 0:
+                    labels = _rejoin_strays(labels, means[members], config.stray_fragment)
                 if labels is not None:
                     for c in range(int(labels.max()) + 1):
                         child = members[labels == c]

@@ -6,10 +6,9 @@ import numpy as np
 import pytest
 
 from lego.errors import ConfigError
-from lego.graph import (adjacency_pairs, build_graph, label_nodes, load_vocabulary, node_geometry,
-                        segment_body)
+from lego.graph import adjacency_pairs, build_graph, label_nodes, load_vocabulary, node_geometry
 from lego.language.grounding import Grounding, ViewChoice, ViewScores
-from lego.segment import SegmentNode, SegmentTree
+from lego.segment import SegmentNode, SegmentTree, segment_body
 
 # rows: 0 A, 1 B, 2 C, 7 D at level 1; 3 A1, 4 A2 (under A), 5 B1 (under B) at level 2; 6 A2a (under A2) at level 3
 CENTROID = np.array([[0, 0, 0], [2.5, 0, 0], [10, 0, 0], [-1, 0, 0], [1.2, 0, 0], [2, 0, 0], [1.2, 0, 0], [10, 0, 1.5]], float)

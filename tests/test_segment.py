@@ -86,6 +86,29 @@ def test_noise_joins_its_nearest_cluster():
     assert _same_partition(labels[: len(f)], obj)
 
 
+def test_spatial_strays_rejoin_the_sibling_they_lie_in():
+    rng = np.random.default_rng(10)
+    f, obj, _ = hierarchical_features(rng)
+    means = np.array([[0.0, 0, 0], [5, 0, 0], [10, 0, 0]])[obj] + rng.uniform(-1, 1, size=(len(obj), 3))
+    # 5 points (4 %) with object 0's features lie inside object 1 (feature blends at a silhouette)
+    stray = np.flatnonzero(obj == 0)[:5]
+    means[stray] = [5.0, 0, 0] + rng.uniform(-0.5, 0.5, size=(5, 3))
+    by_features = build_tree(f, max_level=1, quiet=True).labels(1)
+    assert _same_partition(by_features, obj)  # features alone keep them with object 0
+    tree = build_tree(f, max_level=1, means=means, quiet=True)
+    _check_nested(tree, np.ones(len(obj), bool))
+    labels = tree.labels(1)
+    moved = obj.copy()
+    moved[stray] = 1
+    assert _same_partition(labels, moved)
+    off = build_tree(f, max_level=1, means=means, config=TreeConfig(stray_fragment=0.0), quiet=True)
+    assert np.array_equal(off.labels(1), by_features)
+    with pytest.raises(ConfigError, match="means must be"):
+        build_tree(f, means=means[:10], quiet=True)
+    with pytest.raises(ConfigError, match="stray_fragment"):
+        build_tree(f, means=means, config=TreeConfig(stray_fragment=1.0), quiet=True)
+
+
 def test_excluded_gaussians_stay_in_the_root_only():
     f, obj, part = hierarchical_features(np.random.default_rng(3))
     include = np.ones(len(obj), bool)

@@ -4,7 +4,7 @@ end-to-end run that produces a tree from a `lego synth` scene, and the loss abla
 The run, reusing every stage as the pipeline does: scene -> top-K contributions -> levels
 (`lego.levels.assign_levels`) -> per-view dense-indicator supervision
 (`lego.indicator.ViewSupervision.build`) -> identity features (`lego.features.train_features`) ->
-tree (`lego.segment.build_tree` on `segmentable_gaussians`).
+tree (`lego.segment.build_tree` on `segmentable_gaussians`, with the Gaussian means).
 
 Metrics (the ground truth uses the same deepest-ancestor rule as `SegmentTree.labels`, so at every
 depth both sides are partitions):
@@ -206,7 +206,8 @@ def run_segmentation(inputs: SegmentInputs, feature_config=None, tree_config=Non
                            feature_config, run_dir=run_dir, quiet=quiet)
     t1 = time.perf_counter()
     include = segmentable_gaussians(gaussians.opacities.numpy(), inputs.contributions)
-    tree = build_tree(state.features, max_level=inputs.n_levels, include=include, config=tree_config, quiet=quiet)
+    tree = build_tree(state.features, max_level=inputs.n_levels, include=include, means=gaussians.means,
+                      config=tree_config, quiet=quiet)
     t2 = time.perf_counter()
     if run_dir is not None:
         tree.save(Path(run_dir) / TREE_FILE)
