@@ -21,14 +21,21 @@ until level L. Where the paper is silent (choices measured by ``bench/bench_tree
   children of a node partition it and every level is a partition of the clustered Gaussians (which
   the graph stage and the per-level metrics want). HDBSCAN labels boundary Gaussians, whose rendered
   features blend two entities, as noise more often than a segment would lose them.
-- **A node that does not split** (fewer than two clusters, or too small to hold two) at level k
-  gets a single copy child (same Gaussians) at level k, so that it is tried again on f_{k+1}:
-  the level stage grades levels per local region, so an object whose parts are graded at level 3
-  shows no split on f_2 but a clean one on f_3. Copy chains that never reach a split are removed at
-  the end, so a node that splits at no deeper level is a leaf, and `SegmentTree.labels` reports it
-  at every deeper level. ``carry_unsplit=False`` is the literal "until no split": the first level
-  without a split ends the branch (measured on tabletop features after 3,000 iterations, 3D mIoU
-  of levels 1-5: 0.80 0.35 0.31 0.24 0.15 literal, 0.80 0.35 0.36 0.34 0.23 with the copies).
+- **A node that does not split** (fewer than two clusters, or too small to hold two) on f_k is
+  tried again on f_{k+1}, f_{k+2}, ... (a temporary copy of it stands at level k meanwhile): the
+  level stage grades levels per local region, so an object whose parts are graded at level 3 shows
+  no split on f_2 but a clean one on f_3. The clusters of the first split found are its children,
+  one level below it: node levels are depths in the tree (*deviation*: a level-k node may come from
+  f_{k+1} or deeper). A node that splits at no deeper level is a leaf, and `SegmentTree.labels`
+  reports it at every deeper level. ``carry_unsplit=False`` is the literal "until no split": the
+  first level without a split ends the branch (measured on tabletop features after 3,000
+  iterations, 3D mIoU of levels 1-5: 0.80 0.35 0.31 0.24 0.15 literal, 0.80 0.35 0.36 0.34 0.23
+  with the copies kept as nodes). Removing the copies afterwards (children one level up), measured
+  with ``lego demo --seed S`` then ``lego eval scene`` (strays rejoined in both): mean 3D mIoU of
+  levels 1-5 on tabletop seeds 0-5 0.653 / 0.674 / 0.640 / 0.607 / 0.605 / 0.693 -> 0.659 / 0.690 /
+  0.650 / 0.627 / 0.624 / 0.710 (level 2: 0.689 / 0.632 / 0.659 / 0.541 / 0.636 / 0.680 -> 0.718 /
+  0.691 / 0.690 / 0.640 / 0.687 / 0.763), room seed 0 0.457 -> 0.469; CoR mIoU unchanged (within
+  0.003) on all seven, and the graph loses its duplicate nodes (seed 0: 113 -> 105 nodes).
 - **Minimum cluster size** is relative to the parent (``min_cluster_fraction`` of the clustered
   points) with an absolute floor (``min_cluster_size``); ``allow_single_cluster`` lets HDBSCAN answer
   "one cluster" for a node without parts instead of cutting a blob into density fragments, and
@@ -169,7 +176,7 @@ class TreeConfig:
     cluster_selection_epsilon: float = 0.1  # merge clusters closer than this on the unit sphere
     allow_single_cluster: bool = True
     max_points: int = 5_000  # parents larger than this cluster a random sample of this size (bench_tree)
-    carry_unsplit: bool = True  # an unsplit node is tried again one level deeper (module docstring)
+    carry_unsplit: bool = True  # an unsplit node is tried again on deeper levels (module docstring)
     stray_fragment: float = 0.05  # with means: a child's fragments below this share rejoin a sibling (0 = off)
     seed: int = 0
 
@@ -362,18 +369,24 @@ def build_tree(
                     following.append((len(nodes) - 1, members))
                 progress.advance(task)
             frontier = following
-    return SegmentTree(_drop_barren_copies(nodes, copies), N)
+    return SegmentTree(_collapse_copies(nodes, copies), N)
 
 
-def _drop_barren_copies(nodes: list[SegmentNode], copies: set[int]) -> list[SegmentNode]:
-    """Remove the copy children below which no node splits, renumbering the rest (order kept)."""
-    n_children = np.zeros(len(nodes), dtype=np.int64)
-    for node in nodes[1:]:
-        n_children[node.parent] += 1
-    split_below = n_children >= 2  # the node itself, or a descendant, splits
-    for node in reversed(nodes[1:]):
-        split_below[node.parent] |= split_below[node.id]
-    keep = [n.id not in copies or bool(split_below[n.id]) for n in nodes]
-    new_id = np.cumsum(keep) - 1
-    return [SegmentNode(int(new_id[n.id]), n.level, None if n.parent is None else int(new_id[n.parent]), n.gaussians)
-            for n in nodes if keep[n.id]]
+def _collapse_copies(nodes: list[SegmentNode], copies: set[int]) -> list[SegmentNode]:
+    """Remove every copy node: its children hang from the nearest ancestor that is not a copy, and
+    each node's level becomes its depth in what is left (numbered breadth first again)."""
+    parent = {n.id: n.parent for n in nodes}
+    level = {0: 0}
+    kept_parent = {}
+    for n in nodes[1:]:  # parents come before children
+        if n.id in copies:
+            continue
+        p = n.parent
+        while p in copies:
+            p = parent[p]
+        kept_parent[n.id] = p
+        level[n.id] = level[p] + 1
+    order = [0] + sorted(kept_parent, key=lambda i: (level[i], i))
+    new_id = {old: new for new, old in enumerate(order)}
+    return [SegmentNode(new_id[i], level[i], None if i == 0 else new_id[kept_parent[i]], nodes[i].gaussians)
+            for i in order]

@@ -4,8 +4,7 @@ A segment render of level k composites each Gaussian's node colour (its node at 
 `SegmentTree.labels`) with the view's top-K weights (`gather_features`, the same linear rendering
 the features use), over a white background; Gaussians left in the root (not clustered) are dark
 grey. Colours are a fixed function of the node id (golden-ratio hues), so a node keeps its colour in
-every view and every picture of the same tree; a single child with its parent's Gaussians (a node
-carried one level down unsplit, see `lego.segment`) keeps its parent's colour.
+every view and every picture of the same tree.
 """
 
 from __future__ import annotations
@@ -16,7 +15,7 @@ from typing import Sequence
 
 import numpy as np
 
-__all__ = ["node_colors", "tree_colors", "render_segments", "segment_grid", "save_segment_renders"]
+__all__ = ["node_colors", "render_segments", "segment_grid", "save_segment_renders"]
 
 _ROOT_COLOR = (0.25, 0.25, 0.25)
 
@@ -33,15 +32,6 @@ def node_colors(n_nodes: int) -> np.ndarray:
     return colors
 
 
-def tree_colors(tree) -> np.ndarray:
-    """``[len(tree), 3]``: `node_colors`, except that an unsplit copy takes its parent's colour."""
-    colors = node_colors(len(tree))
-    for node in tree.nodes[1:]:
-        if node.parent and len(node.gaussians) == len(tree.nodes[node.parent].gaussians):
-            colors[node.id] = colors[node.parent]
-    return colors
-
-
 def render_segments(tree, contributions, level: int) -> np.ndarray:
     """``[H, W, 3]`` float32: the level-`level` segments of `tree` rendered in one view."""
     import torch
@@ -50,7 +40,7 @@ def render_segments(tree, contributions, level: int) -> np.ndarray:
 
     H, W = contributions.shape
     K = contributions.top_k
-    per_gaussian = torch.from_numpy(tree_colors(tree)[tree.labels(level)])  # [N, 3]
+    per_gaussian = torch.from_numpy(node_colors(len(tree))[tree.labels(level)])  # [N, 3]
     ids = contributions.ids.reshape(H * W, K)
     weights = contributions.weights.reshape(H * W, K)
     rgb = gather_features(per_gaussian, ids, weights)  # [H*W, 3]

@@ -190,9 +190,10 @@ def test_an_unsplit_node_is_tried_again_one_level_deeper():
     f = np.stack([f[:, 0], f[:, 0] + 0.01 * rng.normal(size=f[:, 0].shape), f[:, 1]], axis=1).astype(np.float32)
     tree = build_tree(f, quiet=True)
     _check_nested(tree, np.ones(len(obj), bool))
-    assert len(tree.at_level(2)) == 3  # one copy child per object ...
-    for node in tree.at_level(2):
-        assert np.array_equal(node.gaussians, tree.nodes[node.parent].gaussians)
-    assert _same_partition(tree.labels(3), part)  # ... which splits into the parts at level 3
+    # the parts, found on f_3, are the objects' children: one level below them, no copy between
+    assert tree.depth == 2 and len(tree.at_level(2)) == 7 and _same_partition(tree.labels(2), part)
+    assert all(tree.nodes[n.parent].level == 1 for n in tree.at_level(2))
+    assert all(n.id == i for i, n in enumerate(tree.nodes))
+    assert [n.level for n in tree.nodes] == sorted(n.level for n in tree.nodes)  # breadth first
     literal = build_tree(f, config=TreeConfig(carry_unsplit=False), quiet=True)
     assert literal.depth == 1 and _same_partition(literal.labels(3), obj)

@@ -14,7 +14,7 @@ from lego.eval.segments import match_clusters, render_labels, score_tree
 from lego.render.contributions import Contributions
 from lego.segment import SegmentNode, SegmentTree
 from lego.synthetic.groundtruth import GroundTruth, GTNode
-from lego.viz import node_colors, render_segments, save_segment_renders, tree_colors
+from lego.viz import node_colors, render_segments, save_segment_renders
 
 
 def _truth() -> GroundTruth:
@@ -92,13 +92,6 @@ def test_segment_renders(tmp_path):
 
     with Image.open(path) as im:
         assert im.size[0] == 3 * (6 + 2) * 2 and im.size[1] > 2 * (1 + 2) * 2
-
-
-def test_an_unsplit_copy_keeps_its_parents_colour():
-    tree = _tree(True)
-    tree = SegmentTree(tree.nodes + [SegmentNode(5, 2, 2, np.array([4, 5]))], 6)  # B carried to level 2
-    colors = tree_colors(tree)
-    assert np.array_equal(colors[5], colors[2]) and not np.array_equal(colors[3], colors[1])
 
 
 @pytest.mark.slow
