@@ -25,8 +25,8 @@ _FLAT_PHRASES = ("handle", "petal", "mug")
 # Feature iterations of the demo (the pipeline's default is the paper's 10,000). Measured on tabletop
 # seed 0, 2 cores (`lego build --iterations N` then `lego eval scene`): 5,000 iterations train in
 # 160 s and score as 10,000 do (mean per-level 3D mIoU 0.624 vs 0.629; CoR mIoU 0.67 vs 0.58, flat
-# 0.46 vs 0.46); 5,000 keep `lego demo` under 5 minutes (3 min 16 s measured; with 10,000 it would
-# take about 5.7).
+# 0.46 vs 0.46); 5,000 keep `lego demo` under 5 minutes (3 min 11 s measured on 13 Dec 2026; with
+# 10,000 it would take about 5.5).
 DEMO_ITERATIONS = 5_000
 
 

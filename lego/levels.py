@@ -79,7 +79,12 @@ Deviations (defaults; all off in `LevelParams.paper`), each measured:
 Tried and not kept: widening m_i's histogram region to the neighbourhoods of its whole mutual group
 (so two views of a part see the same peaks). Before the tie rule above it raised room view
 consistency 0.889 -> 0.920 but cut the default scene's level-2 3D mIoU 0.656 -> 0.470; with the
-tie rule it adds nothing (room 0.930 -> 0.929, tabletop 0.949 -> 0.936, level AMI lower).
+tie rule it adds nothing (room 0.930 -> 0.929, tabletop 0.949 -> 0.936, level AMI lower). Nor
+kept: the consensus level over connected components of the mutual graph (threshold 0.6) instead of
+each mask's own mutual group. View consistency goes up (tabletop 0 0.949 -> 0.973, room 0 0.930 ->
+0.951) because chains of mutual pairs link parts to their wholes and give them one level: level AMI
+0.132 -> 0.092, and downstream (``lego demo`` then ``lego eval scene``, seed 0) mean 3D mIoU 0.659
+-> 0.549, CoR mIoU 0.735 -> 0.601.
 
 Two baselines on the same masks, for measurement (`lego.eval.levels`): `granularity_levels`
 (level = SAM's tag + 1, as LangSplat / THGS) and `scale_levels` with `global_scale_thresholds`
