@@ -22,20 +22,21 @@ until level L. Where the paper is silent (choices measured by ``bench/bench_tree
   the graph stage and the per-level metrics want). HDBSCAN labels boundary Gaussians, whose rendered
   features blend two entities, as noise more often than a segment would lose them.
 - **A node that does not split** (fewer than two clusters, or too small to hold two) on f_k is
-  tried again on f_{k+1}, f_{k+2}, ... (a temporary copy of it stands at level k meanwhile): the
-  level stage grades levels per local region, so an object whose parts are graded at level 3 shows
-  no split on f_2 but a clean one on f_3. The clusters of the first split found are its children,
-  one level below it: node levels are depths in the tree (*deviation*: a level-k node may come from
-  f_{k+1} or deeper). A node that splits at no deeper level is a leaf, and `SegmentTree.labels`
-  reports it at every deeper level. ``carry_unsplit=False`` is the literal "until no split": the
-  first level without a split ends the branch (measured on tabletop features after 3,000
-  iterations, 3D mIoU of levels 1-5: 0.80 0.35 0.31 0.24 0.15 literal, 0.80 0.35 0.36 0.34 0.23
-  with the copies kept as nodes). Removing the copies afterwards (children one level up), measured
-  with ``lego demo --seed S`` then ``lego eval scene`` (strays rejoined in both): mean 3D mIoU of
-  levels 1-5 on tabletop seeds 0-5 0.653 / 0.674 / 0.640 / 0.607 / 0.605 / 0.693 -> 0.659 / 0.690 /
-  0.650 / 0.627 / 0.624 / 0.710 (level 2: 0.689 / 0.632 / 0.659 / 0.541 / 0.636 / 0.680 -> 0.718 /
-  0.691 / 0.690 / 0.640 / 0.687 / 0.763), room seed 0 0.457 -> 0.469; CoR mIoU unchanged (within
-  0.003) on all seven, and the graph loses its duplicate nodes (seed 0: 113 -> 105 nodes).
+  tried again on f_{k+1}, f_{k+2}, ...: the level stage grades levels per local region, so an
+  object whose parts are graded at level 3 shows no split on f_2 but a clean one on f_3. The
+  clusters of the first split found are its children, one level below it: node levels are depths
+  in the tree (*deviation*: a level-k node may come from f_{k+1} or deeper). A node that splits at
+  no deeper level is a leaf, and `SegmentTree.labels` reports it at every deeper level.
+  ``carry_unsplit=False`` is the literal "until no split": the first level without a split ends
+  the branch (measured on tabletop features after 3,000 iterations, 3D mIoU of levels 1-5: 0.80
+  0.35 0.31 0.24 0.15 literal, 0.80 0.35 0.36 0.34 0.23 with a copy of the node kept at each level
+  it does not split). Without those copies (children one level below their parent, as now),
+  measured with ``lego demo --seed S`` then ``lego eval scene`` (strays rejoined in both): mean 3D
+  mIoU of levels 1-5 on tabletop seeds 0-5 0.653 / 0.674 / 0.640 / 0.607 / 0.605 / 0.693 -> 0.659
+  / 0.690 / 0.650 / 0.627 / 0.624 / 0.710 (level 2: 0.689 / 0.632 / 0.659 / 0.541 / 0.636 / 0.680
+  -> 0.718 / 0.691 / 0.690 / 0.640 / 0.687 / 0.763), room seed 0 0.457 -> 0.469; CoR mIoU
+  unchanged (within 0.003) on all seven, and the graph loses its duplicate nodes (seed 0: 113 ->
+  105 nodes).
 - **Minimum cluster size** is relative to the parent (``min_cluster_fraction`` of the clustered
   points) with an absolute floor (``min_cluster_size``); ``allow_single_cluster`` lets HDBSCAN answer
   "one cluster" for a node without parts instead of cutting a blob into density fragments, and
@@ -313,8 +314,9 @@ def build_tree(
     quiet: bool = False,
 ) -> SegmentTree:
     """Top-down recursive HDBSCAN (Sec 3.2): root = all Gaussians (level 0); the children of each
-    level-(k-1) node are the clusters of its Gaussians on normalised f_k, until `max_level`; with
-    `means`, each split's spatial strays rejoin a sibling (module docstring).
+    level-(k-1) node are the clusters of its Gaussians on normalised f_k (or on the first deeper
+    level that splits it), until `max_level`; with `means`, each split's spatial strays rejoin a
+    sibling (module docstring).
 
     Nodes are numbered breadth first (all level-k nodes before level k+1), children largest first.
     """
@@ -344,8 +346,7 @@ def build_tree(
 
     rng = np.random.default_rng(config.seed)
     nodes = [SegmentNode(0, 0, None, np.arange(N, dtype=np.int64))]
-    copies = set()  # ids of single copy children (carry_unsplit)
-    frontier = [(0, np.flatnonzero(include).astype(np.int64))]
+    frontier = [(0, np.flatnonzero(include).astype(np.int64))]  # (node to split, its clustered Gaussians)
     progress = Progress(TextColumn("tree level {task.fields[level]}"), BarColumn(), MofNCompleteColumn(),
                         console=Console(stderr=True), disable=quiet)
     with progress:
@@ -354,39 +355,26 @@ def build_tree(
                 break
             task = progress.add_task("tree", total=len(frontier), level=level)
             following = []
-            for parent, members in frontier:
+            for node, members in frontier:
                 labels = _split(_normalised(features[members, level - 1]), config, rng) if members.size else None
                 if labels is not None and means is not None and config.stray_fragment > 0:
                     labels = _rejoin_strays(labels, means[members], config.stray_fragment)
                 if labels is not None:
                     for c in range(int(labels.max()) + 1):
                         child = members[labels == c]
-                        nodes.append(SegmentNode(len(nodes), level, parent, child))
+                        nodes.append(SegmentNode(len(nodes), nodes[node].level + 1, node, child))
                         following.append((len(nodes) - 1, child))
                 elif config.carry_unsplit and members.size and level < max_level:
-                    nodes.append(SegmentNode(len(nodes), level, parent, members))
-                    copies.add(len(nodes) - 1)
-                    following.append((len(nodes) - 1, members))
+                    following.append((node, members))  # tried again on f_{level+1}
                 progress.advance(task)
             frontier = following
-    return SegmentTree(_collapse_copies(nodes, copies), N)
+    return SegmentTree(_breadth_first(nodes), N)
 
 
-def _collapse_copies(nodes: list[SegmentNode], copies: set[int]) -> list[SegmentNode]:
-    """Remove every copy node: its children hang from the nearest ancestor that is not a copy, and
-    each node's level becomes its depth in what is left (numbered breadth first again)."""
-    parent = {n.id: n.parent for n in nodes}
-    level = {0: 0}
-    kept_parent = {}
-    for n in nodes[1:]:  # parents come before children
-        if n.id in copies:
-            continue
-        p = n.parent
-        while p in copies:
-            p = parent[p]
-        kept_parent[n.id] = p
-        level[n.id] = level[p] + 1
-    order = [0] + sorted(kept_parent, key=lambda i: (level[i], i))
+def _breadth_first(nodes: list[SegmentNode]) -> list[SegmentNode]:
+    """The nodes renumbered by (level, creation order): a node split on a deeper feature level than
+    its own level + 1 is created after nodes of deeper levels."""
+    order = sorted(range(len(nodes)), key=lambda i: (nodes[i].level, i))
     new_id = {old: new for new, old in enumerate(order)}
-    return [SegmentNode(new_id[i], level[i], None if i == 0 else new_id[kept_parent[i]], nodes[i].gaussians)
-            for i in order]
+    return [SegmentNode(new_id[i], nodes[i].level, None if nodes[i].parent is None else new_id[nodes[i].parent],
+                        nodes[i].gaussians) for i in order]
