@@ -26,7 +26,10 @@ model id) from `lego.language.grounding`. Edges:
   0.400 / 0.468 with no margin, 0.693 / 0.782 / 0.447 / 0.534 with 0.1, **0.685 / 0.782 / 0.549 /
   0.534** with 0.2, 0.665 / 0.782 / 0.549 / 0.534 with 0.3. Room seed 0, both deviations against
   neither: CoR 0.182 -> 0.222, flat 0.204 -> 0.215.
-  ``sphere_margin=0`` is the paper's rule.
+  ``sphere_margin=0`` is the paper's rule. Tried and not kept: also requiring the two bodies to come
+  within 1.5 x the smaller radius (closest member Gaussians). It drops "the mug on the box" as
+  adjacent to the table, but "next to" pairs stand as far apart (gaps 0.06-0.18 against 0.13-0.17
+  over seeds 0-5), so it loses them too: CoR 0.685 -> 0.662 on seed 0.
 
 Geometry (the paper says "bounding spheres" and nothing more): the sphere encloses the segment's
 *body* (`lego.segment.segment_body`: its member Gaussians minus the small spatially separate

@@ -84,7 +84,10 @@ kept: the consensus level over connected components of the mutual graph (thresho
 each mask's own mutual group. View consistency goes up (tabletop 0 0.949 -> 0.973, room 0 0.930 ->
 0.951) because chains of mutual pairs link parts to their wholes and give them one level: level AMI
 0.132 -> 0.092, and downstream (``lego demo`` then ``lego eval scene``, seed 0) mean 3D mIoU 0.659
--> 0.549, CoR mIoU 0.735 -> 0.601.
+-> 0.549, CoR mIoU 0.735 -> 0.601. Nor a within-view nesting order (a mask inside another mask of
+its view, at least 90 % of its pixels, gets a finer level than it): level AMI 0.132 -> 0.340 on
+tabletop 0, but view consistency 0.949 -> 0.746 (0.886 with the consensus step run again), since
+whether a view also holds the container decides the level.
 
 Two baselines on the same masks, for measurement (`lego.eval.levels`): `granularity_levels`
 (level = SAM's tag + 1, as LangSplat / THGS) and `scale_levels` with `global_scale_thresholds`
