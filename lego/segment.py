@@ -62,8 +62,8 @@ until level L. Where the paper is silent (choices measured by ``bench/bench_tree
   0.653 / 0.674 / 0.640 / 0.607 / 0.605 / 0.693 (every level up on every seed), room seed 0 0.372 ->
   0.457; CoR mIoU 0.685 / 0.782 / 0.549 / 0.534 / 0.537 / 0.675 -> 0.735 / 0.787 / 0.550 / 0.549 /
   0.576 / 0.727, room 0.222 -> 0.321. 0.1 on seed 0: 3D mIoU 0.656, CoR 0.726. The rule also moves
-  some Gaussians it should not (seed 0: 85 of the box's wall Gaussians, a sparse strip at the foot of
-  a wall, join the table); moving only strays farther than 4 median spacings from their own body
+  some Gaussians it should not (seed 0: 85 wall and 13 flap Gaussians of the box, in sparse strips
+  that touch the table and the mug on the box, join those); moving only strays farther than 4 median spacings from their own body
   keeps them but gives back more elsewhere (seed 0: 3D mIoU 0.659 -> 0.656, CoR 0.735 -> 0.699).
 - **Large parents**: HDBSCAN runs on a random sample of ``max_points`` Gaussians and the rest join
   the nearest cluster mean, so a million Gaussians finish in minutes.
