@@ -50,21 +50,24 @@ until level L. Where the paper is silent (choices measured by ``bench/bench_tree
   Gaussians between touching objects from chaining them into one cluster: on the tabletop scene's
   trained features, level-1 3D mIoU 0.55 with 5, 0.80 with 25.
 - *Deviation* — **strays rejoin a sibling** (``stray_fragment`` = 0.05, with ``means``): after a
-  parent is split, each child's Gaussians outside its spatial body (`segment_body`: fragments of less
-  than 5 % of the child, far from the rest) move to the child of the nearest body Gaussian among the
-  siblings. Feature clustering knows nothing of space: Gaussians whose rendered features blend two
-  entities (seen at silhouettes, rarely the heaviest contributor) land in a cluster of another object
-  on the far side of the table, and there they enlarge the node (a box label's node held 34 label
-  Gaussians, 15 of the wall behind it and 25 strays from a flowerpot, a bear and a teapot: IoU 0.46
-  with the label). The paper clusters features only; ``stray_fragment=0`` (or no ``means``) is its
-  rule. Measured with ``lego demo --seed S`` (5,000 iterations) then ``lego eval scene``, off -> on:
-  mean 3D mIoU of levels 1-5 on tabletop seeds 0-5 0.620 / 0.628 / 0.615 / 0.564 / 0.558 / 0.648 ->
-  0.653 / 0.674 / 0.640 / 0.607 / 0.605 / 0.693 (every level up on every seed), room seed 0 0.372 ->
-  0.457; CoR mIoU 0.685 / 0.782 / 0.549 / 0.534 / 0.537 / 0.675 -> 0.735 / 0.787 / 0.550 / 0.549 /
-  0.576 / 0.727, room 0.222 -> 0.321. 0.1 on seed 0: 3D mIoU 0.656, CoR 0.726. The rule also moves
-  some Gaussians it should not (seed 0: 85 wall and 13 flap Gaussians of the box, in sparse strips
-  that touch the table and the mug on the box, join those); moving only strays farther than 4 median spacings from their own body
-  keeps them but gives back more elsewhere (seed 0: 3D mIoU 0.659 -> 0.656, CoR 0.735 -> 0.699).
+  parent is split, each child's Gaussians outside its spatial body (`segment_body`: fragments of
+  less than 5 % of the child, far from the rest) move to the child of the nearest body Gaussian
+  among the siblings. Feature clustering knows nothing of space: Gaussians whose rendered features
+  blend two entities (seen at silhouettes, rarely the heaviest contributor) land in a cluster of
+  another object on the far side of the table, and there they enlarge the node (a box label's node
+  held 34 label Gaussians, 15 of the wall behind it and 25 strays from a flowerpot, a bear and a
+  teapot: IoU 0.46 with the label). The paper clusters features only; ``stray_fragment=0`` (or no
+  ``means``) is its rule. Measured with ``lego demo --seed S`` (5,000 iterations) then ``lego eval
+  scene``, off -> on: mean 3D mIoU of levels 1-5 on tabletop seeds 0-5 0.620 / 0.628 / 0.615 / 0.564
+  / 0.558 / 0.648 -> 0.653 / 0.674 / 0.640 / 0.607 / 0.605 / 0.693 (every level up on every seed),
+  room seed 0 0.372 -> 0.457; CoR mIoU 0.685 / 0.782 / 0.549 / 0.534 / 0.537 / 0.675 -> 0.735 /
+  0.787 / 0.550 / 0.549 / 0.576 / 0.727, room 0.222 -> 0.321. The share is not critical: with the
+  final tree rules, seeds 0 / 1 / 2 score 3D mIoU 0.659 / 0.685 / 0.657 with 0.03, 0.659 / 0.690 /
+  0.650 with 0.05 and 0.663 / 0.684 / 0.654 with 0.1 (CoR 0.736 / 0.776 / 0.554, 0.735 / 0.787 /
+  0.550, 0.726 / 0.741 / 0.551). The rule also moves some Gaussians it should not (seed 0: 85 wall
+  and 13 flap Gaussians of the box, in sparse strips that touch the table and the mug on the box,
+  join those); moving only strays farther than 4 median spacings from their own body keeps them but
+  gives back more elsewhere (seed 0: 3D mIoU 0.659 -> 0.656, CoR 0.735 -> 0.699).
 - **Large parents**: HDBSCAN runs on a random sample of ``max_points`` Gaussians and the rest join
   the nearest cluster mean, so a million Gaussians finish in minutes.
 """
