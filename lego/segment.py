@@ -37,8 +37,18 @@ until level L. Where the paper is silent (choices measured by ``bench/bench_tree
   -> 0.718 / 0.691 / 0.690 / 0.640 / 0.687 / 0.763), room seed 0 0.457 -> 0.469; CoR mIoU
   unchanged (within 0.003) on all seven, and the graph loses its duplicate nodes (seed 0: 113 ->
   105 nodes).
-- **Minimum cluster size** is relative to the parent (``min_cluster_fraction`` of the clustered
-  points) with an absolute floor (``min_cluster_size``); ``allow_single_cluster`` lets HDBSCAN answer
+- **Minimum cluster size** is relative to the parent (``min_cluster_fraction`` = 0.02 of the clustered
+  points; ``root_cluster_fraction`` = 0.01 for the root, whose children are the scene's objects)
+  with an absolute floor (``min_cluster_size``). A part's share of its object does not depend on the
+  scene, but an object's share of the scene falls as the scene holds more: in the room preset
+  (41,595 clustered Gaussians) 2 % is 832, more than a mug (340-440), a rolling pin or a teapot, and
+  they merged with their table at level 1. Measured (``lego demo --seed S`` then ``lego eval
+  scene``), CoR mIoU with 0.02 everywhere -> root 0.01 -> 0.01 everywhere: room seed 0 0.320 ->
+  0.466 -> 0.506 (3D mIoU 0.469 -> 0.476 -> 0.516); tabletop seeds 0-5 0.735 / 0.787 / 0.550 /
+  0.552 / 0.576 / 0.727 -> 0.735 / 0.792 / 0.550 / 0.554 / 0.576 / 0.727 (never lower) -> 0.729 /
+  0.777 / 0.599 / 0.577 / 0.560 / 0.726 (three seeds up, three down; tabletop mean 0.655 -> 0.656 ->
+  0.661). A root fraction of 0.005 finds the same tabletop trees and gives room 0.455.
+  ``allow_single_cluster`` lets HDBSCAN answer
   "one cluster" for a node without parts instead of cutting a blob into density fragments, and
   ``cluster_selection_epsilon`` (distance on the unit sphere) merges clusters closer than it: 0.1.
   Measured on trained tabletop features (three runs: seeds 0 and 1 at 5,000 iterations, seed 0 at
@@ -178,6 +188,7 @@ class TreeConfig:
     """Settings of `build_tree` (see the module docstring for what each choice means)."""
 
     min_cluster_fraction: float = 0.02  # minimum cluster size, relative to the clustered parent
+    root_cluster_fraction: float = 0.01  # the same for the root's split (the scene into its objects)
     min_cluster_size: int = 10  # absolute floor of the minimum cluster size
     min_samples: int | None = 25  # HDBSCAN's density smoothing (None = the minimum cluster size)
     cluster_selection_epsilon: float = 0.1  # merge clusters closer than this on the unit sphere
@@ -188,8 +199,9 @@ class TreeConfig:
     seed: int = 0
 
     def validate(self) -> None:
-        if not 0.0 <= self.min_cluster_fraction < 0.5:
-            raise ConfigError(f"TreeConfig.min_cluster_fraction must be in [0, 0.5), got {self.min_cluster_fraction}")
+        for name in ("min_cluster_fraction", "root_cluster_fraction"):
+            if not 0.0 <= getattr(self, name) < 0.5:
+                raise ConfigError(f"TreeConfig.{name} must be in [0, 0.5), got {getattr(self, name)}")
         if self.min_cluster_size < 2:
             raise ConfigError(f"TreeConfig.min_cluster_size must be >= 2, got {self.min_cluster_size}")
         if self.min_samples is not None and self.min_samples < 1:
@@ -262,14 +274,14 @@ def _normalised(x: np.ndarray) -> np.ndarray:
     return x / np.maximum(np.linalg.norm(x, axis=1, keepdims=True), 1e-12)
 
 
-def _split(x: np.ndarray, config: TreeConfig, rng: np.random.Generator) -> np.ndarray | None:
+def _split(x: np.ndarray, config: TreeConfig, rng: np.random.Generator, fraction: float) -> np.ndarray | None:
     """Cluster the unit rows ``x [n, d]``; ``[n]`` labels 0..C-1 (largest first) or None (no split)."""
     import hdbscan
 
     n = x.shape[0]
     sample = rng.choice(n, config.max_points, replace=False) if n > config.max_points else np.arange(n)
     m = sample.shape[0]
-    size = max(config.min_cluster_size, math.ceil(config.min_cluster_fraction * m))
+    size = max(config.min_cluster_size, math.ceil(fraction * m))
     if m < 2 * size:
         return None
     clusterer = hdbscan.HDBSCAN(
@@ -362,7 +374,8 @@ def build_tree(
             task = progress.add_task("tree", total=len(frontier), level=level)
             following = []
             for node, members in frontier:
-                labels = _split(_normalised(features[members, level - 1]), config, rng) if members.size else None
+                fraction = config.root_cluster_fraction if node == 0 else config.min_cluster_fraction
+                labels = _split(_normalised(features[members, level - 1]), config, rng, fraction) if members.size else None
                 if labels is not None and means is not None and config.stray_fragment > 0:
                     labels = _rejoin_strays(labels, means[members], config.stray_fragment)
                 if labels is not None:

@@ -139,8 +139,21 @@ def test_minimum_cluster_size_is_relative_to_the_parent():
     rng = np.random.default_rng(8)
     f, obj, _ = hierarchical_features(rng, per_leaf=60)
     # object 2 (120 points of 420) is below a 30% minimum: it cannot be a cluster of its own
-    tree = build_tree(f, max_level=1, config=TreeConfig(min_cluster_fraction=0.3), quiet=True)
+    tree = build_tree(f, max_level=1, config=TreeConfig(root_cluster_fraction=0.3), quiet=True)
     assert len(tree.at_level(1)) < 3
+
+
+def test_the_root_has_its_own_minimum_cluster_size():
+    rng = np.random.default_rng(11)
+    centres = _directions(3, 8, rng)
+    obj = np.repeat([0, 1, 2], [300, 300, 20])  # a small object: 3 % of the scene
+    f = (centres[obj] + 0.05 * rng.normal(size=(obj.size, 8)))[:, None, :].astype(np.float32)
+    strict = TreeConfig(min_cluster_fraction=0.05, root_cluster_fraction=0.05)
+    assert len(build_tree(f, config=strict, quiet=True).at_level(1)) == 2  # 20 < 5 % of 620
+    tree = build_tree(f, config=TreeConfig(min_cluster_fraction=0.05, root_cluster_fraction=0.02), quiet=True)
+    assert _same_partition(tree.labels(1), obj)
+    with pytest.raises(ConfigError, match="root_cluster_fraction"):
+        TreeConfig(root_cluster_fraction=0.5).validate()
 
 
 def test_tree_round_trip_in_a_run_dir(tmp_path):
