@@ -297,9 +297,14 @@ def _split(x: np.ndarray, config: TreeConfig, rng: np.random.Generator, fraction
     labels = np.argmax(x @ centroids.T, axis=1)  # nearest cluster mean for every point ...
     kept = found >= 0
     labels[sample[kept]] = np.searchsorted(clusters, found[kept])  # ... HDBSCAN's own label where it has one
-    counts = np.bincount(labels, minlength=clusters.shape[0])
-    if np.count_nonzero(counts) < 2:
+    if np.count_nonzero(np.bincount(labels, minlength=clusters.shape[0])) < 2:
         return None
+    return _largest_first(labels)
+
+
+def _largest_first(labels: np.ndarray) -> np.ndarray:
+    """``[n]`` cluster labels renumbered 0..C-1 by decreasing cluster size (ties keep their order)."""
+    counts = np.bincount(labels)
     rank = np.empty_like(counts)
     rank[np.argsort(-counts, kind="stable")] = np.arange(counts.shape[0])
     return rank[labels]
@@ -319,7 +324,7 @@ def _rejoin_strays(labels: np.ndarray, points: np.ndarray, min_fragment: float) 
     _, nearest = cKDTree(points[body]).query(points[~body], k=1)
     out = labels.copy()
     out[~body] = labels[body][nearest]
-    return out
+    return _largest_first(out)
 
 
 def build_tree(
