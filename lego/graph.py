@@ -55,7 +55,7 @@ import numpy as np
 
 from lego.errors import ConfigError, RunDirError
 from lego.language.grounding import Grounding
-from lego.segment import SegmentTree, segment_body
+from lego.segment import SegmentTree, as_array, segment_body
 from lego_graph.model import NodeTable, SceneGraph
 
 __all__ = ["ADJACENCY_MODES", "node_geometry", "adjacency_pairs", "load_vocabulary",
@@ -176,7 +176,7 @@ def build_graph(tree: SegmentTree, means: np.ndarray, grounding: Grounding | Non
     """
     if not 0 <= sphere_margin <= 1:
         raise ConfigError(f"sphere_margin must be in 0..1 (a share of the radius), got {sphere_margin}")
-    means = np.asarray(means.detach().cpu().numpy() if hasattr(means, "detach") else means, np.float64)
+    means = as_array(means, np.float64)
     if means.ndim != 2 or means.shape[1] != 3 or len(means) != tree.n_gaussians:
         raise ConfigError(f"means must be [{tree.n_gaussians}, 3] (one per Gaussian of the tree), got {list(means.shape)}")
     nodes = tree.nodes[1:]

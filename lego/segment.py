@@ -98,7 +98,7 @@ if TYPE_CHECKING:
     from lego.render.contributions import Contributions
 
 __all__ = ["SegmentNode", "SegmentTree", "TreeConfig", "build_tree", "segmentable_gaussians", "segment_body",
-           "LINK_FACTOR", "TREE_FILE"]
+           "as_array", "LINK_FACTOR", "TREE_FILE"]
 
 TREE_FILE = "segment_tree.npz"  # name of the tree in a run directory (with segment_tree.json beside it)
 
@@ -270,6 +270,11 @@ def segment_body(pts: np.ndarray, min_fragment: float) -> np.ndarray:
     return body if body.any() else label == np.argmax(size)
 
 
+def as_array(x, dtype) -> np.ndarray:
+    """A numpy array of `dtype` from a numpy array or a torch tensor (on any device)."""
+    return np.asarray(x.detach().cpu().numpy() if hasattr(x, "detach") else x, dtype=dtype)
+
+
 def _normalised(x: np.ndarray) -> np.ndarray:
     return x / np.maximum(np.linalg.norm(x, axis=1, keepdims=True), 1e-12)
 
@@ -319,7 +324,7 @@ def _rejoin_strays(labels: np.ndarray, points: np.ndarray, min_fragment: float) 
     for c in range(int(labels.max()) + 1):
         idx = np.flatnonzero(labels == c)
         body[idx] = segment_body(points[idx], min_fragment)
-    if body.all() or not body.any():
+    if body.all():
         return labels
     _, nearest = cKDTree(points[body]).query(points[~body], k=1)
     out = labels.copy()
@@ -345,9 +350,7 @@ def build_tree(
     """
     config = config or TreeConfig()
     config.validate()
-    if hasattr(features, "detach"):
-        features = features.detach().cpu().numpy()
-    features = np.asarray(features, dtype=np.float32)
+    features = as_array(features, np.float32)
     if features.ndim != 3 or features.shape[0] < 1:
         raise ConfigError(f"build_tree needs features [N, L, d] with N >= 1, got shape {features.shape}")
     N, L, _ = features.shape
@@ -360,7 +363,7 @@ def build_tree(
     if include.shape != (N,):
         raise ConfigError(f"include must be [{N}] bool, got shape {include.shape}")
     if means is not None:
-        means = np.asarray(means.detach().cpu().numpy() if hasattr(means, "detach") else means, dtype=np.float64)
+        means = as_array(means, np.float64)
         if means.shape != (N, 3):
             raise ConfigError(f"means must be [{N}, 3] (one centre per Gaussian), got shape {means.shape}")
 
