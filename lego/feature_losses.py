@@ -18,6 +18,7 @@ import torch
 from torch import Tensor
 
 from lego.errors import ConfigError
+from lego.indicator import stable_order
 
 if TYPE_CHECKING:
     from lego.features import FeatureConfig
@@ -45,13 +46,6 @@ def _check_batch(rendered: Tensor, batch: "PairBatch") -> None:
 
 
 # -- the pair terms on the B pairs only ------------------------------------------------------------
-
-
-def _stable_order(keys: Tensor, bound: int) -> Tensor:
-    """``[B]`` int64 stable argsort of integer keys in ``0..bound-1``, sorted in the narrowest integer
-    type (torch sorts int16 keys about 4x faster than int64 ones)."""
-    dtype = torch.int16 if bound <= 2**15 else torch.int32 if bound <= 2**31 else torch.int64
-    return torch.argsort(keys.to(dtype), stable=True)
 
 
 def _crow(rows: Tensor, n: int) -> Tensor:
@@ -88,13 +82,14 @@ class PairIndex:
 
 def pair_index(batch: "PairBatch", n_pixels: int, config: FeatureConfig) -> PairIndex:
     """The `PairIndex` of `batch` (``reweight=False``: uniform weights ``1/|B|``); the pairs of a
-    `PairBatch` are sorted by (i, j), the "i order"."""
+    `PairBatch` are sorted by i, the "i order" (the CSR kernels do not need the columns of a row
+    sorted)."""
     i, j, group = batch.i.long(), batch.j.long(), batch.group.long()
     P, B = n_pixels, i.shape[0]
     same = batch.group_same.to(torch.float32)  # [S, G]
     weight = batch.group_weight.to(torch.float32) if config.reweight else torch.full_like(same, 1.0 / B)
     positive = same * weight
-    to_j = _stable_order(j, P)  # "j order": by j, then i (the sort is stable)
+    to_j = stable_order(j, P)  # "j order": by j, then i (the sort is stable)
 
     def per_pair(table: Tensor, groups: Tensor = group) -> Tensor:  # [S, G] -> [S, B]
         return table.index_select(1, groups)

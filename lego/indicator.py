@@ -18,6 +18,25 @@ Since ``M_{k+1}(i) ⊆ M_k(i)`` for every pixel, monotonicity and recursive incl
 for ``k`` above the finest level present, ``M_k(i) = M_L(i)`` (nothing finer, same inheritance), so
 any level ``1..MAX_LEVELS`` may be asked for.
 
+One deviation (``inherit``, default ``"finest"``; ``"all"`` is the set above, Supp A.1's literal
+reading): **a pixel that inherits keeps only the smallest of its level-l* masks**. When
+``l*(i, k) < k``, ``M_inh^k(i)`` is the mask of level ``l*(i, k)`` of least area among those covering
+i (all of them on a tie); at ``k = l*(i, k)`` every mask of that level stays active, as in the paper.
+The level stage grades a part whose 3D scale is close to its whole's at the whole's level (a box
+wall's scale is about 0.8 of the box's, and the bear's body takes the bear's level in 15 of its 25
+masks), so one view can hold nested masks of one level. With all of them inherited, the whole's
+mask stays active at every finer level, the pixels of two such parts always share it, and the parts
+never separate: on the default scene the box's walls, flaps and tape had no node at any depth.
+Inheriting the most specific mask keeps the axioms (``M_{k+1}(i) ⊆ M_k(i)``: at ``l*`` every mask,
+below it one of them; a covered pixel still inherits a mask). Measured (``lego demo --seed S`` then
+``lego eval scene``, 5,000 iterations, ``"all"`` -> ``"finest"``): mean 3D mIoU over levels 1-5 on
+tabletop seeds 0-5 0.659 / 0.693 / 0.650 / 0.628 / 0.624 / 0.710 -> 0.789 / 0.770 / 0.763 / 0.768 /
+0.771 / 0.797 and room seed 0 0.476 -> 0.573 (the deep levels gain most: seed 0 levels 4 and 5
+0.551 / 0.371 -> 0.734 / 0.806); CoR mIoU 0.735 / 0.792 / 0.550 / 0.554 / 0.576 / 0.727 -> 0.739 /
+0.760 / 0.731 / 0.684 / 0.697 / 0.710, room 0.466 -> 0.414. The cost: more pairs change identity
+between levels, so |Q_in| and the batch grow (tabletop seed 0: 186k -> 243k pairs per batch) and an
+iteration takes longer (``bench/bench_features.py --speed-only``: 29.5 -> 39.4 ms in the loop).
+
 Choices where the paper is silent:
 
 - **Valid pixels** (the paper's V) are the pixels covered by at least one kept mask. Pixel sampling
@@ -59,6 +78,7 @@ from lego.masks.maskset import MaskSet
 __all__ = ["TAU_MAX", "PairBatch", "PairSets", "ViewSupervision"]
 
 TAU_MAX = 1e5  # cap of 1 / (A_i A_j), areas as fractions of the view (module doc)
+INHERIT = "finest"  # which masks of level l*(i, k) a pixel inherits below l* (module doc)
 _CHUNK = 2048  # patterns processed at once in `build` (bounds memory at [chunk, L, M] bools)
 
 
@@ -73,7 +93,7 @@ class PairBatch:
 
     pixels: Tensor  # [P] int64 flat pixel indices y * W + x
     levels: Tensor  # [S] int64 sampled levels (1-based)
-    i: Tensor  # [B] int64 index into `pixels`; the pairs are sorted by (i, j)
+    i: Tensor  # [B] int64 index into `pixels`; the pairs are sorted by i
     j: Tensor  # [B] int64 index into `pixels` (i < j)
     group: Tensor  # [B] int64 group of each pair
     group_same: Tensor  # [S, G] bool, I_k(i, j) of the pairs of each group at each sampled level k
@@ -116,6 +136,13 @@ class PairSets:
     q_neg: Tensor  # [Q] bool: I_k = 0 at every quantified level
 
 
+def stable_order(keys: Tensor, bound: int) -> Tensor:
+    """``[B]`` int64 stable argsort of integer keys in ``0..bound-1``, sorted in the narrowest integer
+    type (torch sorts int16 keys about 4x faster than int64 ones)."""
+    dtype = torch.int16 if bound <= 2**15 else torch.int32 if bound <= 2**31 else torch.int64
+    return torch.argsort(keys.to(dtype), stable=True)
+
+
 @lru_cache(maxsize=4)
 def _unique_pairs(P: int) -> tuple[Tensor, Tensor]:
     ij = torch.triu_indices(P, P, offset=1)
@@ -155,7 +182,8 @@ class ViewSupervision:
         return int(self.pattern_cover.shape[1])
 
     @classmethod
-    def build(cls, masks: MaskSet, levels: np.ndarray, n_levels: int, tau_max: float = TAU_MAX) -> "ViewSupervision":
+    def build(cls, masks: MaskSet, levels: np.ndarray, n_levels: int, tau_max: float = TAU_MAX,
+              inherit: str = INHERIT) -> "ViewSupervision":
         """Precompute the view's covering patterns and their active sets / areas at every level.
 
         masks: ``[M, H, W]``; levels: ``[M]`` int level of each mask, 1..n_levels (0 = ignore);
@@ -165,6 +193,8 @@ class ViewSupervision:
             raise ConfigError(f"n_levels must be an integer in 1..{MAX_LEVELS}, got {n_levels!r}")
         if not tau_max > 0:
             raise ConfigError(f"tau_max must be > 0, got {tau_max!r}")
+        if inherit not in ("all", "finest"):
+            raise ConfigError(f"inherit must be 'all' or 'finest', got {inherit!r}")
         levels = np.asarray(levels)
         if levels.shape != (len(masks),) or not np.issubdtype(levels.dtype, np.integer):
             raise MaskError(f"levels must be an integer array [{len(masks)}], one per mask; got "
@@ -195,7 +225,12 @@ class ViewSupervision:
             finer = np.concatenate([np.minimum.accumulate(nxt[:, ::-1], axis=1)[:, ::-1][:, 1:],
                                     np.full((member.shape[0], 1), L + 1)], 1)  # [u, L] min{l > k present}
             lvm = lv[None, None, :]  # [1, 1, M']
-            act = member[:, None, :] & ((lvm == lstar[:, :, None]) | (lvm > k[None, :, None]))  # [u, L, M']
+            inh = member[:, None, :] & (lvm == lstar[:, :, None])  # [u, L, M'] masks of level l*(i, k)
+            if inherit == "finest" and Mk:  # below l*, only the smallest of them (module doc)
+                smallest = np.where(inh, areas[None, None, :], np.inf).min(-1, keepdims=True)
+                below = (lstar < k[None, :])[:, :, None]
+                inh &= ~below | (areas[None, None, :] == smallest)
+            act = inh | (member[:, None, :] & (lvm > k[None, :, None]))  # [u, L, M']
             active[a:a + _CHUNK] = _pack(act, words)
             gov = np.where(lstar > 0, lstar, finer)  # [u, L] governing level (L + 1: none)
             sel = member[:, None, :] & (lvm == gov[:, :, None])
@@ -347,7 +382,7 @@ class ViewSupervision:
         s1, s2 = _pair_offsets(gp, r, ga, gb, start, size)
         x, y = order.astype(ix)[s1], order.astype(ix)[s2]
         i, j = np.minimum(x, y), np.maximum(x, y)
-        by_pixel = torch.argsort(torch.from_numpy(i * ix(P) + j), stable=True).numpy()  # B sorted by (i, j)
+        by_pixel = stable_order(torch.from_numpy(i), P).numpy()  # B sorted by i
         gp, i, j = gp[by_pixel], i[by_pixel].astype(np.int64), j[by_pixel].astype(np.int64)
         area = self.pattern_area.numpy()[ug.numpy()][:, kidx.numpy()]  # [U, S]
         w_gp = np.minimum(1.0 / (area[ga] * area[gb]), self.tau_max).T  # [S, G], 0 if uncovered

@@ -8,7 +8,8 @@ Gaussians; a child's Gaussians are a subset of its parent's, and siblings are di
 `build_tree` follows the paper: starting from the root, the children of a level-(k-1) node are the
 HDBSCAN clusters (the `hdbscan` package) of its Gaussians on their level-k features f_k, recursively
 until level L. Where the paper is silent (choices measured by ``bench/bench_tree.py`` and
-``lego eval segments``):
+``lego eval segments``; the downstream figures below were measured before `lego.indicator`'s
+finest-mask inheritance, with the paper's):
 
 - **Features are L2-normalised** per level before clustering (Euclidean distance on the unit sphere
   is monotone in cosine, the similarity the contrastive loss shapes).

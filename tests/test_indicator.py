@@ -30,14 +30,19 @@ def px(y: int, x: int) -> int:
     return y * W + x
 
 
-def reference_active(masks: MaskSet, levels: np.ndarray, pixel: int, k: int) -> set[int]:
-    """Supp A.1 with Python sets: M_inh^k(i) U M_inc^k(i)."""
+def reference_active(masks: MaskSet, levels: np.ndarray, pixel: int, k: int, inherit: str = "all") -> set[int]:
+    """Supp A.1 with Python sets: M_inh^k(i) U M_inc^k(i); with ``inherit="finest"`` a pixel that
+    inherits (l* < k) keeps only the smallest of its level-l* masks."""
     cover = {m for m in range(len(masks)) if levels[m] > 0 and masks.masks[m].reshape(-1)[pixel]}
     coarse = {m for m in cover if levels[m] <= k}
     inc = {m for m in cover if levels[m] > k}
     if coarse:
         lstar = max(levels[m] for m in coarse)
-        return {m for m in coarse if levels[m] == lstar} | inc
+        inh = {m for m in coarse if levels[m] == lstar}
+        if inherit == "finest" and lstar < k:
+            smallest = min(masks.masks[m].sum() for m in inh)
+            inh = {m for m in inh if masks.masks[m].sum() == smallest}
+        return inh | inc
     return inc
 
 
@@ -85,25 +90,27 @@ def random_masks(draw, nested: bool):
     return ms, np.array(levels, dtype=np.int64), 4
 
 
+@pytest.mark.parametrize("inherit", ["all", "finest"])
 @settings(max_examples=60, deadline=None)
-@given(random_masks(nested=False))
-def test_active_sets_are_supp_a1(case):
+@given(case=random_masks(nested=False))
+def test_active_sets_are_supp_a1(case, inherit):
     masks, levels, L = case
-    vs = ViewSupervision.build(masks, levels, L)
+    vs = ViewSupervision.build(masks, levels, L, inherit=inherit)
     h, w = masks.shape
     pixels = torch.arange(h * w)
     act = vs.active_sets(pixels)
     assert act.shape == (h * w, L, vs.words)
     for p in range(h * w):
         for k in range(1, L + 1):
-            assert decode(act[p, k - 1], vs.mask_index) == reference_active(masks, levels, p, k)
+            assert decode(act[p, k - 1], vs.mask_index) == reference_active(masks, levels, p, k, inherit)
 
 
+@pytest.mark.parametrize("inherit", ["all", "finest"])
 @settings(max_examples=80, deadline=None)
-@given(st.one_of(random_masks(nested=True), random_masks(nested=False)))
-def test_axioms(case):
+@given(case=st.one_of(random_masks(nested=True), random_masks(nested=False)))
+def test_axioms(case, inherit):
     masks, levels, L = case
-    vs = ViewSupervision.build(masks, levels, L)
+    vs = ViewSupervision.build(masks, levels, L, inherit=inherit)
     h, w = masks.shape
     pixels = torch.arange(h * w)
     ind = vs.indicator(pixels)  # [L, P, P]
@@ -149,6 +156,23 @@ def test_hand_case_active_sets_indicator_and_areas():
     a = vs.areas(p)
     np.testing.assert_allclose(a.numpy(), [[0.5, 0.25, 4 / 64], [0.5, 0.25, 0.25], [0.5, 0.25, 0.25],
                                            [0.5, 0.5, 0.5], [0.5, 0.5, 0.5]])
+
+
+def test_finest_inheritance_separates_parts_graded_at_their_whole_level():
+    """A box (level 1) whose two walls were graded level 1 too, and no level-2 mask: the paper's
+    inheritance keeps the box active at level 2, so the walls stay one identity there; "finest"
+    inherits each pixel's smallest level-1 mask, so they split at level 2 and stay one at level 1."""
+    m = np.zeros((3, H, W), bool)
+    m[0, 2:6, :] = True  # box
+    m[1, 2:6, :4] = True  # wall A
+    m[2, 2:6, 4:] = True  # wall B
+    masks, levels = MaskSet(m, np.zeros(3), np.ones(3)), np.array([1, 1, 1])
+    p = torch.tensor([px(3, 1), px(3, 6)])
+    paper = ViewSupervision.build(masks, levels, 2, inherit="all").indicator(p)
+    finest = ViewSupervision.build(masks, levels, 2, inherit="finest")
+    assert paper[:, 0, 1].tolist() == [True, True]
+    assert finest.indicator(p)[:, 0, 1].tolist() == [True, False]
+    assert [decode(finest.active_sets(p)[0, k], finest.mask_index) for k in range(2)] == [{0, 1}, {1}]
 
 
 def test_area_of_a_pixel_with_only_finer_masks():
@@ -311,6 +335,8 @@ def test_validation():
         ViewSupervision.build(masks, levels + 5, 3)
     with pytest.raises(ConfigError):
         ViewSupervision.build(masks, levels, 9)
+    with pytest.raises(ConfigError, match="inherit"):
+        ViewSupervision.build(masks, levels, 3, inherit="smallest")
     vs = ViewSupervision.build(masks, levels, 3)
     g = torch.Generator()
     with pytest.raises(ConfigError):
