@@ -45,7 +45,7 @@ def rasterized_step(state, config, inputs, generator: torch.Generator) -> None:
     cams, g = inputs.record.cameras, inputs.record.gaussians
     view = int(torch.randint(len(inputs.contributions), (1,), generator=generator))
     levels = sample_levels(state.n_levels, config.levels_per_iter, generator)
-    sup = inputs.supervision[view]
+    sup = inputs.supervision(config.inherit)[view]
     batch = sup.batch(sup.sample_pixels(config.pixels_per_iter, generator, config.uniform_fraction), levels, generator)
     S, d = levels.shape[0], state.features.shape[2]
     values = state.features[:, levels - 1].reshape(len(g), S * d).clone().requires_grad_(True)  # [N, S*d]
@@ -95,20 +95,21 @@ def main() -> None:
           f"torch threads {torch.get_num_threads()}")
 
     config = FeatureConfig()
+    sups = inputs.supervision(config.inherit)
     state = init_state(N, inputs.n_levels, config)
     repeats = 20 if args.quick else 100
-    gathered = timed(lambda: training_step(state, config, inputs.contributions, inputs.supervision), repeats)
+    gathered = timed(lambda: training_step(state, config, inputs.contributions, sups), repeats)
     g = torch.Generator().manual_seed(1)
 
     def supervision_only():
-        v = int(torch.randint(len(inputs.supervision), (1,), generator=g))
-        sup = inputs.supervision[v]
+        v = int(torch.randint(len(sups), (1,), generator=g))
+        sup = sups[v]
         sup.batch(sup.sample_pixels(config.pixels_per_iter, g, config.uniform_fraction),
                   sample_levels(inputs.n_levels, config.levels_per_iter, g), g)
 
     supervision = timed(supervision_only, repeats)
     loop_config = dataclasses.replace(config, iterations=repeats * 3)
-    loop = timed(lambda: train_features(inputs.contributions, inputs.supervision, N, inputs.n_levels, loop_config,
+    loop = timed(lambda: train_features(inputs.contributions, sups, N, inputs.n_levels, loop_config,
                                         quiet=True), 1)
     loop = (loop[0] / loop_config.iterations, loop[1] / loop_config.iterations)
     raster_state = init_state(N, inputs.n_levels, config)

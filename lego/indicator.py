@@ -18,8 +18,8 @@ Since ``M_{k+1}(i) ⊆ M_k(i)`` for every pixel, monotonicity and recursive incl
 for ``k`` above the finest level present, ``M_k(i) = M_L(i)`` (nothing finer, same inheritance), so
 any level ``1..MAX_LEVELS`` may be asked for.
 
-One deviation (``inherit``, default ``"finest"``; ``"all"`` is the set above, Supp A.1's literal
-reading): **a pixel that inherits keeps only the smallest of its level-l* masks**. When
+One deviation (``inherit``, default ``"finest"``, set by ``FeatureConfig.inherit``; ``"all"`` is the set
+above, Supp A.1's literal reading): **a pixel that inherits keeps only the smallest of its level-l* masks**. When
 ``l*(i, k) < k``, ``M_inh^k(i)`` is the mask of level ``l*(i, k)`` of least area among those covering
 i (all of them on a tie); at ``k = l*(i, k)`` every mask of that level stays active, as in the paper.
 The level stage grades a part whose 3D scale is close to its whole's at the whole's level (a box
@@ -78,7 +78,6 @@ from lego.masks.maskset import MaskSet
 __all__ = ["TAU_MAX", "PairBatch", "PairSets", "ViewSupervision"]
 
 TAU_MAX = 1e5  # cap of 1 / (A_i A_j), areas as fractions of the view (module doc)
-INHERIT = "finest"  # which masks of level l*(i, k) a pixel inherits below l* (module doc)
 _CHUNK = 2048  # patterns processed at once in `build` (bounds memory at [chunk, L, M] bools)
 
 
@@ -183,11 +182,12 @@ class ViewSupervision:
 
     @classmethod
     def build(cls, masks: MaskSet, levels: np.ndarray, n_levels: int, tau_max: float = TAU_MAX,
-              inherit: str = INHERIT) -> "ViewSupervision":
+              inherit: str = "finest") -> "ViewSupervision":
         """Precompute the view's covering patterns and their active sets / areas at every level.
 
         masks: ``[M, H, W]``; levels: ``[M]`` int level of each mask, 1..n_levels (0 = ignore);
-        n_levels: L of the assignment (1..MAX_LEVELS).
+        n_levels: L of the assignment (1..MAX_LEVELS); inherit: which masks of level ``l*(i, k)`` a
+        pixel keeps below ``l*``, ``"finest"`` (the smallest) or ``"all"`` (Supp A.1; module doc).
         """
         if not isinstance(n_levels, (int, np.integer)) or not 1 <= n_levels <= MAX_LEVELS:
             raise ConfigError(f"n_levels must be an integer in 1..{MAX_LEVELS}, got {n_levels!r}")

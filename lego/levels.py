@@ -87,7 +87,14 @@ each mask's own mutual group. View consistency goes up (tabletop 0 0.949 -> 0.97
 -> 0.549, CoR mIoU 0.735 -> 0.601. Nor a within-view nesting order (a mask inside another mask of
 its view, at least 90 % of its pixels, gets a finer level than it): level AMI 0.132 -> 0.340 on
 tabletop 0, but view consistency 0.949 -> 0.746 (0.886 with the consensus step run again), since
-whether a view also holds the container decides the level.
+whether a view also holds the container decides the level. Nor (``bench_levels``-style scoring on
+tabletop 0 / room 0 / room 1, view consistency, defaults 0.949 / 0.930 / 0.919): the consensus vote
+repeated on its own output, twice (0.962 / 0.938 / 0.927) or to a fixed point (0.968 / 0.938 /
+0.934; downstream on seed 0 CoR mIoU 0.735 -> 0.706, twice 0.733); the consensus over connected
+components of the mutual graph restricted to pairs within a scale ratio of e^0.3 (0.969 / 0.938 /
+0.935, AMI 0.132 -> 0.100); an ICM / Potts smoothing of the per-mask argmin over the mutual graph
+(0.937 / 0.926 / 0.917 at the strongest coupling tried). None lifts room 0 above the granularity
+baseline (0.946).
 
 Two baselines on the same masks, for measurement (`lego.eval.levels`): `granularity_levels`
 (level = SAM's tag + 1, as LangSplat / THGS) and `scale_levels` with `global_scale_thresholds`

@@ -215,7 +215,8 @@ def build_scene(
         from lego.indicator import ViewSupervision
 
         levels = _load_list(run.stage_dir("levels") / "levels.npz")
-        sup = [ViewSupervision.build(m, lv, n_levels) for m, lv in zip(masks(), levels)]
+        sup = [ViewSupervision.build(m, lv, n_levels, inherit=options.features.inherit)
+               for m, lv in zip(masks(), levels)]
         state = train_features(contributions(), sup, len(gaussians), n_levels, options.features,
                                run_dir=folder, resume=True, quiet=quiet)
         np.save(folder / "features.npy", state.features.detach().numpy().astype(np.float32))

@@ -144,6 +144,8 @@ def test_config_validation():
         init_state(10, 9, FeatureConfig())
     with pytest.raises(ConfigError, match="w_pos"):
         FeatureConfig(w_pos=-1.0).validate()
+    with pytest.raises(ConfigError, match="inherit"):
+        FeatureConfig(inherit="coarsest").validate()
 
 
 # -- gathering, gradient routing, Adam -------------------------------------------------------------

@@ -46,6 +46,7 @@ ABLATIONS: dict[str, dict] = {
     "no_reweight": {"reweight": False},
     "no_pos": {"pos_loss": False},
     "no_norm": {"normalise": False},
+    "paper_inheritance": {"inherit": "all"},  # Supp A.1's inheritance instead of the finest mask's
 }
 
 
@@ -159,17 +160,27 @@ class SegmentInputs:
 
     record: object  # lego.scene.record.SceneRecord (cameras, Gaussians, images)
     contributions: list  # [V] Contributions
-    supervision: list  # [V] ViewSupervision
+    masks: list  # [V] MaskSet
+    levels: list  # [V] [M_v] int64 mask levels (lego.levels.assign_levels)
     n_levels: int  # levels in use (from the level stage)
     truth: object  # lego.synthetic.groundtruth.GroundTruth
     seconds: dict = field(default_factory=dict)
+    _supervision: dict = field(default_factory=dict, repr=False)
+
+    def supervision(self, inherit: str = "finest") -> list:
+        """``[V]`` `ViewSupervision` of the views with the given inheritance (built once each)."""
+        from lego.indicator import ViewSupervision
+
+        if inherit not in self._supervision:
+            self._supervision[inherit] = [ViewSupervision.build(m, lv, self.n_levels, inherit=inherit)
+                                          for m, lv in zip(self.masks, self.levels)]
+        return self._supervision[inherit]
 
 
 def load_segment_inputs(scene_dir: str | Path, quiet: bool = True) -> SegmentInputs:
     """Contributions, levels and supervision of a `lego synth` scene (the level stage's own loader,
     `lego.eval.levels.load_level_inputs`, then `assign_levels` and `ViewSupervision.build`)."""
     from lego.eval.levels import load_level_inputs
-    from lego.indicator import ViewSupervision
     from lego.levels import assign_levels
     from lego.scene.loaders import load_scene
 
@@ -179,10 +190,9 @@ def load_segment_inputs(scene_dir: str | Path, quiet: bool = True) -> SegmentInp
     assignment = assign_levels(masks, contributions, cameras, means, quiet=quiet)
     if assignment.n_levels < 1:
         raise SceneError(f"{scene_dir}: the level stage kept no mask, so there is nothing to supervise features with")
-    supervision = [ViewSupervision.build(m, lv, assignment.n_levels) for m, lv in zip(masks, assignment.levels)]
     t2 = time.perf_counter()
     record = load_scene(scene_dir)
-    return SegmentInputs(record, contributions, supervision, assignment.n_levels, truth,
+    return SegmentInputs(record, contributions, masks, assignment.levels, assignment.n_levels, truth,
                          {"contributions": round(t1 - t0, 2), "levels": round(t2 - t1, 2)})
 
 
@@ -197,13 +207,14 @@ class SegmentRun:
 def run_segmentation(inputs: SegmentInputs, feature_config=None, tree_config=None, *, run_dir: str | Path | None = None,
                      quiet: bool = True) -> SegmentRun:
     """Features then tree for one scene; with `run_dir`, the checkpoint and the tree are saved there."""
-    from lego.features import train_features
+    from lego.features import FeatureConfig, train_features
     from lego.segment import TREE_FILE, build_tree, segmentable_gaussians
 
     t0 = time.perf_counter()
     gaussians = inputs.record.gaussians
-    state = train_features(inputs.contributions, inputs.supervision, len(gaussians), inputs.n_levels,
-                           feature_config, run_dir=run_dir, quiet=quiet)
+    feature_config = feature_config or FeatureConfig()
+    state = train_features(inputs.contributions, inputs.supervision(feature_config.inherit), len(gaussians),
+                           inputs.n_levels, feature_config, run_dir=run_dir, quiet=quiet)
     t1 = time.perf_counter()
     include = segmentable_gaussians(gaussians.opacities.numpy(), inputs.contributions)
     tree = build_tree(state.features, max_level=inputs.n_levels, include=include, means=gaussians.means,
