@@ -128,7 +128,7 @@ class FeatureConfig:
     reweight: bool = True  # area re-weighting W; False = uniform 1/|B| per level (ablation)
     pos_loss: bool = True  # L_pos; False = ablation
     normalise: bool = True  # L_3d and L_2d; False = ablation
-    inherit: str = "finest"  # the supervision's inheritance: "finest" (deviation) | "all" (Supp A.1), lego.indicator
+    inherit: str = "finest"  # supervision's inheritance (lego.indicator): "finest" (deviation) | "all" (Supp A.1)
     sparse_adam: bool = True  # lazy Adam on gathered entries only (see module docstring)
     seed: int = 0
     checkpoint_every: int = 1000  # iterations between checkpoints (0 = only at the end)

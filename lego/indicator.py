@@ -18,10 +18,10 @@ Since ``M_{k+1}(i) ⊆ M_k(i)`` for every pixel, monotonicity and recursive incl
 for ``k`` above the finest level present, ``M_k(i) = M_L(i)`` (nothing finer, same inheritance), so
 any level ``1..MAX_LEVELS`` may be asked for.
 
-One deviation (``inherit``, default ``"finest"``, set by ``FeatureConfig.inherit``; ``"all"`` is the set
-above, Supp A.1's literal reading): **a pixel that inherits keeps only the smallest of its level-l* masks**. When
-``l*(i, k) < k``, ``M_inh^k(i)`` is the mask of level ``l*(i, k)`` of least area among those covering
-i (all of them on a tie); at ``k = l*(i, k)`` every mask of that level stays active, as in the paper.
+One deviation (``inherit``, default ``"finest"``, set by ``FeatureConfig.inherit``; ``"all"`` is
+the set above, Supp A.1's literal reading): **a pixel that inherits keeps only the smallest of its
+level-l* masks**. When ``l*(i, k) < k``, ``M_inh^k(i)`` is the mask of level ``l*(i, k)`` of least
+area among those covering i (all of them on a tie); at ``k = l*(i, k)`` every mask of that level stays active, as in the paper.
 The level stage grades a part whose 3D scale is close to its whole's at the whole's level (a box
 wall's scale is about 0.8 of the box's, and the bear's body takes the bear's level in 13 of its 25
 masks), so one view can hold nested masks of one level. With all of them inherited, the whole's
@@ -225,7 +225,7 @@ class ViewSupervision:
             finer = np.concatenate([np.minimum.accumulate(nxt[:, ::-1], axis=1)[:, ::-1][:, 1:],
                                     np.full((member.shape[0], 1), L + 1)], 1)  # [u, L] min{l > k present}
             lvm = lv[None, None, :]  # [1, 1, M']
-            inh = member[:, None, :] & (lvm == lstar[:, :, None])  # [u, L, M'] masks of level l*(i, k)
+            inh = member[:, None, :] & (lvm == lstar[:, :, None])  # [u, L, M'] the masks of level l*
             if inherit == "finest" and Mk:  # below l*, only the smallest of them (module doc)
                 smallest = np.where(inh, areas[None, None, :], np.inf).min(-1, keepdims=True)
                 below = (lstar < k[None, :])[:, :, None]
