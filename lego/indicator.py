@@ -21,8 +21,8 @@ any level ``1..MAX_LEVELS`` may be asked for.
 One deviation (``inherit``, default ``"finest"``, set by ``FeatureConfig.inherit``; ``"all"`` is
 the set above, Supp A.1's literal reading): **a pixel that inherits keeps only the smallest of its
 level-l* masks**. When ``l*(i, k) < k``, ``M_inh^k(i)`` is the mask of level ``l*(i, k)`` of least
-area among those covering i (all of them on a tie); at ``k = l*(i, k)`` every mask of that level stays active, as in the paper.
-The level stage grades a part whose 3D scale is close to its whole's at the whole's level (a box
+area among those covering i (all of them on a tie); at ``k = l*(i, k)`` every mask of that level
+stays active, as in the paper. The level stage grades a part whose 3D scale is close to its whole's at the whole's level (a box
 wall's scale is about 0.8 of the box's, and the bear's body takes the bear's level in 13 of its 25
 masks), so one view can hold nested masks of one level. With all of them inherited, the whole's
 mask stays active at every finer level, the pixels of two such parts always share it, and the parts
