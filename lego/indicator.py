@@ -18,24 +18,25 @@ Since ``M_{k+1}(i) ⊆ M_k(i)`` for every pixel, monotonicity and recursive incl
 for ``k`` above the finest level present, ``M_k(i) = M_L(i)`` (nothing finer, same inheritance), so
 any level ``1..MAX_LEVELS`` may be asked for.
 
-One deviation (``inherit``, default ``"finest"``, set by ``FeatureConfig.inherit``; ``"all"`` is
-the set above, Supp A.1's literal reading): **a pixel that inherits keeps only the smallest of its
+One deviation (``inherit``, default ``"finest"``, set by ``FeatureConfig.inherit``; ``"all"`` is the
+set above, Supp A.1's literal reading): **a pixel that inherits keeps only the smallest of its
 level-l* masks**. When ``l*(i, k) < k``, ``M_inh^k(i)`` is the mask of level ``l*(i, k)`` of least
 area among those covering i (all of them on a tie); at ``k = l*(i, k)`` every mask of that level
-stays active, as in the paper. The level stage grades a part whose 3D scale is close to its whole's at the whole's level (a box
-wall's scale is about 0.8 of the box's, and the bear's body takes the bear's level in 13 of its 25
-masks), so one view can hold nested masks of one level. With all of them inherited, the whole's
-mask stays active at every finer level, the pixels of two such parts always share it, and the parts
-never separate: on the default scene the box's walls, flaps and tape had no node at any depth.
-Inheriting the most specific mask keeps the axioms (``M_{k+1}(i) ⊆ M_k(i)``: at ``l*`` every mask,
-below it one of them; a covered pixel still inherits a mask). Measured (``lego demo --seed S`` then
-``lego eval scene``, 5,000 iterations, ``"all"`` -> ``"finest"``): mean 3D mIoU over levels 1-5 on
-tabletop seeds 0-5 0.659 / 0.693 / 0.650 / 0.628 / 0.624 / 0.710 -> 0.789 / 0.770 / 0.763 / 0.768 /
-0.771 / 0.797 and room seed 0 0.476 -> 0.573 (the deep levels gain most: seed 0 levels 4 and 5
-0.551 / 0.371 -> 0.734 / 0.806); CoR mIoU 0.735 / 0.792 / 0.550 / 0.554 / 0.576 / 0.727 -> 0.739 /
-0.760 / 0.731 / 0.684 / 0.697 / 0.710, room 0.466 -> 0.414. The cost: more pairs change identity
-between levels, so |Q_in| and the batch grow (tabletop seed 0: 186k -> 243k pairs per batch) and an
-iteration takes longer (``bench/bench_features.py --speed-only``: 29.5 -> 39.4 ms in the loop).
+stays active, as in the paper. The level stage grades a part whose 3D scale is close to its whole's
+at the whole's level (a box wall's scale is about 0.8 of the box's, and the bear's body takes the
+bear's level in 13 of its 25 masks), so one view can hold nested masks of one level. With all of
+them inherited, the whole's mask stays active at every finer level, the pixels of two such parts
+always share it, and the parts never separate: on the default scene the box's walls, flaps and tape
+had no node at any depth. Inheriting the most specific mask keeps the axioms (``M_{k+1}(i) ⊆
+M_k(i)``: at ``l*`` every mask, below it one of them; a covered pixel still inherits a mask).
+Measured (``lego demo --seed S`` then ``lego eval scene``, 5,000 iterations, ``"all"`` ->
+``"finest"``): mean 3D mIoU over levels 1-5 on tabletop seeds 0-5 0.659 / 0.693 / 0.650 / 0.628 /
+0.624 / 0.710 -> 0.789 / 0.770 / 0.763 / 0.768 / 0.771 / 0.797 and room seed 0 0.476 -> 0.573 (the
+deep levels gain most: seed 0 levels 4 and 5 0.551 / 0.371 -> 0.734 / 0.806); CoR mIoU 0.735 / 0.792
+/ 0.550 / 0.554 / 0.576 / 0.727 -> 0.739 / 0.760 / 0.731 / 0.684 / 0.697 / 0.710, room 0.466 ->
+0.414. The cost: more pairs change identity between levels, so |Q_in| and the batch grow (tabletop
+seed 0: 186k -> 243k pairs per batch) and an iteration takes longer (``bench/bench_features.py
+--speed-only``: 29.5 -> 39.4 ms in the loop).
 
 Choices where the paper is silent:
 
