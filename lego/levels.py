@@ -93,8 +93,9 @@ repeated on its own output, twice (0.962 / 0.938 / 0.927) or to a fixed point (0
 0.934; downstream on seed 0 CoR mIoU 0.735 -> 0.706, twice 0.733); the consensus over connected
 components of the mutual graph restricted to pairs within a scale ratio of e^0.3 (0.969 / 0.938 /
 0.935, AMI 0.132 -> 0.100); an ICM / Potts smoothing of the per-mask argmin over the mutual graph
-(0.937 / 0.926 / 0.917 at the strongest coupling tried). None lifts room 0 above the granularity
-baseline (0.946).
+(0.937 / 0.926 / 0.917 at the strongest coupling tried); a vote over mutual groups of another
+threshold than the scales' (0.4: 0.953 / 0.934 / 0.906; 0.3, 0.6, 0.7 lower). None lifts room 0
+above the granularity baseline (0.946).
 
 Two baselines on the same masks, for measurement (`lego.eval.levels`): `granularity_levels`
 (level = SAM's tag + 1, as LangSplat / THGS) and `scale_levels` with `global_scale_thresholds`
