@@ -167,8 +167,9 @@ class SegmentInputs:
     seconds: dict = field(default_factory=dict)
     _supervision: dict = field(default_factory=dict, repr=False)
 
-    def supervision(self, inherit: str = "finest") -> list:
-        """``[V]`` `ViewSupervision` of the views with the given inheritance (built once each)."""
+    def supervision(self, inherit: str) -> list:
+        """``[V]`` `ViewSupervision` of the views with the given inheritance (`FeatureConfig.inherit`; built
+        once each)."""
         from lego.indicator import ViewSupervision
 
         if inherit not in self._supervision:
