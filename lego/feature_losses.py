@@ -14,11 +14,12 @@ import warnings
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
+import numpy as np
 import torch
 from torch import Tensor
 
 from lego.errors import ConfigError
-from lego.indicator import stable_order
+from lego.kernels import counting_order, gather_columns, positive_counts
 
 if TYPE_CHECKING:
     from lego.features import FeatureConfig
@@ -43,16 +44,21 @@ def _check_batch(rendered: Tensor, batch: "PairBatch") -> None:
         raise ConfigError(f"PairBatch.i/j must index the {P} pixels of the batch")
     if B and (int(batch.group.min()) < 0 or int(batch.group.max()) >= G):
         raise ConfigError(f"PairBatch.group must index the {G} groups of the batch")
+    runs = batch.runs
+    if len(runs) != 3 or min(runs) < 0 or sum(runs) != B:
+        raise ConfigError(f"PairBatch.sets must be three run lengths summing to the {B} pairs, got {batch.sets}")
+    mixed, positive = runs[0], runs[0] + runs[1]
+    if not bool(batch.group_same[:, batch.group[mixed:positive]].all()) \
+            or bool(batch.group_same[:, batch.group[positive:]].any()):
+        raise ConfigError("PairBatch.sets: the positive run must have I_k = 1 and the negative run I_k = 0 at "
+                          "every sampled level")
+    starts = torch.zeros(B, dtype=torch.bool)
+    starts[[r for r in (mixed, positive) if 0 < r < B]] = True
+    if B and bool(((batch.i[1:] < batch.i[:-1]) & ~starts[1:]).any()):
+        raise ConfigError("PairBatch pairs must be sorted by i within each run of PairBatch.sets")
 
 
 # -- the pair terms on the B pairs only ------------------------------------------------------------
-
-
-def _crow(rows: Tensor, n: int) -> Tensor:
-    """``[n + 1]`` int32 CSR row offsets of a matrix with rows ``rows [B]`` (one per entry)."""
-    crow = torch.zeros(n + 1, dtype=torch.int32)
-    crow[1:] = torch.cumsum(torch.bincount(rows, minlength=n), 0)
-    return crow
 
 
 def _csr(rows: Tensor, cols: Tensor, values: Tensor, size: int) -> Tensor:
@@ -64,39 +70,68 @@ def _csr(rows: Tensor, cols: Tensor, values: Tensor, size: int) -> Tensor:
 
 
 @dataclass
-class PairIndex:
-    """What `_pair_terms` needs of a pair batch besides the features (none of it depends on them):
-    the pairs as a CSR pattern with rows i (columns j ascending) and as its transpose; the
-    contrastive coefficients of each pair and I_k in both orders."""
+class _Run:
+    """One run of pairs of a batch (`PairBatch` class doc) as CSR patterns in both orders and its
+    per-pair coefficients (none of it depends on the features)."""
 
+    sign: str  # "mixed", "positive" (I_k = 1 at every level) or "negative" (I_k = 0 at every level)
     rows_i: Tensor  # [P + 1] int32 CSR offsets, rows i
-    cols_i: Tensor  # [B] int32 column j of each pair, in "i order"
+    cols_i: Tensor  # [n] int32 column j of each pair, in "i order"
     rows_j: Tensor  # [P + 1] int32, rows j
-    cols_j: Tensor  # [B] int32 column i of each pair, in "j order"
-    to_j: Tensor  # [B] int64 position in i order of each pair in j order
-    positive: Tensor  # [S, B] float -I_k w_k: the coefficient of cos on positive pairs
-    negative: Tensor  # [S, B] float (1 - I_k) w_k: the coefficient on negative pairs where cos > 0
-    same: Tensor  # [S, B] float 0 / 1, I_k in i order
-    same_j: Tensor  # [S, B] float 0 / 1, I_k in j order
+    cols_j: Tensor  # [n] int32 column i of each pair, in "j order"
+    to_j: Tensor  # [n] int64 position in i order of each pair in j order
+    fixed: Tensor | None  # [S, n] -I_k w_k, the coefficient of cos on positive pairs (mixed, positive)
+    fixed_j: Tensor | None  # [S, n] the same in j order (positive: no cosine needed, so precomputed)
+    clamped: Tensor | None  # [S, n] (1 - I_k) w_k, the coefficient where cos > 0 (mixed, negative)
+    same: Tensor | None  # [S, n] float 0 / 1, I_k in i order (mixed)
+    same_j: Tensor | None  # [S, n] the same in j order (mixed)
+
+
+@dataclass
+class PairIndex:
+    """What `_pair_terms` needs of a pair batch besides the features: its runs (`_Run`), the number
+    of positive pairs of every pixel at every level and |B|."""
+
+    runs: list[_Run]
+    count: Tensor  # [S, P] float number of pairs of each pixel with I_k = 1
+    n_pairs: int  # |B|
 
 
 def pair_index(batch: "PairBatch", n_pixels: int, config: FeatureConfig) -> PairIndex:
-    """The `PairIndex` of `batch` (``reweight=False``: uniform weights ``1/|B|``); the pairs of a
-    `PairBatch` are sorted by i, the "i order" (the CSR kernels do not need the columns of a row
-    sorted)."""
-    i, j, group = batch.i.long(), batch.j.long(), batch.group.long()
+    """The `PairIndex` of `batch` (``reweight=False``: uniform weights ``1/|B|``); within a run the
+    pairs of a `PairBatch` are sorted by i, the "i order" (the CSR kernels do not need the columns of
+    a row sorted). The per-pair work is compiled passes (`lego.kernels`)."""
+    i, j, group = batch.i.numpy(), batch.j.numpy(), batch.group.numpy()
     P, B = n_pixels, i.shape[0]
     same = batch.group_same.to(torch.float32)  # [S, G]
     weight = batch.group_weight.to(torch.float32) if config.reweight else torch.full_like(same, 1.0 / B)
-    positive = same * weight
-    to_j = stable_order(j, P)  # "j order": by j, then i (the sort is stable)
+    tables = {"fixed": -same * weight, "clamped": weight * (1.0 - same), "same": same}
+    needs = {"mixed": ("fixed", "clamped", "same"), "positive": ("fixed",), "negative": ("clamped",)}
+    runs, count, end = [], np.zeros((same.shape[0], P), np.float32), 0
+    for sign, n in zip(("mixed", "positive", "negative"), batch.runs):
+        start, end = end, end + n
+        if not n:
+            continue
+        ri, rj, rg = i[start:end], j[start:end], group[start:end]
+        to_j, rows_j = counting_order(rj, P)  # "j order": by j, then i (the sort is stable)
+        rows_i = np.searchsorted(ri, np.arange(P + 1))
+        names = needs[sign]
+        at_i = dict(zip(names, torch.from_numpy(gather_columns(torch.stack([tables[t] for t in names]).numpy(), rg))))
+        later = ("fixed" if sign == "positive" else "same",) if sign != "negative" else ()
+        at_j = dict(zip(later, torch.from_numpy(gather_columns(torch.stack([tables[t] for t in later]).numpy(),
+                                                               rg[to_j])))) if later else {}
+        if sign == "positive":
+            count += (np.diff(rows_i) + np.diff(rows_j)).astype(np.float32)[None]
+        elif sign == "mixed":
+            count += positive_counts(ri, rj, rg, batch.group_same.numpy(), P)
 
-    def per_pair(table: Tensor, groups: Tensor = group) -> Tensor:  # [S, G] -> [S, B]
-        return table.index_select(1, groups)
+        def index(a: np.ndarray) -> Tensor:
+            return torch.from_numpy(a.astype(np.int32))
 
-    return PairIndex(_crow(i, P), j.to(torch.int32), _crow(j, P), i.index_select(0, to_j).to(torch.int32), to_j,
-                     per_pair(-positive), per_pair(weight - positive), per_pair(same),
-                     per_pair(same, group.index_select(0, to_j)))
+        runs.append(_Run(sign, index(rows_i), index(rj), index(rows_j), index(ri[to_j]), torch.from_numpy(to_j),
+                         at_i.get("fixed"), at_j.get("fixed"), at_i.get("clamped"), at_i.get("same"),
+                         at_j.get("same")))
+    return PairIndex(runs, torch.from_numpy(count), B)
 
 
 def _pair_terms(F: Tensor, index: PairIndex, with_pos: bool) -> tuple[Tensor, Tensor, Tensor, Tensor]:
@@ -113,34 +148,50 @@ def _pair_terms(F: Tensor, index: PairIndex, with_pos: bool) -> tuple[Tensor, Te
     unit features on the pattern, the gradients sparse-dense products (SpMM) with per-pair
     coefficients on the pattern and its transpose. With ``u = F / max(||F||, 1e-12)``,
     ``X_p = sum_{pairs (p, q)} c u_q`` and ``[p] = (||F_p|| >= 1e-12)``:
-    ``d contrast_k / dF_p = (X_p - [p] (u_p . X_p) u_p) / max(||F_p||, 1e-12)``; with
+    ``d contrast_k / dF_p = (X_p - [p] (u_p . X_p) u_p) / max(||F_p||, 1e-12)`` and
+    ``contrast_k = (1/2) sum_p u_p . X_p`` (each pair counted from both ends); with
     ``Y_p = sum_{positive (p, q)} F_q`` and ``n_p`` the number of positive pairs of p:
     ``d pos_k / dF_p = 2 (n_p F_p - Y_p) / B`` and ``pos_k = sum_p (n_p ||F_p||^2 - F_p . Y_p) / B``.
+    A run of positive pairs needs no cosine (its coefficients are ``-w_b`` whatever the cosine) and
+    its ``Y`` is one SpMM for all levels (its pattern is every level's); a run of negative pairs has
+    no ``Y``.
     """
     S, P, d = F.shape
-    B = index.cols_i.shape[0]
     norm = F.norm(dim=-1)  # [S, P]
     scale = norm.clamp_min(1e-12)
     unit = F / scale[..., None]
-    pattern = _csr(index.rows_i, index.cols_i, F.new_zeros(B), P)
-    cos = torch.stack([torch.sparse.sampled_addmm(pattern, unit[k], unit[k].T, beta=0.0).values()
-                       for k in range(S)])  # [S, B] in i order
-    coef = torch.addcmul(index.positive, cos > 0, index.negative)  # d/dcos of w (1 - 2 I) S(cos): -w or w [cos > 0]
-    contrast = torch.dot(coef.reshape(-1), cos.reshape(-1)) / S
+    X, Y = torch.zeros_like(F), torch.zeros_like(F)
 
-    def both_ends(at_i: Tensor, at_j: Tensor, dense: Tensor) -> Tensor:  # [S, B] i / j order, [S, P, c]
-        return torch.stack([_csr(index.rows_i, index.cols_i, at_i[k], P) @ dense[k]
-                            + _csr(index.rows_j, index.cols_j, at_j[k], P) @ dense[k] for k in range(S)])
+    def both_ends(run: _Run, at_i: Tensor, at_j: Tensor, dense: Tensor) -> Tensor:  # [S, n] i / j order, [S, P, c]
+        return torch.stack([_csr(run.rows_i, run.cols_i, at_i[k], P) @ dense[k]
+                            + _csr(run.rows_j, run.cols_j, at_j[k], P) @ dense[k] for k in range(S)])
 
-    X = both_ends(coef, coef.index_select(1, index.to_j), unit)  # [S, P, d]
+    for run in index.runs:
+        if run.sign == "positive":
+            coef, coef_j = run.fixed, run.fixed_j
+        else:
+            pattern = _csr(run.rows_i, run.cols_i, F.new_zeros(run.cols_i.shape[0]), P)
+            cos = torch.stack([torch.sparse.sampled_addmm(pattern, unit[k], unit[k].T, beta=0.0).values()
+                               for k in range(S)])  # [S, n] in i order
+            coef = run.clamped * (cos > 0) if run.fixed is None else torch.addcmul(run.fixed, cos > 0, run.clamped)
+            coef_j = coef.index_select(1, run.to_j)
+        X += both_ends(run, coef, coef_j, unit)
+        if with_pos and run.sign == "mixed":
+            Y += both_ends(run, run.same, run.same_j, F)
+        elif with_pos and run.sign == "positive":
+            ones = F.new_ones(run.cols_i.shape[0])
+            flat = F.transpose(0, 1).reshape(P, S * d)  # [P, S d]: one product for all levels
+            Y += (_csr(run.rows_i, run.cols_i, ones, P) @ flat
+                  + _csr(run.rows_j, run.cols_j, ones, P) @ flat).reshape(P, S, d).transpose(0, 1)
+    along = (unit * X).sum(-1, keepdim=True)  # [S, P, 1] u_p . X_p
+    contrast = 0.5 * along.sum() / S
     active = (norm >= 1e-12).to(F.dtype)[..., None]
-    grad_contrast = (X - active * (unit * X).sum(-1, keepdim=True) * unit) / (scale[..., None] * S)
+    grad_contrast = (X - active * along * unit) / (scale[..., None] * S)
     if not with_pos:
         return contrast, F.new_zeros(()), grad_contrast, torch.zeros_like(F)
-    Y = both_ends(index.same, index.same_j, torch.cat([F, F.new_ones(S, P, 1)], -1))  # [S, P, d + 1]
-    count, partner = Y[..., d], Y[..., :d]
-    value = ((count * norm.square()).sum(1) - (F * partner).sum((1, 2))).mean() / B
-    grad_pos = (count[..., None] * F - partner) * (2.0 / (B * S))
+    B, count = index.n_pairs, index.count
+    value = ((count * norm.square()).sum(1) - (F * Y).sum((1, 2))).mean() / B
+    grad_pos = (count[..., None] * F - Y) * (2.0 / (B * S))
     return contrast, value, grad_contrast, grad_pos
 
 

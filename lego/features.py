@@ -76,6 +76,7 @@ from torch import Tensor
 
 from lego.errors import ConfigError, RunDirError
 from lego.feature_losses import PairIndex, batch_losses, pair_index
+from lego.kernels import adam_rows
 from lego.render.contributions import Contributions, gather_features
 
 if TYPE_CHECKING:  # the indicator module is the level stage's; only its types are used here
@@ -270,37 +271,21 @@ def render_sampled(
 
 
 def _adam_update(state: FeatureState, rows: Tensor, levels: Tensor, grad: Tensor, config: FeatureConfig) -> None:
-    """One Adam step on the entries ``(rows x levels)`` with gradient ``grad [U, S, d]``.
+    """One Adam step on the entries ``(rows x levels)`` with gradient ``grad [U, S, d]``, in place on
+    the ``[N L, d]`` views of the state (`lego.kernels.adam_rows`).
 
-    Lazy (``sparse_adam``): only these entries move, each with its own step count; they are read and
-    written as rows of the ``[N L, d]`` views of the state (a gather and a scatter per tensor).
-    Dense: the gradient is scattered into a zero ``[N L, d]`` tensor and every entry takes a step.
+    Lazy (``sparse_adam``): only these entries move, each with its own step count. Dense: the
+    gradient is scattered into a zero ``[N L, d]`` tensor and every entry takes a step.
     """
     N, L, d = state.features.shape
     entries = (rows[:, None] * L + (levels - 1)[None, :]).reshape(-1)  # [U S]
     grad = grad.reshape(-1, d)
-    views = [x.view(N * L, d) for x in (state.features, state.exp_avg, state.exp_avg_sq)]
-    steps = state.steps.view(N * L)
-    if config.sparse_adam:
-        f, m, v = (x.index_select(0, entries) for x in views)
-        t = steps.index_select(0, entries) + 1  # [U S]
-    else:
-        grad = torch.zeros_like(views[0]).index_copy_(0, entries, grad)
-        f, m, v = (x.clone() for x in views)
-        t = steps + 1
-    m.mul_(config.beta1).add_(grad, alpha=1.0 - config.beta1)
-    v.mul_(config.beta2).addcmul_(grad, grad, value=1.0 - config.beta2)
-    tf = t.to(grad.dtype)[:, None]
-    denom = (v / (1.0 - config.beta2 ** tf)).sqrt_().add_(config.eps)  # sqrt(v_hat) + eps
-    f.addcdiv_(m, denom.mul_((1.0 - config.beta1 ** tf) / config.lr), value=-1.0)  # f -= lr m_hat / denom
-    if config.sparse_adam:
-        for x, new in zip(views, (f, m, v)):
-            x.index_copy_(0, entries, new)
-        steps.index_copy_(0, entries, t)
-    else:
-        for x, new in zip(views, (f, m, v)):
-            x.copy_(new)
-        steps.copy_(t)
+    if not config.sparse_adam:
+        grad = torch.zeros(N * L, d, dtype=grad.dtype).index_copy_(0, entries, grad)
+        entries = torch.arange(N * L)
+    f, m, v = (x.view(N * L, d).numpy() for x in (state.features, state.exp_avg, state.exp_avg_sq))
+    adam_rows(f, m, v, state.steps.view(N * L).numpy(), entries.numpy(), grad.numpy(), config.lr, config.beta1,
+              config.beta2, config.eps)
 
 
 # -- one iteration ---------------------------------------------------------------------------------

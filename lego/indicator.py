@@ -75,6 +75,7 @@ from torch import Tensor
 from lego.errors import ConfigError, MaskError
 from lego.levels import MAX_LEVELS
 from lego.masks.maskset import MaskSet
+from lego.kernels import expand_pairs
 
 __all__ = ["TAU_MAX", "PairBatch", "PairSets", "ViewSupervision"]
 
@@ -89,11 +90,17 @@ class PairBatch:
     Pairs come in groups (from `ViewSupervision.batch`: the pairs of one pair of covering patterns)
     whose members share ``I_k`` and ``w_k``; the supervision is stored per group and gathered per
     pair on demand (`same`, `weight`). `of_pairs` builds a batch with one group per pair.
+
+    The pairs are stored set by set, ``sets = (n_mixed, n_positive, n_negative)`` of them, each run
+    sorted by i: first pairs of any supervision (from Q_in), then pairs with ``I_k = 1`` at every
+    sampled level (from Q_pos), then pairs with ``I_k = 0`` at every sampled level (from Q_neg). The
+    loss is the same for any split; knowing a run's sign spares it the cosines it does not need
+    (`lego.feature_losses`).
     """
 
     pixels: Tensor  # [P] int64 flat pixel indices y * W + x
     levels: Tensor  # [S] int64 sampled levels (1-based)
-    i: Tensor  # [B] int64 index into `pixels`; the pairs are sorted by i
+    i: Tensor  # [B] int64 index into `pixels`; sorted by i within each run of `sets`
     j: Tensor  # [B] int64 index into `pixels` (i < j)
     group: Tensor  # [B] int64 group of each pair
     group_same: Tensor  # [S, G] bool, I_k(i, j) of the pairs of each group at each sampled level k
@@ -102,12 +109,18 @@ class PairBatch:
     n_in: int = 0  # |Q_in| among all unique pairs
     n_pos: int = 0  # |Q_pos|
     n_neg: int = 0  # |Q_neg|
+    sets: tuple[int, int, int] | None = None  # pairs of B per run: mixed, positive, negative (None: all mixed)
+
+    @property
+    def runs(self) -> tuple[int, int, int]:
+        """``(n_mixed, n_positive, n_negative)``, the lengths of the runs of pairs (class doc)."""
+        return self.sets if self.sets is not None else (int(self.i.shape[0]), 0, 0)
 
     @classmethod
     def of_pairs(cls, pixels: Tensor, levels: Tensor, i: Tensor, j: Tensor, same: Tensor, weight: Tensor,
                  **counts: int) -> "PairBatch":
         """A batch with the supervision given per pair: ``same [S, B]`` bool, ``weight [S, B]`` (the
-        pairs are put in (i, j) order)."""
+        pairs are put in (i, j) order, one mixed run)."""
         i, j = torch.minimum(i, j).long(), torch.maximum(i, j).long()
         order = torch.argsort(i * max(int(pixels.shape[0]), 1) + j, stable=True)
         return cls(pixels, levels, i[order], j[order], torch.arange(i.shape[0]), same[:, order], weight[:, order],
@@ -134,13 +147,6 @@ class PairSets:
     q_in: Tensor  # [Q] bool: I_k differs between two of the quantified levels
     q_pos: Tensor  # [Q] bool: I_k = 1 at every quantified level
     q_neg: Tensor  # [Q] bool: I_k = 0 at every quantified level
-
-
-def stable_order(keys: Tensor, bound: int) -> Tensor:
-    """``[B]`` int64 stable argsort of integer keys in ``0..bound-1``, sorted in the narrowest integer
-    type (torch sorts int16 keys about 4x faster than int64 ones)."""
-    dtype = torch.int16 if bound <= 2**15 else torch.int32 if bound <= 2**31 else torch.int64
-    return torch.argsort(keys.to(dtype), stable=True)
 
 
 @lru_cache(maxsize=4)
@@ -342,8 +348,8 @@ class ViewSupervision:
         patterns (``U x U``), only the pairs that enter B are materialised, and ``I_k`` and the
         weights are kept per pattern pair (`PairBatch.group`; the per-level normalisation too: the
         sum over B of a level's raw weights is the pattern-pair weights times how often each pattern
-        pair occurs in B). The per-pair work is numpy (fewer, cheaper passes over the ``[B]`` arrays than
-        torch on a CPU); the random stream is the generator's alone.
+        pair occurs in B). The per-pair work is one compiled pass (`lego.kernels.expand_pairs`);
+        the random stream is the generator's alone.
         """
         pixels = self._check_pixels(pixels)
         kidx = self._level_index(levels)
@@ -363,37 +369,22 @@ class ViewSupervision:
         n_set = [int(count[kind == c].sum()) for c in range(3)]
         take = n_set[0] // 2 if n_set[0] else P
 
-        small = P * P < 2**31  # pair numbers and pixel positions fit int32 (half the memory traffic)
-        ix = np.int32 if small else np.int64
-        gps, rs = [], []
+        parts = []
         for c, k in ((0, None), (1, take), (2, take)):
-            sel = np.flatnonzero((kind == c) & (count > 0)).astype(ix)
-            cnt = count[sel]
-            first = (np.cumsum(cnt) - cnt).astype(ix)  # [n_sel] number of the first pair of each pattern pair
-            n = int(cnt.sum())
-            which = np.repeat(np.arange(sel.size, dtype=ix), cnt)  # [n] pattern pair of each pair of the set
-            if k is None or k >= n:  # every pair of these pattern pairs
-                v = np.arange(n, dtype=ix)
-            else:
-                v = _sample_distinct(n, k, generator).astype(ix)
-                which = which[v]
-            gps.append(sel[which])
-            rs.append(v - first[which])
-        gp, r = np.concatenate(gps), np.concatenate(rs)
-        s1, s2 = _pair_offsets(gp, r, ga, gb, start, size)
-        x, y = order.astype(ix)[s1], order.astype(ix)[s2]
-        i, j = np.minimum(x, y), np.maximum(x, y)
-        by_pixel = stable_order(torch.from_numpy(i), P).numpy()  # B sorted by i
-        gp, i, j = gp[by_pixel], i[by_pixel].astype(np.int64), j[by_pixel].astype(np.int64)
+            groups = np.flatnonzero((kind == c) & (count > 0))
+            n = int(count[groups].sum())
+            parts.append((groups, None if k is None or k >= n else _sample_distinct(n, k, generator)))
+        i, j, gp, runs = expand_pairs(parts, count, ga, gb, start.astype(np.int64), size.astype(np.int64),
+                                      order.astype(np.int64), P)  # each set's run sorted by i
         area = self.pattern_area.numpy()[ug.numpy()][:, kidx.numpy()]  # [U, S]
         w_gp = np.minimum(1.0 / (area[ga] * area[gb]), self.tau_max).T  # [S, G], 0 if uncovered
         total = w_gp @ np.bincount(gp, minlength=ga.size).astype(np.float64)  # [S] sum of the raw weights over B
         w_gp = np.where(total[:, None] > 0, w_gp / np.maximum(total, 1e-300)[:, None], 0.0).astype(np.float32)
         same_gp = ((code[None, :] >> kidx.numpy()[:, None]) & 1).astype(bool)  # [S, G]
         return PairBatch(pixels=pixels, levels=torch.as_tensor(levels).long(), i=torch.from_numpy(i),
-                         j=torch.from_numpy(j), group=torch.from_numpy(gp.astype(np.int64)),
+                         j=torch.from_numpy(j), group=torch.from_numpy(gp),
                          group_same=torch.from_numpy(same_gp), group_weight=torch.from_numpy(w_gp),
-                         n_in=n_set[0], n_pos=n_set[1], n_neg=n_set[2])
+                         n_in=n_set[0], n_pos=n_set[1], n_neg=n_set[2], sets=runs)
 
 
 def _sample_distinct(n: int, k: int, generator: torch.Generator) -> np.ndarray:
@@ -405,26 +396,3 @@ def _sample_distinct(n: int, k: int, generator: torch.Generator) -> np.ndarray:
     seed = int(torch.randint(0, 2**62, (1,), generator=generator))
     return np.random.default_rng(seed).choice(n, k, replace=False).astype(np.int64)
 
-
-def _pair_offsets(gp: np.ndarray, r: np.ndarray, ga: np.ndarray, gb: np.ndarray, start: np.ndarray,
-                  size: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Positions (in pattern-sorted order, r's dtype) of the r-th pixel pair of pattern pair
-    ``(ga[gp], gb[gp])``.
-
-    a < b: the product ``size[a] x size[b]``, row-major. a == b: the r-th unordered pair (c, d),
-    c < d, of the group, enumerated as (0,1), (0,2), (1,2), (0,3), ... The float64 quotient and
-    root are exact after their integer corrections for r < 2^52.
-    """
-    dt = r.dtype
-    nb = np.maximum(size[gb], 1).astype(dt)[gp]  # per pattern pair first, then per pair
-    first = np.floor(r / nb).astype(dt)
-    second = r - first * nb
-    diag = np.flatnonzero((ga == gb)[gp])
-    if diag.size:
-        rd = r[diag]
-        row = np.floor((1.0 + np.sqrt(1.0 + 8.0 * rd)) / 2.0).astype(dt)
-        row -= row * (row - 1) // 2 > rd  # one-step corrections of the float root
-        row += (row + 1) * row // 2 <= rd
-        first[diag] = rd - row * (row - 1) // 2
-        second[diag] = row
-    return start[ga].astype(dt)[gp] + first, start[gb].astype(dt)[gp] + second

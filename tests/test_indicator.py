@@ -9,7 +9,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from lego.errors import ConfigError, MaskError
-from lego.indicator import ViewSupervision, _pair_offsets
+from lego.indicator import ViewSupervision
+from lego.kernels import counting_order, expand_pairs
 from lego.masks.maskset import MaskSet
 
 H = W = 8
@@ -300,31 +301,46 @@ def test_uncovered_pixels_get_zero_weight_and_no_masks_at_all():
     assert empty.sample_pixels(10, torch.Generator()).numel() == 0
 
 
-def test_pair_offsets_enumerate_every_pair_once():
+def _pixel_pairs(g, picks, ga, gb, start, size):
+    """The (i, j) of the pair numbers `picks` of pattern pair g (pixels in pattern order), sorted."""
+    n = int((start + size).max())
+    count = np.where(ga == gb, size[ga] * (size[ga] - 1) // 2, size[ga] * size[gb])
+    parts = [(np.array([g]), None if picks is None else np.asarray(picks, np.int64))]
+    i, j, group, runs = expand_pairs(parts, count, ga, gb, start, size, np.arange(n), n)
+    assert runs == (i.size,)
+    assert (group == g).all() and (np.diff(i) >= 0).all()  # sorted by i
+    order = np.lexsort((j, i))
+    return i[order], j[order]
+
+
+def test_expand_pairs_enumerates_every_pair_once():
     size = np.array([800, 4, 3_000_000])
     start = np.array([0, 800, 804])
     ga, gb = np.array([0, 0, 2, 0]), np.array([0, 1, 2, 2])  # pattern pairs (0, 0), (0, 1), (2, 2), (0, 2)
-    n = 800 * 799 // 2
-    s1, s2 = _pair_offsets(np.zeros(n, np.int64), np.arange(n), ga, gb, start, size)
-    assert (s1 < s2).all() and (s2 < 800).all()
-    assert np.unique(s1 * 800 + s2).size == n
-    s1, s2 = _pair_offsets(np.ones(12, np.int64), np.arange(12), ga, gb, start, size)
-    assert set(zip(s1.tolist(), s2.tolist())) == {(a, 800 + b) for a in range(3) for b in range(4)}
-    # int32 pair numbers give the same positions, in int32
-    s1_32, s2_32 = _pair_offsets(np.ones(12, np.int32), np.arange(12, dtype=np.int32), ga, gb, start, size)
-    assert s1_32.dtype == np.int32 and np.array_equal(s1_32, s1) and np.array_equal(s2_32, s2)
+    i, j = _pixel_pairs(0, None, ga, gb, start, size)
+    assert i.size == 800 * 799 // 2 and (i < j).all() and (j < 800).all()
+    assert np.unique(i * 800 + j).size == i.size
+    i, j = _pixel_pairs(1, None, ga, gb, start, size)
+    assert set(zip(i.tolist(), j.tolist())) == {(a, 800 + b) for a in range(800) for b in range(4)}
     # a huge group: pairs (c, d) with c < d are numbered d (d - 1) / 2 + c; check around row starts
     d = np.array([2, 1000, 65_537, 2_999_999])
     c = np.stack([np.zeros_like(d), d - 1], 1).reshape(-1)
     dd = d.repeat(2)
-    r = dd * (dd - 1) // 2 + c
-    s1, s2 = _pair_offsets(np.full(r.size, 2), r, ga, gb, start, size)
-    assert np.array_equal(s1 - 804, c) and np.array_equal(s2 - 804, dd)
+    i, j = _pixel_pairs(2, dd * (dd - 1) // 2 + c, ga, gb, start, size)
+    order = np.lexsort((dd, c))
+    assert np.array_equal(i - 804, c[order]) and np.array_equal(j - 804, dd[order])
     # a huge product block (a < b): r = first * size[b] + second, around row starts
     first = np.array([0, 1, 2, 799])
     second = np.array([0, 2_999_999, 1, 2_999_998])
-    s1, s2 = _pair_offsets(np.full(4, 3), first * 3_000_000 + second, ga, gb, start, size)
-    assert np.array_equal(s1, first) and np.array_equal(s2 - 804, second)
+    i, j = _pixel_pairs(3, first * 3_000_000 + second, ga, gb, start, size)
+    assert np.array_equal(i, first) and np.array_equal(j - 804, second)
+
+
+def test_counting_order_is_a_stable_sort():
+    keys = np.random.default_rng(0).integers(0, 37, 5_000)
+    perm, offsets = counting_order(keys, 40)
+    assert np.array_equal(perm, np.argsort(keys, kind="stable"))
+    assert np.array_equal(offsets, np.searchsorted(np.sort(keys), np.arange(41)))
 
 
 def test_validation():

@@ -1,0 +1,185 @@
+"""Compiled (numba) loops of the feature-training iteration (`lego.indicator`, `lego.feature_losses`,
+`lego.features`).
+
+A pair batch holds a few hundred thousand pixel pairs and is drawn every iteration, so the integer
+work on it (turning pattern-pair numbers into pixel pairs, ordering the pairs by pixel, spreading
+the per-group supervision over the pairs) is a single pass each here instead of a chain of numpy /
+torch passes over ``[B]`` arrays; these kernels are pure functions of their inputs, bit for bit the
+vectorised code they replace. `adam_rows` is the lazy Adam step on the gathered entries, in place,
+without the gather / scatter copies of the state. Compiled once per machine (``cache=True``) and run
+without the GIL (the pair draws run on a worker thread, `lego.features._Prefetcher`).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+__all__ = ["adam_rows", "counting_order", "expand_pairs", "gather_columns", "positive_counts"]
+
+
+@njit(cache=True, nogil=True)
+def _expand(groups, count, picks, every, ga, gb, start, size, order, out_i, out_j, out_g, at):
+    """Write the pixel pairs of pattern pairs `groups` into ``out_*[at:]``: all of them in group
+    order (`every`), or the `picks`, numbers among the concatenated pairs of `groups`. Returns the
+    next free position.
+
+    Pair r of pattern pair ``(a, b) = (ga[g], gb[g])`` joins the pixels at positions ``start[.] +
+    offset`` of `order` (the pixels sorted by pattern): a < b, the product ``size[a] x size[b]``
+    row-major, ``r = c size[b] + e``; a == b, the unordered pair (c, d), c < d, ``r = d (d - 1) / 2
+    + c``. The picks invert the numbering with a float quotient or root, exact after its integer
+    correction for r < 2^52 (written inline: as a function call it costs 4x).
+    """
+    if every:
+        for w in range(groups.shape[0]):
+            g = groups[w]
+            a, b = ga[g], gb[g]
+            for c in range(size[a]):
+                x = order[start[a] + c]
+                for e in range(size[b] if a != b else c):  # a == b: the pairs (e, c), e < c
+                    y = order[start[b] + e]
+                    out_i[at], out_j[at], out_g[at] = min(x, y), max(x, y), g
+                    at += 1
+        return at
+    ends = np.empty(groups.shape[0], np.int64)
+    total = 0
+    for w in range(groups.shape[0]):
+        total += count[groups[w]]
+        ends[w] = total
+    # pair numbers [t << shift, (t + 1) << shift) start their group search at first[t]
+    shift = 0
+    while (total >> shift) > 2 * groups.shape[0]:
+        shift += 1
+    first = np.empty((total >> shift) + 1, np.int64)
+    w = 0
+    for t in range(first.shape[0]):
+        while w < groups.shape[0] - 1 and ends[w] <= (t << shift):
+            w += 1
+        first[t] = w
+    for t in range(picks.shape[0]):
+        v = picks[t]
+        w = first[v >> shift]
+        while ends[w] <= v:
+            w += 1
+        g = groups[w]
+        r = v - (ends[w] - count[g])
+        a, b = ga[g], gb[g]
+        if a != b:
+            n = size[b]
+            c = np.int64(r / n)
+            if c * n > r:
+                c -= 1
+            elif (c + 1) * n <= r:
+                c += 1
+            x, y = order[start[a] + c], order[start[b] + r - c * n]
+        else:
+            d = np.int64(math.floor((1.0 + math.sqrt(1.0 + 8.0 * r)) / 2.0))
+            if d * (d - 1) // 2 > r:
+                d -= 1
+            if (d + 1) * d // 2 <= r:
+                d += 1
+            x, y = order[start[a] + r - d * (d - 1) // 2], order[start[a] + d]
+        out_i[at], out_j[at], out_g[at] = min(x, y), max(x, y), g
+        at += 1
+    return at
+
+
+@njit(cache=True, nogil=True)
+def counting_order(keys, bound):
+    """``(perm [B] int64, offsets [bound + 1] int64)``: the stable order of integer `keys` in
+    ``0..bound-1`` (a counting sort) and the CSR offsets of each key's run in it."""
+    offsets = np.zeros(bound + 1, np.int64)
+    for b in range(keys.shape[0]):
+        offsets[keys[b] + 1] += 1
+    for k in range(bound):
+        offsets[k + 1] += offsets[k]
+    cursor = offsets[:-1].copy()
+    perm = np.empty(keys.shape[0], np.int64)
+    for b in range(keys.shape[0]):
+        k = keys[b]
+        perm[cursor[k]] = b
+        cursor[k] += 1
+    return perm, offsets
+
+
+@njit(cache=True, nogil=True)
+def _gather_columns(table, index, out):
+    for t in range(table.shape[0]):
+        for k in range(table.shape[1]):
+            row, dst = table[t, k], out[t, k]
+            for b in range(index.shape[0]):
+                dst[b] = row[index[b]]
+
+
+@njit(cache=True, nogil=True)
+def _positive_counts(i, j, group, same, out):
+    for b in range(i.shape[0]):
+        g = group[b]
+        for k in range(same.shape[0]):
+            if same[k, g]:
+                out[k, i[b]] += 1.0
+                out[k, j[b]] += 1.0
+
+
+def positive_counts(i: np.ndarray, j: np.ndarray, group: np.ndarray, same: np.ndarray, n_pixels: int) -> np.ndarray:
+    """``[S, n_pixels]`` float32: how many of the pairs ``(i, j)`` with ``same [S, G]`` bool true for
+    their group hold each pixel, per level."""
+    out = np.zeros((same.shape[0], n_pixels), np.float32)
+    _positive_counts(i, j, group, np.ascontiguousarray(same), out)
+    return out
+
+
+def gather_columns(table: np.ndarray, index: np.ndarray) -> np.ndarray:
+    """``table[:, :, index]`` for ``table [T, S, G]`` and ``index [B]`` (one pass over the pairs)."""
+    out = np.empty((table.shape[0], table.shape[1], index.shape[0]), table.dtype)
+    _gather_columns(np.ascontiguousarray(table), index, out)
+    return out
+
+
+def expand_pairs(parts: list[tuple[np.ndarray, np.ndarray | None]], count: np.ndarray, ga: np.ndarray,
+                 gb: np.ndarray, start: np.ndarray, size: np.ndarray, order: np.ndarray,
+                 n_pixels: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple[int, ...]]:
+    """The pixel pairs ``(i, j, group)`` (int64, i < j) of pattern-pair sets, set after set, each
+    set's run sorted by i (stably), and the run lengths.
+
+    parts: ``(groups, picks)`` per set, in order: `groups` the pattern pairs of the set, `picks`
+    None for all their pixel pairs, else numbers among them (their pairs concatenated in `groups`
+    order); count: pixel pairs of every pattern pair; ga / gb: its patterns; start / size: each
+    pattern's run in `order`, the pixels sorted by pattern.
+    """
+    runs = tuple(int(count[g].sum()) if picks is None else int(picks.shape[0]) for g, picks in parts)
+    out_i, out_j, out_g = (np.empty(sum(runs), np.int64) for _ in range(3))
+    at = 0
+    for groups, picks in parts:
+        at = _expand(groups.astype(np.int64), count, np.empty(0, np.int64) if picks is None else picks,
+                     picks is None, ga, gb, start, size, order, out_i, out_j, out_g, at)
+    run = np.repeat(np.arange(len(runs), dtype=np.int64), runs)
+    perm, _ = counting_order(run * n_pixels + out_i, len(runs) * n_pixels)
+    return out_i[perm], out_j[perm], out_g[perm], runs
+
+
+@njit(cache=True, nogil=True)
+def _adam(f, m, v, steps, entries, grad, lr, beta1, beta2, eps):
+    d = f.shape[1]
+    for e in range(entries.shape[0]):
+        r = entries[e]
+        t = steps[r] + 1
+        steps[r] = t
+        bias1 = 1.0 - beta1 ** t
+        bias2 = 1.0 - beta2 ** t
+        for c in range(d):
+            g = grad[e, c]
+            m[r, c] = beta1 * m[r, c] + (1.0 - beta1) * g
+            v[r, c] = beta2 * v[r, c] + (1.0 - beta2) * g * g
+            f[r, c] -= lr * (m[r, c] / bias1) / (math.sqrt(v[r, c] / bias2) + eps)
+
+
+def adam_rows(f: np.ndarray, m: np.ndarray, v: np.ndarray, steps: np.ndarray, entries: np.ndarray,
+              grad: np.ndarray, lr: float, beta1: float, beta2: float, eps: float) -> None:
+    """One Adam step, in place, on the rows `entries` (distinct) of ``f, m, v [R, d]`` float32 and
+    ``steps [R]`` int32 with gradient ``grad [E, d]``: ``m = b1 m + (1 - b1) g``, ``v = b2 v + (1 -
+    b2) g^2``, ``f -= lr m_hat / (sqrt(v_hat) + eps)`` with each row's own bias corrections ``1 -
+    b^t`` (Kingma & Ba 2015, Alg. 1); the arithmetic is float64, the state float32."""
+    _adam(f, m, v, steps, entries, np.ascontiguousarray(grad, np.float32), lr, beta1, beta2, eps)
