@@ -19,7 +19,7 @@ import torch
 from torch import Tensor
 
 from lego.errors import ConfigError
-from lego.kernels import counting_order, gather_columns, positive_counts
+from lego.kernels import gather_columns, order_by_j, positive_counts
 
 if TYPE_CHECKING:
     from lego.features import FeatureConfig
@@ -75,6 +75,7 @@ class _Run:
     per-pair coefficients (none of it depends on the features)."""
 
     sign: str  # "mixed", "positive" (I_k = 1 at every level) or "negative" (I_k = 0 at every level)
+    level_signs: tuple[str, ...]  # [S] the same per level ("mixed" runs often have one sign at a level)
     rows_i: Tensor  # [P + 1] int32 CSR offsets, rows i
     cols_i: Tensor  # [n] int32 column j of each pair, in "i order"
     rows_j: Tensor  # [P + 1] int32, rows j
@@ -85,6 +86,14 @@ class _Run:
     clamped: Tensor | None  # [S, n] (1 - I_k) w_k, the coefficient where cos > 0 (mixed, negative)
     same: Tensor | None  # [S, n] float 0 / 1, I_k in i order (mixed)
     same_j: Tensor | None  # [S, n] the same in j order (mixed)
+
+
+# the per-pair tables each run sign needs, in i order and in j order (`_Run`)
+_RUN_TABLES = {
+    "mixed": (("fixed", "clamped", "same"), ("same",)),
+    "positive": (("fixed",), ("fixed",)),
+    "negative": (("clamped",), ()),
+}
 
 
 @dataclass
@@ -106,32 +115,36 @@ def pair_index(batch: "PairBatch", n_pixels: int, config: FeatureConfig) -> Pair
     same = batch.group_same.to(torch.float32)  # [S, G]
     weight = batch.group_weight.to(torch.float32) if config.reweight else torch.full_like(same, 1.0 / B)
     tables = {"fixed": -same * weight, "clamped": weight * (1.0 - same), "same": same}
-    needs = {"mixed": ("fixed", "clamped", "same"), "positive": ("fixed",), "negative": ("clamped",)}
     runs, count, end = [], np.zeros((same.shape[0], P), np.float32), 0
     for sign, n in zip(("mixed", "positive", "negative"), batch.runs):
         start, end = end, end + n
         if not n:
             continue
         ri, rj, rg = i[start:end], j[start:end], group[start:end]
-        to_j, rows_j = counting_order(rj, P)  # "j order": by j, then i (the sort is stable)
+        to_j, rows_j, cols_j, groups_j = order_by_j(ri, rj, rg, P, same.shape[1])
         rows_i = np.searchsorted(ri, np.arange(P + 1))
-        names = needs[sign]
-        at_i = dict(zip(names, torch.from_numpy(gather_columns(torch.stack([tables[t] for t in names]).numpy(), rg))))
-        later = ("fixed" if sign == "positive" else "same",) if sign != "negative" else ()
-        at_j = dict(zip(later, torch.from_numpy(gather_columns(torch.stack([tables[t] for t in later]).numpy(),
-                                                               rg[to_j])))) if later else {}
+        at_i, at_j = (_columns(tables, names, g) for names, g in zip(_RUN_TABLES[sign], (rg, groups_j)))
+        level_signs = (sign,) * same.shape[0]
         if sign == "positive":
             count += (np.diff(rows_i) + np.diff(rows_j)).astype(np.float32)[None]
         elif sign == "mixed":
-            count += positive_counts(ri, rj, rg, batch.group_same.numpy(), P)
-
-        def index(a: np.ndarray) -> Tensor:
-            return torch.from_numpy(a.astype(np.int32))
-
-        runs.append(_Run(sign, index(rows_i), index(rj), index(rows_j), index(ri[to_j]), torch.from_numpy(to_j),
+            held = positive_counts(ri, rj, rg, batch.group_same.numpy(), P)
+            count += held
+            ends = held.sum(1)  # [S] positive pair ends per level: 0 or 2 n when the level has one sign
+            level_signs = tuple("negative" if e == 0 else "positive" if e == 2 * n else "mixed" for e in ends)
+        runs.append(_Run(sign, level_signs, torch.from_numpy(rows_i.astype(np.int32)), torch.from_numpy(rj.astype(np.int32)),
+                         torch.from_numpy(rows_j.astype(np.int32)), torch.from_numpy(cols_j), torch.from_numpy(to_j),
                          at_i.get("fixed"), at_j.get("fixed"), at_i.get("clamped"), at_i.get("same"),
                          at_j.get("same")))
     return PairIndex(runs, torch.from_numpy(count), B)
+
+
+def _columns(tables: dict[str, Tensor], names: tuple[str, ...], groups: np.ndarray) -> dict[str, Tensor]:
+    """The per-group ``[S, G]`` tables `names`, spread over pairs of groups `groups` (``[S, n]`` each)."""
+    if not names:
+        return {}
+    spread = gather_columns(torch.stack([tables[t] for t in names]).numpy(), groups)
+    return dict(zip(names, torch.from_numpy(spread)))
 
 
 def _pair_terms(F: Tensor, index: PairIndex, with_pos: bool) -> tuple[Tensor, Tensor, Tensor, Tensor]:
@@ -152,9 +165,9 @@ def _pair_terms(F: Tensor, index: PairIndex, with_pos: bool) -> tuple[Tensor, Te
     ``contrast_k = (1/2) sum_p u_p . X_p`` (each pair counted from both ends); with
     ``Y_p = sum_{positive (p, q)} F_q`` and ``n_p`` the number of positive pairs of p:
     ``d pos_k / dF_p = 2 (n_p F_p - Y_p) / B`` and ``pos_k = sum_p (n_p ||F_p||^2 - F_p . Y_p) / B``.
-    A run of positive pairs needs no cosine (its coefficients are ``-w_b`` whatever the cosine) and
-    its ``Y`` is one SpMM for all levels (its pattern is every level's); a run of negative pairs has
-    no ``Y``.
+    Where every pair of a run is positive at a level, that level needs no cosine (its coefficients
+    are ``-w_b`` whatever the cosine), and a run positive at every level has one ``Y`` product for all
+    levels; where every pair is negative, the level has no ``Y``.
     """
     S, P, d = F.shape
     norm = F.norm(dim=-1)  # [S, P]
@@ -162,27 +175,27 @@ def _pair_terms(F: Tensor, index: PairIndex, with_pos: bool) -> tuple[Tensor, Te
     unit = F / scale[..., None]
     X, Y = torch.zeros_like(F), torch.zeros_like(F)
 
-    def both_ends(run: _Run, at_i: Tensor, at_j: Tensor, dense: Tensor) -> Tensor:  # [S, n] i / j order, [S, P, c]
-        return torch.stack([_csr(run.rows_i, run.cols_i, at_i[k], P) @ dense[k]
-                            + _csr(run.rows_j, run.cols_j, at_j[k], P) @ dense[k] for k in range(S)])
+    def both_ends(run: _Run, at_i: Tensor, at_j: Tensor, dense: Tensor) -> Tensor:  # [n] i / j order, [P, c]
+        return _csr(run.rows_i, run.cols_i, at_i, P) @ dense + _csr(run.rows_j, run.cols_j, at_j, P) @ dense
 
     for run in index.runs:
-        if run.sign == "positive":
-            coef, coef_j = run.fixed, run.fixed_j
-        else:
-            pattern = _csr(run.rows_i, run.cols_i, F.new_zeros(run.cols_i.shape[0]), P)
-            cos = torch.stack([torch.sparse.sampled_addmm(pattern, unit[k], unit[k].T, beta=0.0).values()
-                               for k in range(S)])  # [S, n] in i order
-            coef = run.clamped * (cos > 0) if run.fixed is None else torch.addcmul(run.fixed, cos > 0, run.clamped)
-            coef_j = coef.index_select(1, run.to_j)
-        X += both_ends(run, coef, coef_j, unit)
-        if with_pos and run.sign == "mixed":
-            Y += both_ends(run, run.same, run.same_j, F)
-        elif with_pos and run.sign == "positive":
+        pattern = _csr(run.rows_i, run.cols_i, F.new_zeros(run.cols_i.shape[0]), P)
+        for k, sign in enumerate(run.level_signs):
+            if sign == "positive":  # -w_b whatever the cosine
+                coef = run.fixed[k]
+                coef_j = run.fixed_j[k] if run.fixed_j is not None else coef.index_select(0, run.to_j)
+            else:
+                cos = torch.sparse.sampled_addmm(pattern, unit[k], unit[k].T, beta=0.0).values()  # [n] i order
+                coef = run.clamped[k] * (cos > 0) if sign == "negative" else \
+                    torch.addcmul(run.fixed[k], cos > 0, run.clamped[k])
+                coef_j = coef.index_select(0, run.to_j)
+            X[k] += both_ends(run, coef, coef_j, unit[k])
+            if with_pos and run.sign == "mixed" and sign != "negative":
+                Y[k] += both_ends(run, run.same[k], run.same_j[k], F[k])
+        if with_pos and run.sign == "positive":  # I_k = 1 everywhere: one product for all levels
             ones = F.new_ones(run.cols_i.shape[0])
-            flat = F.transpose(0, 1).reshape(P, S * d)  # [P, S d]: one product for all levels
-            Y += (_csr(run.rows_i, run.cols_i, ones, P) @ flat
-                  + _csr(run.rows_j, run.cols_j, ones, P) @ flat).reshape(P, S, d).transpose(0, 1)
+            flat = F.transpose(0, 1).reshape(P, S * d)  # [P, S d]
+            Y += both_ends(run, ones, ones, flat).reshape(P, S, d).transpose(0, 1)
     along = (unit * X).sum(-1, keepdim=True)  # [S, P, 1] u_p . X_p
     contrast = 0.5 * along.sum() / S
     active = (norm >= 1e-12).to(F.dtype)[..., None]

@@ -6,7 +6,8 @@ work on it (turning pattern-pair numbers into pixel pairs, ordering the pairs by
 the per-group supervision over the pairs) is a single pass each here instead of a chain of numpy /
 torch passes over ``[B]`` arrays; these kernels are pure functions of their inputs, bit for bit the
 vectorised code they replace. `adam_rows` is the lazy Adam step on the gathered entries, in place,
-without the gather / scatter copies of the state. Compiled once per machine (``cache=True``) and run
+without the gather / scatter copies of the state; `gather_rows` / `scatter_rows` render features from
+the top-K contributions and take their gradient. Compiled once per machine (``cache=True``) and run
 without the GIL (the pair draws run on a worker thread, `lego.features._Prefetcher`).
 """
 
@@ -17,14 +18,19 @@ import math
 import numpy as np
 from numba import njit
 
-__all__ = ["adam_rows", "counting_order", "expand_pairs", "gather_columns", "positive_counts"]
+from lego.errors import ConfigError
+
+__all__ = [
+    "adam_rows", "counting_order", "expand_pairs", "gather_columns", "gather_rows", "order_by_j", "positive_counts",
+    "scatter_rows",
+]
 
 
 @njit(cache=True, nogil=True)
-def _expand(groups, count, picks, every, ga, gb, start, size, order, out_i, out_j, out_g, at):
+def _expand(groups, count, picks, every, ga, gb, start, size, order, shift, out, at):
     """Write the pixel pairs of pattern pairs `groups` into ``out_*[at:]``: all of them in group
-    order (`every`), or the `picks`, numbers among the concatenated pairs of `groups`. Returns the
-    next free position.
+    order (`every`), or the `picks`, numbers among the concatenated pairs of `groups`, packed as
+    ``i | j << shift | group << 2 shift`` (i < j). Returns the next free position.
 
     Pair r of pattern pair ``(a, b) = (ga[g], gb[g])`` joins the pixels at positions ``start[.] +
     offset`` of `order` (the pixels sorted by pattern): a < b, the product ``size[a] x size[b]``
@@ -40,7 +46,7 @@ def _expand(groups, count, picks, every, ga, gb, start, size, order, out_i, out_
                 x = order[start[a] + c]
                 for e in range(size[b] if a != b else c):  # a == b: the pairs (e, c), e < c
                     y = order[start[b] + e]
-                    out_i[at], out_j[at], out_g[at] = min(x, y), max(x, y), g
+                    out[at] = min(x, y) | max(x, y) << shift | g << 2 * shift
                     at += 1
         return at
     ends = np.empty(groups.shape[0], np.int64)
@@ -48,19 +54,19 @@ def _expand(groups, count, picks, every, ga, gb, start, size, order, out_i, out_
     for w in range(groups.shape[0]):
         total += count[groups[w]]
         ends[w] = total
-    # pair numbers [t << shift, (t + 1) << shift) start their group search at first[t]
-    shift = 0
-    while (total >> shift) > 2 * groups.shape[0]:
-        shift += 1
-    first = np.empty((total >> shift) + 1, np.int64)
+    # pair numbers [t << coarse, (t + 1) << coarse) start their group search at first[t]
+    coarse = 0
+    while (total >> coarse) > 2 * groups.shape[0]:
+        coarse += 1
+    first = np.empty((total >> coarse) + 1, np.int64)
     w = 0
     for t in range(first.shape[0]):
-        while w < groups.shape[0] - 1 and ends[w] <= (t << shift):
+        while w < groups.shape[0] - 1 and ends[w] <= (t << coarse):
             w += 1
         first[t] = w
     for t in range(picks.shape[0]):
         v = picks[t]
-        w = first[v >> shift]
+        w = first[v >> coarse]
         while ends[w] <= v:
             w += 1
         g = groups[w]
@@ -81,7 +87,7 @@ def _expand(groups, count, picks, every, ga, gb, start, size, order, out_i, out_
             if (d + 1) * d // 2 <= r:
                 d += 1
             x, y = order[start[a] + r - d * (d - 1) // 2], order[start[a] + d]
-        out_i[at], out_j[at], out_g[at] = min(x, y), max(x, y), g
+        out[at] = min(x, y) | max(x, y) << shift | g << 2 * shift
         at += 1
     return at
 
@@ -102,6 +108,34 @@ def counting_order(keys, bound):
         perm[cursor[k]] = b
         cursor[k] += 1
     return perm, offsets
+
+
+@njit(cache=True, nogil=True)
+def _order_by_j(i, j, group, n_pixels, pos_bits, i_bits):
+    offsets = np.zeros(n_pixels + 1, np.int64)
+    for b in range(j.shape[0]):
+        offsets[j[b] + 1] += 1
+    for k in range(n_pixels):
+        offsets[k + 1] += offsets[k]
+    cursor = offsets[:-1].copy()
+    packed = np.empty(j.shape[0], np.int64)
+    for b in range(j.shape[0]):
+        packed[cursor[j[b]]] = b | i[b] << pos_bits | group[b] << (pos_bits + i_bits)
+        cursor[j[b]] += 1
+    to_j = packed & ((1 << pos_bits) - 1)
+    cols = ((packed >> pos_bits) & ((1 << i_bits) - 1)).astype(np.int32)
+    return to_j, offsets, cols, packed >> (pos_bits + i_bits)
+
+
+def order_by_j(i: np.ndarray, j: np.ndarray, group: np.ndarray, n_pixels: int, n_groups: int):
+    """The pairs ``(i, j, group)`` in "j order" (by j, stably): ``(to_j [n] int64`` the position of
+    each in the given order, ``rows_j [n_pixels + 1]`` int64 CSR offsets of the rows j, ``cols_j [n]``
+    int32 its i, ``groups_j [n]`` int64 its group) in one counting sort (fields packed in an int64)."""
+    pos_bits, i_bits = _bits(max(i.shape[0], 1)), _bits(n_pixels)
+    if pos_bits + i_bits + _bits(n_groups) > 63:
+        raise ConfigError(f"{i.shape[0]} pairs of {n_pixels} pixels in {n_groups} groups do not fit the packed "
+                          f"pair format (63 bits): sample fewer pixels per iteration")
+    return _order_by_j(i, j, group, n_pixels, pos_bits, i_bits)
 
 
 @njit(cache=True, nogil=True)
@@ -138,6 +172,34 @@ def gather_columns(table: np.ndarray, index: np.ndarray) -> np.ndarray:
     return out
 
 
+@njit(cache=True, nogil=True)
+def _sort_runs(packed, runs, shift):
+    """`packed` pairs (`_expand`) sorted stably by (run, i), runs given by their lengths (a counting
+    sort that moves one int64 per pair instead of a permutation and a gather per field)."""
+    n_pixels = 1 << shift
+    offsets = np.zeros(runs.shape[0] * n_pixels + 1, np.int64)
+    b = 0
+    for r in range(runs.shape[0]):
+        for _ in range(runs[r]):
+            offsets[r * n_pixels + (packed[b] & (n_pixels - 1)) + 1] += 1
+            b += 1
+    for k in range(offsets.shape[0] - 1):
+        offsets[k + 1] += offsets[k]
+    out = np.empty_like(packed)
+    b = 0
+    for r in range(runs.shape[0]):
+        for _ in range(runs[r]):
+            k = r * n_pixels + (packed[b] & (n_pixels - 1))
+            out[offsets[k]] = packed[b]
+            offsets[k] += 1
+            b += 1
+    return out
+
+
+def _bits(n: int) -> int:
+    return max(1, int(n - 1).bit_length())
+
+
 def expand_pairs(parts: list[tuple[np.ndarray, np.ndarray | None]], count: np.ndarray, ga: np.ndarray,
                  gb: np.ndarray, start: np.ndarray, size: np.ndarray, order: np.ndarray,
                  n_pixels: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple[int, ...]]:
@@ -149,15 +211,18 @@ def expand_pairs(parts: list[tuple[np.ndarray, np.ndarray | None]], count: np.nd
     order); count: pixel pairs of every pattern pair; ga / gb: its patterns; start / size: each
     pattern's run in `order`, the pixels sorted by pattern.
     """
+    shift = _bits(n_pixels)
+    if 2 * shift + _bits(count.shape[0]) > 63:
+        raise ConfigError(f"{n_pixels} pixels and {count.shape[0]} pattern pairs do not fit the packed pair "
+                          f"format (63 bits): sample fewer pixels per iteration")
     runs = tuple(int(count[g].sum()) if picks is None else int(picks.shape[0]) for g, picks in parts)
-    out_i, out_j, out_g = (np.empty(sum(runs), np.int64) for _ in range(3))
-    at = 0
+    packed, at = np.empty(sum(runs), np.int64), 0
     for groups, picks in parts:
         at = _expand(groups.astype(np.int64), count, np.empty(0, np.int64) if picks is None else picks,
-                     picks is None, ga, gb, start, size, order, out_i, out_j, out_g, at)
-    run = np.repeat(np.arange(len(runs), dtype=np.int64), runs)
-    perm, _ = counting_order(run * n_pixels + out_i, len(runs) * n_pixels)
-    return out_i[perm], out_j[perm], out_g[perm], runs
+                     picks is None, ga, gb, start, size, order, shift, packed, at)
+    packed = _sort_runs(packed, np.array(runs, np.int64), shift)
+    mask = (1 << shift) - 1
+    return packed & mask, (packed >> shift) & mask, packed >> 2 * shift, runs
 
 
 @njit(cache=True, nogil=True)
@@ -183,3 +248,40 @@ def adam_rows(f: np.ndarray, m: np.ndarray, v: np.ndarray, steps: np.ndarray, en
     b2) g^2``, ``f -= lr m_hat / (sqrt(v_hat) + eps)`` with each row's own bias corrections ``1 -
     b^t`` (Kingma & Ba 2015, Alg. 1); the arithmetic is float64, the state float32."""
     _adam(f, m, v, steps, entries, np.ascontiguousarray(grad, np.float32), lr, beta1, beta2, eps)
+
+
+@njit(cache=True, nogil=True)
+def _gather_rows(features, ids, weights, out):
+    for p in range(ids.shape[0]):
+        for k in range(ids.shape[1]):
+            r = ids[p, k]
+            if r >= 0:
+                w = weights[p, k]
+                for c in range(features.shape[1]):
+                    out[p, c] += w * features[r, c]
+
+
+@njit(cache=True, nogil=True)
+def _scatter_rows(grad, ids, weights, out):
+    for p in range(ids.shape[0]):
+        for k in range(ids.shape[1]):
+            r = ids[p, k]
+            if r >= 0:
+                w = weights[p, k]
+                for c in range(grad.shape[1]):
+                    out[r, c] += w * grad[p, c]
+
+
+def gather_rows(features: np.ndarray, ids: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """``[P, D]``: ``sum_k weights[p, k] features[ids[p, k]]`` over the ids >= 0 (ids, weights
+    ``[P, K]``; `lego.render.contributions.gather_features`)."""
+    out = np.zeros((ids.shape[0], features.shape[1]), features.dtype)
+    _gather_rows(features, ids, weights, out)
+    return out
+
+
+def scatter_rows(grad: np.ndarray, ids: np.ndarray, weights: np.ndarray, n_rows: int) -> np.ndarray:
+    """``[n_rows, D]``, the gradient of `gather_rows` with respect to the features for ``grad [P, D]``."""
+    out = np.zeros((n_rows, grad.shape[1]), grad.dtype)
+    _scatter_rows(grad, ids, weights, out)
+    return out

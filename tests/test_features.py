@@ -117,23 +117,25 @@ def test_pair_order_and_grouping_do_not_change_the_losses():
 
 def test_runs_of_known_sign_do_not_change_the_losses():
     # the same pairs as one mixed run, or as runs mixed / all-positive / all-negative (PairBatch.sets):
-    # the positive run takes no cosines and one L_pos product for both levels, same values and gradients
+    # positive runs and levels take no cosines, negative levels no L_pos product; same values, gradients
     F = torch.randn(5, 2, 3, generator=torch.Generator().manual_seed(0))
     i, j = torch.tensor([0, 3, 0, 1, 2, 0, 1]), torch.tensor([4, 4, 1, 2, 3, 2, 4])  # each run sorted by i
     group = torch.tensor([0, 1, 2, 2, 3, 4, 4])
-    same = torch.tensor([[True, False, True, True, False], [False, False, True, True, False]])  # [S, G]
     weight = torch.tensor([[0.1, 0.2, 0.15, 0.1, 0.05], [0.3, 0.1, 0.1, 0.05, 0.1]])
-    split = PairBatch(torch.arange(5), torch.tensor([1, 2]), i, j, group, same, weight, sets=(2, 3, 2))
     by_i = torch.argsort(i, stable=True)
-    mixed = PairBatch(torch.arange(5), torch.tensor([1, 2]), i[by_i], j[by_i], group[by_i], same, weight)
-    for config in (FeatureConfig(), FeatureConfig(reweight=False), FeatureConfig(pos_loss=False)):
-        Fa, Fb = F.clone().requires_grad_(True), F.clone().requires_grad_(True)
-        la, lb = feature_losses(Fa, split, None, config), feature_losses(Fb, mixed, None, config)
-        la["total"].backward()
-        lb["total"].backward()
-        for term in ("contrast", "pos", "total"):
-            assert la[term].item() == pytest.approx(lb[term].item(), abs=1e-6)
-        torch.testing.assert_close(Fa.grad, Fb.grad)
+    # groups 0 and 1 form the mixed run: mixed / negative levels, then positive / negative levels
+    for first in ([[True, False], [False, False]], [[True, True], [False, False]]):
+        same = torch.tensor([first[0] + [True, True, False], first[1] + [True, True, False]])  # [S, G]
+        split = PairBatch(torch.arange(5), torch.tensor([1, 2]), i, j, group, same, weight, sets=(2, 3, 2))
+        mixed = PairBatch(torch.arange(5), torch.tensor([1, 2]), i[by_i], j[by_i], group[by_i], same, weight)
+        for config in (FeatureConfig(), FeatureConfig(reweight=False), FeatureConfig(pos_loss=False)):
+            Fa, Fb = F.clone().requires_grad_(True), F.clone().requires_grad_(True)
+            la, lb = feature_losses(Fa, split, None, config), feature_losses(Fb, mixed, None, config)
+            la["total"].backward()
+            lb["total"].backward()
+            for term in ("contrast", "pos", "total"):
+                assert la[term].item() == pytest.approx(lb[term].item(), abs=1e-6)
+            torch.testing.assert_close(Fa.grad, Fb.grad)
     wrong = PairBatch(torch.arange(5), torch.tensor([1, 2]), i, j, group, same, weight, sets=(1, 4, 2))
     with pytest.raises(ConfigError, match="positive run"):
         feature_losses(F, wrong, None, FeatureConfig())

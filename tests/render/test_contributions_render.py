@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch
 
-from lego.render.contributions import Contributions, gather_features
+from lego.render.contributions import Contributions, _gather_torch, gather_features
 from lego.render.rasterize import rasterize
 from lego.scene.cameras import look_at
 from lego.scene.gaussians import Gaussians
@@ -58,3 +58,20 @@ def test_gather_is_differentiable_and_matches_the_rasteriser_gradient():
     f2 = feats.clone().requires_grad_(True)
     (gather_features(f2, c.ids.reshape(-1, 128), c.weights.reshape(-1, 128)).reshape(H, W, 8) * r).sum().backward()
     assert torch.allclose(f1.grad, f2.grad, atol=1e-4)
+
+
+def test_compiled_gather_equals_the_torch_gather():
+    # the CPU kernels (lego.kernels.gather_rows / scatter_rows) against the gather + einsum other
+    # devices use, with absent contributors (-1), int32 and int64 ids, forward and gradient
+    gen = torch.Generator().manual_seed(0)
+    ids = torch.randint(-1, 30, (50, 6), generator=gen)
+    weights = torch.rand(50, 6, generator=gen)
+    grad = torch.randn(50, 5, generator=gen)
+    for index in (ids, ids.int()):
+        a = torch.randn(30, 5, generator=gen, requires_grad=True)
+        b = a.detach().clone().requires_grad_(True)
+        fa, fb = gather_features(a, index, weights), _gather_torch(b, index, weights)
+        torch.testing.assert_close(fa, fb)
+        fa.backward(grad)
+        fb.backward(grad)
+        torch.testing.assert_close(a.grad, b.grad)
