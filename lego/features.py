@@ -403,8 +403,9 @@ class _Prefetcher:
 @contextlib.contextmanager
 def _threads_left_for(draws: _Prefetcher | None):
     """With a prefetching worker, torch's intra-op threads leave it one core (restored afterwards):
-    on 2 cores an iteration takes 30.0 ms with 1 torch thread against 31.2 ms with 2 (the step's
-    small ops gain little from a second thread, and it would compete with the worker's draws)."""
+    on 2 cores the step of the default scene takes 20.9 ms alone with 1 torch thread and 20.8 ms with
+    2 (its small ops gain nothing from a second thread, which would compete with the worker's
+    draws, 23 ms each)."""
     threads = torch.get_num_threads()
     if draws is not None and threads > 1:
         torch.set_num_threads(threads - 1)

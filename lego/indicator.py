@@ -36,7 +36,7 @@ deep levels gain most: seed 0 levels 4 and 5 0.551 / 0.371 -> 0.734 / 0.806); Co
 / 0.550 / 0.554 / 0.576 / 0.727 -> 0.739 / 0.760 / 0.731 / 0.684 / 0.697 / 0.710, room 0.466 ->
 0.414. The cost: more pairs change identity between levels, so |Q_in| and the batch grow (tabletop
 seed 0: 186k -> 243k pairs per batch) and an iteration takes longer (``bench/bench_features.py
---speed-only``: 29.5 -> 39.4 ms in the loop).
+--speed-only``: 29.5 -> 39.4 ms in the loop, 24.5 ms since the compiled pair loops of `lego.kernels`).
 
 Choices where the paper is silent:
 
