@@ -132,8 +132,8 @@ def pair_index(batch: "PairBatch", n_pixels: int, config: FeatureConfig) -> Pair
             count += held
             ends = held.sum(1)  # [S] positive pair ends per level: 0 or 2 n when the level has one sign
             level_signs = tuple("negative" if e == 0 else "positive" if e == 2 * n else "mixed" for e in ends)
-        runs.append(_Run(sign, level_signs, torch.from_numpy(rows_i.astype(np.int32)), torch.from_numpy(rj.astype(np.int32)),
-                         torch.from_numpy(rows_j.astype(np.int32)), torch.from_numpy(cols_j), torch.from_numpy(to_j),
+        rows_i, cols_i, rows_j = (torch.from_numpy(a.astype(np.int32)) for a in (rows_i, rj, rows_j))
+        runs.append(_Run(sign, level_signs, rows_i, cols_i, rows_j, torch.from_numpy(cols_j), torch.from_numpy(to_j),
                          at_i.get("fixed"), at_j.get("fixed"), at_i.get("clamped"), at_i.get("same"),
                          at_j.get("same")))
     return PairIndex(runs, torch.from_numpy(count), B)
