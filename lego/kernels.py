@@ -7,8 +7,13 @@ the per-group supervision over the pairs) is a single pass each here instead of 
 torch passes over ``[B]`` arrays; these kernels are pure functions of their inputs, bit for bit the
 vectorised code they replace. `adam_rows` is the lazy Adam step on the gathered entries, in place,
 without the gather / scatter copies of the state; `gather_rows` / `scatter_rows` render features from
-the top-K contributions and take their gradient. Compiled once per machine (``cache=True``) and run
-without the GIL (the pair draws run on a worker thread, `lego.features._Prefetcher`).
+the top-K contributions and take their gradient. Compiled once per machine (``cache=True``: about
+4 s the first time on 2 cores, 0.4 s to load afterwards) and run without the GIL (the pair draws run
+on a worker thread, `lego.features._Prefetcher`).
+
+Measured on the default scene (``bench/bench_features.py --speed-only``, 2 cores), against the numpy /
+torch passes they replace: a draw (pixels, pair batch, indices) 40 -> 23 ms, a step 35 -> 21 ms, an
+iteration of the training loop (draws prefetched) 39.4 -> 24.5 ms.
 """
 
 from __future__ import annotations
