@@ -11,8 +11,9 @@ the top-K contributions and take their gradient. Compiled once per machine (``ca
 4 s the first time on 2 cores, 0.4 s to load afterwards) and run without the GIL (the pair draws run
 on a worker thread, `lego.features._Prefetcher`).
 
-Measured on the default scene (``bench/bench_features.py --speed-only``, 2 cores), against the numpy /
-torch passes they replace: a draw (pixels, pair batch, indices) 40 -> 23 ms, a step 35 -> 21 ms, an
+Measured on the default scene (``bench/bench_features.py --speed-only``, 2 cores), these kernels and
+the batch's runs of known sign (`lego.indicator.PairBatch`) against the numpy / torch passes they
+replace: a draw (pixels, pair batch, indices) 40 -> 23 ms, a step 35 -> 21 ms, an
 iteration of the training loop (draws prefetched) 39.4 -> 24.5 ms.
 """
 
