@@ -27,7 +27,7 @@ from numba import njit
 from lego.errors import ConfigError
 
 __all__ = [
-    "adam_rows", "counting_order", "expand_pairs", "gather_columns", "gather_rows", "order_by_j", "positive_counts",
+    "adam_rows", "counting_sort", "expand_pairs", "gather_columns", "gather_rows", "order_by_j", "positive_counts",
     "scatter_rows",
 ]
 
@@ -99,38 +99,21 @@ def _expand(groups, count, picks, every, ga, gb, start, size, order, shift, out,
 
 
 @njit(cache=True, nogil=True)
-def counting_order(keys, bound):
-    """``(perm [B] int64, offsets [bound + 1] int64)``: the stable order of integer `keys` in
-    ``0..bound-1`` (a counting sort) and the CSR offsets of each key's run in it."""
+def counting_sort(keys, bound, values):
+    """``(sorted [B], offsets [bound + 1] int64)``: `values` ordered stably by their integer `keys`
+    in ``0..bound-1`` (a counting sort) and the CSR offsets of each key's run. Moving one packed
+    int64 per pair is cheaper than a permutation followed by a gather per field."""
     offsets = np.zeros(bound + 1, np.int64)
     for b in range(keys.shape[0]):
         offsets[keys[b] + 1] += 1
     for k in range(bound):
         offsets[k + 1] += offsets[k]
     cursor = offsets[:-1].copy()
-    perm = np.empty(keys.shape[0], np.int64)
+    out = np.empty_like(values)
     for b in range(keys.shape[0]):
-        k = keys[b]
-        perm[cursor[k]] = b
-        cursor[k] += 1
-    return perm, offsets
-
-
-@njit(cache=True, nogil=True)
-def _order_by_j(i, j, group, n_pixels, pos_bits, i_bits):
-    offsets = np.zeros(n_pixels + 1, np.int64)
-    for b in range(j.shape[0]):
-        offsets[j[b] + 1] += 1
-    for k in range(n_pixels):
-        offsets[k + 1] += offsets[k]
-    cursor = offsets[:-1].copy()
-    packed = np.empty(j.shape[0], np.int64)
-    for b in range(j.shape[0]):
-        packed[cursor[j[b]]] = b | i[b] << pos_bits | group[b] << (pos_bits + i_bits)
-        cursor[j[b]] += 1
-    to_j = packed & ((1 << pos_bits) - 1)
-    cols = ((packed >> pos_bits) & ((1 << i_bits) - 1)).astype(np.int32)
-    return to_j, offsets, cols, packed >> (pos_bits + i_bits)
+        out[cursor[keys[b]]] = values[b]
+        cursor[keys[b]] += 1
+    return out, offsets
 
 
 def order_by_j(i: np.ndarray, j: np.ndarray, group: np.ndarray, n_pixels: int, n_groups: int):
@@ -141,7 +124,9 @@ def order_by_j(i: np.ndarray, j: np.ndarray, group: np.ndarray, n_pixels: int, n
     if pos_bits + i_bits + _bits(n_groups) > 63:
         raise ConfigError(f"{i.shape[0]} pairs of {n_pixels} pixels in {n_groups} groups do not fit the packed "
                           f"pair format (63 bits): sample fewer pixels per iteration")
-    return _order_by_j(i, j, group, n_pixels, pos_bits, i_bits)
+    packed, rows_j = counting_sort(j, n_pixels, np.arange(i.shape[0]) | i << pos_bits | group << (pos_bits + i_bits))
+    cols_j = ((packed >> pos_bits) & ((1 << i_bits) - 1)).astype(np.int32)
+    return packed & ((1 << pos_bits) - 1), rows_j, cols_j, packed >> (pos_bits + i_bits)
 
 
 @njit(cache=True, nogil=True)
@@ -178,30 +163,6 @@ def gather_columns(table: np.ndarray, index: np.ndarray) -> np.ndarray:
     return out
 
 
-@njit(cache=True, nogil=True)
-def _sort_runs(packed, runs, shift):
-    """`packed` pairs (`_expand`) sorted stably by (run, i), runs given by their lengths (a counting
-    sort that moves one int64 per pair instead of a permutation and a gather per field)."""
-    n_pixels = 1 << shift
-    offsets = np.zeros(runs.shape[0] * n_pixels + 1, np.int64)
-    b = 0
-    for r in range(runs.shape[0]):
-        for _ in range(runs[r]):
-            offsets[r * n_pixels + (packed[b] & (n_pixels - 1)) + 1] += 1
-            b += 1
-    for k in range(offsets.shape[0] - 1):
-        offsets[k + 1] += offsets[k]
-    out = np.empty_like(packed)
-    b = 0
-    for r in range(runs.shape[0]):
-        for _ in range(runs[r]):
-            k = r * n_pixels + (packed[b] & (n_pixels - 1))
-            out[offsets[k]] = packed[b]
-            offsets[k] += 1
-            b += 1
-    return out
-
-
 def _bits(n: int) -> int:
     return max(1, int(n - 1).bit_length())
 
@@ -226,8 +187,9 @@ def expand_pairs(parts: list[tuple[np.ndarray, np.ndarray | None]], count: np.nd
     for groups, picks in parts:
         at = _expand(groups.astype(np.int64), count, np.empty(0, np.int64) if picks is None else picks,
                      picks is None, ga, gb, start, size, order, shift, packed, at)
-    packed = _sort_runs(packed, np.array(runs, np.int64), shift)
     mask = (1 << shift) - 1
+    run = np.repeat(np.arange(len(runs), dtype=np.int64), runs)
+    packed, _ = counting_sort(run << shift | packed & mask, len(runs) << shift, packed)  # by (run, i)
     return packed & mask, (packed >> shift) & mask, packed >> 2 * shift, runs
 
 

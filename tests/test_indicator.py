@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 
 from lego.errors import ConfigError, MaskError
 from lego.indicator import ViewSupervision
-from lego.kernels import counting_order, expand_pairs
+from lego.kernels import counting_sort, expand_pairs
 from lego.masks.maskset import MaskSet
 
 H = W = 8
@@ -336,9 +336,9 @@ def test_expand_pairs_enumerates_every_pair_once():
     assert np.array_equal(i, first) and np.array_equal(j - 804, second)
 
 
-def test_counting_order_is_a_stable_sort():
+def test_counting_sort_is_a_stable_sort():
     keys = np.random.default_rng(0).integers(0, 37, 5_000)
-    perm, offsets = counting_order(keys, 40)
+    perm, offsets = counting_sort(keys, 40, np.arange(keys.size))
     assert np.array_equal(perm, np.argsort(keys, kind="stable"))
     assert np.array_equal(offsets, np.searchsorted(np.sort(keys), np.arange(41)))
 
