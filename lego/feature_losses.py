@@ -3,9 +3,10 @@
 ``L_contrast`` (area-weighted, zero-clamped negatives), ``L_pos``, ``L_3d`` and ``L_2d`` exactly as
 `lego.features` writes them out (formulas, reductions and loss weights are documented there). The
 pair terms are computed on the |B| pairs of the batch only, never on a dense ``P x P`` Gram:
-`pair_index` turns a `PairBatch` into CSR patterns once per iteration (nothing of it depends on the
-features, so it can be prepared ahead), and `_pair_terms` evaluates the values and their gradients
-in closed form (an SDDMM for the cosines, SpMMs for the gradients).
+`pair_index` turns each run of a `PairBatch` (pairs of any sign, all positive, all negative) into
+CSR patterns once per iteration (nothing of it depends on the features, so it can be prepared
+ahead), and `_pair_terms` evaluates the values and their gradients in closed form (an SDDMM for the
+cosines where the sign of the pairs is not known, SpMMs for the gradients).
 """
 
 from __future__ import annotations
