@@ -20,8 +20,8 @@ def register(app: typer.Typer) -> None:
         out: Annotated[Optional[Path], typer.Option(
             "--out", help="Run directory: per row its feature checkpoint, segment tree and per-level renders.")] = None,
         ablations: Annotated[bool, typer.Option(
-            "--ablations", help="Also train without re-weighting, without L_pos, without L_3d/L_2d and with "
-            "Supp A.1's inheritance (every mask of the level inherited, not the finest).")] = False,
+            "--ablations", help="Also train without re-weighting, without L_pos, without L_3d/L_2d, with "
+            "the finest mask inherited and with Supp A.1's inheritance (every mask of the level).")] = False,
         iterations: Annotated[int, typer.Option("--iterations", help="Feature iterations per row.")] = 10_000,
         lr: Annotated[Optional[float], typer.Option("--lr", help="Adam learning rate (default: FeatureConfig's).")] = None,
         w_pos: Annotated[Optional[float], typer.Option("--w-pos", help="Weight of L_pos.")] = None,

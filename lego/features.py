@@ -129,7 +129,8 @@ class FeatureConfig:
     reweight: bool = True  # area re-weighting W; False = uniform 1/|B| per level (ablation)
     pos_loss: bool = True  # L_pos; False = ablation
     normalise: bool = True  # L_3d and L_2d; False = ablation
-    inherit: str = "finest"  # supervision's inheritance (lego.indicator): "finest" (deviation) | "all" (Supp A.1)
+    inherit: str = "stepwise"  # supervision's inheritance (lego.indicator): "stepwise" | "finest" (deviations) |
+    # "all" (Supp A.1)
     sparse_adam: bool = True  # lazy Adam on gathered entries only (see module docstring)
     seed: int = 0
     checkpoint_every: int = 1000  # iterations between checkpoints (0 = only at the end)
@@ -151,8 +152,8 @@ class FeatureConfig:
         for name in ("w_contrast", "w_pos", "w_3d", "w_2d"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"FeatureConfig.{name} must be >= 0, got {getattr(self, name)}")
-        if self.inherit not in ("finest", "all"):
-            raise ConfigError(f"FeatureConfig.inherit must be 'finest' or 'all', got {self.inherit!r}")
+        if self.inherit not in ("stepwise", "finest", "all"):
+            raise ConfigError(f"FeatureConfig.inherit must be 'stepwise', 'finest' or 'all', got {self.inherit!r}")
         if self.checkpoint_every < 0 or self.verify_every < 0:
             raise ConfigError("FeatureConfig.checkpoint_every and verify_every must be >= 0")
 

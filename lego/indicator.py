@@ -18,25 +18,37 @@ Since ``M_{k+1}(i) ⊆ M_k(i)`` for every pixel, monotonicity and recursive incl
 for ``k`` above the finest level present, ``M_k(i) = M_L(i)`` (nothing finer, same inheritance), so
 any level ``1..MAX_LEVELS`` may be asked for.
 
-One deviation (``inherit``, default ``"finest"``, set by ``FeatureConfig.inherit``; ``"all"`` is the
-set above, Supp A.1's literal reading): **a pixel that inherits keeps only the smallest of its
-level-l* masks**. When ``l*(i, k) < k``, ``M_inh^k(i)`` is the mask of level ``l*(i, k)`` of least
-area among those covering i (all of them on a tie); at ``k = l*(i, k)`` every mask of that level
-stays active, as in the paper. The level stage grades a part whose 3D scale is close to its whole's
-at the whole's level (a box wall's scale is about 0.8 of the box's, and the bear's body takes the
-bear's level in 13 of its 25 masks), so one view can hold nested masks of one level. With all of
-them inherited, the whole's mask stays active at every finer level, the pixels of two such parts
-always share it, and the parts never separate: on the default scene the box's walls, flaps and tape
-had no node at any depth. Inheriting the most specific mask keeps the axioms (``M_{k+1}(i) ⊆
-M_k(i)``: at ``l*`` every mask, below it one of them; a covered pixel still inherits a mask).
-Measured (``lego demo --seed S`` then ``lego eval scene``, 5,000 iterations, ``"all"`` ->
-``"finest"``): mean 3D mIoU over levels 1-5 on tabletop seeds 0-5 0.659 / 0.693 / 0.650 / 0.628 /
-0.624 / 0.710 -> 0.789 / 0.770 / 0.763 / 0.768 / 0.771 / 0.797 and room seed 0 0.476 -> 0.573 (the
-deep levels gain most: seed 0 levels 4 and 5 0.551 / 0.371 -> 0.734 / 0.806); CoR mIoU 0.735 / 0.792
-/ 0.550 / 0.554 / 0.576 / 0.727 -> 0.739 / 0.760 / 0.731 / 0.684 / 0.697 / 0.710, room 0.466 ->
-0.414. The cost: more pairs change identity between levels, so |Q_in| and the batch grow (tabletop
-seed 0: 186k -> 243k pairs per batch) and an iteration takes longer (``bench/bench_features.py
---speed-only``: 29.5 -> 39.4 ms in the loop, 24.5 ms since the compiled pair loops of `lego.kernels`).
+One deviation (``inherit``, set by ``FeatureConfig.inherit``; ``"all"`` is the set above, Supp
+A.1's literal reading): **a pixel that inherits does not keep every mask of level l***. The level
+stage grades a part whose 3D scale is close to its whole's at the whole's level (a box wall's scale
+is about 0.8 of the box's, and the bear's body takes the bear's level in 13 of its 25 masks), so one
+view can hold nested masks of one level. With all of them inherited, the whole's mask stays active
+at every finer level, the pixels of two such parts always share it, and the parts never separate:
+on the default scene the box's walls, flaps and tape had no node at any depth. At ``k = l*(i, k)``
+every mask of that level stays active, as in the paper; below it:
+
+- ``"stepwise"`` (default): at ``k = l* + t`` the pixel drops the t largest of its level-l* masks
+  (it keeps at least the smallest; equal areas in mask order). Masks of one level nested in a view
+  are read as a hierarchy of their own, one step per level: a box, its walls and one wall, all
+  graded at the box's level, give the box at l*, the walls at l* + 1, the single wall from l* + 2.
+- ``"finest"``: the pixel keeps only the smallest of them (all of them on a tie), so it jumps from
+  the box to the single wall at l* + 1 and the walls as a whole have no level.
+
+Both keep the axioms (``M_{k+1}(i) ⊆ M_k(i)``: each level keeps a subset of the masks the level
+above kept; a covered pixel still inherits a mask). Measured (``lego demo --seed S`` then ``lego
+eval scene``, 5,000 iterations): ``"all"`` -> ``"finest"``, mean 3D mIoU over levels 1-5 on
+tabletop seeds 0-5 0.659 / 0.693 / 0.650 / 0.628 / 0.624 / 0.710 -> 0.789 / 0.770 / 0.763 / 0.768 /
+0.771 / 0.797 and room seed 0 0.476 -> 0.573 (the deep levels gain most: seed 0 levels 4 and 5 0.551
+/ 0.371 -> 0.734 / 0.806); CoR mIoU 0.735 / 0.792 / 0.550 / 0.554 / 0.576 / 0.727 -> 0.739 / 0.760 /
+0.731 / 0.684 / 0.697 / 0.710, room 0.466 -> 0.414. ``"finest"`` -> ``"stepwise"`` (``lego eval
+segments``, the same training): mean 3D mIoU on seeds 0-5 0.788 / 0.769 / 0.762 / 0.769 / 0.771 /
+0.793 -> 0.796 / 0.795 / 0.783 / 0.775 / 0.808 / 0.814 (seed 0: levels 2-4 0.756 / 0.696 / 0.730 ->
+0.779 / 0.734 / 0.738, level 5 0.803 -> 0.774), CoR mIoU (``lego demo``) on seeds 0-2 0.740 / 0.760
+/ 0.730 -> 0.773 / 0.770 / 0.788; room seed 0 mean 3D mIoU 0.572 -> 0.563, CoR 0.416 both.
+The cost of both: more pairs change identity between levels, so |Q_in| and the batch grow (tabletop
+seed 0: 186k -> 243k pairs per batch with either) and an iteration takes longer
+(``bench/bench_features.py --speed-only``: 29.5 -> 39.4 ms in the loop, 24.5 ms since the compiled
+pair loops of `lego.kernels`).
 
 Choices where the paper is silent:
 
@@ -189,19 +201,20 @@ class ViewSupervision:
 
     @classmethod
     def build(cls, masks: MaskSet, levels: np.ndarray, n_levels: int, tau_max: float = TAU_MAX,
-              inherit: str = "finest") -> "ViewSupervision":
+              inherit: str = "stepwise") -> "ViewSupervision":
         """Precompute the view's covering patterns and their active sets / areas at every level.
 
         masks: ``[M, H, W]``; levels: ``[M]`` int level of each mask, 1..n_levels (0 = ignore);
         n_levels: L of the assignment (1..MAX_LEVELS); inherit: which masks of level ``l*(i, k)`` a
-        pixel keeps below ``l*``, ``"finest"`` (the smallest) or ``"all"`` (Supp A.1; module doc).
+        pixel keeps below ``l*``: ``"stepwise"`` (one nesting step fewer per level), ``"finest"`` (the
+        smallest) or ``"all"`` (Supp A.1; module doc).
         """
         if not isinstance(n_levels, (int, np.integer)) or not 1 <= n_levels <= MAX_LEVELS:
             raise ConfigError(f"n_levels must be an integer in 1..{MAX_LEVELS}, got {n_levels!r}")
         if not tau_max > 0:
             raise ConfigError(f"tau_max must be > 0, got {tau_max!r}")
-        if inherit not in ("all", "finest"):
-            raise ConfigError(f"inherit must be 'all' or 'finest', got {inherit!r}")
+        if inherit not in ("stepwise", "finest", "all"):
+            raise ConfigError(f"inherit must be 'stepwise', 'finest' or 'all', got {inherit!r}")
         levels = np.asarray(levels)
         if levels.shape != (len(masks),) or not np.issubdtype(levels.dtype, np.integer):
             raise MaskError(f"levels must be an integer array [{len(masks)}], one per mask; got "
@@ -222,6 +235,7 @@ class ViewSupervision:
         U, L = patterns.shape[0], int(n_levels)
         member_all = np.unpackbits(patterns.view(np.uint8).reshape(U, -1), axis=1, bitorder="little")[:, :Mk].astype(bool)
         k = np.arange(1, L + 1)
+        by_area = np.argsort(-areas, kind="stable")  # kept masks, largest first
         active = np.zeros((U, L, words), np.int64)
         area = np.full((U, L), np.inf)
         for a in range(0, U, _CHUNK):
@@ -237,6 +251,14 @@ class ViewSupervision:
                 smallest = np.where(inh, areas[None, None, :], np.inf).min(-1, keepdims=True)
                 below = (lstar < k[None, :])[:, :, None]
                 inh &= ~below | (areas[None, None, :] == smallest)
+            if inherit == "stepwise" and Mk:  # l* + t drops the t largest of them, keeps one (module doc)
+                rank = np.zeros(member.shape, np.int64)  # [u, M'] covering masks of its level larger than it
+                for l in np.unique(lv):
+                    cols = by_area[lv[by_area] == l]
+                    sub = member[:, cols].astype(np.int64)
+                    rank[:, cols] = np.cumsum(sub, axis=1) - sub
+                drop = np.minimum(k[None, :] - lstar, inh.sum(-1) - 1)  # [u, L]
+                inh &= rank[:, None, :] >= drop[:, :, None]
             act = inh | (member[:, None, :] & (lvm > k[None, :, None]))  # [u, L, M']
             active[a:a + _CHUNK] = _pack(act, words)
             gov = np.where(lstar > 0, lstar, finer)  # [u, L] governing level (L + 1: none)

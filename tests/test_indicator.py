@@ -33,7 +33,8 @@ def px(y: int, x: int) -> int:
 
 def reference_active(masks: MaskSet, levels: np.ndarray, pixel: int, k: int, inherit: str = "all") -> set[int]:
     """Supp A.1 with Python sets: M_inh^k(i) U M_inc^k(i); with ``inherit="finest"`` a pixel that
-    inherits (l* < k) keeps only the smallest of its level-l* masks."""
+    inherits (l* < k) keeps only the smallest of its level-l* masks, with ``"stepwise"`` all but the
+    ``k - l*`` largest (at least one; ties by mask index)."""
     cover = {m for m in range(len(masks)) if levels[m] > 0 and masks.masks[m].reshape(-1)[pixel]}
     coarse = {m for m in cover if levels[m] <= k}
     inc = {m for m in cover if levels[m] > k}
@@ -43,6 +44,9 @@ def reference_active(masks: MaskSet, levels: np.ndarray, pixel: int, k: int, inh
         if inherit == "finest" and lstar < k:
             smallest = min(masks.masks[m].sum() for m in inh)
             inh = {m for m in inh if masks.masks[m].sum() == smallest}
+        if inherit == "stepwise":
+            largest_first = sorted(inh, key=lambda m: (-int(masks.masks[m].sum()), m))
+            inh = set(largest_first[min(k - lstar, len(inh) - 1):])
         return inh | inc
     return inc
 
@@ -91,7 +95,7 @@ def random_masks(draw, nested: bool):
     return ms, np.array(levels, dtype=np.int64), 4
 
 
-@pytest.mark.parametrize("inherit", ["all", "finest"])
+@pytest.mark.parametrize("inherit", ["all", "finest", "stepwise"])
 @settings(max_examples=60, deadline=None)
 @given(case=random_masks(nested=False))
 def test_active_sets_are_supp_a1(case, inherit):
@@ -106,7 +110,7 @@ def test_active_sets_are_supp_a1(case, inherit):
             assert decode(act[p, k - 1], vs.mask_index) == reference_active(masks, levels, p, k, inherit)
 
 
-@pytest.mark.parametrize("inherit", ["all", "finest"])
+@pytest.mark.parametrize("inherit", ["all", "finest", "stepwise"])
 @settings(max_examples=80, deadline=None)
 @given(case=st.one_of(random_masks(nested=True), random_masks(nested=False)))
 def test_axioms(case, inherit):
@@ -174,6 +178,25 @@ def test_finest_inheritance_separates_parts_graded_at_their_whole_level():
     assert paper[:, 0, 1].tolist() == [True, True]
     assert finest.indicator(p)[:, 0, 1].tolist() == [True, False]
     assert [decode(finest.active_sets(p)[0, k], finest.mask_index) for k in range(2)] == [{0, 1}, {1}]
+
+
+def test_stepwise_inheritance_keeps_the_nesting_of_masks_of_one_level():
+    """A box, its walls, the two single walls and the lid, all graded level 1: "finest" splits every
+    part at level 2; "stepwise" drops one nesting step per level, so the walls stay one identity at
+    level 2 (apart from the lid) and split at level 3."""
+    m = np.zeros((5, H, W), bool)
+    m[0, 2:6, :] = True  # box
+    m[1, 2:6, :6] = True  # walls
+    m[2, 2:6, :3] = True  # wall A
+    m[3, 2:6, 3:6] = True  # wall B
+    m[4, 2:6, 6:] = True  # lid
+    masks, levels = MaskSet(m, np.zeros(5), np.ones(5)), np.ones(5, np.int64)
+    p = torch.tensor([px(3, 1), px(3, 4), px(3, 7)])  # wall A, wall B, lid
+    finest = ViewSupervision.build(masks, levels, 3, inherit="finest").indicator(p)
+    stepwise = ViewSupervision.build(masks, levels, 3, inherit="stepwise").indicator(p)
+    assert finest[:, 0, 1].tolist() == [True, False, False]
+    assert stepwise[:, 0, 1].tolist() == [True, True, False]
+    assert stepwise[:, 0, 2].tolist() == [True, False, False] == stepwise[:, 1, 2].tolist()
 
 
 def test_area_of_a_pixel_with_only_finer_masks():

@@ -46,7 +46,8 @@ ABLATIONS: dict[str, dict] = {
     "no_reweight": {"reweight": False},
     "no_pos": {"pos_loss": False},
     "no_norm": {"normalise": False},
-    "paper_inheritance": {"inherit": "all"},  # Supp A.1's inheritance instead of the finest mask's
+    "finest_inheritance": {"inherit": "finest"},  # the level-l* mask inherited below l* is the smallest
+    "paper_inheritance": {"inherit": "all"},  # Supp A.1's inheritance: every level-l* mask
 }
 
 
