@@ -9,7 +9,7 @@ Gaussians; a child's Gaussians are a subset of its parent's, and siblings are di
 HDBSCAN clusters (the `hdbscan` package) of its Gaussians on their level-k features f_k, recursively
 until level L. Where the paper is silent (choices measured by ``bench/bench_tree.py`` and
 ``lego eval segments``; the downstream figures below were measured before `lego.indicator`'s
-finest-mask inheritance, with the paper's):
+inheritance deviations, with the paper's inheritance):
 
 - **Features are L2-normalised** per level before clustering (Euclidean distance on the unit sphere
   is monotone in cosine, the similarity the contrastive loss shapes).
