@@ -12,8 +12,8 @@ runs on the noisy simulated SAM masks and `lego.eval.levels` scores LEGO, the gr
 and the global-scale baseline on the same masks: view consistency (macro over ground-truth nodes seen
 in >= 2 views), level agreement (AMI with the ground-truth depth), and the time of the assignment
 (masks per second). ``--sweep`` adds one row per alternative of the choices the paper leaves open
-(lifting, boundary handling, overlap threshold, histogram bins and prominence, log/linear
-assignment), each changed alone from the defaults.
+(lifting, boundary handling, overlap threshold and framing, consensus rounds, histogram bins and
+prominence, log/linear assignment), each changed alone from the defaults.
 """
 
 from __future__ import annotations
@@ -59,7 +59,8 @@ SWEEP = [  # each changed alone from the defaults (the choices the paper leaves 
     {"lift": "gaussian"}, {"boundary": "erode"}, {"erosion_radius": 0}, {"erosion_radius": 1},
     {"depth_margin": 0.1}, {"support_min_weight": 0.05}, {"support_min_weight": 0.0},
     {"overlap_threshold": 0.3}, {"overlap_threshold": 0.7}, {"mutual_threshold": 0.3}, {"mutual_threshold": 0.7},
-    {"cut_masks_vote": True}, {"consensus_scale": False}, {"consensus_level": False},
+    {"cut_masks_vote": True}, {"framed_overlap": "none"}, {"framed_overlap": "all"},
+    {"consensus_scale": False}, {"consensus_level": False}, {"consensus_rounds": 1},
     {"bin_width": 0.05}, {"bin_width": 0.2}, {"smoothing": 0.5}, {"smoothing": 1.5}, {"smoothing": 2.0},
     {"rel_prominence": 0.1}, {"rel_prominence": 0.3}, {"min_prominence": 2.0}, {"log_assignment": False},
 ]

@@ -45,7 +45,8 @@ segments``, the same training): mean 3D mIoU on seeds 0-5 0.788 / 0.769 / 0.762 
 0.793 -> 0.796 / 0.795 / 0.783 / 0.775 / 0.808 / 0.814 (seed 0: levels 2-4 0.756 / 0.696 / 0.730 ->
 0.779 / 0.734 / 0.738, level 5 0.803 -> 0.774), CoR mIoU (``lego demo``) on seeds 0-5 0.740 / 0.760
 / 0.730 / 0.683 / 0.697 / 0.710 -> 0.773 / 0.770 / 0.788 / 0.670 / 0.763 / 0.752; room seed 0 mean 3D
-mIoU 0.572 -> 0.563, CoR 0.416 both.
+mIoU 0.572 -> 0.563, CoR 0.416 both (these with the level stage before its framed overlap and
+repeated vote, `lego.levels`).
 The cost of both: more pairs change identity between levels, so |Q_in| and the batch grow (tabletop
 seed 0: 186k -> 243k pairs per batch with either) and an iteration takes longer
 (``bench/bench_features.py --speed-only``: 29.5 -> 39.4 ms in the loop, 24.5 ms since the compiled

@@ -42,7 +42,8 @@ marked *deviation* below.
    containment ``c(i -> j)`` = share of m_i's hits on Gaussians m_j sees is one sparse product
    ``(hits / rowsum) @ support.T``; the overlap is normalised by the *smaller* side,
    ``overlap = max(c(i -> j), c(j -> i))``: a part neighbours the whole that contains it and the
-   same part seen from another view, but not its siblings. ``m_j in N(m_i)`` iff
+   same part seen from another view, but not its siblings. Against a mask cut by the image border the
+   containment is *framed* (deviation below). ``m_j in N(m_i)`` iff
    ``overlap >= overlap_threshold``. The *mutual group* of m_i is the masks with both
    ``c(i -> j)`` and ``c(j -> i) >= mutual_threshold``: the same 3D region seen from other views.
 
@@ -62,6 +63,18 @@ Deviations (defaults; all off in `LevelParams.paper`), each measured:
   part of its region, so its s_i is a lower bound (measured: median ln error -0.37 against the
   node's 3D scale, uncut masks -0.00). It stays out of the other masks' histograms; it still gets a
   level.
+- **Framed overlap for cut masks** (``framed_overlap="cut"``): against a mask m_j that touches the
+  image border, c(i -> j) counts only m_i's hits on Gaussians that m_j's view sees (`view_support`:
+  weight >= ``support_min_weight`` at one of its pixels), i.e. the part of m_i's region inside m_j's
+  frame. Unframed, a view of a whole cut by the border is never mutual with an uncut view of it
+  (c(whole -> cut) is the share of the whole inside the frame), so it kept its own, too small, scale
+  and its own level: on room seed 0 the minority masks of inconsistent nodes were 183, 93 of them
+  cut, 113 in no mutual pair with a majority mask. Measured (``bench_levels``-style, view
+  consistency / level AMI, tabletop 0-2 and room 0-3, one vote round): "none" 0.949 / 0.959 /
+  0.951 / 0.930 / 0.919 / 0.930 / 0.921 (AMI 0.112-0.135) -> "cut" 0.954 / 0.968 / 0.956 / 0.935 /
+  0.926 / 0.939 / 0.927 (AMI 0.139-0.158, up on all seven) -> "all" (every mask framed: occlusion
+  too) 0.972 / 0.983 / 0.969 / 0.939 / 0.941 / 0.951 / 0.967, but room AMI 0.071-0.125: framing
+  masks that are not cut lets a part stand for a whole whose rest its view does not see.
 - **Consensus scale** (``consensus_scale=True``): the scale used in the histograms and in the argmin
   is the median of s over m_i's mutual group (uncut members, m_i itself if it is uncut or alone).
   The same part's visible extent changes with the viewpoint (a flower seen from the side shows its
@@ -75,6 +88,22 @@ Deviations (defaults; all off in `LevelParams.paper`), each measured:
   own levels (view consistency room 0.889 / 0.867 -> 0.930 / 0.919, tabletop 0.942 / 0.945 / 0.932
   -> 0.949 / 0.959 / 0.951; downstream, ``lego demo`` + ``lego eval scene``: 3D mIoU 0.624 ->
   0.620 and CoR 0.667 -> 0.641 on seed 0, 0.616 -> 0.628 and 0.662 -> 0.686 on seed 1).
+  The vote is repeated on its own output until no level changes (``consensus_rounds``, at most 10;
+  5-9 rounds on the seven bench scenes, and it stops on a two-round flip): mutual groups are not
+  transitive, and one round leaves a mask outvoted by partners that the same round changed. With
+  the framed overlap, one round -> repeated: tabletop 0-2 0.954 / 0.968 / 0.956 -> 0.971 / 0.971 /
+  0.974, room 0-3 0.935 / 0.926 / 0.939 / 0.927 -> 0.952 / 0.948 / 0.963 / 0.944 (AMI 0.120-0.142,
+  above the unframed single round's on six of the seven). Downstream (``lego demo --seed S`` then
+  ``lego eval scene``, 5,000 iterations), previous defaults (unframed, one round) -> framed and
+  repeated: mean 3D mIoU on tabletop seeds 0-5 0.796 /
+  0.795 / 0.783 / 0.775 / 0.808 / 0.814 -> 0.810 / 0.801 / 0.787 / 0.769 / 0.821 / 0.818 (mean
+  0.795 -> 0.801), room seeds 0 / 1 0.563 / 0.579 -> 0.602 / 0.629; CoR mIoU 0.773 / 0.770 / 0.788
+  / 0.670 / 0.763 / 0.752 -> 0.759 / 0.800 / 0.751 / 0.687 / 0.723 / 0.720 (mean 0.753 -> 0.740),
+  room 0.416 / 0.511 -> 0.314 / 0.566. One seed's figures move by several points with changes this
+  small (computing c(i -> j) as one division after the product instead of before, which only
+  decides the containments of exactly one half, moved seed 0's CoR 0.773 -> 0.731), so the
+  repeated vote, measured on one seed and dropped at an earlier stop (CoR 0.735 -> 0.706), was
+  measured again on eight scenes.
 
 Tried and not kept: widening m_i's histogram region to the neighbourhoods of its whole mutual group
 (so two views of a part see the same peaks). Before the tie rule above it raised room view
@@ -88,14 +117,13 @@ each mask's own mutual group. View consistency goes up (tabletop 0 0.949 -> 0.97
 its view, at least 90 % of its pixels, gets a finer level than it): level AMI 0.132 -> 0.340 on
 tabletop 0, but view consistency 0.949 -> 0.746 (0.886 with the consensus step run again), since
 whether a view also holds the container decides the level. Nor (``bench_levels``-style scoring on
-tabletop 0 / room 0 / room 1, view consistency, defaults 0.949 / 0.930 / 0.919): the consensus vote
-repeated on its own output, twice (0.962 / 0.938 / 0.927) or to a fixed point (0.968 / 0.938 /
-0.934; downstream on seed 0 CoR mIoU 0.735 -> 0.706, twice 0.733); the consensus over connected
+tabletop 0 / room 0 / room 1, view consistency, with the unframed overlap and one vote round,
+0.949 / 0.930 / 0.919): the consensus over connected
 components of the mutual graph restricted to pairs within a scale ratio of e^0.3 (0.969 / 0.938 /
 0.935, AMI 0.132 -> 0.100); an ICM / Potts smoothing of the per-mask argmin over the mutual graph
 (0.937 / 0.926 / 0.917 at the strongest coupling tried); a vote over mutual groups of another
 threshold than the scales' (0.4: 0.953 / 0.934 / 0.906; 0.3, 0.6, 0.7 lower). None lifts room 0
-above the granularity baseline (0.946).
+above the granularity baseline (0.946); the framed overlap with the repeated vote does (0.952).
 
 Two baselines on the same masks, for measurement (`lego.eval.levels`): `granularity_levels`
 (level = SAM's tag + 1, as LangSplat / THGS) and `scale_levels` with `global_scale_thresholds`
@@ -127,6 +155,7 @@ __all__ = [
     "assign_levels",
     "lift_masks",
     "mask_incidence",
+    "view_support",
     "covisibility",
     "mutual_groups",
     "consensus_scales",
@@ -154,9 +183,11 @@ class LevelParams:
     support_min_weight: float = 0.01  # a Gaussian is "seen" by a mask if its weight w at one mask pixel >= this
     overlap_threshold: float = 0.5  # m_j in N(m_i) iff max(c(i->j), c(j->i)) >= this
     mutual_threshold: float = 0.5  # mutual group: c(i->j) >= this and c(j->i) >= this
+    framed_overlap: str = "cut"  # c(i -> j) over the Gaussians m_j's view sees: "cut" (m_j cut by the border) | "all" | "none"
     cut_masks_vote: bool = False  # masks touching the image border vote in other masks' histograms
     consensus_scale: bool = True  # use the median scale of the mutual group (deviation, module doc)
     consensus_level: bool = True  # each mask takes its mutual group's most common level (deviation)
+    consensus_rounds: int = 10  # the vote repeated on its own output until no level changes, at most this often
     bin_width: float = 0.1  # width of a histogram bin in ln(scale) (0.1 = 10.5 % steps)
     smoothing: float = 1.0  # std of the Gaussian smoothing of the histogram, in bins (0 = raw histogram)
     min_prominence: float = 0.5  # a peak's prominence must be >= this many masks ...
@@ -169,15 +200,17 @@ class LevelParams:
         """The literal reading of Sec 3.1: each mask's own s_i, every mask votes, no consensus step,
         linear ``argmin |s_i - p_l|``; the choices the paper leaves open keep their defaults."""
         return replace(cls(cut_masks_vote=True, consensus_scale=False, consensus_level=False,
-                           log_assignment=False), **changes)
+                           log_assignment=False, framed_overlap="none"), **changes)
 
     def validate(self) -> None:
         """Raise `ConfigError` naming the first invalid field."""
         if self.lift not in ("depth", "gaussian"):
             raise ConfigError(f"LevelParams.lift must be 'depth' or 'gaussian', got {self.lift!r}")
+        if self.framed_overlap not in ("cut", "all", "none"):
+            raise ConfigError(f"LevelParams.framed_overlap must be 'cut', 'all' or 'none', got {self.framed_overlap!r}")
         if self.boundary not in ("core", "erode"):
             raise ConfigError(f"LevelParams.boundary must be 'core' or 'erode', got {self.boundary!r}")
-        for name, lo in (("erosion_radius", 0), ("min_points", 2), ("max_levels", 1)):
+        for name, lo in (("erosion_radius", 0), ("min_points", 2), ("max_levels", 1), ("consensus_rounds", 1)):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
                 raise ConfigError(f"LevelParams.{name} must be an integer >= {lo}, got {v!r}")
@@ -364,16 +397,37 @@ def mask_incidence(pixels: sp.csr_matrix, contrib: Contributions, n_gaussians: i
     return hits, support.astype(bool)
 
 
-def covisibility(hits: sp.csr_matrix, support: sp.csr_matrix, threshold: float) -> tuple[sp.csr_matrix, sp.csr_matrix]:
+def view_support(contrib: Contributions, n_gaussians: int, min_weight: float) -> sp.csr_matrix:
+    """``[1, N]`` bool: the Gaussians the view sees, weight >= `min_weight` at one of its pixels (the
+    view-wide `mask_incidence` support)."""
+    ids = contrib.ids.reshape(-1).numpy()
+    w = contrib.weights.reshape(-1).numpy()
+    g = np.unique(ids[(ids >= 0) & (w >= min_weight) & (w > 0)])
+    return sp.csr_matrix((np.ones(g.size, bool), (np.zeros(g.size, np.int64), g)), shape=(1, n_gaussians))
+
+
+def covisibility(hits: sp.csr_matrix, support: sp.csr_matrix, threshold: float,
+                 framed: tuple[sp.csr_matrix, np.ndarray, np.ndarray] | None = None) -> tuple[sp.csr_matrix, sp.csr_matrix]:
     """Containments and co-visible neighbours of pooled masks, by one sparse product (module doc, step 2).
 
     hits ``[T, N]``, support ``[T, N]`` (pooled over views). Returns ``contain [T, T]`` float64,
     ``contain[i, j] = c(i -> j)`` = share of m_i's hits on Gaussians m_j supports (diagonal 0), and
     ``neighbours [T, T]`` bool: ``max(c(i -> j), c(j -> i)) >= threshold``.
+
+    framed = ``(seen [V, N] bool, view [T] int64, target [T] bool)``: for a target m_j, c(i -> j)
+    counts only m_i's hits on Gaussians that m_j's view sees (``seen[view[j]]``).
     """
     rows = np.asarray(hits.sum(1)).reshape(-1)
     inv = np.divide(1.0, rows, out=np.zeros_like(rows), where=rows > 0)
     contain = (sp.diags(inv) @ hits @ support.astype(np.float64).T).tocsr()  # [T, T] c(i -> j)
+    if framed is not None:
+        seen, view, target = framed
+        in_view = np.asarray((hits @ seen.astype(np.float64).T).todense())  # [T, V] m_i's hits that view v sees
+        coo = contain.tocoo()
+        sel = target[coo.col]
+        denom = in_view[coo.row[sel], view[coo.col[sel]]]
+        coo.data[sel] = np.minimum(coo.data[sel] * rows[coo.row[sel]] / np.maximum(denom, 1e-12), 1.0)
+        contain = coo.tocsr()
     contain.setdiag(0.0)
     contain.eliminate_zeros()
     overlap = contain.maximum(contain.T).tocsr()
@@ -466,17 +520,38 @@ def local_peaks(log_scales: np.ndarray, neighbours: sp.csr_matrix, params: Level
     return levels, peaks
 
 
-def consensus_levels(levels: np.ndarray, mutual: sp.csr_matrix, strength: np.ndarray) -> np.ndarray:
+def consensus_levels(levels: np.ndarray, mutual: sp.csr_matrix, strength: np.ndarray, rounds: int = 1) -> np.ndarray:
     """``[T]`` the most common level over each mask's mutual group and itself; on a tie, the level of
     the tied member of largest ``strength [T]`` (then lowest index), so that the members of a group
-    agree (a mask keeping its own level would leave every two-view tie split)."""
+    agree (a mask keeping its own level would leave every two-view tie split). The vote is repeated
+    on its own output until no level changes (or the levels return to those of two rounds before: a
+    few masks can flip back and forth), at most `rounds` times."""
+    out, before = levels, None
+    for _ in range(rounds):
+        new = _vote(out, mutual, strength)
+        if np.array_equal(new, out) or (before is not None and np.array_equal(new, before)):
+            break
+        before, out = out, new
+    return out
+
+
+def _vote(levels: np.ndarray, mutual: sp.csr_matrix, strength: np.ndarray) -> np.ndarray:
+    """One round of `consensus_levels`, vectorised over the (mask, member) pairs of every group."""
+    T = levels.size
+    alive = levels > 0
+    group = (mutual + sp.identity(T, format="csr", dtype=bool)).tocoo()
+    keep = alive[group.row] & alive[group.col]
+    row, col = group.row[keep], group.col[keep]
+    counts = np.zeros((T, int(levels.max(initial=0)) + 1), np.int64)
+    np.add.at(counts, (row, levels[col]), 1)
+    tied = counts[row, levels[col]] == counts.max(1)[row]
+    row, col = row[tied], col[tied]
+    first = np.lexsort((col, -strength[col], row))  # per mask: the strongest tied member, then lowest index
+    row, col = row[first], col[first]
+    head = np.ones(row.size, bool)
+    head[1:] = row[1:] != row[:-1]
     out = levels.copy()
-    for t in np.flatnonzero(levels > 0):
-        g = mutual.indices[mutual.indptr[t]:mutual.indptr[t + 1]]
-        g = np.append(g[levels[g] > 0], t)
-        counts = np.bincount(levels[g])
-        tied = g[counts[levels[g]] == counts.max()]
-        out[t] = levels[tied[np.lexsort((tied, -strength[tied]))[0]]]
+    out[row[head]] = levels[col[head]]
     return out
 
 
@@ -526,7 +601,7 @@ def assign_levels(masks: list[MaskSet], contributions: list[Contributions], came
     counts = np.array([len(m) for m in masks], np.int64)
     offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
     T = int(offsets[-1])
-    lifts, hits, support = [], [], []
+    lifts, hits, support, seen = [], [], [], []
     with _progress(quiet) as progress:
         task = progress.add_task("levels: lifting masks", total=V)
         for v in range(V):
@@ -535,14 +610,19 @@ def assign_levels(masks: list[MaskSet], contributions: list[Contributions], came
             lifts.append(lift)
             hits.append(h)
             support.append(s)
+            seen.append(view_support(contributions[v], N, params.support_min_weight))
             progress.advance(task)
         progress.add_task("levels: neighbours and local peaks", total=None)
         H = sp.vstack(hits, format="csr") if T else sp.csr_matrix((0, N))
         S = sp.vstack(support, format="csr") if T else sp.csr_matrix((0, N), dtype=bool)
-        contain, nbrs = covisibility(H, S, params.overlap_threshold)
+        cut = np.concatenate([lf.cut for lf in lifts]) if T else np.zeros(0, bool)
+        framed = None
+        if params.framed_overlap != "none" and T:
+            target = cut if params.framed_overlap == "cut" else np.ones(T, bool)
+            framed = (sp.vstack(seen, format="csr"), np.repeat(np.arange(V), counts), target)
+        contain, nbrs = covisibility(H, S, params.overlap_threshold, framed)
         mutual = mutual_groups(contain, params.mutual_threshold)
         scales = np.concatenate([lf.scales for lf in lifts]) if T else np.zeros(0)
-        cut = np.concatenate([lf.cut for lf in lifts]) if T else np.zeros(0, bool)
         # ln s; a zero scale (all lifted points identical) joins the smallest finite one
         with np.errstate(divide="ignore"):
             own = np.log(scales)
@@ -553,7 +633,7 @@ def assign_levels(masks: list[MaskSet], contributions: list[Contributions], came
         edges = _bin_edges(used, params.bin_width, params.smoothing)
         argmin, peaks = local_peaks(used, nbrs, params, edges, voters)
         n_points = np.concatenate([lf.n_points for lf in lifts]) if T else np.zeros(0, np.int64)
-        pooled = consensus_levels(argmin, mutual, n_points) if params.consensus_level else argmin
+        pooled = consensus_levels(argmin, mutual, n_points, params.consensus_rounds) if params.consensus_level else argmin
     diag = LevelDiagnostics(
         view=np.repeat(np.arange(V), counts).astype(np.int64),
         index=np.concatenate([np.arange(c) for c in counts]).astype(np.int64) if T else np.zeros(0, np.int64),

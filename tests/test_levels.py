@@ -25,6 +25,7 @@ from lego.levels import (
     mutual_groups,
     save_histogram_png,
     scale_levels,
+    view_support,
 )
 from lego.masks.maskset import MaskSet
 from lego.render.contributions import Contributions
@@ -153,6 +154,19 @@ def test_sparse_neighbours_equal_brute_force(near_far):
     assert (mutual == ((ref >= 0.5) & (ref.T >= 0.5))).all()
     # the far and near views of A1 are the same region seen twice: mutual; A1 and its whole A are not
     assert mutual[1, 6] and not mutual[0, 1] and nbrs[0, 1]
+    # framed: for target masks, only the hits on Gaussians the target's view sees count
+    seen_v = [view_support(c, means.shape[0], params.support_min_weight) for _, c in pix]
+    view = np.repeat([0, 1], [len(masks[0]), len(masks[1])])
+    target = rng.random(T) < 0.5
+    framed, _ = covisibility(sp.vstack(hits).tocsr(), sp.vstack(sup).tocsr(), 0.5,
+                             (sp.vstack(seen_v).tocsr(), view, target))
+    vis = [set(np.flatnonzero(s.toarray()[0]).tolist()) for s in seen_v]
+    for a in range(T):
+        for b in np.flatnonzero(target):
+            if a != b:
+                shown = [g for g in heavy[a] if g in vis[view[b]]]
+                ref[a, b] = np.mean([g in seen[b] for g in shown]) if shown else 0.0
+    np.testing.assert_allclose(framed.toarray(), ref, atol=1e-12)
 
 
 def test_local_peaks_count_adapts_and_is_capped():
@@ -223,6 +237,24 @@ def test_consensus_scale_and_level():
     assert consensus_levels(np.array([1, 2]), tie, np.array([7, 7])).tolist() == [1, 1]  # then the lower index
 
 
+def test_consensus_vote_is_repeated_to_a_fixed_point():
+    chain = sp.csr_matrix(np.array([[0, 0, 0, 1, 1], [0, 0, 1, 0, 1], [0, 1, 0, 1, 1], [1, 0, 1, 0, 0],
+                                    [1, 1, 1, 0, 0]], bool))
+    strength = np.arange(5, 0, -1).astype(float)
+    lv = np.array([3, 3, 2, 2, 2])
+    once = consensus_levels(lv, chain, strength)
+    assert once.tolist() == [2, 2, 2, 2, 3]  # mask 4 saw the old levels of masks 0 and 1
+    assert consensus_levels(lv, chain, strength, rounds=10).tolist() == [2, 2, 2, 2, 2]
+    assert consensus_levels(once, chain, strength).tolist() == [2, 2, 2, 2, 2]
+    # masks 1 and 2 swap levels every round: the repetition stops instead of running all rounds
+    swap = sp.csr_matrix(np.array([[0, 0, 0, 0, 0], [0, 0, 1, 1, 0], [0, 1, 0, 0, 1], [0, 1, 0, 0, 0],
+                                   [0, 0, 1, 0, 0]], bool))
+    start = np.array([1, 1, 2, 2, 1])
+    flipped = consensus_levels(start, swap, strength)
+    assert flipped.tolist() == [1, 2, 1, 1, 2] and consensus_levels(flipped, swap, strength).tolist() == start.tolist()
+    assert consensus_levels(start, swap, strength, rounds=10).tolist() == flipped.tolist()
+
+
 def test_cut_masks_do_not_vote():
     res = 64
     vm, K = top_camera(0.0, 0.0, 1.0, 0.5, res)
@@ -241,9 +273,35 @@ def test_cut_masks_do_not_vote():
     assert voting.diagnostics.histogram(0)[1].sum() == 2
 
 
+def test_a_cut_mask_is_compared_with_what_its_view_sees():
+    res = 64
+    cams, masks, contribs = [], [], []
+    for cx in (0.0, 0.55):  # view 1 sees x in [0.05, 1.05]: 25 / 60 of the rectangle, cut by the border
+        vm, K = top_camera(cx, 0.0, 1.0, 0.5, res)
+        X, contrib = plane_view(vm, K, res)
+        cams.append((vm, K))
+        masks.append(MaskSet(rect_mask(X, -0.3, 0.3, -0.2, 0.2)[None], np.zeros(1), np.ones(1)))
+        contribs.append(contrib)
+    cameras = Cameras(torch.stack([c[0] for c in cams]), torch.stack([c[1] for c in cams]),
+                      torch.tensor([res, res]), torch.tensor([res, res]))
+    runs = {mode: assign_levels(masks, contribs, cameras, plane_means(), LevelParams(framed_overlap=mode), quiet=True)
+            for mode in ("none", "cut", "all")}
+    assert runs["cut"].diagnostics.cut.tolist() == [False, True]
+    # unframed, 42 % of the whole's hits fall in the cut mask: not the same region
+    assert runs["none"].diagnostics.n_mutual.tolist() == [0, 0]
+    # framed, all of the whole's hits that view 1 sees do: mutual, one consensus scale and level
+    assert runs["cut"].diagnostics.n_mutual.tolist() == [1, 1]
+    assert runs["all"].diagnostics.n_mutual.tolist() == [1, 1]
+    d = runs["cut"].diagnostics
+    assert d.log_scales[1] == d.log_scales[0]  # the cut mask takes its uncut partner's scale
+    with pytest.raises(ConfigError, match="framed_overlap"):
+        LevelParams(framed_overlap="some").validate()
+
+
 def test_paper_preset_is_the_literal_reading(near_far):
     p = LevelParams.paper()
-    assert (p.consensus_scale, p.consensus_level, p.cut_masks_vote, p.log_assignment) == (False, False, True, False)
+    assert (p.consensus_scale, p.consensus_level, p.cut_masks_vote, p.log_assignment, p.framed_overlap) == (
+        False, False, True, False, "none")
     assert LevelParams.paper(smoothing=2.0).smoothing == 2.0
     cams, names, masks, contribs, means = near_far
     out = assign_levels(masks, contribs, cams, means, p, quiet=True)
