@@ -374,6 +374,15 @@ def lift_masks(masks: MaskSet, contrib: Contributions, viewmat: Tensor, K: Tenso
 # -- 2. co-visible neighbours ----------------------------------------------------------------------
 
 
+def _seen(contrib: Contributions, min_weight: float) -> tuple[np.ndarray, np.ndarray]:
+    """(pixel, Gaussian) of every top-K contribution of weight >= `min_weight` (and > 0)."""
+    H, W = contrib.shape
+    ids = contrib.ids.reshape(H * W, -1).numpy()
+    w = contrib.weights.reshape(H * W, -1).numpy()
+    rr, kk = np.nonzero((ids >= 0) & (w >= min_weight) & (w > 0))
+    return rr, ids[rr, kk]
+
+
 def mask_incidence(pixels: sp.csr_matrix, contrib: Contributions, n_gaussians: int,
                    min_weight: float) -> tuple[sp.csr_matrix, sp.csr_matrix]:
     """Sparse mask x Gaussian incidence of one view (module doc, step 2).
@@ -383,13 +392,11 @@ def mask_incidence(pixels: sp.csr_matrix, contrib: Contributions, n_gaussians: i
     one of the mask's pixels, among the top-K contributors).
     """
     HW = pixels.shape[1]
-    ids = contrib.ids.reshape(HW, -1).numpy()
-    w = contrib.weights.reshape(HW, -1).numpy()
-    top = ids[:, 0]
+    top = contrib.ids.reshape(HW, -1)[:, 0].numpy()
     r = np.flatnonzero(top >= 0)
     heaviest = sp.csr_matrix((np.ones(r.size), (r, top[r])), shape=(HW, n_gaussians))
-    rr, kk = np.nonzero((ids >= 0) & (w >= min_weight) & (w > 0))
-    seen = sp.csr_matrix((np.ones(rr.size), (rr, ids[rr, kk])), shape=(HW, n_gaussians))
+    rr, g = _seen(contrib, min_weight)
+    seen = sp.csr_matrix((np.ones(rr.size), (rr, g)), shape=(HW, n_gaussians))
     E = pixels.astype(np.float64)
     hits = (E @ heaviest).tocsr()
     support = (E @ seen).tocsr()
@@ -400,9 +407,7 @@ def mask_incidence(pixels: sp.csr_matrix, contrib: Contributions, n_gaussians: i
 def view_support(contrib: Contributions, n_gaussians: int, min_weight: float) -> sp.csr_matrix:
     """``[1, N]`` bool: the Gaussians the view sees, weight >= `min_weight` at one of its pixels (the
     view-wide `mask_incidence` support)."""
-    ids = contrib.ids.reshape(-1).numpy()
-    w = contrib.weights.reshape(-1).numpy()
-    g = np.unique(ids[(ids >= 0) & (w >= min_weight) & (w > 0)])
+    g = np.unique(_seen(contrib, min_weight)[1])
     return sp.csr_matrix((np.ones(g.size, bool), (np.zeros(g.size, np.int64), g)), shape=(1, n_gaussians))
 
 
