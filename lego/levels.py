@@ -606,6 +606,7 @@ def assign_levels(masks: list[MaskSet], contributions: list[Contributions], came
     counts = np.array([len(m) for m in masks], np.int64)
     offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
     T = int(offsets[-1])
+    pool_view = np.repeat(np.arange(V), counts).astype(np.int64)
     lifts, hits, support, seen = [], [], [], []
     with _progress(quiet) as progress:
         task = progress.add_task("levels: lifting masks", total=V)
@@ -615,7 +616,8 @@ def assign_levels(masks: list[MaskSet], contributions: list[Contributions], came
             lifts.append(lift)
             hits.append(h)
             support.append(s)
-            seen.append(view_support(contributions[v], N, params.support_min_weight))
+            if params.framed_overlap != "none":
+                seen.append(view_support(contributions[v], N, params.support_min_weight))
             progress.advance(task)
         progress.add_task("levels: neighbours and local peaks", total=None)
         H = sp.vstack(hits, format="csr") if T else sp.csr_matrix((0, N))
@@ -624,7 +626,7 @@ def assign_levels(masks: list[MaskSet], contributions: list[Contributions], came
         framed = None
         if params.framed_overlap != "none" and T:
             target = cut if params.framed_overlap == "cut" else np.ones(T, bool)
-            framed = (sp.vstack(seen, format="csr"), np.repeat(np.arange(V), counts), target)
+            framed = (sp.vstack(seen, format="csr"), pool_view, target)
         contain, nbrs = covisibility(H, S, params.overlap_threshold, framed)
         mutual = mutual_groups(contain, params.mutual_threshold)
         scales = np.concatenate([lf.scales for lf in lifts]) if T else np.zeros(0)
@@ -640,7 +642,7 @@ def assign_levels(masks: list[MaskSet], contributions: list[Contributions], came
         n_points = np.concatenate([lf.n_points for lf in lifts]) if T else np.zeros(0, np.int64)
         pooled = consensus_levels(argmin, mutual, n_points, params.consensus_rounds) if params.consensus_level else argmin
     diag = LevelDiagnostics(
-        view=np.repeat(np.arange(V), counts).astype(np.int64),
+        view=pool_view,
         index=np.concatenate([np.arange(c) for c in counts]).astype(np.int64) if T else np.zeros(0, np.int64),
         offsets=offsets, n_points=n_points,
         cut=cut, n_neighbours=np.diff(nbrs.indptr).astype(np.int64), n_mutual=np.diff(mutual.indptr).astype(np.int64),
