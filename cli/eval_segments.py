@@ -29,6 +29,10 @@ def register(app: typer.Typer) -> None:
         seed: Annotated[int, typer.Option("--seed", help="Seed of feature training and of the tree's samples.")] = 0,
         min_cluster_fraction: Annotated[Optional[float], typer.Option(
             "--min-cluster-fraction", help="HDBSCAN minimum cluster size relative to the parent.")] = None,
+        levels: Annotated[str, typer.Option(
+            "--levels", help="Mask levels the features learn from: 'lego' (the level stage, Sec 3.1) or "
+            "'truth' (each matched mask's ground-truth depth: the ceiling of the features and the tree "
+            "with a perfect level stage).")] = "lego",
         json_out: JsonOpt = False,
         quiet: QuietOpt = False,
     ) -> None:
@@ -54,7 +58,7 @@ def register(app: typer.Typer) -> None:
             seed=seed, min_cluster_fraction=min_cluster_fraction)
         tree.validate()
         report = evaluate_segments(scene_dir, feature_config=features, tree_config=tree, ablations=ablations,
-                                   run_dir=out, quiet=quiet or json_out)
+                                   run_dir=out, levels=levels, quiet=quiet or json_out)
         if json_out:
             print_json(report)
             return
@@ -65,7 +69,7 @@ def register(app: typer.Typer) -> None:
         console = err_console()
         full = report["rows"]["full"]["metrics"]
         table = Table(title=f"segments of {scene_dir}: {report['n_gaussians']} Gaussians, {report['views']} views, "
-                            f"{report['n_levels']} levels in use", caption="3D: clustered Gaussians (all Gaussians)")
+                            f"{report['n_levels']} levels in use ({report['levels']})", caption="3D: clustered Gaussians (all Gaussians)")
         for name in ("level", "3D mIoU", "3D all", "2D mIoU", "GT nodes", "clusters"):
             table.add_column(name, justify="right", no_wrap=True)
         for s in full["levels"]:

@@ -75,10 +75,25 @@ inheritance deviations, with the paper's inheritance):
   0.787 / 0.550 / 0.549 / 0.576 / 0.727, room 0.222 -> 0.321. The share is not critical: with the
   final tree rules, seeds 0 / 1 / 2 score 3D mIoU 0.659 / 0.685 / 0.657 with 0.03, 0.659 / 0.690 /
   0.650 with 0.05 and 0.663 / 0.684 / 0.654 with 0.1 (CoR 0.736 / 0.776 / 0.554, 0.735 / 0.787 /
-  0.550, 0.726 / 0.741 / 0.551). The rule also moves some Gaussians it should not (seed 0: 85 wall
+  0.550, 0.726 / 0.741 / 0.551). The rule also moved some Gaussians it should not (seed 0: 85 wall
   and 13 flap Gaussians of the box, in sparse strips that touch the table and the mug on the box,
-  join those); moving only strays farther than 4 median spacings from their own body keeps them but
+  joined those); moving only strays farther than 4 median spacings from their own body keeps them but
   gives back more elsewhere (seed 0: 3D mIoU 0.659 -> 0.656, CoR 0.735 -> 0.699).
+- *Deviation* — **typical strays stay** (``stray_typical`` = 0.25): a stray whose feature's cosine
+  to its child's body mean is at least the 0.25 quantile of the body members' cosines belongs to the
+  body. A Gaussian that blends two entities has a feature between them, less typical than most of
+  the body; a sparse strip of the object's own surface has the body's feature. On the default scene
+  trained from ground-truth levels (``lego eval segments --levels truth``), the level-1 split left
+  31 box Gaussians in other objects, the stray rule 114: 103 of them were nearer the box's mean
+  feature than any other object's. Measured on the trained features of ``lego demo --seed S`` (5,000
+  iterations; the tree and the later stages rebuilt, then ``lego eval scene``), ``stray_typical`` 0
+  -> 0.25: mean 3D mIoU of levels 1-5 on tabletop seeds 0-5 0.810 / 0.801 / 0.787 / 0.769 / 0.821
+  / 0.818 -> 0.824 / 0.810 / 0.811 / 0.777 / 0.835 / 0.828 (mean 0.801 -> 0.814, level 1 up on all
+  six), room seeds 0 / 1 0.602 / 0.629 -> 0.604 / 0.636; CoR mIoU 0.759 / 0.800 / 0.751 / 0.687 /
+  0.723 / 0.720 -> 0.797 / 0.810 / 0.758 / 0.693 / 0.765 / 0.733, room 0.314 / 0.566 -> 0.314 /
+  0.573 (never lower). Re-clustering the same features (tabletop mean 3D mIoU; room 0 / 1): 0.1
+  0.813 (0.581 / 0.616), 0.4 0.813 (0.606 / 0.640), 0.6 0.812 (0.610 / 0.644): the room prefers
+  a higher quantile, the tabletop 0.25.
 - **Large parents**: HDBSCAN runs on a random sample of ``max_points`` Gaussians and the rest join
   the nearest cluster mean, so a million Gaussians finish in minutes.
 """
@@ -197,6 +212,7 @@ class TreeConfig:
     max_points: int = 5_000  # parents larger than this cluster a random sample of this size (bench_tree)
     carry_unsplit: bool = True  # an unsplit node is tried again on deeper levels (module docstring)
     stray_fragment: float = 0.05  # with means: a child's fragments below this share rejoin a sibling (0 = off)
+    stray_typical: float = 0.25  # ... unless their feature is as typical of the child as this quantile of its body's (0 = all move)
     seed: int = 0
 
     def validate(self) -> None:
@@ -211,6 +227,8 @@ class TreeConfig:
             raise ConfigError(f"TreeConfig.cluster_selection_epsilon must be >= 0, got {self.cluster_selection_epsilon}")
         if not 0.0 <= self.stray_fragment < 1.0:
             raise ConfigError(f"TreeConfig.stray_fragment must be in [0, 1), got {self.stray_fragment}")
+        if not 0.0 <= self.stray_typical <= 1.0:
+            raise ConfigError(f"TreeConfig.stray_typical must be in [0, 1], got {self.stray_typical}")
         if self.max_points < 2 * self.min_cluster_size:
             raise ConfigError(f"TreeConfig.max_points must be >= 2 * min_cluster_size, got {self.max_points}")
 
@@ -316,15 +334,24 @@ def _largest_first(labels: np.ndarray) -> np.ndarray:
     return rank[labels]
 
 
-def _rejoin_strays(labels: np.ndarray, points: np.ndarray, min_fragment: float) -> np.ndarray:
+def _rejoin_strays(labels: np.ndarray, points: np.ndarray, min_fragment: float, x: np.ndarray | None = None,
+                   typical: float = 0.0) -> np.ndarray:
     """``[n]`` labels with each cluster's strays (members outside its `segment_body`) moved to the
-    cluster of their nearest body member among the siblings. labels ``[n]``; points ``[n, 3]``."""
+    cluster of their nearest body member among the siblings. labels ``[n]``; points ``[n, 3]``.
+
+    With the unit features ``x [n, d]`` and ``typical > 0``, a stray whose cosine to its cluster's
+    body mean is at least the `typical` quantile of the body members' cosines counts as body and
+    stays (module docstring)."""
     from scipy.spatial import cKDTree
 
     body = np.zeros(labels.shape[0], dtype=bool)
     for c in range(int(labels.max()) + 1):
         idx = np.flatnonzero(labels == c)
-        body[idx] = segment_body(points[idx], min_fragment)
+        member = segment_body(points[idx], min_fragment)
+        if x is not None and typical > 0 and not member.all():
+            cos = x[idx] @ _normalised(x[idx[member]].mean(axis=0, keepdims=True))[0]
+            member |= cos >= np.quantile(cos[member], typical)
+        body[idx] = member
     if body.all():
         return labels
     _, nearest = cKDTree(points[body]).query(points[~body], k=1)
@@ -384,9 +411,10 @@ def build_tree(
             following = []
             for node, members in frontier:
                 fraction = config.root_cluster_fraction if node == 0 else config.min_cluster_fraction
-                labels = _split(_normalised(features[members, level - 1]), config, rng, fraction) if members.size else None
+                x = _normalised(features[members, level - 1])
+                labels = _split(x, config, rng, fraction) if members.size else None
                 if labels is not None and means is not None and config.stray_fragment > 0:
-                    labels = _rejoin_strays(labels, means[members], config.stray_fragment)
+                    labels = _rejoin_strays(labels, means[members], config.stray_fragment, x, config.stray_typical)
                 if labels is not None:
                     for c in range(int(labels.max()) + 1):
                         child = members[labels == c]

@@ -86,13 +86,21 @@ def test_noise_joins_its_nearest_cluster():
     assert _same_partition(labels[: len(f)], obj)
 
 
-def test_spatial_strays_rejoin_the_sibling_they_lie_in():
-    rng = np.random.default_rng(10)
+def _stray_world(seed: int):
+    """Features and means of the 3 objects of `hierarchical_features`, with 5 points (4 %) of object
+    0 lying inside object 1 in space; object 0's members of lowest index."""
+    rng = np.random.default_rng(seed)
     f, obj, _ = hierarchical_features(rng)
     means = np.array([[0.0, 0, 0], [5, 0, 0], [10, 0, 0]])[obj] + rng.uniform(-1, 1, size=(len(obj), 3))
-    # 5 points (4 %) with object 0's features lie inside object 1 (feature blends at a silhouette)
     stray = np.flatnonzero(obj == 0)[:5]
     means[stray] = [5.0, 0, 0] + rng.uniform(-0.5, 0.5, size=(5, 3))
+    return f, obj, means, stray
+
+
+def test_spatial_strays_rejoin_the_sibling_they_lie_in():
+    f, obj, means, stray = _stray_world(10)
+    # the strays' level-1 features blend object 0 with object 1 (a silhouette), nearer object 0
+    f[stray, 0] = 0.65 * f[np.flatnonzero(obj == 0)[5:10], 0] + 0.35 * f[np.flatnonzero(obj == 1)[:5], 0]
     by_features = build_tree(f, max_level=1, quiet=True).labels(1)
     assert _same_partition(by_features, obj)  # features alone keep them with object 0
     tree = build_tree(f, max_level=1, means=means, quiet=True)
@@ -107,6 +115,20 @@ def test_spatial_strays_rejoin_the_sibling_they_lie_in():
         build_tree(f, means=means[:10], quiet=True)
     with pytest.raises(ConfigError, match="stray_fragment"):
         build_tree(f, means=means, config=TreeConfig(stray_fragment=1.0), quiet=True)
+
+
+def test_strays_with_typical_features_stay():
+    """A fragment whose features are as typical of its cluster as its body's (a sparsely sampled strip
+    of the object's own surface) stays; with ``stray_typical=0`` every fragment moves."""
+    f, obj, means, stray = _stray_world(10)
+    f[stray, 0] = f[obj == 0, 0].mean(0)  # the most typical feature of object 0
+    assert _same_partition(build_tree(f, max_level=1, means=means, quiet=True).labels(1), obj)
+    every = build_tree(f, max_level=1, means=means, config=TreeConfig(stray_typical=0.0), quiet=True).labels(1)
+    moved = obj.copy()
+    moved[stray] = 1
+    assert _same_partition(every, moved)
+    with pytest.raises(ConfigError, match="stray_typical"):
+        TreeConfig(stray_typical=1.5).validate()
 
 
 def test_excluded_gaussians_stay_in_the_root_only():

@@ -29,8 +29,8 @@ import numpy as np
 
 from lego.errors import SceneError
 
-__all__ = ["LevelMetrics", "LevelReport", "match_masks", "score_levels", "evaluate_levels", "load_level_inputs",
-           "METHODS"]
+__all__ = ["LevelMetrics", "LevelReport", "match_masks", "truth_levels", "score_levels", "evaluate_levels",
+           "load_level_inputs", "METHODS"]
 
 METHODS = ("lego", "granularity", "scale")
 
@@ -81,6 +81,17 @@ def match_masks(masks, truth, min_iou: float = 0.5) -> list[np.ndarray]:
                 node[m] = match.node
         out.append(node)
     return out
+
+
+def truth_levels(levels: list[np.ndarray], matches: list[np.ndarray], truth) -> list[np.ndarray]:
+    """Per view ``[M_v]`` int64: the ground-truth depth of each mask's node (`match_masks`), and the
+    given level (``levels``, per view) for the masks that match no node. These are the levels a
+    perfect level stage would give; the feature field and the tree trained from them measure what
+    those later stages can do on their own (``lego eval segments --levels truth``)."""
+    if len(levels) != len(matches):
+        raise SceneError(f"{len(levels)} level arrays for {len(matches)} views")
+    depth = np.array([n.depth for n in truth.nodes], np.int64)
+    return [np.where(m > 0, depth[np.maximum(m, 0)], np.asarray(lv, np.int64)) for lv, m in zip(levels, matches)]
 
 
 def score_levels(levels: list[np.ndarray], matches: list[np.ndarray], truth, method: str = "") -> LevelMetrics:

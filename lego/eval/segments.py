@@ -21,6 +21,11 @@ depth both sides are partitions):
   views), each visible ground-truth node's IoU with its matched cluster's pixels, averaged over the
   nodes of each view, then over views.
 - **Depth**: the tree's deepest level versus the ground truth's, and nodes per level on both sides.
+
+``levels="truth"`` (``lego eval segments --levels truth``) trains the same features and tree from
+the ground-truth depth of every mask that matches a node, instead of the level stage's levels: the
+gap between the two runs is the level stage's share of the segmentation error, and the truth run's
+own figures bound what the feature field and the tree reach with perfect levels.
 """
 
 from __future__ import annotations
@@ -32,12 +37,12 @@ from pathlib import Path
 
 import numpy as np
 
-from lego.errors import SceneError
+from lego.errors import ConfigError, SceneError
 
 __all__ = [
     "LevelScore", "SegmentMetrics", "SegmentInputs", "SegmentRun", "ABLATIONS",
     "match_clusters", "score_tree", "render_labels", "load_segment_inputs", "run_segmentation",
-    "evaluate_segments",
+    "evaluate_segments", "LEVEL_SOURCES",
 ]
 
 # The paper's Table 5 rows: name -> FeatureConfig changes.
@@ -179,22 +184,35 @@ class SegmentInputs:
         return self._supervision[inherit]
 
 
-def load_segment_inputs(scene_dir: str | Path, quiet: bool = True) -> SegmentInputs:
+LEVEL_SOURCES = ("lego", "truth")  # the level stage's levels, or `lego.eval.levels.truth_levels`
+
+
+def load_segment_inputs(scene_dir: str | Path, quiet: bool = True, levels: str = "lego") -> SegmentInputs:
     """Contributions, levels and supervision of a `lego synth` scene (the level stage's own loader,
-    `lego.eval.levels.load_level_inputs`, then `assign_levels` and `ViewSupervision.build`)."""
-    from lego.eval.levels import load_level_inputs
+    `lego.eval.levels.load_level_inputs`, then `assign_levels` and `ViewSupervision.build`).
+
+    ``levels="truth"`` replaces the level of every mask that matches a ground-truth node by that
+    node's depth (`truth_levels`): the features and the tree then show what they reach with a perfect
+    level stage, which separates the two stages' shares of the segmentation error."""
+    from lego.eval.levels import load_level_inputs, match_masks, truth_levels
     from lego.levels import assign_levels
     from lego.scene.loaders import load_scene
 
+    if levels not in LEVEL_SOURCES:
+        raise ConfigError(f"levels must be one of {', '.join(LEVEL_SOURCES)}, got {levels!r}")
     t0 = time.perf_counter()
     masks, contributions, cameras, means, truth = load_level_inputs(scene_dir, quiet=quiet)
     t1 = time.perf_counter()
     assignment = assign_levels(masks, contributions, cameras, means, quiet=quiet)
-    if assignment.n_levels < 1:
+    per_view, n_levels = assignment.levels, assignment.n_levels
+    if levels == "truth":
+        per_view = truth_levels(per_view, match_masks(masks, truth), truth)
+        n_levels = max((int(lv.max()) for lv in per_view if lv.size), default=0)
+    if n_levels < 1:
         raise SceneError(f"{scene_dir}: the level stage kept no mask, so there is nothing to supervise features with")
     t2 = time.perf_counter()
     record = load_scene(scene_dir)
-    return SegmentInputs(record, contributions, masks, assignment.levels, assignment.n_levels, truth,
+    return SegmentInputs(record, contributions, masks, per_view, n_levels, truth,
                          {"contributions": round(t1 - t0, 2), "levels": round(t2 - t1, 2)})
 
 
@@ -228,22 +246,23 @@ def run_segmentation(inputs: SegmentInputs, feature_config=None, tree_config=Non
 
 
 def evaluate_segments(scene_dir: str | Path, *, feature_config=None, tree_config=None, ablations: bool = False,
-                      run_dir: str | Path | None = None, views: list[int] | None = None,
+                      run_dir: str | Path | None = None, views: list[int] | None = None, levels: str = "lego",
                       quiet: bool = True) -> dict:
     """Run and score the segmentation of a synthetic scene; with `ablations`, every `ABLATIONS` row.
 
-    Returns a JSON-able report: per row the metrics and timings, plus the scene's level count and
-    input timings. With `run_dir`, each row's checkpoint, tree and per-level renders go to
+    Returns a JSON-able report: per row the metrics and timings, plus the scene's level source
+    (`load_segment_inputs`), level count and input timings. With `run_dir`, each row's checkpoint, tree and per-level renders go to
     ``run_dir/<row>/``.
     """
     from lego.features import FeatureConfig
     from lego.viz import save_segment_renders
 
     base = feature_config or FeatureConfig()
-    inputs = load_segment_inputs(scene_dir, quiet=quiet)
+    inputs = load_segment_inputs(scene_dir, quiet=quiet, levels=levels)
     rows = ABLATIONS if ablations else {"full": {}}
     report = {"scene": str(scene_dir), "n_gaussians": len(inputs.record.gaussians), "views": len(inputs.contributions),
-              "n_levels": inputs.n_levels, "gt_depth": inputs.truth.max_depth, "seconds": inputs.seconds, "rows": {}}
+              "levels": levels, "n_levels": inputs.n_levels, "gt_depth": inputs.truth.max_depth,
+              "seconds": inputs.seconds, "rows": {}}
     for name, changes in rows.items():
         row_dir = Path(run_dir) / name if run_dir is not None else None
         run = run_segmentation(inputs, dataclasses.replace(base, **changes), tree_config, run_dir=row_dir, quiet=quiet)

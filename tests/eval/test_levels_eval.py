@@ -12,7 +12,8 @@ from planar_world import near_far_scene, planar_truth, write_planar_scene
 from sklearn.metrics import adjusted_mutual_info_score
 from typer.testing import CliRunner
 
-from lego.eval.levels import evaluate_levels, match_masks, score_levels
+from lego.eval.levels import evaluate_levels, match_masks, score_levels, truth_levels
+from lego.errors import ConfigError, SceneError
 from lego.levels import granularity_levels
 from lego_cli.lego import app
 
@@ -52,6 +53,24 @@ def test_scores_by_hand(world):
     assert gran.level_agreement == pytest.approx(adjusted_mutual_info_score(depth, [1, 2, 3, 2, 1, 2, 1, 2]))
     dropped = score_levels([np.array([1, 2, 3, 2, 1, 2]), np.array([0, 3])], matches, truth)
     assert dropped.n_dropped == 1 and dropped.n_masks == 7 and dropped.n_nodes == 1  # A1 now seen once
+
+
+def test_truth_levels_are_the_matched_depths(world, tmp_path):
+    cams, names, masks, contribs, means, truth = world
+    matches = match_masks(masks, truth)
+    matches[1][1] = -1  # the near view's A11 matches nothing: it keeps the level it was given
+    given = [np.full(6, 7), np.full(2, 7)]
+    assert [lv.tolist() for lv in truth_levels(given, matches, truth)] == [[1, 2, 3, 2, 1, 2], [2, 7]]
+    with pytest.raises(SceneError, match="1 level arrays for 2 views"):
+        truth_levels(given[:1], matches, truth)
+
+    from lego.eval.segments import load_segment_inputs
+
+    write_planar_scene(tmp_path / "scene")
+    inputs = load_segment_inputs(tmp_path / "scene", levels="truth")
+    assert [lv.tolist() for lv in inputs.levels] == [[1, 2, 3, 2, 1, 2], [2, 3]] and inputs.n_levels == 3
+    with pytest.raises(ConfigError, match="levels must be one of lego, truth"):
+        load_segment_inputs(tmp_path / "scene", levels="oracle")
 
 
 def test_lego_beats_the_granularity_baseline(world):

@@ -113,7 +113,13 @@ def test_cli_on_the_tiny_synthetic_scene(tmp_path):
 
 
 def test_cli_rejects_a_bad_scene(tmp_path):
+    from lego.synthetic import synthesize
     from lego_cli.lego import app
 
     result = CliRunner().invoke(app, ["eval", "segments", str(tmp_path / "missing")])
     assert result.exit_code == 2 and "Error:" in result.output
+    synthesize(tmp_path / "scene", "tiny", 0, quiet=True)
+    result = CliRunner().invoke(app, ["eval", "segments", str(tmp_path / "scene"), "--levels", "oracle",
+                                      "--out", str(tmp_path / "run")])
+    assert result.exit_code == 2 and "levels must be one of lego, truth" in result.output
+    assert not (tmp_path / "run").exists()
