@@ -48,7 +48,14 @@ inheritance deviations, with the paper's inheritance):
   0.466 -> 0.506 (3D mIoU 0.469 -> 0.476 -> 0.516); tabletop seeds 0-5 0.735 / 0.787 / 0.550 /
   0.552 / 0.576 / 0.727 -> 0.735 / 0.792 / 0.550 / 0.554 / 0.576 / 0.727 (never lower) -> 0.729 /
   0.777 / 0.599 / 0.577 / 0.560 / 0.726 (three seeds up, three down; tabletop mean 0.655 -> 0.656 ->
-  0.661). A root fraction of 0.005 finds the same tabletop trees and gives room 0.455.
+  0.661). A root fraction of 0.005 finds the same tabletop trees and gives room 0.455. Measured again
+  with typical strays kept (below): in the room the root's sample of ``max_points`` holds ~46 of a
+  mug's Gaussians, under the 50 that 0.01 of the sample asks for. Root fraction 0.005 with
+  ``max_points`` 10,000 (the tree and the later stages rebuilt on the trained features of ``lego
+  demo --seed S``): room 3D mIoU 0.604 / 0.636 -> 0.628 / 0.643 (level 1 0.674 / 0.778 -> 0.777 /
+  0.824), tabletop seeds 0-5 mean 0.814 -> 0.816, but CoR mIoU room 0.314 / 0.573 -> 0.377 / 0.548
+  and tabletop 0.797 / 0.810 / 0.758 / 0.693 / 0.765 / 0.733 -> 0.799 / 0.765 / 0.759 / 0.693 /
+  0.766 / 0.742 (seed 1's level 1 0.965 -> 0.952): not kept.
   ``allow_single_cluster`` lets HDBSCAN answer
   "one cluster" for a node without parts instead of cutting a blob into density fragments, and
   ``cluster_selection_epsilon`` (distance on the unit sphere) merges clusters closer than it: 0.1.
