@@ -69,7 +69,8 @@ def register(app: typer.Typer) -> None:
         console = err_console()
         full = report["rows"]["full"]["metrics"]
         table = Table(title=f"segments of {scene_dir}: {report['n_gaussians']} Gaussians, {report['views']} views, "
-                            f"{report['n_levels']} levels in use ({report['levels']})", caption="3D: clustered Gaussians (all Gaussians)")
+                            f"{report['n_levels']} levels in use ({report['levels']})",
+                      caption="3D: clustered Gaussians (all Gaussians)")
         for name in ("level", "3D mIoU", "3D all", "2D mIoU", "GT nodes", "clusters"):
             table.add_column(name, justify="right", no_wrap=True)
         for s in full["levels"]:

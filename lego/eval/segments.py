@@ -251,8 +251,8 @@ def evaluate_segments(scene_dir: str | Path, *, feature_config=None, tree_config
     """Run and score the segmentation of a synthetic scene; with `ablations`, every `ABLATIONS` row.
 
     Returns a JSON-able report: per row the metrics and timings, plus the scene's level source
-    (`load_segment_inputs`), level count and input timings. With `run_dir`, each row's checkpoint, tree and per-level renders go to
-    ``run_dir/<row>/``.
+    (`load_segment_inputs`), level count and input timings. With `run_dir`, each row's checkpoint,
+    tree and per-level renders go to ``run_dir/<row>/``.
     """
     from lego.features import FeatureConfig
     from lego.viz import save_segment_renders
