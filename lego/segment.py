@@ -341,12 +341,12 @@ def _largest_first(labels: np.ndarray) -> np.ndarray:
     return rank[labels]
 
 
-def _rejoin_strays(labels: np.ndarray, points: np.ndarray, min_fragment: float, x: np.ndarray | None = None,
-                   typical: float = 0.0) -> np.ndarray:
+def _rejoin_strays(labels: np.ndarray, points: np.ndarray, min_fragment: float, x: np.ndarray,
+                   typical: float) -> np.ndarray:
     """``[n]`` labels with each cluster's strays (members outside its `segment_body`) moved to the
     cluster of their nearest body member among the siblings. labels ``[n]``; points ``[n, 3]``.
 
-    With the unit features ``x [n, d]`` and ``typical > 0``, a stray whose cosine to its cluster's
+    With ``typical > 0``, a stray whose cosine (on the unit features ``x [n, d]``) to its cluster's
     body mean is at least the `typical` quantile of the body members' cosines counts as body and
     stays (module docstring)."""
     from scipy.spatial import cKDTree
@@ -355,7 +355,7 @@ def _rejoin_strays(labels: np.ndarray, points: np.ndarray, min_fragment: float, 
     for c in range(int(labels.max()) + 1):
         idx = np.flatnonzero(labels == c)
         member = segment_body(points[idx], min_fragment)
-        if x is not None and typical > 0 and not member.all():
+        if typical > 0 and not member.all():
             cos = x[idx] @ _normalised(x[idx[member]].mean(axis=0, keepdims=True))[0]
             member |= cos >= np.quantile(cos[member], typical)
         body[idx] = member
