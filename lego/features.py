@@ -47,6 +47,18 @@ on the synthetic world; the figures measured so far are in the issue note):
   bias correction. Dense Adam (``sparse_adam=False``) also moves every untouched entry by its stale
   momentum and costs O(N L d) per iteration; the bench compares the two.
 - **Initialisation**: each f_k is a random unit vector (seeded), already satisfying L_3d.
+- **Pixel sampling mix** (the paper samples by ``p(i)`` "alongside uniform sampling" and gives
+  no ratio): ``uniform_fraction = 0.25`` of the 1,500 pixels are uniform, the rest by ``p(i)``
+  (`lego.indicator.ViewSupervision.sample_pixels`). More uniform pixels spend the batch on large
+  masks, whose pairs the area weights discount anyway; fewer leave small parts' features loose.
+  Measured with ``lego demo --seed S`` then ``lego eval scene`` (5,000 iterations), 0.5 / 0.25 / 0:
+  mean 3D mIoU of levels 1-5 on tabletop seeds 0-5 0.814 / 0.824 / 0.818 (the default scene 0.824
+  / 0.830 / 0.848; level 2 up on all six seeds from 0.5 to 0 and five of six to 0.25), room seeds
+  0 / 1 0.604 / 0.636 -> 0.663 / 0.654 -> 0.666 / 0.677; CoR mIoU tabletop 0.759 / 0.775 / 0.758,
+  room 0.314 / 0.573 -> 0.535 / 0.565 -> 0.501 / 0.503. With no uniform pixels level 1 merged two
+  touching objects on one seed (seed 2: 0.951 -> 0.837) and the deepest levels split less (level 5
+  down on five of six seeds). On the default scene alone (`lego eval segments`), 0.75: 0.757, 0.1:
+  0.838.
 - **Levels and view sampling**: each iteration draws one view uniformly and
   ``min(levels_per_iter, n_levels)`` distinct levels uniformly from the ``n_levels`` levels in use
   (the level stage's count, at most L); rows above ``n_levels`` are never trained.
@@ -116,7 +128,7 @@ class FeatureConfig:
     iterations: int = 10_000  # Supp B
     levels_per_iter: int = 4  # sampled levels per iteration (Supp B)
     pixels_per_iter: int = 1500  # sampled pixels per iteration (Supp B)
-    uniform_fraction: float = 0.5  # share of uniformly sampled pixels, rest by p(i) (Supp A.2)
+    uniform_fraction: float = 0.25  # share of uniformly sampled pixels, rest by p(i) (Supp A.2; module docstring)
     lr: float = 0.01  # Adam learning rate (not given by the paper; module docstring)
     beta1: float = 0.9
     beta2: float = 0.999

@@ -302,9 +302,10 @@ class ViewSupervision:
         act = self.active_sets(pixels)
         return ((act[:, None] & act[None, :]) != 0).any(-1).permute(2, 0, 1)
 
-    def sample_pixels(self, n: int, generator: torch.Generator, uniform_fraction: float = 0.5) -> Tensor:
+    def sample_pixels(self, n: int, generator: torch.Generator, uniform_fraction: float = 0.25) -> Tensor:
         """``[P]`` int64 distinct valid pixels: ``round(n * uniform_fraction)`` uniform, the rest with
-        ``p(i) ∝ sum_k 1 / A_k^i`` (Supp A.2). All valid pixels when there are at most n."""
+        ``p(i) ∝ sum_k 1 / A_k^i`` (Supp A.2; the default mix is `FeatureConfig`'s, measured in
+        `lego.features`). All valid pixels when there are at most n."""
         if not isinstance(n, (int, np.integer)) or n < 0:
             raise ConfigError(f"number of pixels must be an integer >= 0, got {n!r}")
         if not 0.0 <= uniform_fraction <= 1.0:

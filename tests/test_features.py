@@ -366,7 +366,7 @@ def _majority_purity(labels: np.ndarray, truth: np.ndarray, mask: np.ndarray) ->
 
 
 def test_training_separates_objects_at_level_1_and_parts_at_level_2(tiny_scene):
-    config = FeatureConfig(iterations=300, pixels_per_iter=150)
+    config = FeatureConfig(iterations=500, pixels_per_iter=150)
     state = train_features(tiny_scene["contributions"], tiny_scene["supervision"], tiny_scene["n"], 2, config,
                            quiet=True)
     assert state.last["contrast"] < 0
