@@ -50,10 +50,10 @@ on the synthetic world; the figures measured so far are in the issue note):
 - **Pixel sampling mix** (the paper samples by ``p(i)`` "alongside uniform sampling" and gives
   no ratio): ``uniform_fraction = 0.25`` of the 1,500 pixels are uniform, the rest by ``p(i)``
   (`lego.indicator.ViewSupervision.sample_pixels`). More uniform pixels spend the batch on large
-  masks, whose pairs the area weights discount anyway; fewer leave small parts' features loose.
+  masks, whose pairs the area weights discount anyway, and leave the small parts fewer pairs.
   Measured with ``lego demo --seed S`` then ``lego eval scene`` (5,000 iterations), 0.5 / 0.25 / 0:
   mean 3D mIoU of levels 1-5 on tabletop seeds 0-5 0.814 / 0.824 / 0.818 (the default scene 0.824
-  / 0.830 / 0.848; level 2 up on all six seeds from 0.5 to 0 and five of six to 0.25), room seeds
+  / 0.830 / 0.848; level 2 above 0.5's on all six seeds with either), room seeds
   0 / 1 0.604 / 0.636 -> 0.663 / 0.654 -> 0.666 / 0.677; CoR mIoU tabletop 0.759 / 0.775 / 0.758,
   room 0.314 / 0.573 -> 0.535 / 0.565 -> 0.501 / 0.503. With no uniform pixels level 1 merged two
   touching objects on one seed (seed 2: 0.951 -> 0.837) and the deepest levels split less (level 5
