@@ -58,7 +58,9 @@ on the synthetic world; the figures measured so far are in the issue note):
   room 0.314 / 0.573 -> 0.535 / 0.565 -> 0.501 / 0.503. With no uniform pixels level 1 merged two
   touching objects on one seed (seed 2: 0.951 -> 0.837) and the deepest levels split less (level 5
   down on five of six seeds). On the default scene alone (`lego eval segments`), 0.75: 0.757, 0.1:
-  0.838.
+  0.838. At 10,000 iterations (`lego eval segments`), 0.5 -> 0.25: tabletop seeds 0 / 1 / 2 0.828 /
+  0.812 / 0.824 -> 0.809 / 0.806 / 0.828; on seed 0 the mug standing on the box joined the box at
+  level 1 (0.962 -> 0.846), while levels 2-5 moved by -0.3 to +1.0 points.
 - **Levels and view sampling**: each iteration draws one view uniformly and
   ``min(levels_per_iter, n_levels)`` distinct levels uniformly from the ``n_levels`` levels in use
   (the level stage's count, at most L); rows above ``n_levels`` are never trained.
