@@ -127,25 +127,25 @@ above the granularity baseline (0.946); the framed overlap with the repeated vot
 
 Nor kept: a **3D containment nesting** between the argmin and the vote. Each mask was put at least
 one level below each of its *containers*: the masks of any view holding it (``c(i -> j) >= 0.7``),
-not mutual with it, not cut, and larger (``ln s_j > ln s_i + 0.1`` with a coarser SAM tag, or
-``+ 0.7`` whatever the tags), repeated to a fixed point. Scale alone cannot tell a part from its
-whole where their sizes are close: on the default scene a bouquet is 0.83 of its flowerpot's scale,
-and both got level 1. The level stage moved much closer to the ground-truth depths (level AMI /
-depth accuracy, defaults -> nesting): tabletop 0 0.142 / 0.367 -> 0.365 / 0.515, tabletop 1 0.131 /
-0.408 -> 0.376 / 0.551, tabletop 2 0.120 / 0.414 -> 0.371 / 0.578, room 0 0.133 / 0.455 -> 0.213 /
-0.535, room 1 0.130 / 0.466 -> 0.251 / 0.559; view consistency 0.971 / 0.971 / 0.974 / 0.952 /
-0.948 -> 0.964 / 0.961 / 0.954 / 0.949 / 0.947. Downstream it did not generalise (``lego demo
---seed S`` then ``lego eval scene``, 5,000 iterations): mean 3D mIoU tabletop 0 / 1 / 2 0.830 /
-0.805 / 0.822 -> 0.854 / 0.804 / 0.798, room 0 0.663 -> 0.674; CoR mIoU 0.805 / 0.798 / 0.801 ->
-0.758 / 0.796 / 0.790, room 0 0.535 -> 0.523. The repeated vote carries the nesting across the
-mutual graph onto whole objects: a bear's head masks, nested under some views' bear masks, are
-mutual with other views' bear masks and pull all 23 of them to level 2 (6-8 of the room's 27
-objects); cutting the mutual pairs between a mask and its containers' groups keeps the objects at
-level 1 but lowers view consistency to 0.923 / 0.911 / 0.904 / 0.895 (tabletop 0 / 2, room 0 / 1),
-under the room's granularity baseline. Without the SAM tags (every larger non-mutual holder a
-container) room 0's view consistency fell to 0.928: a view that sees only the back of a chair
-gives a mask inside the chair's other masks (c 0.84-1.0 one way, 0.3-0.49 the other), just as a
-bouquet lies inside its flowerpot's (0.8-0.9, 0.37-0.50).
+not mutual with it, not cut, and larger (``ln s_j > ln s_i + 0.1`` with a coarser SAM tag, or by
+0.7 whatever the tags), repeated to a fixed point. Scale alone cannot tell a part from its whole
+where their sizes are close: on the default scene a bouquet is 0.83 of its flowerpot's scale, and
+both got level 1. The level stage moved much closer to the ground-truth depths (level AMI / depth
+accuracy, defaults -> nesting): tabletop 0 0.142 / 0.367 -> 0.365 / 0.515, tabletop 1 0.131 / 0.408
+-> 0.376 / 0.551, tabletop 2 0.120 / 0.414 -> 0.371 / 0.578, room 0 0.133 / 0.455 -> 0.213 / 0.535,
+room 1 0.130 / 0.466 -> 0.251 / 0.559; view consistency 0.971 / 0.971 / 0.974 / 0.952 / 0.948 ->
+0.964 / 0.961 / 0.954 / 0.949 / 0.947. Downstream it did not generalise (``lego demo --seed S``
+then ``lego eval scene``, 5,000 iterations): mean 3D mIoU tabletop 0 / 1 / 2 0.830 / 0.805 / 0.822
+-> 0.854 / 0.804 / 0.797, room 0 0.663 -> 0.674; CoR mIoU 0.806 / 0.798 / 0.801 -> 0.758 / 0.796 /
+0.790, room 0 0.535 -> 0.523. The repeated vote carries the nesting across the mutual graph onto
+whole objects: a bear's head masks, nested under some views' bear masks, are mutual with other
+views' bear masks and pull all 23 of them to level 2 (in the room 6-8 of the 27 objects, against
+1-2 without the nesting); cutting the mutual pairs between a mask and its containers' groups keeps
+the objects at level 1 but lowers view consistency to 0.923 / 0.911 / 0.904 / 0.895 (tabletop 0 /
+2, room 0 / 1), under the room's granularity baseline. Without the SAM tags (every larger
+non-mutual holder with ``c(i -> j) >= 0.8`` a container) room 0's view consistency fell to 0.928: a
+view that sees only the back of a chair gives a mask inside the chair's other masks (c 0.84-1.0 one
+way, 0.3-0.49 the other), just as a bouquet lies inside its flowerpot's (0.8-0.9, 0.37-0.50).
 
 Two baselines on the same masks, for measurement (`lego.eval.levels`): `granularity_levels`
 (level = SAM's tag + 1, as LangSplat / THGS) and `scale_levels` with `global_scale_thresholds`
