@@ -142,10 +142,14 @@ whole objects: a bear's head masks, nested under some views' bear masks, are mut
 views' bear masks and pull all 23 of them to level 2 (in the room 6-8 of the 27 objects, against
 1-2 without the nesting); cutting the mutual pairs between a mask and its containers' groups keeps
 the objects at level 1 but lowers view consistency to 0.923 / 0.911 / 0.904 / 0.895 (tabletop 0 /
-2, room 0 / 1), under the room's granularity baseline. Without the SAM tags (every larger
-non-mutual holder with ``c(i -> j) >= 0.8`` a container) room 0's view consistency fell to 0.928: a
-view that sees only the back of a chair gives a mask inside the chair's other masks (c 0.84-1.0 one
-way, 0.3-0.49 the other), just as a bouquet lies inside its flowerpot's (0.8-0.9, 0.37-0.50).
+2, room 0 / 1), under the room's granularity baseline; so did nesting after the vote (with or
+without a second vote), letting the vote make no mask deeper than its nested level, and passing
+over containers that are the same region as one of the mask's mutual partners (room 0: view
+consistency 0.861-0.949, each either under 0.946 or with 2-11 of its objects lifted, against 1).
+Without the SAM tags (every larger non-mutual holder with ``c(i -> j) >= 0.8`` a container) room
+0's view consistency fell to 0.928: a view that sees only the back of a chair gives a mask inside
+the chair's other masks (c 0.84-1.0 one way, 0.3-0.49 the other), just as a bouquet lies inside its
+flowerpot's (0.8-0.9, 0.37-0.50).
 
 Two baselines on the same masks, for measurement (`lego.eval.levels`): `granularity_levels`
 (level = SAM's tag + 1, as LangSplat / THGS) and `scale_levels` with `global_scale_thresholds`
