@@ -64,6 +64,15 @@ inheritance deviations, with the paper's inheritance):
   0.1 (level 1: 0.72 / 0.79 / 0.61 -> 0.95 / 0.93 / 0.95: every object its own cluster); any value
   in 0-0.2 gives the same trees, 0.25 and more start merging touching objects. Room seed 0
   (5,000 iterations): 0.314 with 0.3, 0.340 with 0.1.
+  With later features (the tree rebuilt on the trained features of ``lego eval segments SCENE
+  --iterations 10000`` and of ``lego demo --seed S``) the value matters mostly at 10,000 iterations:
+  on the default scene 0.1 merges the mug with the box it stands on (level-1 3D mIoU 0.846; 0.976
+  with 0.05 or 0), on tabletop seed 1 0.05 splits a flowerpot at level 1 (0.977 -> 0.962), seed 2
+  is the same with either; at 5,000 iterations 0.05 leaves five of the eight scenes' trees as they
+  are (mean 3D mIoU tabletop 3 0.798 -> 0.801, tabletop 4 -0.06 points, room 0 0.663 -> 0.661).
+  ``min_samples`` 40 for the root's split alone does the same on the three 10k scenes; 40
+  everywhere costs room seed 0 2.2 points (0.663 -> 0.641). Neither was kept: one scene gains what
+  another loses.
   ``min_samples`` = 25 (HDBSCAN's density smoothing) keeps thin bridges of blended boundary
   Gaussians between touching objects from chaining them into one cluster: on the tabletop scene's
   trained features, level-1 3D mIoU 0.55 with 5, 0.80 with 25.
