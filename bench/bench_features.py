@@ -45,7 +45,7 @@ def rasterized_step(state, config, inputs, generator: torch.Generator) -> None:
     cams, g = inputs.record.cameras, inputs.record.gaussians
     view = int(torch.randint(len(inputs.contributions), (1,), generator=generator))
     levels = sample_levels(state.n_levels, config.levels_per_iter, generator)
-    sup = inputs.supervision(config.inherit)[view]
+    sup = inputs.supervision(config)[view]
     batch = sup.batch(sup.sample_pixels(config.pixels_per_iter, generator, config.uniform_fraction), levels, generator)
     S, d = levels.shape[0], state.features.shape[2]
     values = state.features[:, levels - 1].reshape(len(g), S * d).clone().requires_grad_(True)  # [N, S*d]
@@ -95,7 +95,7 @@ def main() -> None:
           f"torch threads {torch.get_num_threads()}")
 
     config = FeatureConfig()
-    sups = inputs.supervision(config.inherit)
+    sups = inputs.supervision(config)
     state = init_state(N, inputs.n_levels, config)
     repeats = 20 if args.quick else 100
     gathered = timed(lambda: training_step(state, config, inputs.contributions, sups), repeats)

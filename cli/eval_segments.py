@@ -27,6 +27,9 @@ def register(app: typer.Typer) -> None:
         w_pos: Annotated[Optional[float], typer.Option("--w-pos", help="Weight of L_pos.")] = None,
         w_norm: Annotated[Optional[float], typer.Option("--w-norm", help="Weight of L_3d and of L_2d.")] = None,
         seed: Annotated[int, typer.Option("--seed", help="Seed of feature training and of the tree's samples.")] = 0,
+        min_inherit_pixels: Annotated[Optional[int], typer.Option(
+            "--min-inherit-pixels", help="Give no contrastive positive through an inherited mask of fewer "
+            "pixels than this below its level (default 0: the paper's inheritance).")] = None,
         min_cluster_fraction: Annotated[Optional[float], typer.Option(
             "--min-cluster-fraction", help="HDBSCAN minimum cluster size relative to the parent.")] = None,
         levels: Annotated[str, typer.Option(
@@ -52,6 +55,8 @@ def register(app: typer.Typer) -> None:
             changes["w_pos"] = w_pos
         if w_norm is not None:
             changes["w_3d"] = changes["w_2d"] = w_norm
+        if min_inherit_pixels is not None:
+            changes["min_inherit_pixels"] = min_inherit_pixels
         features = dataclasses.replace(FeatureConfig(), **changes)
         features.validate()
         tree = TreeConfig(seed=seed) if min_cluster_fraction is None else TreeConfig(

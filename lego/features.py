@@ -145,6 +145,7 @@ class FeatureConfig:
     normalise: bool = True  # L_3d and L_2d; False = ablation
     inherit: str = "stepwise"  # supervision's inheritance (lego.indicator): "stepwise" | "finest" (deviations) |
     # "all" (Supp A.1)
+    min_inherit_pixels: int = 0  # > 0: no contrastive positive through a smaller inherited mask (lego.indicator)
     sparse_adam: bool = True  # lazy Adam on gathered entries only (see module docstring)
     seed: int = 0
     checkpoint_every: int = 1000  # iterations between checkpoints (0 = only at the end)
@@ -168,6 +169,8 @@ class FeatureConfig:
                 raise ConfigError(f"FeatureConfig.{name} must be >= 0, got {getattr(self, name)}")
         if self.inherit not in ("stepwise", "finest", "all"):
             raise ConfigError(f"FeatureConfig.inherit must be 'stepwise', 'finest' or 'all', got {self.inherit!r}")
+        if self.min_inherit_pixels < 0:
+            raise ConfigError(f"FeatureConfig.min_inherit_pixels must be >= 0, got {self.min_inherit_pixels}")
         if self.checkpoint_every < 0 or self.verify_every < 0:
             raise ConfigError("FeatureConfig.checkpoint_every and verify_every must be >= 0")
 

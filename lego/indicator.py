@@ -52,6 +52,41 @@ seed 0: 186k -> 243k pairs per batch with either) and an iteration takes longer
 (``bench/bench_features.py --speed-only``: 29.5 -> 39.4 ms in the loop, 24.5 ms since the compiled
 pair loops of `lego.kernels`).
 
+An option, off by default (``min_inherit_pixels``, set by ``FeatureConfig.min_inherit_pixels``; 0 is
+the paper's rule): **no contrastive positive through a small inherited mask**. Inheritance reads "no
+finer mask here" as "one entity at the finer levels too", but a view too coarse to resolve a
+region's parts gives no finer mask either: at 128 px a blossom covers 50-150 px and its petals 2-20
+px each, so on the default scene the simulated SAM emits petal masks in 3 of the 38 views, and in
+the other views every pair of petal pixels inherits the blossom as a positive at the petal level.
+With ground-truth levels (``lego eval segments --levels truth``) the petals of a blossom ended with
+cosines of 0.93-1.0 between their mean features, and HDBSCAN merged them (level-5 3D mIoU 0.717).
+With the option, a pixel pair that is positive at a level k below its inherited level ``l*`` (``l* <
+k``, no mask finer than k covering the pixel) gets weight 0 in L_contrast at k when the governing
+inherited mask (the smallest of level ``l*`` covering it) has fewer than ``min_inherit_pixels``
+pixels. Its own level, every negative pair and L_pos (which the paper writes without the weights)
+are untouched: a small mask is still evidence that its pixels differ from those outside it. Measured
+on the default scene (``lego eval segments --min-inherit-pixels P``, 5,000 iterations), 3D mIoU of
+levels 1-5 and their mean: P = 0 0.974 / 0.843 / 0.770 / 0.765 / 0.796, 0.830; 40 0.974 / 0.851 /
+0.773 / 0.772 / 0.803, 0.835; 70 0.974 / 0.849 / 0.775 / 0.771 / 0.815, 0.837; 100 0.974 / 0.841 /
+0.770 / 0.784 / 0.850, 0.844; 200 0.974 / 0.849 / 0.769 / 0.778 / 0.857, 0.845; with ground-truth
+levels, 0 -> 100 -> 200: 0.978 / 0.862 / 0.868 / 0.869 / 0.717 (0.859) -> 0.978 / 0.856 / 0.859 /
+0.858 / 0.788 (0.868) -> 0.978 / 0.857 / 0.859 / 0.872 / 0.806 (0.874). On eight scenes (``lego demo
+--seed S [--preset room]`` then ``lego eval scene``), 0 -> 200: mean 3D mIoU tabletop 0-5 0.830 /
+0.805 / 0.822 / 0.801 / 0.847 / 0.838 -> 0.845 / 0.814 / 0.829 / 0.794 / 0.853 / 0.844, room 0 / 1
+0.663 / 0.654 -> 0.651 / 0.695 (mean 0.783 -> 0.791), but CoR mIoU 0.806 / 0.798 / 0.801 / 0.691 /
+0.790 / 0.762 -> 0.845 / 0.755 / 0.795 / 0.713 / 0.751 / 0.762, room 0.535 / 0.565 -> 0.470 / 0.537
+(mean 0.719 -> 0.704): the far views' inherited positives also hold large parts together (tabletop
+1's teapot body split in three at level 2, and its five "body of the teapot" queries fell from IoU
+0.92 to 0.17), so it stays off. Also measured on the default scene (P = 200 unless said): dropping
+L_pos on those pairs too, 0.805 (196 nodes: parts fall apart); dropping the pixel's whole
+supervision at those levels, negatives included, 0.777 (P = 100; 0.796 with 40), though with
+ground-truth levels it gives 0.874 (P = 100): the level stage grades some petals at their blossom's
+level, the stepwise inheritance hands each petal pixel its own petal mask below it, and those small
+masks' negatives are what separates the petals; applying the rule only to masks inside which masks
+of level >= k from at least two other views lie (``c(j -> i) >= 0.7``, the 3D evidence that the
+region has parts there), 0.833, room 0 0.677 (without the size condition 0.839; with one other view
+0.830, room 0 0.674).
+
 Choices where the paper is silent:
 
 - **Valid pixels** (the paper's V) are the pixels covered by at least one kept mask. Pixel sampling
@@ -182,7 +217,8 @@ class ViewSupervision:
 
     def __init__(self, *, height: int, width: int, n_levels: int, pixel_pattern: np.ndarray,
                  pattern_cover: np.ndarray, pattern_active: np.ndarray, pattern_area: np.ndarray,
-                 mask_index: np.ndarray, mask_levels: np.ndarray, mask_areas: np.ndarray, tau_max: float):
+                 pattern_unresolved: np.ndarray, mask_index: np.ndarray, mask_levels: np.ndarray,
+                 mask_areas: np.ndarray, tau_max: float):
         self.height, self.width, self.n_levels = int(height), int(width), int(n_levels)
         self.tau_max = float(tau_max)
         self.mask_index = mask_index  # [M'] int64 index in the MaskSet of each kept mask (bit order)
@@ -192,6 +228,7 @@ class ViewSupervision:
         self.pattern_cover = torch.from_numpy(pattern_cover)  # [U, words] int64 M(i) of each pattern
         self.pattern_active = torch.from_numpy(pattern_active)  # [U, L, words] int64 M_k(i)
         self.pattern_area = torch.from_numpy(pattern_area)  # [U, L] float64 A_k^i (inf: no mask)
+        self.pattern_unresolved = pattern_unresolved  # [U, L] bool: inherits a mask under min_inherit_pixels
         inv_area = np.where(np.isfinite(pattern_area), 1.0 / pattern_area, 0.0).sum(1)  # [U]
         prob = inv_area[pixel_pattern]
         self.valid = torch.from_numpy(np.flatnonzero(prob > 0))  # [V] int64 valid pixels
@@ -203,13 +240,14 @@ class ViewSupervision:
 
     @classmethod
     def build(cls, masks: MaskSet, levels: np.ndarray, n_levels: int, tau_max: float = TAU_MAX,
-              inherit: str = "stepwise") -> "ViewSupervision":
+              inherit: str = "stepwise", min_inherit_pixels: int = 0) -> "ViewSupervision":
         """Precompute the view's covering patterns and their active sets / areas at every level.
 
         masks: ``[M, H, W]``; levels: ``[M]`` int level of each mask, 1..n_levels (0 = ignore);
         n_levels: L of the assignment (1..MAX_LEVELS); inherit: which masks of level ``l*(i, k)`` a
         pixel keeps below ``l*``: ``"stepwise"`` (one nesting step fewer per level), ``"finest"`` (the
-        smallest) or ``"all"`` (Supp A.1; module doc).
+        smallest) or ``"all"`` (Supp A.1; module doc); min_inherit_pixels: an inherited mask smaller than
+        this gives no contrastive positive below its level (`batch`; 0 = the paper's rule; module doc).
         """
         if not isinstance(n_levels, (int, np.integer)) or not 1 <= n_levels <= MAX_LEVELS:
             raise ConfigError(f"n_levels must be an integer in 1..{MAX_LEVELS}, got {n_levels!r}")
@@ -217,6 +255,8 @@ class ViewSupervision:
             raise ConfigError(f"tau_max must be > 0, got {tau_max!r}")
         if inherit not in ("stepwise", "finest", "all"):
             raise ConfigError(f"inherit must be 'stepwise', 'finest' or 'all', got {inherit!r}")
+        if not isinstance(min_inherit_pixels, (int, np.integer)) or min_inherit_pixels < 0:
+            raise ConfigError(f"min_inherit_pixels must be an integer >= 0, got {min_inherit_pixels!r}")
         levels = np.asarray(levels)
         if levels.shape != (len(masks),) or not np.issubdtype(levels.dtype, np.integer):
             raise MaskError(f"levels must be an integer array [{len(masks)}], one per mask; got "
@@ -240,6 +280,7 @@ class ViewSupervision:
         by_area = np.argsort(-areas, kind="stable")  # kept masks, largest first
         active = np.zeros((U, L, words), np.int64)
         area = np.full((U, L), np.inf)
+        unresolved = np.zeros((U, L), bool)
         for a in range(0, U, _CHUNK):
             member = member_all[a:a + _CHUNK]  # [u, M']
             has = np.stack([(member & (lv == l)).any(1) for l in k], 1)  # [u, L] a mask of level l covers
@@ -265,9 +306,12 @@ class ViewSupervision:
             active[a:a + _CHUNK] = _pack(act, words)
             gov = np.where(lstar > 0, lstar, finer)  # [u, L] governing level (L + 1: none)
             sel = member[:, None, :] & (lvm == gov[:, :, None])
-            area[a:a + _CHUNK] = np.where(sel, areas[None, None, :], np.inf).min(-1) if Mk else np.inf
+            area[a:a + _CHUNK] = gov_area = np.where(sel, areas[None, None, :], np.inf).min(-1) if Mk else np.inf
+            unresolved[a:a + _CHUNK] = ((lstar > 0) & (lstar < k[None, :]) & (finer > L)
+                                        & (gov_area * (H * W) < min_inherit_pixels))
         return cls(height=H, width=W, n_levels=L, pixel_pattern=pixel_pattern, pattern_cover=patterns,
-                   pattern_active=active, pattern_area=area, mask_index=keep.astype(np.int64),
+                   pattern_active=active, pattern_area=area, pattern_unresolved=unresolved,
+                   mask_index=keep.astype(np.int64),
                    mask_levels=lv, mask_areas=areas, tau_max=tau_max)
 
     # -- checks --------------------------------------------------------------------------------------
@@ -402,10 +446,13 @@ class ViewSupervision:
         i, j, gp, runs = expand_pairs(parts, count, ga, gb, start.astype(np.int64), size.astype(np.int64),
                                       order.astype(np.int64), P)  # each set's run sorted by i
         area = self.pattern_area.numpy()[ug.numpy()][:, kidx.numpy()]  # [U, S]
+        same_gp = ((code[None, :] >> kidx.numpy()[:, None]) & 1).astype(bool)  # [S, G]
         w_gp = np.minimum(1.0 / (area[ga] * area[gb]), self.tau_max).T  # [S, G], 0 if uncovered
+        if self.pattern_unresolved.any():  # min_inherit_pixels: no positive through a small inherited mask
+            unres = self.pattern_unresolved[ug.numpy()][:, kidx.numpy()]  # [U, S]
+            w_gp[same_gp & (unres[ga] | unres[gb]).T] = 0.0
         total = w_gp @ np.bincount(gp, minlength=ga.size).astype(np.float64)  # [S] sum of the raw weights over B
         w_gp = np.where(total[:, None] > 0, w_gp / np.maximum(total, 1e-300)[:, None], 0.0).astype(np.float32)
-        same_gp = ((code[None, :] >> kidx.numpy()[:, None]) & 1).astype(bool)  # [S, G]
         return PairBatch(pixels=pixels, levels=torch.as_tensor(levels).long(), i=torch.from_numpy(i),
                          j=torch.from_numpy(j), group=torch.from_numpy(gp),
                          group_same=torch.from_numpy(same_gp), group_weight=torch.from_numpy(w_gp),

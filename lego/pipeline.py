@@ -215,7 +215,8 @@ def build_scene(
         from lego.indicator import ViewSupervision
 
         levels = _load_list(run.stage_dir("levels") / "levels.npz")
-        sup = [ViewSupervision.build(m, lv, n_levels, inherit=options.features.inherit)
+        sup = [ViewSupervision.build(m, lv, n_levels, inherit=options.features.inherit,
+                                     min_inherit_pixels=options.features.min_inherit_pixels)
                for m, lv in zip(masks(), levels)]
         state = train_features(contributions(), sup, len(gaussians), n_levels, options.features,
                                run_dir=folder, resume=True, quiet=quiet)

@@ -199,6 +199,32 @@ def test_stepwise_inheritance_keeps_the_nesting_of_masks_of_one_level():
     assert stepwise[:, 0, 2].tolist() == [True, False, False] == stepwise[:, 1, 2].tolist()
 
 
+def test_no_contrastive_positive_through_a_small_inherited_mask():
+    """Two 4-px objects and a 32-px one, all at level 1 with no parts in this view: with
+    ``min_inherit_pixels`` 8, two pixels of a 4-px object are no positive at levels 2-3 (weight 0;
+    the view is too coarse to show whether it has parts), but still one at its own level 1; they
+    stay negatives of the other objects, and the 32-px object inherits as before."""
+    m = np.zeros((3, H, W), bool)
+    m[0, :2, :2] = True  # small object S1
+    m[1, :2, 6:] = True  # small object S2
+    m[2, 4:, :] = True  # large object
+    masks, levels = MaskSet(m, np.zeros(3), np.ones(3)), np.array([1, 1, 1])
+    p = torch.tensor([px(0, 0), px(1, 1), px(0, 7), px(5, 0), px(6, 6)])  # S1, S1, S2, large, large
+    lv = torch.tensor([1, 2, 3])
+    b = ViewSupervision.build(masks, levels, 3, min_inherit_pixels=8).batch(p, lv, torch.Generator().manual_seed(0))
+    base = ViewSupervision.build(masks, levels, 3).batch(p, lv, torch.Generator().manual_seed(0))
+    assert (base.weight > 0).all()
+    pair = {(int(i), int(j)): n for n, (i, j) in enumerate(zip(b.i, b.j))}
+    w = b.weight
+    assert w[0, pair[0, 1]] > 0 and (w[1:, pair[0, 1]] == 0).all()  # the S1 positive: its own level only
+    negatives = ~b.same.any(0)
+    assert negatives.any() and (w[:, negatives] > 0).all()  # negatives kept
+    assert (w[:, pair[3, 4]] > 0).all()  # the large object's positive kept
+    np.testing.assert_allclose(w.sum(1).numpy(), 1.0, rtol=1e-5)
+    with pytest.raises(ConfigError, match="min_inherit_pixels"):
+        ViewSupervision.build(masks, levels, 3, min_inherit_pixels=-1)
+
+
 def test_area_of_a_pixel_with_only_finer_masks():
     m = np.zeros((2, H, W), bool)
     m[0, :4] = True  # level 3, no coarser mask: at levels 1 and 2 it is active by inclusion

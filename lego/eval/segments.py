@@ -173,15 +173,17 @@ class SegmentInputs:
     seconds: dict = field(default_factory=dict)
     _supervision: dict = field(default_factory=dict, repr=False)
 
-    def supervision(self, inherit: str) -> list:
-        """``[V]`` `ViewSupervision` of the views with the given inheritance (`FeatureConfig.inherit`; built
-        once each)."""
+    def supervision(self, config) -> list:
+        """``[V]`` `ViewSupervision` of the views with the inheritance of `config` (a `FeatureConfig`:
+        ``inherit`` and ``min_inherit_pixels``; built once each)."""
         from lego.indicator import ViewSupervision
 
-        if inherit not in self._supervision:
-            self._supervision[inherit] = [ViewSupervision.build(m, lv, self.n_levels, inherit=inherit)
-                                          for m, lv in zip(self.masks, self.levels)]
-        return self._supervision[inherit]
+        key = (config.inherit, config.min_inherit_pixels)
+        if key not in self._supervision:
+            self._supervision[key] = [ViewSupervision.build(m, lv, self.n_levels, inherit=key[0],
+                                                            min_inherit_pixels=key[1])
+                                      for m, lv in zip(self.masks, self.levels)]
+        return self._supervision[key]
 
 
 LEVEL_SOURCES = ("lego", "truth")  # the level stage's levels, or `lego.eval.levels.truth_levels`
@@ -233,7 +235,7 @@ def run_segmentation(inputs: SegmentInputs, feature_config=None, tree_config=Non
     t0 = time.perf_counter()
     gaussians = inputs.record.gaussians
     feature_config = feature_config or FeatureConfig()
-    state = train_features(inputs.contributions, inputs.supervision(feature_config.inherit), len(gaussians),
+    state = train_features(inputs.contributions, inputs.supervision(feature_config), len(gaussians),
                            inputs.n_levels, feature_config, run_dir=run_dir, quiet=quiet)
     t1 = time.perf_counter()
     include = segmentable_gaussians(gaussians.opacities.numpy(), inputs.contributions)

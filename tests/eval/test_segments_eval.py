@@ -122,4 +122,7 @@ def test_cli_rejects_a_bad_scene(tmp_path):
     result = CliRunner().invoke(app, ["eval", "segments", str(tmp_path / "scene"), "--levels", "oracle",
                                       "--out", str(tmp_path / "run")])
     assert result.exit_code == 2 and "levels must be one of lego, truth" in result.output
+    result = CliRunner().invoke(app, ["eval", "segments", str(tmp_path / "scene"), "--min-inherit-pixels", "-1",
+                                      "--out", str(tmp_path / "run")])
+    assert result.exit_code == 2 and "min_inherit_pixels must be >= 0" in result.output
     assert not (tmp_path / "run").exists()
