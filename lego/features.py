@@ -46,6 +46,19 @@ on the synthetic world; the figures measured so far are in the issue note):
   (Gaussian, level) entries gathered in an iteration are updated, each with its own step count for
   bias correction. Dense Adam (``sparse_adam=False``) also moves every untouched entry by its stale
   momentum and costs O(N L d) per iteration; the bench compares the two.
+- **Constant learning rate** (the paper names Adam only). Tried and not kept: an exponential decay
+  from ``lr`` to 0.001 at iteration 10,000 (the paper's length), constant after. At 10,000
+  iterations a constant lr lets the features go on moving (Adam gives a small, noisy gradient a full
+  step): on the default scene the mug that stands on the box reached a mean level-1 cosine of 0.94
+  with the box and joined it in the tree. With the decay, measured with `lego.eval.segments`
+  (``run_segmentation``), 3D mIoU of levels 1-5 and their mean, constant -> decaying: default scene
+  at 10,000 iterations 0.846 / 0.822 / 0.780 / 0.778 / 0.815 (0.808) -> 0.979 / 0.842 / 0.779 /
+  0.768 / 0.813 (0.836), tabletop seeds 1 / 2 at 10,000 0.806 / 0.827 -> 0.813 / 0.824; with ``lego
+  demo --seed S`` then ``lego eval scene`` (5,000 iterations), tabletop 0 / 1 / 2 0.830 / 0.805 /
+  0.822 -> 0.833 / 0.818 / 0.824 (CoR mIoU 0.806 / 0.798 / 0.801 -> 0.807 / 0.810 / 0.805). But the
+  room preset, whose 60,000 Gaussians and 55 views give each feature entry far fewer updates,
+  stayed under-trained: room seed 0 0.663 -> 0.508 (176 nodes instead of 294), CoR mIoU 0.535 ->
+  0.273.
 - **Initialisation**: each f_k is a random unit vector (seeded), already satisfying L_3d.
 - **Pixel sampling mix** (the paper samples by ``p(i)`` "alongside uniform sampling" and gives
   no ratio): ``uniform_fraction = 0.25`` of the 1,500 pixels are uniform, the rest by ``p(i)``
