@@ -58,7 +58,10 @@ on the synthetic world; the figures measured so far are in the issue note):
   0.822 -> 0.833 / 0.818 / 0.824 (CoR mIoU 0.806 / 0.798 / 0.801 -> 0.807 / 0.810 / 0.805). But the
   room preset, whose 60,000 Gaussians and 55 views give each feature entry far fewer updates,
   stayed under-trained: room seed 0 0.663 -> 0.508 (176 nodes instead of 294), CoR mIoU 0.535 ->
-  0.273.
+  0.273. Nor a decay per (Gaussian, level) entry on its own Adam step count (to 0.001 at 2,000 or
+  4,000 of the entry's steps; a default-scene entry takes about 2,300 in 10,000 iterations):
+  ``run_segmentation`` on the default scene at 10,000 iterations 0.838 / 0.841 (levels 1-2 0.980 /
+  0.852 with 4,000), but room seed 0 at 5,000 iterations still 0.579 / 0.634.
 - **Initialisation**: each f_k is a random unit vector (seeded), already satisfying L_3d.
 - **Pixel sampling mix** (the paper samples by ``p(i)`` "alongside uniform sampling" and gives
   no ratio): ``uniform_fraction = 0.25`` of the 1,500 pixels are uniform, the rest by ``p(i)``
