@@ -18,65 +18,33 @@ computed in `lego.feature_losses`):
 - ``L_3d = |1 - ||f_k|| |`` on primitive features, ``L_2d = |1 - ||F_k^i|| |`` on rendered ones.
 
 Where the paper is silent (``bench/bench_features.py --sweep`` trains and scores each alternative
-on the synthetic world; the figures measured so far are in the issue note):
+on the synthetic world; the measurements are in ``docs/features.md``):
 
 - **Reductions.** L_contrast is summed over B with the normalised weights (so every level weighs 1,
-  as Supp A.2 says), then averaged over the sampled levels. L_pos, which the paper writes without a
-  weight, is averaged over B (uniform 1/|B|, negatives contributing 0), then over levels. L_3d is
-  averaged over the Gaussians it applies to and the sampled levels; L_2d over the sampled *opaque*
-  pixels and levels.
+  as Supp A.2 says); L_pos, unweighted in the paper, is averaged over B (uniform 1/|B|, negatives
+  contributing 0); L_3d over the Gaussians it applies to, L_2d over the sampled *opaque* pixels.
+  Each is then averaged over the sampled levels.
 - **Which pixels L_2d applies to**: those whose gathered weight ``sum_t w[p, t]`` (the pixel's
-  opacity kept by the top K) is at least ``l2d_min_weight`` (0.9). A pixel that is partly
-  background (a silhouette) renders ``||F|| <= sum_t w < 1`` even when every contributor is a unit
-  vector, so pushing it to unit length would fight L_3d by inflating its Gaussians.
-- **Loss weights** (the paper gives none): ``w_contrast = w_pos = w_3d = w_2d = 1``. Measured on
-  the two-object test scene (`tests/test_features.py`, 1,500 iterations): with ``w_3d = w_2d = 0.1``
-  L_pos shrinks the rendered features (mean ``||F||`` about 0.3: a shorter F is a cheaper L_pos)
-  and the primitive features of a part stay loose (mean distance of a unit f_k to its part's mean
-  0.78, against 0.28 with 1); ``w_pos = 0.1`` or 1 made no visible difference there, and neither
-  did ``lr`` 0.003 or 0.01. On the synthetic tabletop scene (2,000 iterations, mean 3D mIoU over
-  levels 1-5, `lego.eval.segments`): defaults 0.555; ``w_3d = w_2d = 0.1``: 0.168; ``lr = 0.03``:
-  0.495; ``w_pos = 0.1``: 0.539; dense Adam: 0.523 (level 1: 0.71 against 0.91 lazy).
-- **Where L_3d applies**: to the Gaussians gathered in the iteration (the contributors of the
-  sampled pixels in the sampled view) at the sampled levels. Those are exactly the primitives whose
-  features the rendered losses move; a Gaussian never rendered carries no identity signal and its
-  length is irrelevant downstream (the tree clusters normalised features, and never-seen Gaussians
-  do not enter it, see `lego.segment`). It also keeps an iteration O(P K) instead of O(N).
-- **Adam** is applied lazily ("sparse Adam", the default ``sparse_adam=True``): only the
-  (Gaussian, level) entries gathered in an iteration are updated, each with its own step count for
-  bias correction. Dense Adam (``sparse_adam=False``) also moves every untouched entry by its stale
-  momentum and costs O(N L d) per iteration; the bench compares the two.
-- **Constant learning rate** (the paper names Adam only). Tried and not kept: an exponential decay
-  from ``lr`` to 0.001 at iteration 10,000 (the paper's length), constant after. At 10,000
-  iterations a constant lr lets the features go on moving (Adam gives a small, noisy gradient a full
-  step): on the default scene the mug that stands on the box reached a mean level-1 cosine of 0.94
-  with the box and joined it in the tree. With the decay, measured with `lego.eval.segments`
-  (``run_segmentation``), 3D mIoU of levels 1-5 and their mean, constant -> decaying: default scene
-  at 10,000 iterations 0.846 / 0.822 / 0.780 / 0.778 / 0.815 (0.808) -> 0.979 / 0.842 / 0.779 /
-  0.768 / 0.813 (0.836), tabletop seeds 1 / 2 at 10,000 0.806 / 0.827 -> 0.813 / 0.824; with ``lego
-  demo --seed S`` then ``lego eval scene`` (5,000 iterations), tabletop 0 / 1 / 2 0.830 / 0.805 /
-  0.822 -> 0.833 / 0.818 / 0.824 (CoR mIoU 0.806 / 0.798 / 0.801 -> 0.807 / 0.810 / 0.805). But the
-  room preset, whose 60,000 Gaussians and 55 views give each feature entry far fewer updates,
-  stayed under-trained: room seed 0 0.663 -> 0.508 (176 nodes instead of 294), CoR mIoU 0.535 ->
-  0.273. Nor a decay per (Gaussian, level) entry on its own Adam step count (to 0.001 at 2,000 or
-  4,000 of the entry's steps; a default-scene entry takes about 2,300 in 10,000 iterations):
-  ``run_segmentation`` on the default scene at 10,000 iterations 0.838 / 0.841 (levels 1-2 0.980 /
-  0.852 with 4,000), but room seed 0 at 5,000 iterations still 0.579 / 0.634.
+  opacity kept by the top K) is at least ``l2d_min_weight`` (0.9). A partly background pixel
+  renders ``||F|| <= sum_t w < 1``, so pushing it to unit length would fight L_3d.
+- **Loss weights** (the paper gives none): ``w_contrast = w_pos = w_3d = w_2d = 1``. Weaker norm
+  terms let L_pos shrink the features: ``w_3d = w_2d = 0.1`` gave a tabletop mean 3D mIoU of 0.168
+  against 0.555.
+- **Where L_3d applies**: to the Gaussians gathered in the iteration at the sampled levels, the only
+  ones the rendered losses move; a Gaussian never rendered carries no identity signal and does not
+  enter the tree (`lego.segment`). An iteration stays O(P K) instead of O(N).
+- **Adam** is lazy (``sparse_adam=True``): only the (Gaussian, level) entries gathered in an
+  iteration are updated, each with its own step count for bias correction. Dense Adam also moves
+  untouched entries by stale momentum and costs O(N L d); it scored 0.523 against 0.555 lazy.
+- **Constant learning rate** ``lr`` = 0.01 (the paper names Adam only). A decay to 0.001 curbed
+  late drift on small scenes but left the room preset, whose entries get far fewer updates,
+  under-trained (room seed 0 mean 3D mIoU 0.663 -> 0.508).
 - **Initialisation**: each f_k is a random unit vector (seeded), already satisfying L_3d.
-- **Pixel sampling mix** (the paper samples by ``p(i)`` "alongside uniform sampling" and gives
-  no ratio): ``uniform_fraction = 0.25`` of the 1,500 pixels are uniform, the rest by ``p(i)``
+- **Pixel sampling mix** (the paper samples by ``p(i)`` "alongside uniform sampling", no ratio):
+  ``uniform_fraction = 0.25`` of the 1,500 pixels are uniform, the rest by ``p(i)``
   (`lego.indicator.ViewSupervision.sample_pixels`). More uniform pixels spend the batch on large
-  masks, whose pairs the area weights discount anyway, and leave the small parts fewer pairs.
-  Measured with ``lego demo --seed S`` then ``lego eval scene`` (5,000 iterations), 0.5 / 0.25 / 0:
-  mean 3D mIoU of levels 1-5 on tabletop seeds 0-5 0.814 / 0.824 / 0.818 (the default scene 0.824
-  / 0.830 / 0.848; level 2 above 0.5's on all six seeds with either), room seeds
-  0 / 1 0.604 / 0.636 -> 0.663 / 0.654 -> 0.666 / 0.677; CoR mIoU tabletop 0.759 / 0.775 / 0.758,
-  room 0.314 / 0.573 -> 0.535 / 0.565 -> 0.501 / 0.503. With no uniform pixels level 1 merged two
-  touching objects on one seed (seed 2: 0.951 -> 0.837) and the deepest levels split less (level 5
-  down on five of six seeds). On the default scene alone (`lego eval segments`), 0.75: 0.757, 0.1:
-  0.838. At 10,000 iterations (`lego eval segments`), 0.5 -> 0.25: tabletop seeds 0 / 1 / 2 0.828 /
-  0.812 / 0.824 -> 0.809 / 0.806 / 0.828; on seed 0 the mug standing on the box joined the box at
-  level 1 (0.962 -> 0.846), while levels 2-5 moved by -0.3 to +1.0 points.
+  masks and leave the small parts fewer pairs; with none, level 1 merged two touching objects on one
+  seed. Six tabletop seeds: 0.824, against 0.814 with 0.5.
 - **Levels and view sampling**: each iteration draws one view uniformly and
   ``min(levels_per_iter, n_levels)`` distinct levels uniformly from the ``n_levels`` levels in use
   (the level stage's count, at most L); rows above ``n_levels`` are never trained.

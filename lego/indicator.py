@@ -20,72 +20,27 @@ any level ``1..MAX_LEVELS`` may be asked for.
 
 One deviation (``inherit``, set by ``FeatureConfig.inherit``; ``"all"`` is the set above, Supp
 A.1's literal reading): **a pixel that inherits does not keep every mask of level l***. The level
-stage grades a part whose 3D scale is close to its whole's at the whole's level (a box wall's scale
-is about 0.8 of the box's, and the bear's body takes the bear's level in 13 of its 25 masks), so one
-view can hold nested masks of one level. With all of them inherited, the whole's mask stays active
-at every finer level, the pixels of two such parts always share it, and the parts never separate:
-on the default scene the box's walls, flaps and tape had no node at any depth. At ``k = l*(i, k)``
-every mask of that level stays active, as in the paper; below it:
+stage can grade a part at its whole's level, so a view can hold nested masks of one level; with all
+of them inherited, the parts never separate. At ``k = l*(i, k)`` every mask of that level stays
+active, as in the paper; below it:
 
 - ``"stepwise"`` (default): at ``k = l* + t`` the pixel drops the t largest of its level-l* masks
-  (it keeps at least the smallest; equal areas in mask order). Masks of one level nested in a view
-  are read as a hierarchy of their own, one step per level: a box, its walls and one wall, all
-  graded at the box's level, give the box at l*, the walls at l* + 1, the single wall from l* + 2.
-- ``"finest"``: the pixel keeps only the smallest of them (all of them on a tie), so it jumps from
-  the box to the single wall at l* + 1 and the walls as a whole have no level.
+  (it keeps at least the smallest; equal areas in mask order), so nested masks of one level act as
+  a hierarchy of their own, one step per level.
+- ``"finest"``: the pixel keeps only the smallest of them (all of them on a tie).
 
-Both keep the axioms (``M_{k+1}(i) ⊆ M_k(i)``: each level keeps a subset of the masks the level
-above kept; a covered pixel still inherits a mask). Measured (``lego demo --seed S`` then ``lego
-eval scene``, 5,000 iterations): ``"all"`` -> ``"finest"``, mean 3D mIoU over levels 1-5 on
-tabletop seeds 0-5 0.659 / 0.693 / 0.650 / 0.628 / 0.624 / 0.710 -> 0.789 / 0.770 / 0.763 / 0.768 /
-0.771 / 0.797 and room seed 0 0.476 -> 0.573 (the deep levels gain most: seed 0 levels 4 and 5 0.551
-/ 0.371 -> 0.734 / 0.806); CoR mIoU 0.735 / 0.792 / 0.550 / 0.554 / 0.576 / 0.727 -> 0.739 / 0.760 /
-0.731 / 0.684 / 0.697 / 0.710, room 0.466 -> 0.414. ``"finest"`` -> ``"stepwise"`` (``lego eval
-segments``, the same training): mean 3D mIoU on seeds 0-5 0.788 / 0.769 / 0.762 / 0.769 / 0.771 /
-0.793 -> 0.796 / 0.795 / 0.783 / 0.775 / 0.808 / 0.814 (seed 0: levels 2-4 0.756 / 0.696 / 0.730 ->
-0.779 / 0.734 / 0.738, level 5 0.803 -> 0.774), CoR mIoU (``lego demo``) on seeds 0-5 0.740 / 0.760
-/ 0.730 / 0.683 / 0.697 / 0.710 -> 0.773 / 0.770 / 0.788 / 0.670 / 0.763 / 0.752; room seed 0 mean 3D
-mIoU 0.572 -> 0.563, CoR 0.416 both (these with the level stage before its framed overlap and
-repeated vote, `lego.levels`).
-The cost of both: more pairs change identity between levels, so |Q_in| and the batch grow (tabletop
-seed 0: 186k -> 243k pairs per batch with either) and an iteration takes longer
-(``bench/bench_features.py --speed-only``: 29.5 -> 39.4 ms in the loop, 24.5 ms since the compiled
-pair loops of `lego.kernels`).
+Both keep the axioms above. ``"all"`` -> ``"finest"`` raised the mean 3D mIoU (levels 1-5) of
+tabletop seed 0 from 0.659 to 0.789; ``"stepwise"`` gains a little more, for larger batches.
 
 An option, off by default (``min_inherit_pixels``, set by ``FeatureConfig.min_inherit_pixels``; 0 is
-the paper's rule): **no contrastive positive through a small inherited mask**. Inheritance reads "no
-finer mask here" as "one entity at the finer levels too", but a view too coarse to resolve a
-region's parts gives no finer mask either: at 128 px a blossom covers 50-150 px and its petals 2-20
-px each, so on the default scene the simulated SAM emits petal masks in 3 of the 38 views, and in
-the other views every pair of petal pixels inherits the blossom as a positive at the petal level.
-With ground-truth levels (``lego eval segments --levels truth``) the petals of a blossom ended with
-cosines of 0.93-1.0 between their mean features, and HDBSCAN merged them (level-5 3D mIoU 0.717).
-With the option, a pixel pair that is positive at a level k below its inherited level ``l*`` (``l* <
-k``, no mask finer than k covering the pixel) gets weight 0 in L_contrast at k when the governing
-inherited mask (the smallest of level ``l*`` covering it) has fewer than ``min_inherit_pixels``
-pixels. Its own level, every negative pair and L_pos (which the paper writes without the weights)
-are untouched: a small mask is still evidence that its pixels differ from those outside it. Measured
-on the default scene (``lego eval segments --min-inherit-pixels P``, 5,000 iterations), 3D mIoU of
-levels 1-5 and their mean: P = 0 0.974 / 0.843 / 0.770 / 0.765 / 0.796, 0.830; 40 0.974 / 0.851 /
-0.773 / 0.772 / 0.803, 0.835; 70 0.974 / 0.849 / 0.775 / 0.771 / 0.815, 0.837; 100 0.974 / 0.841 /
-0.770 / 0.784 / 0.850, 0.844; 200 0.974 / 0.849 / 0.769 / 0.778 / 0.857, 0.845; with ground-truth
-levels, 0 -> 100 -> 200: 0.978 / 0.862 / 0.868 / 0.869 / 0.717 (0.859) -> 0.978 / 0.856 / 0.859 /
-0.858 / 0.788 (0.868) -> 0.978 / 0.857 / 0.859 / 0.872 / 0.806 (0.874). On eight scenes (``lego demo
---seed S [--preset room]`` then ``lego eval scene``), 0 -> 200: mean 3D mIoU tabletop 0-5 0.830 /
-0.805 / 0.822 / 0.801 / 0.847 / 0.838 -> 0.845 / 0.814 / 0.829 / 0.794 / 0.853 / 0.844, room 0 / 1
-0.663 / 0.654 -> 0.651 / 0.695 (mean 0.783 -> 0.791), but CoR mIoU 0.806 / 0.798 / 0.801 / 0.691 /
-0.790 / 0.762 -> 0.845 / 0.755 / 0.795 / 0.713 / 0.751 / 0.762, room 0.535 / 0.565 -> 0.470 / 0.537
-(mean 0.719 -> 0.704): the far views' inherited positives also hold large parts together (tabletop
-1's teapot body split in three at level 2, and its five "body of the teapot" queries fell from IoU
-0.92 to 0.17), so it stays off. Also measured on the default scene (P = 200 unless said): dropping
-L_pos on those pairs too, 0.805 (196 nodes: parts fall apart); dropping the pixel's whole
-supervision at those levels, negatives included, 0.777 (P = 100; 0.796 with 40), though with
-ground-truth levels it gives 0.874 (P = 100): the level stage grades some petals at their blossom's
-level, the stepwise inheritance hands each petal pixel its own petal mask below it, and those small
-masks' negatives are what separates the petals; applying the rule only to masks inside which masks
-of level >= k from at least two other views lie (``c(j -> i) >= 0.7``, the 3D evidence that the
-region has parts there), 0.833, room 0 0.677 (without the size condition 0.839; with one other view
-0.830, room 0 0.674).
+the paper's rule): **no contrastive positive through a small inherited mask**. A pair positive at a
+level k below its inherited level ``l*`` (``l* < k``, no mask finer than k covering the pixel) gets
+weight 0 in L_contrast at k when the governing inherited mask (the smallest of level ``l*`` covering
+it) has fewer than ``min_inherit_pixels`` pixels; its own level, every negative pair and L_pos are
+untouched. Why: a view too coarse to resolve a region's parts (petals of 2-20 px) gives no finer
+mask, and inheritance then makes the parts positives. On the default scene with ground-truth levels,
+P = 200 lifts level-5 3D mIoU from 0.717 to 0.806; but the mean CoR mIoU of eight scenes falls from
+0.719 to 0.704, so it stays off.
 
 Choices where the paper is silent:
 
@@ -110,6 +65,8 @@ Choices where the paper is silent:
   Q_neg, so the view still contributes a balanced signal.
 - Pair sampling from Q_pos / Q_neg is without replacement; all of a set is taken when it holds
   fewer pairs than asked.
+
+The design notes and all measurements behind these choices are in ``docs/indicator.md``.
 """
 
 from __future__ import annotations

@@ -5,155 +5,53 @@ Level convention (used everywhere in the project, the database included): levels
 whole scene) and is never a mask level. In a `LevelAssignment` a mask with level 0 was *dropped*
 (too few liftable pixels), and every consumer ignores it.
 
-The stage as the paper describes it, with the choices it leaves open. Each choice was measured on
-the synthetic world (``bench/bench_levels.py --sweep``; figures in the issue note);
-`LevelParams.paper` gives the literal reading of the paper, the defaults add the measured fixes
-marked *deviation* below.
+The stage as the paper describes it; `LevelParams.paper` is its literal reading, the defaults add
+the measured *deviations* listed after it.
 
 1. **Mask lifting** (Sec 3.1, "Mask Lifting and 3D Scale Estimation"). Each mask's pixels are lifted
    to 3D and its scale is ``s_i = 2 * sqrt(sum_d std_d(P_i)^2)`` (population std of the lifted
-   points). The paper's pixel-to-point map F comes from MASt3R-SfM; here it is (``lift``):
-
-   - ``"depth"`` (default): the rendered expected depth through the camera,
-     ``X = R^T (depth * K^-1 [u + 0.5, v + 0.5, 1] - t)``: one point per pixel on the rendered
-     surface, the closest analogue of a point map. Measured (tabletop seed 0, masks not cut by the
-     border, against each node's 3D scale from its Gaussians): per-node spread of ln s 0.181,
-     median ln error -0.00;
-   - ``"gaussian"``: the centre of the pixel's heaviest Gaussian: never a "flying" point, but
-     quantised to the Gaussians. Measured: spread 0.219, median ln error -0.09.
-
-   Boundary pixels (mixed foreground/background depth, SAM jitter) must not inflate the std: masks
-   are eroded by a disk of ``erosion_radius`` px (the image border does not erode). Plain erosion
-   (``boundary="erode"``, what peers do) shrinks every mask by the same number of *pixels*, which is
-   a larger 3D fraction in far views — a view-dependent bias (measured: median ln error -0.23,
-   spread 0.304; without erosion: +0.05, 0.185). So by default (``boundary="core"``) the eroded core only fixes the mask's camera-depth
-   range (widened by ``depth_margin``) and the full mask's pixels inside that range are lifted:
-   flying and jittered-in pixels at other depths go, boundary pixels on the same surface stay. A
-   mask whose core has fewer than ``min_points`` liftable pixels uses the whole mask as its core; a
-   mask with fewer than ``min_points`` liftable pixels (``alpha >= min_alpha``) is dropped.
-
+   points). The paper's map F comes from MASt3R-SfM; here (``lift``) it is the rendered expected
+   depth through the camera (``"depth"``, default; median ln error -0.00 against the nodes' 3D
+   scale) or the centre of the pixel's heaviest Gaussian (``"gaussian"``). Boundary pixels must not
+   inflate the std: with ``boundary="core"`` (default) the mask eroded by ``erosion_radius`` px only
+   fixes the camera-depth range (widened by ``depth_margin``), and the full mask's pixels in it are
+   lifted; ``"erode"`` lifts the eroded mask. A mask with fewer than ``min_points`` liftable pixels
+   (``alpha >= min_alpha``) is dropped.
 2. **Co-visible neighbours** N(m_i): masks of every view sharing 3D region with m_i, through the
-   Gaussians each mask sees. Two sparse mask x Gaussian incidence matrices come from the top-K
-   contributions of the lifted pixels: ``hits[i, g]`` = pixels of m_i whose heaviest Gaussian is g,
-   ``support[i, g]`` = 1 if g has weight >= ``support_min_weight`` at one of m_i's pixels (any of the
-   top K: far pixels span several Gaussians, and a little weight behind the visible surface lets
-   views from different sides meet; 0.05 -> 0.01 raised the share of part masks found inside a
-   mask of their parent from 0.39 to 0.53, siblings wrongly overlapping 0.4 % -> 1.7 %). The
-   containment ``c(i -> j)`` = share of m_i's hits on Gaussians m_j sees is one sparse product
-   ``(hits / rowsum) @ support.T``; the overlap is normalised by the *smaller* side,
-   ``overlap = max(c(i -> j), c(j -> i))``: a part neighbours the whole that contains it and the
-   same part seen from another view, but not its siblings. Against a mask cut by the image border the
-   containment is *framed* (deviation below). ``m_j in N(m_i)`` iff
-   ``overlap >= overlap_threshold``. The *mutual group* of m_i is the masks with both
-   ``c(i -> j)`` and ``c(j -> i) >= mutual_threshold``: the same 3D region seen from other views.
+   Gaussians each mask sees (``hits``: heaviest Gaussian per pixel; ``support``: weight >=
+   ``support_min_weight`` in the top K). The containment ``c(i -> j)`` is the share of m_i's hits on
+   Gaussians m_j sees; ``m_j in N(m_i)`` iff ``max(c(i -> j), c(j -> i)) >= overlap_threshold`` (a
+   part neighbours its whole, not its siblings). The *mutual group* of m_i: the masks with both
+   containments ``>= mutual_threshold``, i.e. the same 3D region seen from other views.
+3. **Local peaks** (Sec 3.1, "Local Peak-based Mask Level Assignment"). A histogram of ``ln s`` over
+   ``N(m_i) U {m_i}`` (log bins of ``bin_width``, smoothed by ``smoothing`` bins), peaks by
+   ``scipy.signal.find_peaks`` with prominence ``>= max(min_prominence, rel_prominence * max)``, at
+   most ``max_levels`` of them, coarse to fine, and ``l_i = argmin_l |ln s_i - ln p_l|``
+   (``log_assignment=False``: the paper's literal ``|s_i - p_l|``).
 
-3. **Local peaks** (Sec 3.1, "Local Peak-based Mask Level Assignment"). The histogram of ``ln s``
-   over ``N(m_i) U {m_i}``: log bins of width ``bin_width`` (levels are scale *ratios*, log bins
-   give each the same resolution), smoothed by a Gaussian of ``smoothing`` bins (the paper says
-   "histogram"; with tens of masks a raw one has one-count peaks; the kernel is scaled so that an
-   isolated mask still counts 1), then ``scipy.signal.find_peaks`` with prominence
-   ``>= max(min_prominence, rel_prominence * max)``: the number of peaks adapts to the region. At
-   most ``max_levels`` peaks are kept (the most prominent), sorted coarse to fine, and
-   ``l_i = argmin_l |ln s_i - ln p_l|`` (log by default: a mask between two peaks goes to the one
-   nearer in *ratio*; ``log_assignment=False`` is the paper's literal ``|s_i - p_l|``).
+Deviations (defaults; all off in `LevelParams.paper`):
 
-Deviations (defaults; all off in `LevelParams.paper`), each measured:
+- **Cut masks do not vote** (``cut_masks_vote=False``): a mask touching the image border sees part
+  of its region, so its s_i is a lower bound (median ln error -0.37). It stays out of the other
+  masks' histograms and still gets a level.
+- **Framed overlap for cut masks** (``framed_overlap="cut"``): against a cut m_j, c(i -> j) counts
+  only m_i's hits on Gaussians m_j's view sees. Unframed, a cut view of a whole is never mutual with
+  an uncut one and keeps its own, too small, scale (level AMI up on all seven bench scenes).
+- **Consensus scale** (``consensus_scale=True``): histograms and argmin use the median s over m_i's
+  uncut mutual group, a view-independent estimate of a region whose visible extent changes with the
+  viewpoint. `LevelAssignment.scales` keeps each mask's own s_i.
+- **Consensus level** (``consensus_level=True``): each mask takes its mutual group's most common
+  level, "the collective consensus of its co-visible neighbours" (Sec 3.1) applied to the level; a
+  tie goes to the best-observed member. The vote repeats on its own output until no level changes
+  (``consensus_rounds``, at most 10), since mutual groups are not transitive (with the framed
+  overlap, room 0 view consistency 0.952, above the granularity baseline's 0.946).
 
-- **Cut masks do not vote** (``cut_masks_vote=False``): a mask touching the image border sees only
-  part of its region, so its s_i is a lower bound (measured: median ln error -0.37 against the
-  node's 3D scale, uncut masks -0.00). It stays out of the other masks' histograms; it still gets a
-  level.
-- **Framed overlap for cut masks** (``framed_overlap="cut"``): against a mask m_j that touches the
-  image border, c(i -> j) counts only m_i's hits on Gaussians that m_j's view sees (`view_support`:
-  weight >= ``support_min_weight`` at one of its pixels), i.e. the part of m_i's region inside m_j's
-  frame. Unframed, a view of a whole cut by the border is never mutual with an uncut view of it
-  (c(whole -> cut) is the share of the whole inside the frame), so it kept its own, too small, scale
-  and its own level: on room seed 0 the minority masks of inconsistent nodes were 183, 93 of them
-  cut, 113 in no mutual pair with a majority mask. Measured (``bench_levels``-style, view
-  consistency / level AMI, tabletop 0-2 and room 0-3, one vote round): "none" 0.949 / 0.959 /
-  0.951 / 0.930 / 0.919 / 0.930 / 0.921 (AMI 0.112-0.135) -> "cut" 0.954 / 0.968 / 0.956 / 0.935 /
-  0.926 / 0.939 / 0.927 (AMI 0.139-0.158, up on all seven) -> "all" (every mask framed: occlusion
-  too) 0.972 / 0.983 / 0.969 / 0.939 / 0.941 / 0.951 / 0.967, but room AMI 0.071-0.125: framing
-  masks that are not cut lets a part stand for a whole whose rest its view does not see.
-- **Consensus scale** (``consensus_scale=True``): the scale used in the histograms and in the argmin
-  is the median of s over m_i's mutual group (uncut members, m_i itself if it is uncut or alone).
-  The same part's visible extent changes with the viewpoint (a flower seen from the side shows its
-  stem); the median over the views that see the same region is a 3D, view-independent estimate.
-  ``LevelAssignment.scales`` keeps each mask's own s_i.
-- **Consensus level** (``consensus_level=True``): after the per-mask argmin, each mask takes the
-  most common level of its mutual group: "the collective consensus of its co-visible neighbours"
-  (Sec 3.1) applied to the level itself. A tie goes to the level of the best-observed tied member
-  (most lifted points), so the group agrees: most inconsistent nodes of the room preset were small
-  parts seen in exactly two views whose masks, mutual but with different region peaks, kept their
-  own levels (view consistency room 0.889 / 0.867 -> 0.930 / 0.919, tabletop 0.942 / 0.945 / 0.932
-  -> 0.949 / 0.959 / 0.951; downstream, ``lego demo`` + ``lego eval scene``: 3D mIoU 0.624 ->
-  0.620 and CoR 0.667 -> 0.641 on seed 0, 0.616 -> 0.628 and 0.662 -> 0.686 on seed 1).
-  The vote is repeated on its own output until no level changes (``consensus_rounds``, at most 10;
-  5-9 rounds on the seven bench scenes, and it stops on a two-round flip): mutual groups are not
-  transitive, and one round leaves a mask outvoted by partners that the same round changed. With
-  the framed overlap, one round -> repeated: tabletop 0-2 0.954 / 0.968 / 0.956 -> 0.971 / 0.971 /
-  0.974, room 0-3 0.935 / 0.926 / 0.939 / 0.927 -> 0.952 / 0.948 / 0.963 / 0.944 (AMI 0.120-0.142,
-  above the unframed single round's on six of the seven). Downstream (``lego demo --seed S`` then
-  ``lego eval scene``, 5,000 iterations), previous defaults (unframed, one round) -> framed and
-  repeated: mean 3D mIoU on tabletop seeds 0-5 0.796 /
-  0.795 / 0.783 / 0.775 / 0.808 / 0.814 -> 0.810 / 0.801 / 0.787 / 0.769 / 0.821 / 0.818 (mean
-  0.795 -> 0.801), room seeds 0 / 1 0.563 / 0.579 -> 0.602 / 0.629; CoR mIoU 0.773 / 0.770 / 0.788
-  / 0.670 / 0.763 / 0.752 -> 0.759 / 0.800 / 0.751 / 0.687 / 0.723 / 0.720 (mean 0.753 -> 0.740),
-  room 0.416 / 0.511 -> 0.314 / 0.566. One seed's figures move by several points with changes this
-  small (computing c(i -> j) as one division after the product instead of before, which only
-  decides the containments of exactly one half, moved seed 0's CoR 0.773 -> 0.731), so the
-  repeated vote, measured on one seed and dropped at an earlier stop (CoR 0.735 -> 0.706), was
-  measured again on eight scenes.
+`lego.eval.levels` scores the stage against two baselines on the same masks: SAM's granularity tags
+(as LangSplat / THGS) and one set of scale thresholds for the whole scene (as GARField / SAGA).
 
-Tried and not kept: widening m_i's histogram region to the neighbourhoods of its whole mutual group
-(so two views of a part see the same peaks). Before the tie rule above it raised room view
-consistency 0.889 -> 0.920 but cut the default scene's level-2 3D mIoU 0.656 -> 0.470; with the
-tie rule it adds nothing (room 0.930 -> 0.929, tabletop 0.949 -> 0.936, level AMI lower). Nor
-kept: the consensus level over connected components of the mutual graph (threshold 0.6) instead of
-each mask's own mutual group. View consistency goes up (tabletop 0 0.949 -> 0.973, room 0 0.930 ->
-0.951) because chains of mutual pairs link parts to their wholes and give them one level: level AMI
-0.132 -> 0.092, and downstream (``lego demo`` then ``lego eval scene``, seed 0) mean 3D mIoU 0.659
--> 0.549, CoR mIoU 0.735 -> 0.601. Nor a within-view nesting order (a mask inside another mask of
-its view, at least 90 % of its pixels, gets a finer level than it): level AMI 0.132 -> 0.340 on
-tabletop 0, but view consistency 0.949 -> 0.746 (0.886 with the consensus step run again), since
-whether a view also holds the container decides the level. Nor (``bench_levels``-style scoring on
-tabletop 0 / room 0 / room 1, view consistency, with the unframed overlap and one vote round,
-0.949 / 0.930 / 0.919): the consensus over connected
-components of the mutual graph restricted to pairs within a scale ratio of e^0.3 (0.969 / 0.938 /
-0.935, AMI 0.132 -> 0.100); an ICM / Potts smoothing of the per-mask argmin over the mutual graph
-(0.937 / 0.926 / 0.917 at the strongest coupling tried); a vote over mutual groups of another
-threshold than the scales' (0.4: 0.953 / 0.934 / 0.906; 0.3, 0.6, 0.7 lower). None lifts room 0
-above the granularity baseline (0.946); the framed overlap with the repeated vote does (0.952).
-
-Nor kept: a **3D containment nesting** between the argmin and the vote. Each mask was put at least
-one level below each of its *containers*: the masks of any view holding it (``c(i -> j) >= 0.7``),
-not mutual with it, not cut, and larger (``ln s_j > ln s_i + 0.1`` with a coarser SAM tag, or by
-0.7 whatever the tags), repeated to a fixed point. Scale alone cannot tell a part from its whole
-where their sizes are close: on the default scene a bouquet is 0.83 of its flowerpot's scale, and
-both got level 1. The level stage moved much closer to the ground-truth depths (level AMI / depth
-accuracy, defaults -> nesting): tabletop 0 0.142 / 0.367 -> 0.365 / 0.515, tabletop 1 0.131 / 0.408
--> 0.376 / 0.551, tabletop 2 0.120 / 0.414 -> 0.371 / 0.578, room 0 0.133 / 0.455 -> 0.213 / 0.535,
-room 1 0.130 / 0.466 -> 0.251 / 0.559; view consistency 0.971 / 0.971 / 0.974 / 0.952 / 0.948 ->
-0.964 / 0.961 / 0.954 / 0.949 / 0.947. Downstream it did not generalise (``lego demo --seed S``
-then ``lego eval scene``, 5,000 iterations): mean 3D mIoU tabletop 0 / 1 / 2 0.830 / 0.805 / 0.822
--> 0.854 / 0.804 / 0.797, room 0 0.663 -> 0.674; CoR mIoU 0.806 / 0.798 / 0.801 -> 0.758 / 0.796 /
-0.790, room 0 0.535 -> 0.523. The repeated vote carries the nesting across the mutual graph onto
-whole objects: a bear's head masks, nested under some views' bear masks, are mutual with other
-views' bear masks and pull all 23 of them to level 2 (in the room 6-8 of the 27 objects, against
-1-2 without the nesting); cutting the mutual pairs between a mask and its containers' groups keeps
-the objects at level 1 but lowers view consistency to 0.923 / 0.911 / 0.904 / 0.895 (tabletop 0 /
-2, room 0 / 1), under the room's granularity baseline; so did nesting after the vote (with or
-without a second vote), letting the vote make no mask deeper than its nested level, and passing
-over containers that are the same region as one of the mask's mutual partners (room 0: view
-consistency 0.861-0.949, each either under 0.946 or with 2-11 of its objects lifted, against 1).
-Without the SAM tags (every larger non-mutual holder with ``c(i -> j) >= 0.8`` a container) room
-0's view consistency fell to 0.928: a view that sees only the back of a chair gives a mask inside
-the chair's other masks (c 0.84-1.0 one way, 0.3-0.49 the other), just as a bouquet lies inside its
-flowerpot's (0.8-0.9, 0.37-0.50).
-
-Two baselines on the same masks, for measurement (`lego.eval.levels`): `granularity_levels`
-(level = SAM's tag + 1, as LangSplat / THGS) and `scale_levels` with `global_scale_thresholds`
-(one set of scale thresholds for the whole scene, as GARField / SAGA).
+``docs/levels.md`` holds the figures behind every choice (synthetic world, ``bench/bench_levels.py
+--sweep``, ``lego demo`` + ``lego eval scene``), the commands, and the variants measured and not
+kept (wider histogram regions, connected components, nesting orders, ICM / Potts, ...).
 """
 
 from __future__ import annotations
@@ -187,9 +85,6 @@ __all__ = [
     "consensus_scales",
     "local_peaks",
     "consensus_levels",
-    "granularity_levels",
-    "scale_levels",
-    "global_scale_thresholds",
     "save_histogram_png",
 ]
 
@@ -684,58 +579,6 @@ def assign_levels(masks: list[MaskSet], contributions: list[Contributions], came
 
 
 # -- baselines ---------------------------------------------------------------------------------------
-
-
-def granularity_levels(masks: list[MaskSet]) -> list[np.ndarray]:
-    """Baseline: level = SAM's granularity tag + 1 (whole 1, part 2, subpart 3), as LangSplat / THGS.
-
-    Masks without a tag (-1) are dropped (level 0).
-    """
-    return [np.where(m.granularity >= 0, m.granularity.astype(np.int64) + 1, 0) for m in masks]
-
-
-def scale_levels(masks: list[MaskSet], scales: list[np.ndarray], thresholds) -> list[np.ndarray]:
-    """Baseline: one set of global scale thresholds for the whole scene, as GARField / SAGA.
-
-    thresholds: scale boundaries (linear units, any order); a mask's level is 1 + the number of
-    thresholds above its scale (larger than every threshold -> level 1). Masks with a nan scale
-    (dropped by `assign_levels`) get level 0. ``scales[v]`` is ``[M_v]``.
-    """
-    th = np.sort(np.asarray(thresholds, dtype=np.float64).reshape(-1))
-    if len(scales) != len(masks):
-        raise MaskError(f"{len(scales)} scale arrays for {len(masks)} mask sets")
-    out = []
-    for v, (m, s) in enumerate(zip(masks, scales)):
-        s = np.asarray(s, dtype=np.float64)
-        if s.shape != (len(m),):
-            raise MaskError(f"view {v}: {s.shape[0]} scales for {len(m)} masks")
-        lv = 1 + th.size - np.searchsorted(th, s, side="right")
-        out.append(np.where(np.isfinite(s), lv, 0).astype(np.int64))
-    return out
-
-
-def global_scale_thresholds(scales: list[np.ndarray], n_levels: int, iterations: int = 100) -> np.ndarray:
-    """Thresholds for `scale_levels`: 1-D k-means of ln s over the whole scene with `n_levels`
-    clusters (initialised at quantiles), cut at the midpoints between consecutive centres. Given
-    LEGO's L, the baseline has as many levels as LEGO and differs only in being global.
-    Returns the thresholds, descending (linear units).
-    """
-    if isinstance(n_levels, bool) or not isinstance(n_levels, (int, np.integer)) or n_levels < 1:
-        raise ConfigError(f"n_levels must be an integer >= 1, got {n_levels!r}")
-    s = np.concatenate([np.asarray(x, np.float64).reshape(-1) for x in scales]) if scales else np.zeros(0)
-    ls = np.log(s[np.isfinite(s) & (s > 0)])
-    k = min(int(n_levels), np.unique(ls).size)
-    if k <= 1:
-        return np.zeros(0)
-    centres = np.quantile(ls, (np.arange(k) + 0.5) / k)
-    for _ in range(iterations):
-        label = np.argmin(np.abs(ls[:, None] - centres[None]), 1)
-        new = np.array([ls[label == c].mean() if (label == c).any() else centres[c] for c in range(k)])
-        if np.allclose(new, centres):
-            break
-        centres = new
-    centres = np.sort(centres)[::-1]
-    return np.exp(0.5 * (centres[1:] + centres[:-1]))
 
 
 # -- picture -----------------------------------------------------------------------------------------

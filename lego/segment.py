@@ -7,111 +7,41 @@ Gaussians; a child's Gaussians are a subset of its parent's, and siblings are di
 
 `build_tree` follows the paper: starting from the root, the children of a level-(k-1) node are the
 HDBSCAN clusters (the `hdbscan` package) of its Gaussians on their level-k features f_k, recursively
-until level L. Where the paper is silent (choices measured by ``bench/bench_tree.py`` and
-``lego eval segments``; the downstream figures below were measured before `lego.indicator`'s
-inheritance deviations, with the paper's inheritance):
+until level L. Where the paper is silent:
 
-- **Features are L2-normalised** per level before clustering (Euclidean distance on the unit sphere
-  is monotone in cosine, the similarity the contrastive loss shapes).
+- **Features are L2-normalised** per level before clustering: Euclidean distance on the unit
+  sphere is monotone in cosine, the similarity the contrastive loss shapes.
 - **Who enters clustering**: the Gaussians in `include` (by default all; the pipeline passes
-  `segmentable_gaussians`: the heaviest contributor of some pixel of a training view, and opaque
-  enough). The root holds
-  every Gaussian of the scene; the excluded ones stay in the root only (their features were never
-  trained, so any cluster they joined would be noise).
-- **Noise joins its nearest cluster** (highest cosine to the cluster's normalised mean), so the
-  children of a node partition it and every level is a partition of the clustered Gaussians (which
-  the graph stage and the per-level metrics want). HDBSCAN labels boundary Gaussians, whose rendered
-  features blend two entities, as noise more often than a segment would lose them.
-- **A node that does not split** (fewer than two clusters, or too small to hold two) on f_k is
-  tried again on f_{k+1}, f_{k+2}, ...: the level stage grades levels per local region, so an
-  object whose parts are graded at level 3 shows no split on f_2 but a clean one on f_3. The
-  clusters of the first split found are its children, one level below it: node levels are depths
-  in the tree (*deviation*: a level-k node may come from f_{k+1} or deeper). A node that splits at
-  no deeper level is a leaf, and `SegmentTree.labels` reports it at every deeper level.
-  ``carry_unsplit=False`` is the literal "until no split": the first level without a split ends
-  the branch (measured on tabletop features after 3,000 iterations, 3D mIoU of levels 1-5: 0.80
-  0.35 0.31 0.24 0.15 literal, 0.80 0.35 0.36 0.34 0.23 with a copy of the node kept at each level
-  it does not split). Without those copies (children one level below their parent, as now),
-  measured with ``lego demo --seed S`` then ``lego eval scene`` (strays rejoined in both): mean 3D
-  mIoU of levels 1-5 on tabletop seeds 0-5 0.653 / 0.674 / 0.640 / 0.607 / 0.605 / 0.693 -> 0.659
-  / 0.690 / 0.650 / 0.627 / 0.624 / 0.710 (level 2: 0.689 / 0.632 / 0.659 / 0.541 / 0.636 / 0.680
-  -> 0.718 / 0.691 / 0.690 / 0.640 / 0.687 / 0.763), room seed 0 0.457 -> 0.469; CoR mIoU
-  unchanged (within 0.003) on all seven, and the graph loses its duplicate nodes (seed 0: 113 ->
-  105 nodes).
-- **Minimum cluster size** is relative to the parent (``min_cluster_fraction`` = 0.02 of the clustered
-  points; ``root_cluster_fraction`` = 0.01 for the root, whose children are the scene's objects)
-  with an absolute floor (``min_cluster_size``). A part's share of its object does not depend on the
-  scene, but an object's share of the scene falls as the scene holds more: in the room preset
-  (41,595 clustered Gaussians) 2 % is 832, more than a mug (340-440), a rolling pin or a teapot, and
-  they merged with their table at level 1. Measured (``lego demo --seed S`` then ``lego eval
-  scene``), CoR mIoU with 0.02 everywhere -> root 0.01 -> 0.01 everywhere: room seed 0 0.320 ->
-  0.466 -> 0.506 (3D mIoU 0.469 -> 0.476 -> 0.516); tabletop seeds 0-5 0.735 / 0.787 / 0.550 /
-  0.552 / 0.576 / 0.727 -> 0.735 / 0.792 / 0.550 / 0.554 / 0.576 / 0.727 (never lower) -> 0.729 /
-  0.777 / 0.599 / 0.577 / 0.560 / 0.726 (three seeds up, three down; tabletop mean 0.655 -> 0.656 ->
-  0.661). A root fraction of 0.005 finds the same tabletop trees and gives room 0.455. Measured again
-  with typical strays kept (below): in the room the root's sample of ``max_points`` holds ~46 of a
-  mug's Gaussians, under the 50 that 0.01 of the sample asks for. Root fraction 0.005 with
-  ``max_points`` 10,000 (the tree and the later stages rebuilt on the trained features of ``lego
-  demo --seed S``): room 3D mIoU 0.604 / 0.636 -> 0.628 / 0.643 (level 1 0.674 / 0.778 -> 0.777 /
-  0.824), tabletop seeds 0-5 mean 0.814 -> 0.816, but CoR mIoU room 0.314 / 0.573 -> 0.377 / 0.548
-  and tabletop 0.797 / 0.810 / 0.758 / 0.693 / 0.765 / 0.733 -> 0.799 / 0.765 / 0.759 / 0.693 /
-  0.766 / 0.742 (seed 1's level 1 0.965 -> 0.952): not kept.
-  ``allow_single_cluster`` lets HDBSCAN answer
-  "one cluster" for a node without parts instead of cutting a blob into density fragments, and
-  ``cluster_selection_epsilon`` (distance on the unit sphere) merges clusters closer than it: 0.1.
-  Measured on trained tabletop features (three runs: seeds 0 and 1 at 5,000 iterations, seed 0 at
-  10,000), mean 3D mIoU of levels 1-5: 0.552 / 0.589 / 0.527 with 0.3, 0.624 / 0.615 / 0.629 with
-  0.1 (level 1: 0.72 / 0.79 / 0.61 -> 0.95 / 0.93 / 0.95: every object its own cluster); any value
-  in 0-0.2 gives the same trees, 0.25 and more start merging touching objects. Room seed 0
-  (5,000 iterations): 0.314 with 0.3, 0.340 with 0.1.
-  With later features (the tree rebuilt on the trained features of ``lego eval segments SCENE
-  --iterations 10000`` and of ``lego demo --seed S``) the value matters mostly at 10,000 iterations:
-  on the default scene 0.1 merges the mug with the box it stands on (level-1 3D mIoU 0.846; 0.976
-  with 0.05 or 0), on tabletop seed 1 0.05 splits a flowerpot at level 1 (0.977 -> 0.962), seed 2
-  is the same with either; at 5,000 iterations 0.05 leaves five of the eight scenes' trees as they
-  are (mean 3D mIoU tabletop 3 0.798 -> 0.801, tabletop 4 -0.06 points, room 0 0.663 -> 0.661).
-  ``min_samples`` 40 for the root's split alone does the same on the three 10k scenes; 40
-  everywhere costs room seed 0 2.2 points (0.663 -> 0.641). Neither was kept: one scene gains what
-  another loses.
-  ``min_samples`` = 25 (HDBSCAN's density smoothing) keeps thin bridges of blended boundary
-  Gaussians between touching objects from chaining them into one cluster: on the tabletop scene's
-  trained features, level-1 3D mIoU 0.55 with 5, 0.80 with 25.
+  `segmentable_gaussians`). The others stay in the root only: their features were never trained.
+- **Noise joins its nearest cluster** (highest cosine to its normalised mean), so every level is a
+  partition of the clustered Gaussians, as the graph stage and the metrics want. HDBSCAN often
+  labels boundary Gaussians, whose features blend two entities, as noise.
+- *Deviation* — **a node that does not split** on f_k is tried again on f_{k+1}, f_{k+2}, ...;
+  its children come from the first split found, one level below it, so a level-k node may come
+  from f_{k+1} or deeper. The level stage grades levels per local region, so an object's parts may
+  split only on a deeper level. ``carry_unsplit=False`` is the literal "until no split" (tabletop
+  level-4 3D mIoU 0.24 literal, 0.34 carried).
+- **Minimum cluster size** is relative to the parent (``min_cluster_fraction`` = 0.02), with
+  ``root_cluster_fraction`` = 0.01 for the root and a floor ``min_cluster_size``. An object's share
+  of the scene falls as the scene grows (in the room 2 % is 832 Gaussians, more than a mug); the
+  root fraction lifts room seed 0 CoR mIoU 0.320 -> 0.466.
+- **HDBSCAN settings**: ``allow_single_cluster`` lets a node without parts stay whole instead of
+  splitting into density fragments; ``cluster_selection_epsilon`` = 0.1 merges clusters closer
+  than that on the unit sphere; ``min_samples`` = 25 keeps thin bridges of blended Gaussians from
+  chaining touching objects (tabletop level-1 3D mIoU 0.55 with 5, 0.80 with 25).
 - *Deviation* — **strays rejoin a sibling** (``stray_fragment`` = 0.05, with ``means``): after a
-  parent is split, each child's Gaussians outside its spatial body (`segment_body`: fragments of
-  less than 5 % of the child, far from the rest) move to the child of the nearest body Gaussian
-  among the siblings. Feature clustering knows nothing of space: Gaussians whose rendered features
-  blend two entities (seen at silhouettes, rarely the heaviest contributor) land in a cluster of
-  another object on the far side of the table, and there they enlarge the node (a box label's node
-  held 34 label Gaussians, 15 of the wall behind it and 25 strays from a flowerpot, a bear and a
-  teapot: IoU 0.46 with the label). The paper clusters features only; ``stray_fragment=0`` (or no
-  ``means``) is its rule. Measured with ``lego demo --seed S`` (5,000 iterations) then ``lego eval
-  scene``, off -> on: mean 3D mIoU of levels 1-5 on tabletop seeds 0-5 0.620 / 0.628 / 0.615 / 0.564
-  / 0.558 / 0.648 -> 0.653 / 0.674 / 0.640 / 0.607 / 0.605 / 0.693 (every level up on every seed),
-  room seed 0 0.372 -> 0.457; CoR mIoU 0.685 / 0.782 / 0.549 / 0.534 / 0.537 / 0.675 -> 0.735 /
-  0.787 / 0.550 / 0.549 / 0.576 / 0.727, room 0.222 -> 0.321. The share is not critical: with the
-  final tree rules, seeds 0 / 1 / 2 score 3D mIoU 0.659 / 0.685 / 0.657 with 0.03, 0.659 / 0.690 /
-  0.650 with 0.05 and 0.663 / 0.684 / 0.654 with 0.1 (CoR 0.736 / 0.776 / 0.554, 0.735 / 0.787 /
-  0.550, 0.726 / 0.741 / 0.551). The rule also moved some Gaussians it should not (seed 0: 85 wall
-  and 13 flap Gaussians of the box, in sparse strips that touch the table and the mug on the box,
-  joined those); moving only strays farther than 4 median spacings from their own body keeps them but
-  gives back more elsewhere (seed 0: 3D mIoU 0.659 -> 0.656, CoR 0.735 -> 0.699).
-- *Deviation* — **typical strays stay** (``stray_typical`` = 0.25): a stray whose feature's cosine
-  to its child's body mean is at least the 0.25 quantile of the body members' cosines belongs to the
-  body. A Gaussian that blends two entities has a feature between them, less typical than most of
-  the body; a sparse strip of the object's own surface has the body's feature. On the default scene
-  trained from ground-truth levels (``lego eval segments --levels truth``), the level-1 split left
-  31 box Gaussians in other objects, the stray rule 114: 103 of them were nearer the box's mean
-  feature than any other object's. Measured on the trained features of ``lego demo --seed S`` (5,000
-  iterations; the tree and the later stages rebuilt, then ``lego eval scene``), ``stray_typical`` 0
-  -> 0.25: mean 3D mIoU of levels 1-5 on tabletop seeds 0-5 0.810 / 0.801 / 0.787 / 0.769 / 0.821
-  / 0.818 -> 0.824 / 0.810 / 0.811 / 0.777 / 0.835 / 0.828 (mean 0.801 -> 0.814, level 1 up on all
-  six), room seeds 0 / 1 0.602 / 0.629 -> 0.604 / 0.636; CoR mIoU 0.759 / 0.800 / 0.751 / 0.687 /
-  0.723 / 0.720 -> 0.797 / 0.810 / 0.758 / 0.693 / 0.765 / 0.733, room 0.314 / 0.566 -> 0.314 /
-  0.573 (never lower). Re-clustering the same features (tabletop mean 3D mIoU; room 0 / 1): 0.1
-  0.813 (0.581 / 0.616), 0.4 0.813 (0.606 / 0.640), 0.6 0.812 (0.610 / 0.644): the room prefers
-  a higher quantile, the tabletop 0.25.
+  split, a child's fragments outside its spatial body (`segment_body`) move to the sibling of the
+  nearest body Gaussian, since feature clustering knows nothing of space. The paper's rule is
+  ``stray_fragment=0`` (room seed 0 3D mIoU 0.372 -> 0.457 with the rule).
+- *Deviation* — **typical strays stay** (``stray_typical`` = 0.25): a stray whose cosine to its
+  child's body mean is at least the 0.25 quantile of the body's cosines stays, as a sparse strip
+  of the object's own surface, not a blend (tabletop mean 3D mIoU 0.801 -> 0.814).
 - **Large parents**: HDBSCAN runs on a random sample of ``max_points`` Gaussians and the rest join
   the nearest cluster mean, so a million Gaussians finish in minutes.
+
+The figures behind these choices (from ``bench/bench_tree.py``, ``lego eval segments`` and
+``lego demo`` + ``lego eval scene``), the commands that produced them, and the variants measured
+and not kept are in ``docs/segment.md``.
 """
 
 from __future__ import annotations

@@ -10,6 +10,7 @@ from PIL import Image
 from planar_world import near_far_scene, plane_means, plane_view, rect_mask, square_scale, top_camera
 
 from lego.errors import ConfigError, MaskError
+from lego.eval.levels import global_scale_thresholds, granularity_levels, scale_levels
 from lego.levels import (
     LevelParams,
     assign_levels,
@@ -17,14 +18,11 @@ from lego.levels import (
     consensus_levels,
     consensus_scales,
     covisibility,
-    global_scale_thresholds,
-    granularity_levels,
     lift_masks,
     local_peaks,
     mask_incidence,
     mutual_groups,
     save_histogram_png,
-    scale_levels,
     view_support,
 )
 from lego.masks.maskset import MaskSet

@@ -14,7 +14,7 @@ scored. Masks a method drops (level 0) are not scored either; their count is rep
   since objects are the tree's depth-1 nodes). AMI ignores how levels are numbered.
 - ``depth_accuracy``: the share of scored masks whose level equals that depth, for reading.
 
-The scale baseline's thresholds are `lego.levels.global_scale_thresholds` (1-D k-means of ln s) of
+The scale baseline's thresholds are `global_scale_thresholds` (1-D k-means of ln s) of
 the very scales LEGO lifted, with as many levels as LEGO found: it differs from LEGO only in being
 global.
 """
@@ -27,10 +27,11 @@ from pathlib import Path
 
 import numpy as np
 
-from lego.errors import SceneError
+from lego.errors import ConfigError, MaskError, SceneError
 
 __all__ = ["LevelMetrics", "LevelReport", "match_masks", "truth_levels", "score_levels", "evaluate_levels",
-           "load_level_inputs", "METHODS"]
+           "load_level_inputs", "granularity_levels", "scale_levels",
+           "global_scale_thresholds", "METHODS"]
 
 METHODS = ("lego", "granularity", "scale")
 
@@ -129,6 +130,58 @@ def score_levels(levels: list[np.ndarray], matches: list[np.ndarray], truth, met
     )
 
 
+def granularity_levels(masks: list) -> list[np.ndarray]:
+    """Baseline: level = SAM's granularity tag + 1 (whole 1, part 2, subpart 3), as LangSplat / THGS.
+
+    Masks without a tag (-1) are dropped (level 0).
+    """
+    return [np.where(m.granularity >= 0, m.granularity.astype(np.int64) + 1, 0) for m in masks]
+
+
+def scale_levels(masks: list, scales: list[np.ndarray], thresholds) -> list[np.ndarray]:
+    """Baseline: one set of global scale thresholds for the whole scene, as GARField / SAGA.
+
+    thresholds: scale boundaries (linear units, any order); a mask's level is 1 + the number of
+    thresholds above its scale (larger than every threshold -> level 1). Masks with a nan scale
+    (dropped by `assign_levels`) get level 0. ``scales[v]`` is ``[M_v]``.
+    """
+    th = np.sort(np.asarray(thresholds, dtype=np.float64).reshape(-1))
+    if len(scales) != len(masks):
+        raise MaskError(f"{len(scales)} scale arrays for {len(masks)} mask sets")
+    out = []
+    for v, (m, s) in enumerate(zip(masks, scales)):
+        s = np.asarray(s, dtype=np.float64)
+        if s.shape != (len(m),):
+            raise MaskError(f"view {v}: {s.shape[0]} scales for {len(m)} masks")
+        lv = 1 + th.size - np.searchsorted(th, s, side="right")
+        out.append(np.where(np.isfinite(s), lv, 0).astype(np.int64))
+    return out
+
+
+def global_scale_thresholds(scales: list[np.ndarray], n_levels: int, iterations: int = 100) -> np.ndarray:
+    """Thresholds for `scale_levels`: 1-D k-means of ln s over the whole scene with `n_levels`
+    clusters (initialised at quantiles), cut at the midpoints between consecutive centres. Given
+    LEGO's L, the baseline has as many levels as LEGO and differs only in being global.
+    Returns the thresholds, descending (linear units).
+    """
+    if isinstance(n_levels, bool) or not isinstance(n_levels, (int, np.integer)) or n_levels < 1:
+        raise ConfigError(f"n_levels must be an integer >= 1, got {n_levels!r}")
+    s = np.concatenate([np.asarray(x, np.float64).reshape(-1) for x in scales]) if scales else np.zeros(0)
+    ls = np.log(s[np.isfinite(s) & (s > 0)])
+    k = min(int(n_levels), np.unique(ls).size)
+    if k <= 1:
+        return np.zeros(0)
+    centres = np.quantile(ls, (np.arange(k) + 0.5) / k)
+    for _ in range(iterations):
+        label = np.argmin(np.abs(ls[:, None] - centres[None]), 1)
+        new = np.array([ls[label == c].mean() if (label == c).any() else centres[c] for c in range(k)])
+        if np.allclose(new, centres):
+            break
+        centres = new
+    centres = np.sort(centres)[::-1]
+    return np.exp(0.5 * (centres[1:] + centres[:-1]))
+
+
 def evaluate_levels(masks, contributions, cameras, means, truth, params=None, min_iou: float = 0.5,
                     quiet: bool = True, matches: list[np.ndarray] | None = None) -> LevelReport:
     """Assign levels with LEGO (timed) and score it and both baselines on the same masks.
@@ -136,7 +189,7 @@ def evaluate_levels(masks, contributions, cameras, means, truth, params=None, mi
     masks / contributions: per view; cameras: `Cameras`; means ``[N, 3]``; truth: `GroundTruth`.
     `matches` (from `match_masks`) may be passed to score several parameter sets without re-matching.
     """
-    from lego.levels import LevelParams, assign_levels, global_scale_thresholds, granularity_levels, scale_levels
+    from lego.levels import LevelParams, assign_levels
 
     params = LevelParams() if params is None else params
     if matches is None:

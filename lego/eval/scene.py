@@ -27,7 +27,7 @@ def evaluate_scene(scene_dir: str | Path, *, db: str | Path | None = None, ref: 
     from lego.eval.levels import match_masks, score_levels
     from lego.eval.queries import evaluate_queries, generate_queries
     from lego.eval.segments import score_tree
-    from lego.levels import granularity_levels
+    from lego.eval.levels import granularity_levels
     from lego.masks.maskset import MaskSet
     from lego.pipeline import load_run
     from lego.render.contributions import Contributions

@@ -12,9 +12,8 @@ from planar_world import near_far_scene, planar_truth, write_planar_scene
 from sklearn.metrics import adjusted_mutual_info_score
 from typer.testing import CliRunner
 
-from lego.eval.levels import evaluate_levels, match_masks, score_levels, truth_levels
+from lego.eval.levels import evaluate_levels, granularity_levels, match_masks, score_levels, truth_levels
 from lego.errors import ConfigError, SceneError
-from lego.levels import granularity_levels
 from lego_cli.lego import app
 
 
