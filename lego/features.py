@@ -39,6 +39,11 @@ on the synthetic world; the measurements are in ``docs/features.md``):
 - **Constant learning rate** ``lr`` = 0.01 (the paper names Adam only). A decay to 0.001 curbed
   late drift on small scenes but left the room preset, whose entries get far fewer updates,
   under-trained (room seed 0 mean 3D mIoU 0.663 -> 0.508).
+- *Deviation* — **the supervision's masks are confirmed across views** (``min_view_support`` =
+  0.25; `lego.masks.consensus`): a mask pixel whose heaviest Gaussian fewer than a quarter of the
+  mask's mutual partners hold leaves the supervision. SAM's masks leak over object boundaries, and
+  a leaked pixel's positives pull touching objects together (default scene: box and mug at level-1
+  cosine 0.92 -> 0.08; mean 3D mIoU 0.830 -> 0.847). ``min_view_support=0`` is the paper's rule.
 - **Initialisation**: each f_k is a random unit vector (seeded), already satisfying L_3d.
 - **Pixel sampling mix** (the paper samples by ``p(i)`` "alongside uniform sampling", no ratio):
   ``uniform_fraction = 0.25`` of the 1,500 pixels are uniform, the rest by ``p(i)``
@@ -130,6 +135,8 @@ class FeatureConfig:
     inherit: str = "stepwise"  # supervision's inheritance (lego.indicator): "stepwise" | "finest" (deviations) |
     # "all" (Supp A.1)
     min_inherit_pixels: int = 0  # > 0: no contrastive positive through a smaller inherited mask (lego.indicator)
+    min_view_support: float = 0.25  # a mask pixel fewer of its mutual partners confirm leaves the supervision
+    # (lego.masks.consensus, deviation; 0 = SAM's masks as they are, the paper)
     sparse_adam: bool = True  # lazy Adam on gathered entries only (see module docstring)
     seed: int = 0
     checkpoint_every: int = 1000  # iterations between checkpoints (0 = only at the end)
@@ -155,6 +162,8 @@ class FeatureConfig:
             raise ConfigError(f"FeatureConfig.inherit must be 'stepwise', 'finest' or 'all', got {self.inherit!r}")
         if self.min_inherit_pixels < 0:
             raise ConfigError(f"FeatureConfig.min_inherit_pixels must be >= 0, got {self.min_inherit_pixels}")
+        if not 0.0 <= self.min_view_support <= 1.0:
+            raise ConfigError(f"FeatureConfig.min_view_support must be in [0, 1], got {self.min_view_support}")
         if self.checkpoint_every < 0 or self.verify_every < 0:
             raise ConfigError("FeatureConfig.checkpoint_every and verify_every must be >= 0")
 

@@ -66,6 +66,9 @@ Choices where the paper is silent:
 - Pair sampling from Q_pos / Q_neg is without replacement; all of a set is taken when it holds
   fewer pairs than asked.
 
+`supervise` builds a scene's supervision as a `lego.features.FeatureConfig` asks; by default the masks
+first lose the pixels their other views do not confirm (`lego.masks.consensus`, a deviation).
+
 The design notes and all measurements behind these choices are in ``docs/indicator.md``.
 """
 
@@ -80,10 +83,11 @@ from torch import Tensor
 
 from lego.errors import ConfigError, MaskError
 from lego.levels import MAX_LEVELS
+from lego.masks.consensus import confirmed_masks
 from lego.masks.maskset import MaskSet
 from lego.kernels import expand_pairs
 
-__all__ = ["TAU_MAX", "PairBatch", "PairSets", "ViewSupervision"]
+__all__ = ["TAU_MAX", "PairBatch", "PairSets", "ViewSupervision", "supervise"]
 
 TAU_MAX = 1e5  # cap of 1 / (A_i A_j), areas as fractions of the view (module doc)
 _CHUNK = 2048  # patterns processed at once in `build` (bounds memory at [chunk, L, M] bools)
@@ -414,6 +418,18 @@ class ViewSupervision:
                          j=torch.from_numpy(j), group=torch.from_numpy(gp),
                          group_same=torch.from_numpy(same_gp), group_weight=torch.from_numpy(w_gp),
                          n_in=n_set[0], n_pos=n_set[1], n_neg=n_set[2], sets=runs)
+
+
+def supervise(masks: list[MaskSet], levels: list[np.ndarray], n_levels: int, config, contributions: list,
+              mutual) -> list[ViewSupervision]:
+    """Per view, the `ViewSupervision` that `config` (a `lego.features.FeatureConfig`) asks for: its
+    inheritance and, with ``min_view_support > 0``, only the mask pixels that the masks' mutual
+    partners confirm (`lego.masks.consensus.confirmed_masks`; mutual: the level stage's
+    `LevelDiagnostics.mutual`). The levels stay those assigned on the masks as given."""
+    if config.min_view_support > 0:
+        masks = confirmed_masks(masks, contributions, mutual, config.min_view_support)
+    return [ViewSupervision.build(m, lv, n_levels, inherit=config.inherit, min_inherit_pixels=config.min_inherit_pixels)
+            for m, lv in zip(masks, levels)]
 
 
 def _sample_distinct(n: int, k: int, generator: torch.Generator) -> np.ndarray:

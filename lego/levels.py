@@ -172,6 +172,7 @@ class LevelDiagnostics:
     log_scales: np.ndarray  # [T] ln of the scale used in histograms and argmin (nan = dropped)
     voters: np.ndarray  # [T] bool the mask counts in the other masks' histograms
     bin_edges: np.ndarray  # [B + 1] ln-scale histogram edges shared by all regions
+    mutual: sp.csr_matrix  # [T, T] bool the mutual groups (no diagonal)
     params: LevelParams = field(default_factory=LevelParams)
 
     def pooled(self, view: int, mask: int) -> int:
@@ -568,7 +569,7 @@ def assign_levels(masks: list[MaskSet], contributions: list[Contributions], came
         offsets=offsets, n_points=n_points,
         cut=cut, n_neighbours=np.diff(nbrs.indptr).astype(np.int64), n_mutual=np.diff(mutual.indptr).astype(np.int64),
         peaks=[np.exp(p) for p in peaks], argmin_levels=argmin, neighbours=nbrs, log_scales=used, voters=voters,
-        bin_edges=edges, params=params,
+        bin_edges=edges, mutual=mutual, params=params,
     )
     return LevelAssignment(
         levels=[pooled[offsets[v]:offsets[v + 1]] for v in range(V)],

@@ -5,8 +5,9 @@ stages and a changed parameter reruns exactly what depends on it):
 
 1. ``contributions`` — top-K per-pixel contributions of every view (DESIGN.md decision 1);
 2. ``masks`` — per-view `MaskSet`s from the chosen source (files, SAM ONNX, synthetic, classical);
-3. ``levels`` — 3D-consistent structural levels of every mask (Sec 3.1);
-4. ``features`` — the identity feature field f [N, L, d] (Sec 3.2, Supp A.2), resumable;
+3. ``levels`` — 3D-consistent structural levels of every mask (Sec 3.1), and the masks' mutual groups;
+4. ``features`` — the identity feature field f [N, L, d] (Sec 3.2, Supp A.2), resumable, supervised by
+   the mask pixels their mutual groups confirm (`lego.masks.consensus`);
 5. ``tree`` — top-down recursive HDBSCAN (Sec 3.2);
 6. ``grounding`` — optimal views, crops and language embeddings per segment (Sec 3.3);
 7. ``graph`` — nodes, hier and adj edges (Sec 3.3, Supp A.3), written as the JSON export format,
@@ -96,6 +97,22 @@ def _save_list(folder: Path, name: str, arrays: list[np.ndarray]) -> str:
 def _load_list(path: Path) -> list[np.ndarray]:
     with np.load(path, allow_pickle=False) as z:
         return [z[k] for k in sorted(z.files)]
+
+
+def _save_sparse(path: Path, m) -> None:
+    m = m.tocsr()
+    np.savez(path, indptr=m.indptr, indices=m.indices, shape=np.array(m.shape))
+
+
+def _load_sparse(path: Path):
+    import scipy.sparse as sp
+
+    with np.load(path, allow_pickle=False) as z:
+        n = z["indices"].size
+        return sp.csr_matrix((np.ones(n, bool), z["indices"], z["indptr"]), shape=tuple(z["shape"]))
+
+
+_LEVELS_FORMAT = 2  # the levels stage also writes mutual.npz (the mutual groups the supervision needs)
 
 
 def _gaussians(record, options: BuildOptions):
@@ -192,8 +209,9 @@ def build_scene(
         result = assign_levels(ms, contributions(), cams, gaussians.means, options.levels, quiet=quiet)
         _save_list(folder, "levels.npz", result.levels)
         _save_list(folder, "scales.npz", result.scales)
+        _save_sparse(folder / "mutual.npz", result.diagnostics.mutual)
         (folder / "levels.json").write_text(json.dumps({"n_levels": result.n_levels}))
-        outputs = ["levels.npz", "scales.npz", "levels.json"]
+        outputs = ["levels.npz", "scales.npz", "mutual.npz", "levels.json"]
         biggest = max(range(len(ms)), key=lambda v: len(ms[v]), default=None)
         if biggest is not None and len(ms[biggest]):
             mask = int(np.argmax(result.levels[biggest]))  # a fine mask: its region shows several peaks
@@ -203,8 +221,8 @@ def build_scene(
         return outputs
 
     _progress(quiet, "levels")
-    s_levels = run.run("levels", options.levels, {"masks": s_masks.digest, "contributions": s_contrib.digest},
-                       levels_stage)
+    s_levels = run.run("levels", {"params": options.levels, "format": _LEVELS_FORMAT},
+                       {"masks": s_masks.digest, "contributions": s_contrib.digest}, levels_stage)
     n_levels = json.loads((run.stage_dir("levels") / "levels.json").read_text())["n_levels"]
     if n_levels == 0:
         raise SceneError(f"no mask of {scene_dir} survived level assignment: check the masks ({options.masks})")
@@ -212,12 +230,11 @@ def build_scene(
     # 4. features ----------------------------------------------------------------------------------
     def features_stage(folder: Path) -> list[str]:
         from lego.features import train_features
-        from lego.indicator import ViewSupervision
+        from lego.indicator import supervise
 
         levels = _load_list(run.stage_dir("levels") / "levels.npz")
-        sup = [ViewSupervision.build(m, lv, n_levels, inherit=options.features.inherit,
-                                     min_inherit_pixels=options.features.min_inherit_pixels)
-               for m, lv in zip(masks(), levels)]
+        mutual = _load_sparse(run.stage_dir("levels") / "mutual.npz")
+        sup = supervise(masks(), levels, n_levels, options.features, contributions(), mutual)
         state = train_features(contributions(), sup, len(gaussians), n_levels, options.features,
                                run_dir=folder, resume=True, quiet=quiet)
         np.save(folder / "features.npy", state.features.detach().numpy().astype(np.float32))

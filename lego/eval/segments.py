@@ -53,6 +53,7 @@ ABLATIONS: dict[str, dict] = {
     "no_norm": {"normalise": False},
     "finest_inheritance": {"inherit": "finest"},  # the level-l* mask inherited below l* is the smallest
     "paper_inheritance": {"inherit": "all"},  # Supp A.1's inheritance: every level-l* mask
+    "sam_masks": {"min_view_support": 0.0},  # SAM's masks as they are, leaks included (lego.masks.consensus)
 }
 
 
@@ -169,20 +170,20 @@ class SegmentInputs:
     masks: list  # [V] MaskSet
     levels: list  # [V] [M_v] int64 mask levels (lego.levels.assign_levels)
     n_levels: int  # levels in use (from the level stage)
+    mutual: object  # [T, T] bool the level stage's mutual groups (lego.levels.LevelDiagnostics.mutual)
     truth: object  # lego.synthetic.groundtruth.GroundTruth
     seconds: dict = field(default_factory=dict)
     _supervision: dict = field(default_factory=dict, repr=False)
 
     def supervision(self, config) -> list:
-        """``[V]`` `ViewSupervision` of the views with the inheritance of `config` (a `FeatureConfig`:
-        ``inherit`` and ``min_inherit_pixels``; built once each)."""
-        from lego.indicator import ViewSupervision
+        """``[V]`` `ViewSupervision` of the views as `config` (a `FeatureConfig`: ``inherit``,
+        ``min_inherit_pixels``, ``min_view_support``) asks (`lego.indicator.supervise`; built once each)."""
+        from lego.indicator import supervise
 
-        key = (config.inherit, config.min_inherit_pixels)
+        key = (config.inherit, config.min_inherit_pixels, config.min_view_support)
         if key not in self._supervision:
-            self._supervision[key] = [ViewSupervision.build(m, lv, self.n_levels, inherit=key[0],
-                                                            min_inherit_pixels=key[1])
-                                      for m, lv in zip(self.masks, self.levels)]
+            self._supervision[key] = supervise(self.masks, self.levels, self.n_levels, config, self.contributions,
+                                               self.mutual)
         return self._supervision[key]
 
 
@@ -214,7 +215,7 @@ def load_segment_inputs(scene_dir: str | Path, quiet: bool = True, levels: str =
         raise SceneError(f"{scene_dir}: the level stage kept no mask, so there is nothing to supervise features with")
     t2 = time.perf_counter()
     record = load_scene(scene_dir)
-    return SegmentInputs(record, contributions, masks, per_view, n_levels, truth,
+    return SegmentInputs(record, contributions, masks, per_view, n_levels, assignment.diagnostics.mutual, truth,
                          {"contributions": round(t1 - t0, 2), "levels": round(t2 - t1, 2)})
 
 
