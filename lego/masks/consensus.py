@@ -39,11 +39,6 @@ from lego.masks.maskset import MaskSet
 __all__ = ["confirmed_masks"]
 
 
-def _heaviest(contributions: list) -> list[np.ndarray]:
-    """Per view ``[H*W]`` int64: the pixel's heaviest Gaussian (-1: none)."""
-    return [c.ids[..., 0].long().numpy().reshape(-1) for c in contributions]
-
-
 def confirmed_masks(masks: list[MaskSet], contributions: list, mutual: sp.csr_matrix, min_support: float = 0.25,
                     min_views: int = 2) -> list[MaskSet]:
     """The masks without the pixels their mutual partners do not confirm (module doc).
@@ -63,19 +58,17 @@ def confirmed_masks(masks: list[MaskSet], contributions: list, mutual: sp.csr_ma
                         f"{len(contributions)} contributions for {len(masks)} views and {mutual.shape}")
     if min_support == 0 or T == 0:
         return list(masks)
-    tops = _heaviest(contributions)
+    tops = [c.ids[..., 0].long().numpy().reshape(-1) for c in contributions]  # per view [H*W] heaviest Gaussian
     N = max(int(t.max(initial=-1)) for t in tops) + 1
     view = np.repeat(np.arange(len(masks)), counts)
+    offsets = np.concatenate([[0], np.cumsum(counts)])
     covers = [m.masks.reshape(len(m), -1) & (t >= 0) for m, t in zip(masks, tops)]
     # hits[t, g]: Gaussian g is the heaviest at one of mask t's pixels; shown[v, g]: ... at one of view v's
-    rows, cols = zip(*[(np.repeat(np.arange(len(c)), c.sum(1)), t[np.nonzero(c)[1]]) for c, t in zip(covers, tops)])
-    offsets = np.concatenate([[0], np.cumsum(counts)])
-    rows = np.concatenate([r + o for r, o in zip(rows, offsets)])
-    hits = sp.csr_matrix((np.ones(rows.size), (rows, np.concatenate(cols))), shape=(T, N))
+    heaviest = [sp.csr_matrix((np.ones(int((t >= 0).sum())), (np.flatnonzero(t >= 0), t[t >= 0])), shape=(t.size, N))
+                for t in tops]
+    hits = sp.vstack([sp.csr_matrix(c, dtype=np.float64) @ h for c, h in zip(covers, heaviest)], format="csr")
     hits.data[:] = 1.0
-    shown = np.zeros((len(masks), N), bool)
-    for v, t in enumerate(tops):
-        shown[v, t[t >= 0]] = True
+    shown = np.stack([np.asarray(h.sum(0)).ravel() > 0 for h in heaviest])
     partners = sp.csr_matrix(mutual, dtype=bool).tocoo()
     other = view[partners.row] != view[partners.col]
     partners = sp.csr_matrix((np.ones(int(other.sum())), (partners.row[other], partners.col[other])), shape=(T, T))
