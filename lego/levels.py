@@ -45,6 +45,16 @@ Deviations (defaults; all off in `LevelParams.paper`):
   tie goes to the best-observed member. The vote repeats on its own output until no level changes
   (``consensus_rounds``, at most 10), since mutual groups are not transitive (with the framed
   overlap, room 0 view consistency 0.952, above the granularity baseline's 0.946).
+- **Containment nesting** (``nest_containers=True``): scale alone cannot tell a part from a whole
+  of nearly its size (a bouquet is 0.83 of its flowerpot's scale, and both got level 1). Between
+  the argmin and the vote, each mask is put at least one level below each of its *containers*
+  (`containers`: masks of any view that hold it, ``c(i -> j) >= nest_containment``, are not mutual
+  with it, not cut, and larger, by ``nest_margin`` in ln s with a coarser SAM tag or by
+  ``nest_margin_untagged`` whatever the tags), to a fixed point (`nest_levels`). The vote then
+  leaves out every mutual pair that links a mask to a container or to a container's mutual
+  partner (`apart_from_containers`), so it cannot carry the nesting onto whole objects nor undo
+  it. It trades view consistency (0.971 -> 0.923 on the default scene) for levels nearer the
+  true depths; over eleven scenes the compound-query mIoU goes up (docs/levels.md).
 
 `lego.eval.levels` scores the stage against two baselines on the same masks: SAM's granularity tags
 (as LangSplat / THGS) and one set of scale thresholds for the whole scene (as GARField / SAGA).
@@ -85,6 +95,9 @@ __all__ = [
     "consensus_scales",
     "local_peaks",
     "consensus_levels",
+    "containers",
+    "nest_levels",
+    "apart_from_containers",
     "save_histogram_png",
 ]
 
@@ -115,13 +128,17 @@ class LevelParams:
     rel_prominence: float = 0.2  # ... and >= this share of the histogram's maximum
     max_levels: int = MAX_LEVELS  # at most this many peaks (levels) per region
     log_assignment: bool = True  # l_i = argmin |ln s_i - ln p_l| (True) or |s_i - p_l| (False, literal)
+    nest_containers: bool = True  # a mask held by a larger, coarser mask is graded below it (deviation)
+    nest_containment: float = 0.7  # container m_j: c(i -> j) >= this, not mutual with m_i, not cut
+    nest_margin: float = 0.1  # ... and ln s_j > ln s_i + this, with a coarser SAM tag than m_i's
+    nest_margin_untagged: float = 0.7  # ... or ln s_j > ln s_i + this, whatever the tags
 
     @classmethod
     def paper(cls, **changes) -> "LevelParams":
         """The literal reading of Sec 3.1: each mask's own s_i, every mask votes, no consensus step,
         linear ``argmin |s_i - p_l|``; the choices the paper leaves open keep their defaults."""
         return replace(cls(cut_masks_vote=True, consensus_scale=False, consensus_level=False,
-                           log_assignment=False, framed_overlap="none"), **changes)
+                           log_assignment=False, framed_overlap="none", nest_containers=False), **changes)
 
     def validate(self) -> None:
         """Raise `ConfigError` naming the first invalid field."""
@@ -137,11 +154,12 @@ class LevelParams:
                 raise ConfigError(f"LevelParams.{name} must be an integer >= {lo}, got {v!r}")
         if self.max_levels > MAX_LEVELS:
             raise ConfigError(f"LevelParams.max_levels must be at most {MAX_LEVELS}, got {self.max_levels}")
-        for name in ("min_alpha", "support_min_weight", "overlap_threshold", "mutual_threshold", "rel_prominence"):
+        for name in ("min_alpha", "support_min_weight", "overlap_threshold", "mutual_threshold", "rel_prominence",
+                     "nest_containment"):
             v = getattr(self, name)
             if not 0.0 <= v <= 1.0:
                 raise ConfigError(f"LevelParams.{name} must be in [0, 1], got {v!r}")
-        for name in ("depth_margin", "smoothing", "min_prominence"):
+        for name in ("depth_margin", "smoothing", "min_prominence", "nest_margin", "nest_margin_untagged"):
             if not getattr(self, name) >= 0:
                 raise ConfigError(f"LevelParams.{name} must be >= 0, got {getattr(self, name)!r}")
         if not self.bin_width > 0:
@@ -167,7 +185,8 @@ class LevelDiagnostics:
     n_neighbours: np.ndarray  # [T] int64 |N(m_i)| (without m_i)
     n_mutual: np.ndarray  # [T] int64 size of the mutual group (without m_i)
     peaks: list[np.ndarray]  # [T] peak scales p_1 > ... > p_L (linear units), empty for dropped masks
-    argmin_levels: np.ndarray  # [T] int64 l_i before the consensus-level step
+    argmin_levels: np.ndarray  # [T] int64 l_i of the peaks, before the nesting and the consensus-level step
+    nested: np.ndarray  # [T] bool the containment nesting graded the mask below its argmin level
     neighbours: sp.csr_matrix  # [T, T] bool co-visibility, no diagonal
     log_scales: np.ndarray  # [T] ln of the scale used in histograms and argmin (nan = dropped)
     voters: np.ndarray  # [T] bool the mask counts in the other masks' histograms
@@ -482,6 +501,63 @@ def _vote(levels: np.ndarray, mutual: sp.csr_matrix, strength: np.ndarray) -> np
     return out
 
 
+# -- 4. containment nesting ------------------------------------------------------------------------
+
+
+def containers(contain: sp.csr_matrix, log_scales: np.ndarray, granularity: np.ndarray, cut: np.ndarray,
+               params: LevelParams) -> tuple[np.ndarray, np.ndarray]:
+    """The (mask, container) pairs ``(i [P], j [P])`` of the containment nesting (module doc).
+
+    contain ``[T, T]`` c(i -> j) (`covisibility`); log_scales ``[T]`` the ln s of the histograms (nan
+    = dropped); granularity ``[T]`` SAM's tags (0 = coarsest, -1 = none); cut ``[T]`` bool. m_j
+    contains m_i when ``c(i -> j) >= nest_containment``, the two are not mutual (``c(j -> i) <
+    mutual_threshold``: not the same region seen twice), m_j is not cut by the border (its region
+    may go on outside the frame), and m_j is larger: ``ln s_j > ln s_i + nest_margin`` with a
+    coarser SAM tag than m_i's, or ``ln s_j > ln s_i + nest_margin_untagged`` whatever the tags.
+    """
+    inside = sp.csr_matrix(contain >= params.nest_containment, dtype=np.int8)
+    mutual = sp.csr_matrix(contain.T >= params.mutual_threshold, dtype=np.int8)
+    pairs = (inside - inside.multiply(mutual)).tocoo()
+    i, j = pairs.row[pairs.data > 0], pairs.col[pairs.data > 0]
+    ls = np.where(np.isfinite(log_scales), log_scales, -np.inf)
+    with np.errstate(invalid="ignore"):
+        gap = ls[j] - ls[i]  # -inf or nan (never above a margin) where either mask was dropped
+    coarser = (granularity[j] >= 0) & (granularity[i] >= 0) & (granularity[j] < granularity[i])
+    larger = ((gap > params.nest_margin) & coarser) | (gap > params.nest_margin_untagged)
+    ok = ~cut[j] & np.isfinite(log_scales[i]) & larger
+    return i[ok].astype(np.int64), j[ok].astype(np.int64)
+
+
+def nest_levels(levels: np.ndarray, pairs: tuple[np.ndarray, np.ndarray], max_levels: int = MAX_LEVELS) -> np.ndarray:
+    """``[T]`` levels with every mask at least one level below each of its containers: ``l_i <-
+    max(l_i, l_j + 1)`` over the pairs ``(i, j)`` of `containers`, repeated to a fixed point (levels
+    only grow and are capped at `max_levels`, so it ends). Dropped masks (0) stay dropped and
+    contain nothing."""
+    i, j = pairs
+    out = levels.copy()
+    for _ in range(max_levels + 1):
+        bound = np.zeros_like(out)
+        live = (out[j] > 0) & (out[i] > 0)
+        np.maximum.at(bound, i[live], out[j[live]] + 1)
+        new = np.where(out > 0, np.minimum(np.maximum(out, bound), max_levels), 0)
+        if np.array_equal(new, out):
+            break
+        out = new
+    return out
+
+
+def apart_from_containers(mutual: sp.csr_matrix, pairs: tuple[np.ndarray, np.ndarray]) -> sp.csr_matrix:
+    """``[T, T]`` bool: the mutual groups less every pair that links a mask to one of its containers
+    or to a member of a container's mutual group (both ways), so the consensus vote can neither pull
+    a nested part back to its whole's level nor the whole down to the part's."""
+    i, j = pairs
+    T = mutual.shape[0]
+    held = sp.csr_matrix((np.ones(i.size, np.int8), (i, j)), shape=(T, T))
+    linked = held @ (mutual.astype(np.int8) + sp.identity(T, dtype=np.int8, format="csr"))
+    votes = mutual.astype(np.int8)
+    return sp.csr_matrix((votes - votes.multiply((linked + linked.T) > 0)) > 0)
+
+
 # -- the stage ---------------------------------------------------------------------------------------
 
 
@@ -562,13 +638,19 @@ def assign_levels(masks: list[MaskSet], contributions: list[Contributions], came
         edges = _bin_edges(used, params.bin_width, params.smoothing)
         argmin, peaks = local_peaks(used, nbrs, params, edges, voters)
         n_points = np.concatenate([lf.n_points for lf in lifts]) if T else np.zeros(0, np.int64)
-        pooled = consensus_levels(argmin, mutual, n_points, params.consensus_rounds) if params.consensus_level else argmin
+        graded, electorate = argmin, mutual
+        if params.nest_containers and T:
+            granularity = np.concatenate([m.granularity for m in masks]).astype(np.int64)
+            pairs = containers(contain, used, granularity, cut, params)
+            graded, electorate = nest_levels(argmin, pairs, params.max_levels), apart_from_containers(mutual, pairs)
+        vote = params.consensus_level
+        pooled = consensus_levels(graded, electorate, n_points, params.consensus_rounds) if vote else graded
     diag = LevelDiagnostics(
         view=pool_view,
         index=np.concatenate([np.arange(c) for c in counts]).astype(np.int64) if T else np.zeros(0, np.int64),
         offsets=offsets, n_points=n_points,
         cut=cut, n_neighbours=np.diff(nbrs.indptr).astype(np.int64), n_mutual=np.diff(mutual.indptr).astype(np.int64),
-        peaks=[np.exp(p) for p in peaks], argmin_levels=argmin, neighbours=nbrs, log_scales=used, voters=voters,
+        peaks=[np.exp(p) for p in peaks], argmin_levels=argmin, nested=graded > argmin, neighbours=nbrs, log_scales=used, voters=voters,
         bin_edges=edges, mutual=mutual, params=params,
     )
     return LevelAssignment(
@@ -577,9 +659,6 @@ def assign_levels(masks: list[MaskSet], contributions: list[Contributions], came
         n_levels=int(pooled.max()) if T else 0,
         diagnostics=diag,
     )
-
-
-# -- baselines ---------------------------------------------------------------------------------------
 
 
 # -- picture -----------------------------------------------------------------------------------------

@@ -15,13 +15,16 @@ from lego.levels import (
     LevelParams,
     assign_levels,
     LevelAssignment,
+    apart_from_containers,
     consensus_levels,
     consensus_scales,
+    containers,
     covisibility,
     lift_masks,
     local_peaks,
     mask_incidence,
     mutual_groups,
+    nest_levels,
     save_histogram_png,
     view_support,
 )
@@ -251,6 +254,51 @@ def test_consensus_vote_is_repeated_to_a_fixed_point():
     flipped = consensus_levels(start, swap, strength)
     assert flipped.tolist() == [1, 2, 1, 1, 2] and consensus_levels(flipped, swap, strength).tolist() == start.tolist()
     assert consensus_levels(start, swap, strength, rounds=10).tolist() == flipped.tolist()
+
+
+def test_containers_are_larger_coarser_holders_that_are_not_the_same_region():
+    # 0: a whole; 1: its part (held by 0 at 0.9, holding 0.3 of it); 2: the part from another view
+    # (mutual with 1); 3: the whole seen again (mutual with 0, holds 1 too); 4: a cut whole; 5: a
+    # holder only 0.05 larger; 6: a holder of the same tag, larger by 1.0; 7: dropped
+    T = 8
+    c = np.zeros((T, T))
+    c[1, [0, 3, 4, 5, 6]] = 0.9
+    c[[0, 3, 4, 5, 6], 1] = 0.3
+    c[1, 2] = c[2, 1] = 0.8
+    c[0, 3] = c[3, 0] = 0.9
+    c[2, 0] = 0.75
+    c[7, 0] = 0.9
+    contain = sp.csr_matrix(c)
+    ls = np.array([-1.0, -1.5, -1.5, -1.0, -1.0, -1.45, -0.5, np.nan])
+    tags = np.array([0, 1, 1, 0, 0, 0, 1, 1])
+    cut = np.array([0, 0, 0, 0, 1, 0, 0, 0], bool)
+    i, j = containers(contain, ls, tags, cut, LevelParams())
+    assert sorted(zip(i.tolist(), j.tolist())) == [(1, 0), (1, 3), (1, 6), (2, 0)]
+    # without the tags (all -1) only the holder larger by more than nest_margin_untagged is left
+    i, j = containers(contain, ls, np.full(T, -1), cut, LevelParams())
+    assert sorted(zip(i.tolist(), j.tolist())) == [(1, 6)]
+
+
+def test_nesting_is_a_fixed_point_capped_at_max_levels():
+    # a chain 3 in 2 in 1 in 0, all at level 1; mask 4 is dropped and nests nothing
+    pairs = (np.array([1, 2, 3, 4]), np.array([0, 1, 2, 3]))
+    assert nest_levels(np.array([1, 1, 1, 1, 0]), pairs).tolist() == [1, 2, 3, 4, 0]
+    assert nest_levels(np.array([1, 1, 1, 1, 0]), pairs, max_levels=3).tolist() == [1, 2, 3, 3, 0]
+    assert nest_levels(np.array([1, 3, 1, 5, 2]), pairs).tolist() == [1, 3, 4, 5, 6]  # levels only grow
+
+
+def test_the_vote_leaves_out_the_containers_and_their_partners():
+    # 0 and 1: a whole from two views (mutual); 2 and 3: a part from two views (mutual); 2 is also
+    # mutual with 1 (a chain through the mutual graph); 0 contains 2
+    mutual = sp.csr_matrix(np.array([[0, 1, 0, 0], [1, 0, 1, 0], [0, 1, 0, 1], [0, 0, 1, 0]], bool))
+    kept = apart_from_containers(mutual, (np.array([2]), np.array([0]))).toarray()
+    assert kept.tolist() == [[0, 1, 0, 0], [1, 0, 0, 0], [0, 0, 0, 1], [0, 0, 1, 0]]
+    # so the nested part keeps its level: without the cut the whole's partner pulls it back
+    nested = nest_levels(np.array([1, 1, 1, 1]), (np.array([2]), np.array([0])))
+    assert nested.tolist() == [1, 1, 2, 1]
+    strength = np.array([4.0, 3.0, 2.0, 1.0])
+    assert consensus_levels(nested, sp.csr_matrix(kept), strength).tolist() == [1, 1, 2, 2]
+    assert consensus_levels(nested, mutual, strength)[2] == 1
 
 
 def test_cut_masks_do_not_vote():
