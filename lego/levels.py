@@ -504,27 +504,25 @@ def _vote(levels: np.ndarray, mutual: sp.csr_matrix, strength: np.ndarray) -> np
 # -- 4. containment nesting ------------------------------------------------------------------------
 
 
-def containers(contain: sp.csr_matrix, log_scales: np.ndarray, granularity: np.ndarray, cut: np.ndarray,
-               params: LevelParams) -> tuple[np.ndarray, np.ndarray]:
+def containers(contain: sp.csr_matrix, mutual: sp.csr_matrix, log_scales: np.ndarray, granularity: np.ndarray,
+               cut: np.ndarray, params: LevelParams) -> tuple[np.ndarray, np.ndarray]:
     """The (mask, container) pairs ``(i [P], j [P])`` of the containment nesting (module doc).
 
-    contain ``[T, T]`` c(i -> j) (`covisibility`); log_scales ``[T]`` the ln s of the histograms (nan
-    = dropped); granularity ``[T]`` SAM's tags (0 = coarsest, -1 = none); cut ``[T]`` bool. m_j
-    contains m_i when ``c(i -> j) >= nest_containment``, the two are not mutual (``c(j -> i) <
-    mutual_threshold``: not the same region seen twice), m_j is not cut by the border (its region
-    may go on outside the frame), and m_j is larger: ``ln s_j > ln s_i + nest_margin`` with a
-    coarser SAM tag than m_i's, or ``ln s_j > ln s_i + nest_margin_untagged`` whatever the tags.
+    contain ``[T, T]`` c(i -> j) (`covisibility`); mutual ``[T, T]`` the mutual groups
+    (`mutual_groups`); log_scales ``[T]`` the ln s of the histograms (nan = dropped); granularity
+    ``[T]`` SAM's tags (0 = coarsest, -1 = none); cut ``[T]`` bool. m_j contains m_i when ``c(i -> j)
+    >= nest_containment``, the two are not mutual (not the same region seen twice), m_j is not cut
+    by the border (its region may go on outside the frame), and m_j is larger: ``ln s_j > ln s_i +
+    nest_margin`` with a coarser SAM tag than m_i's, or ``ln s_j > ln s_i + nest_margin_untagged``
+    whatever the tags.
     """
     inside = sp.csr_matrix(contain >= params.nest_containment, dtype=np.int8)
-    mutual = sp.csr_matrix(contain.T >= params.mutual_threshold, dtype=np.int8)
     pairs = (inside - inside.multiply(mutual)).tocoo()
     i, j = pairs.row[pairs.data > 0], pairs.col[pairs.data > 0]
-    ls = np.where(np.isfinite(log_scales), log_scales, -np.inf)
-    with np.errstate(invalid="ignore"):
-        gap = ls[j] - ls[i]  # -inf or nan (never above a margin) where either mask was dropped
+    gap = log_scales[j] - log_scales[i]  # nan (never above a margin) where either mask was dropped
     coarser = (granularity[j] >= 0) & (granularity[i] >= 0) & (granularity[j] < granularity[i])
     larger = ((gap > params.nest_margin) & coarser) | (gap > params.nest_margin_untagged)
-    ok = ~cut[j] & np.isfinite(log_scales[i]) & larger
+    ok = ~cut[j] & larger
     return i[ok].astype(np.int64), j[ok].astype(np.int64)
 
 
@@ -641,7 +639,7 @@ def assign_levels(masks: list[MaskSet], contributions: list[Contributions], came
         graded, electorate = argmin, mutual
         if params.nest_containers and T:
             granularity = np.concatenate([m.granularity for m in masks]).astype(np.int64)
-            pairs = containers(contain, used, granularity, cut, params)
+            pairs = containers(contain, mutual, used, granularity, cut, params)
             graded, electorate = nest_levels(argmin, pairs, params.max_levels), apart_from_containers(mutual, pairs)
         vote = params.consensus_level
         pooled = consensus_levels(graded, electorate, n_points, params.consensus_rounds) if vote else graded

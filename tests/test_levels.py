@@ -272,10 +272,11 @@ def test_containers_are_larger_coarser_holders_that_are_not_the_same_region():
     ls = np.array([-1.0, -1.5, -1.5, -1.0, -1.0, -1.45, -0.5, np.nan])
     tags = np.array([0, 1, 1, 0, 0, 0, 1, 1])
     cut = np.array([0, 0, 0, 0, 1, 0, 0, 0], bool)
-    i, j = containers(contain, ls, tags, cut, LevelParams())
+    mutual = mutual_groups(contain, LevelParams().mutual_threshold)
+    i, j = containers(contain, mutual, ls, tags, cut, LevelParams())
     assert sorted(zip(i.tolist(), j.tolist())) == [(1, 0), (1, 3), (1, 6), (2, 0)]
     # without the tags (all -1) only the holder larger by more than nest_margin_untagged is left
-    i, j = containers(contain, ls, np.full(T, -1), cut, LevelParams())
+    i, j = containers(contain, mutual, ls, np.full(T, -1), cut, LevelParams())
     assert sorted(zip(i.tolist(), j.tolist())) == [(1, 6)]
 
 
