@@ -302,6 +302,26 @@ def test_the_vote_leaves_out_the_containers_and_their_partners():
     assert consensus_levels(nested, mutual, strength)[2] == 1
 
 
+def test_a_part_of_nearly_its_wholes_scale_is_nested_below_it():
+    # a whole W (0.8 square) and its part P (its top 0.8 x 0.35 strip) in three top views: P's
+    # scale is e^-0.27 of W's, one histogram peak, but P holds less than half of W (not mutual)
+    W, P = (-0.4, 0.4, -0.4, 0.4), (-0.4, 0.4, 0.05, 0.4)
+    res, views = 96, []
+    for cx, cy, height in ((0.0, 0.0, 3.0), (0.1, -0.1, 2.5), (-0.1, 0.05, 2.8)):
+        vm, K = top_camera(cx, cy, height, 1.5, res)
+        X, contrib = plane_view(vm, K, res)
+        views.append((vm, K, MaskSet(np.stack([rect_mask(X, *W), rect_mask(X, *P)]), np.array([0, 1]),
+                                     np.ones(2)), contrib))
+    cams = Cameras(torch.stack([v[0] for v in views]), torch.stack([v[1] for v in views]),
+                   torch.full((3,), res), torch.full((3,), res), ["a", "b", "c"])
+    masks, contribs = [v[2] for v in views], [v[3] for v in views]
+    flat = assign_levels(masks, contribs, cams, plane_means(), LevelParams(nest_containers=False), quiet=True)
+    assert [lv.tolist() for lv in flat.levels] == [[1, 1]] * 3
+    nested = assign_levels(masks, contribs, cams, plane_means(), quiet=True)
+    assert [lv.tolist() for lv in nested.levels] == [[1, 2]] * 3
+    assert nested.diagnostics.nested.tolist() == [False, True] * 3
+
+
 def test_cut_masks_do_not_vote():
     res = 64
     vm, K = top_camera(0.0, 0.0, 1.0, 0.5, res)
