@@ -641,8 +641,9 @@ def assign_levels(masks: list[MaskSet], contributions: list[Contributions], came
             granularity = np.concatenate([m.granularity for m in masks]).astype(np.int64)
             pairs = containers(contain, mutual, used, granularity, cut, params)
             graded, electorate = nest_levels(argmin, pairs, params.max_levels), apart_from_containers(mutual, pairs)
-        vote = params.consensus_level
-        pooled = consensus_levels(graded, electorate, n_points, params.consensus_rounds) if vote else graded
+        pooled = graded
+        if params.consensus_level:
+            pooled = consensus_levels(graded, electorate, n_points, params.consensus_rounds)
     diag = LevelDiagnostics(
         view=pool_view,
         index=np.concatenate([np.arange(c) for c in counts]).astype(np.int64) if T else np.zeros(0, np.int64),
