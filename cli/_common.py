@@ -49,8 +49,8 @@ class ErrorHandlingGroup(TyperGroup):
             return super().invoke(ctx)
         except (LegoError, LegoGraphError) as exc:
             fail(str(exc))
-        except FileNotFoundError as exc:
-            fail(f"{exc.strerror}: {exc.filename}")
+        except OSError as exc:  # a missing, unreadable or unwritable path (permissions, a folder, a full disk)
+            fail(f"{exc.strerror or exc}: {exc.filename}" if exc.filename else f"{exc.strerror or exc}")
         except ModuleNotFoundError as exc:
             if (exc.name or "").split(".")[0] not in _TRAINER_MODULES:
                 raise

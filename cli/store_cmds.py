@@ -168,6 +168,9 @@ def register(app: typer.Typer) -> None:
 
         if fmt not in export.EXPORT_FORMATS:
             raise typer.BadParameter(f"choose one of {', '.join(export.EXPORT_FORMATS)}", param_hint="--format")
+        if out.resolve() in {Path(f"{db.resolve()}{suffix}") for suffix in ("", "-wal", "-shm")}:
+            raise typer.BadParameter(f"{out} is the database being exported (or its journal): choose another file",
+                                     param_hint="--out")
         with store.open(db) as database:
             version = database.resolve(ref)
             graph = database.checkout(version.id)

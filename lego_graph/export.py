@@ -248,6 +248,8 @@ def from_json(text: str | bytes, *, source: str = "the JSON document") -> GraphD
         raise FormatError(f"{source} is not valid JSON: {exc.msg} at line {exc.lineno}, column {exc.colno}") from None
     except FormatError as exc:
         raise FormatError(f"{source}: {exc}") from None
+    except (ValueError, RecursionError) as exc:  # an integer of over 4,300 digits; arrays nested too deeply
+        raise FormatError(f"{source} cannot be read as JSON data ({exc})") from None
     if not isinstance(doc, dict) or doc.get("format") != FORMAT:
         raise FormatError(f"{source} is not a lego-graph file (its \"format\" must be {FORMAT!r})")
     if doc.get("version") != FORMAT_VERSION:
@@ -262,6 +264,9 @@ def from_json(text: str | bytes, *, source: str = "the JSON document") -> GraphD
         graph = _graph(doc)
     except (GraphValidationError, FormatError) as exc:
         raise FormatError(f"{source}: {exc}") from None
+    except OverflowError as exc:  # an id, level or coordinate beyond int64 / float64
+        raise FormatError(f"{source}: a number is out of range ({exc}); ids and levels must fit in 64-bit "
+                          "integers and coordinates in 64-bit floats") from None
     return GraphDocument(graph=graph, scene=doc["scene"], message=doc["message"], params=doc["params"])
 
 
@@ -383,7 +388,12 @@ def write_atomic(path: str | Path, text: str) -> None:
     path = Path(path)
     if not path.parent.is_dir():
         raise FileNotFoundError(errno.ENOENT, "the folder to write into does not exist", str(path.parent))
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    if path.is_dir():
+        raise IsADirectoryError(errno.EISDIR, "a folder is in the way of the file to write", str(path))
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    except PermissionError:
+        raise PermissionError(errno.EACCES, "no permission to write into the folder", str(path.parent)) from None
     try:
         with os.fdopen(fd, "w", encoding="utf-8", newline="") as f:
             f.write(text)

@@ -522,7 +522,7 @@ class SceneGraph:
     def __contains__(self, node_id: object) -> bool:
         try:
             return bool(self._rows([node_id], check=False)[0] >= 0)
-        except (TypeError, ValueError):
+        except (TypeError, ValueError, OverflowError):  # not an id, or beyond int64
             return False
 
     def __iter__(self):

@@ -313,7 +313,7 @@ def top_k(
     if q.shape[0] != 1:
         raise QueryError(f"top-k retrieval takes one query vector, got {q.shape[0]}")
     chosen = _resolve_levels(levels, index, None)
-    ids, scores = index.search(q, int(k), levels=chosen)
+    ids, scores = index.search(q, min(int(k), max(len(index), 1)), levels=chosen)  # no padding beyond the nodes
     keep = ids[0] >= 0
     ids, scores = ids[0][keep], scores[0][keep]
     order = np.lexsort((ids, -scores))
@@ -378,7 +378,7 @@ def beam_search(
     start_levels = _resolve_levels(levels, index, None)
     params = {"beam": int(beam), "descend": int(descend), "levels": start_levels}
 
-    ids, scores = index.search(q[0], int(beam), levels=start_levels)
+    ids, scores = index.search(q[0], min(int(beam), max(len(index), 1)), levels=start_levels)
     ids, scores = ids[0][ids[0] >= 0], scores[0][ids[0] >= 0]
     order = np.lexsort((ids, -scores))
     paths = ids[order][:, None]  # [B, t] node ids

@@ -77,6 +77,25 @@ _PAGE_SIZE = 65536  # large blobs read and write faster in large pages (set when
 _BUSY_TIMEOUT_S = 60.0
 
 _BAD_NAME = re.compile(r"@|[\x00-\x1f\x7f]|^\s|\s$")  # '@' splits refs; control characters; edge spaces
+_MAX_ID = 2**63 - 1  # SQLite's largest INTEGER
+
+
+def _is_id(text: str) -> bool:
+    """`text` is an ASCII version id ('²' is a digit to `str.isdigit` but not to `int`)."""
+    return text.isascii() and text.isdigit()
+
+
+def _storage_error(path: Path, exc: sqlite3.OperationalError) -> StoreError | None:
+    """The user-facing error for SQLite failing on the file itself (read-only, locked, disk full), or None."""
+    text = str(exc)
+    if "readonly" in text:
+        return StoreError(f"cannot write to {path}: it or its folder is read-only ({text}); make both writable, "
+                          "or copy the database into a writable folder")
+    if "locked" in text or "busy" in text:
+        return StoreError(f"{path} is locked by another writer ({text}): try again when it has finished")
+    if "disk" in text or "full" in text:
+        return StoreError(f"cannot write to {path} ({text}): free some space and try again")
+    return None
 _ARRAY_TABLES = ("nodes", "members", "best_views", "edges", "embeddings")
 
 
@@ -167,7 +186,7 @@ def _json(value: Any, what: str) -> str:
 def check_name(name: Any, what: str) -> str:
     """`name` if it can name a scene or tag (refs stay unambiguous), else `InvalidName`."""
     if not isinstance(name, str) or not name or len(name) > 200 or _BAD_NAME.search(name) \
-            or name == "latest" or name.isdigit():
+            or name == "latest" or _is_id(name):
         raise InvalidName(
             f"{what} {name!r} is not allowed: it must be 1-200 characters without '@', control characters or "
             "leading/trailing spaces, not all digits and not 'latest'"
@@ -211,6 +230,10 @@ class Store:
             self._prepare(fresh or p.stat().st_size == 0, create)
         except sqlite3.DatabaseError as exc:
             conn.close()
+            if "readonly" in str(exc):
+                raise StoreError(f"cannot open {p} ({exc}): a database in WAL mode needs to write {p.name}-wal and "
+                                 f"{p.name}-shm beside it; make its folder writable, or copy it into a writable "
+                                 "folder") from None
             raise NotADatabase(f"{p} is not a usable SQLite database ({exc})") from None
         except BaseException:
             conn.close()
@@ -264,14 +287,22 @@ class Store:
     # -- transactions ------------------------------------------------------------------------------
     @contextmanager
     def _write(self) -> Iterator[None]:
-        """One write transaction, taking the write lock at once (other writers wait, readers do not)."""
-        self.conn.execute("BEGIN IMMEDIATE")
+        """One write transaction, taking the write lock at once (other writers wait, readers do not).
+        A read-only, locked or full file raises `StoreError`, with nothing written."""
         try:
-            yield
-        except BaseException:
-            self.conn.execute("ROLLBACK")
-            raise
-        self.conn.execute("COMMIT")
+            self.conn.execute("BEGIN IMMEDIATE")
+            try:
+                yield
+            except BaseException:
+                if self.conn.in_transaction:
+                    self.conn.execute("ROLLBACK")
+                raise
+            self.conn.execute("COMMIT")
+        except sqlite3.OperationalError as exc:
+            error = _storage_error(self.path, exc)
+            if error is None:
+                raise
+            raise error from None
 
     @contextmanager
     def _read(self) -> Iterator[None]:
@@ -300,9 +331,16 @@ class Store:
     # -- versions and refs -------------------------------------------------------------------------
     def _version(self, row: Mapping[str, Any]) -> Version:
         tags = tuple(r[0] for r in self.conn.execute("SELECT name FROM tags WHERE version = ? ORDER BY name", [row["id"]]))
+        try:
+            params, stats, models = (json.loads(row[k]) for k in ("params", "stats", "models"))
+        except (TypeError, ValueError) as exc:
+            raise self._damaged(f"the record of version {row['id']}", exc) from None
         return Version(id=int(row["id"]), scene=row["scene"], parent=row["parent"], created=row["created"],
-                       message=row["message"], params=json.loads(row["params"]), stats=json.loads(row["stats"]),
-                       models=json.loads(row["models"]), tags=tags)
+                       message=row["message"], params=params, stats=stats, models=models, tags=tags)
+
+    def _damaged(self, what: str, exc: Exception) -> NotADatabase:
+        return NotADatabase(f"{self.path} is damaged: {what} cannot be read ({exc}); restore the file from a "
+                            "backup, or import the version again from an export")
 
     def _rows(self, sql: str, params: list) -> list[dict]:
         return list(self.db.query(sql, params))
@@ -348,8 +386,8 @@ class Store:
             raise self._not_found(ref, "a ref must be a non-empty string or a version id")
         ref = ref.strip()
         one = self._one
-        if ref.isdigit():
-            row = one("SELECT id FROM versions WHERE id = ?", [int(ref)])
+        if _is_id(ref):
+            row = one("SELECT id FROM versions WHERE id = ?", [int(ref)]) if int(ref) <= _MAX_ID else None
             if not row:
                 raise self._not_found(ref, f"there is no version {ref}")
             return int(row[0])
@@ -364,8 +402,8 @@ class Store:
                 raise self._not_found(ref, f"there is no scene {scene!r}")
             if sel == "latest":
                 row = one("SELECT MAX(id) FROM versions WHERE scene = ?", [scene])
-            elif sel.isdigit():
-                row = one("SELECT id FROM versions WHERE scene = ? AND id = ?", [scene, int(sel)])
+            elif _is_id(sel):
+                row = one("SELECT id FROM versions WHERE scene = ? AND id = ?", [scene, int(sel)]) if int(sel) <= _MAX_ID else None
             else:
                 row = one("SELECT version FROM tags WHERE scene = ? AND name = ?", [scene, sel])
             if not row or row[0] is None:
@@ -416,10 +454,13 @@ class Store:
         out = {}
         for name, (dtype, shape, chunks) in parts.items():
             raw = chunks[0] if len(chunks) == 1 else b"".join(chunks)
-            if dtype == "json":
-                out[name] = json.loads(raw.decode("utf-8"))
-            else:
-                out[name] = np.frombuffer(raw, dtype=_le(dtype)).reshape(json.loads(shape))
+            try:
+                if dtype == "json":
+                    out[name] = json.loads(raw.decode("utf-8"))
+                else:
+                    out[name] = np.frombuffer(raw, dtype=_le(dtype)).reshape(json.loads(shape))
+            except (TypeError, ValueError) as exc:
+                raise self._damaged(f"{table} {name!r} of version {version}", exc) from None
         return out
 
     # -- commit --------------------------------------------------------------------------------------
@@ -661,9 +702,15 @@ class Store:
             return sum(q.stat().st_size for q in (self.path, Path(f"{self.path}-wal")) if q.exists())
 
         before = size()
-        self.conn.execute("PRAGMA wal_checkpoint(TRUNCATE)")
-        self.conn.execute("VACUUM")
-        self.conn.execute("PRAGMA wal_checkpoint(TRUNCATE)")
+        try:
+            self.conn.execute("PRAGMA wal_checkpoint(TRUNCATE)")
+            self.conn.execute("VACUUM")
+            self.conn.execute("PRAGMA wal_checkpoint(TRUNCATE)")
+        except sqlite3.OperationalError as exc:
+            error = _storage_error(self.path, exc)
+            if error is None:
+                raise
+            raise error from None
         return {"before": before, "after": size()}
 
     def integrity_check(self) -> list[str]:
@@ -732,7 +779,7 @@ class Store:
         try:
             with self._write():
                 self._put_index(version.id, model_id, index)
-        except sqlite3.OperationalError as exc:
+        except StoreError as exc:
             warnings.warn(f"{where} was rebuilt but cannot be stored ({exc})", stacklevel=2)
         return index
 

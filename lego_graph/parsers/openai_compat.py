@@ -183,7 +183,6 @@ class OpenAIParser:
         except _Failure as exc:
             message = (f"LLM query parser {self.model!r} at {self.base_url} failed ({exc}); "
                        f"using the rules parser for {text[:80]!r}")
-            log.warning(message)
             warnings.warn(message, LLMParserWarning, stacklevel=2)
             return parse_rules(text)
         with _cache_lock:

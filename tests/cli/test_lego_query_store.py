@@ -151,6 +151,12 @@ def test_a_newer_schema(db, graph_file):
     (["delete", "{db}", "latest@x"], "there is no scene 'latest'"),
     (["tag", "{db}", "1", "bad@name"], "Error: tag name 'bad@name' is not allowed"),
     (["diff", "{db}", "1", "2", "--threshold", "0"], "the IoU threshold must be in (0, 1]"),
+    (["show", "{db}", "\u00b2"], "no version, tag or scene@... by that name"),  # a digit to isdigit, not to int
+    (["show", "{db}", "kitchen@\u00b2"], "scene 'kitchen' has no version or tag"),
+    (["show", "{db}", "99999999999999999999"], "there is no version 99999999999999999999"),
+    (["show", "{db}", "1", "99999999999999999999"], "version 1 has no node 99999999999999999999"),
+    (["export", "{db}", "1", "--out", "{db}"], "is the database being exported"),
+    (["export", "{db}", "1", "--out", "{dir}"], "a folder is in the way"),
 ])
 def test_unknown_refs_and_bad_arguments(db, tmp_path, args, message):
     before = files(tmp_path)
@@ -194,6 +200,52 @@ def test_import_refuses_bad_files_and_writes_nothing(tmp_path, graph_file, db, c
         code, out, err = run("import", bad, "--db", target)
         assert code == 2 and err.startswith("Error: ") and message in err and out == ""
         assert files(tmp_path) == before  # neither the existing database nor a new one is touched
+
+
+@pytest.mark.parametrize("text, message", [
+    ('{"format": "lego-graph", "id": 1%s}' % ("0" * 5000), "cannot be read as JSON data"),  # int of > 4,300 digits
+    ("[" * 100_000, "cannot be read as JSON data"),  # nested too deeply for the parser
+])
+def test_import_refuses_json_that_python_cannot_read(tmp_path, text, message):
+    (tmp_path / "odd.json").write_text(text)
+    code, out, err = run("import", tmp_path / "odd.json", "--db", tmp_path / "x.db")
+    assert code == 2 and message in err and out == ""
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["odd.json"]
+
+
+def test_import_refuses_numbers_beyond_64_bits(tmp_path, graph_file):
+    for change in (lambda d: d["nodes"][5].update(id=10**30), lambda d: d["nodes"][1].update(score=10**400)):
+        bad = _variant(graph_file, change)
+        code, _, err = run("import", bad, "--db", tmp_path / "x.db")
+        assert code == 2 and "a number is out of range" in err
+        assert not (tmp_path / "x.db").exists()
+
+
+def test_a_database_locked_by_another_writer(db, tmp_path, monkeypatch):
+    monkeypatch.setattr(store, "_BUSY_TIMEOUT_S", 0.1)
+    holder = sqlite3.connect(db)
+    holder.execute("BEGIN IMMEDIATE")  # a real write lock, held by another connection
+    data = {p.name: p.read_bytes() for p in (db, Path(f"{db}-wal")) if p.exists()}  # (readers touch the -shm)
+    try:
+        code, _, err = run("tag", db, "1", "v1")
+        assert code == 2 and "is locked by another writer" in err and "Traceback" not in err
+        assert {p.name: p.read_bytes() for p in (db, Path(f"{db}-wal")) if p.exists()} == data
+    finally:
+        holder.rollback()
+        holder.close()
+    assert run("tag", db, "1", "v1")[0] == 0  # once the lock is gone
+
+
+def test_a_database_with_damaged_contents(db):
+    conn = sqlite3.connect(db)
+    conn.execute("UPDATE nodes SET dtype = '|O' WHERE version = 1 AND name = 'level'")  # an object array
+    conn.execute("UPDATE versions SET stats = '{not json' WHERE id = 2")
+    conn.commit()
+    conn.close()
+    code, _, err = run("show", db, "1", "0")
+    assert code == 2 and "is damaged: nodes 'level' of version 1 cannot be read" in err
+    code, _, err = run("versions", db)
+    assert code == 2 and "is damaged: the record of version 2 cannot be read" in err
 
 
 def test_import_refuses_malformed_json_and_missing_files(tmp_path):

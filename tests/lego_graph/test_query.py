@@ -93,6 +93,7 @@ def test_top_k_plain_and_level_restricted():
     assert [h.node_id for h in top_k(g, QA, 3).results] == [3, 7, 4]
     assert [h.node_id for h in top_k(g, QA, 2, levels=[1]).results] == [1, 2]
     assert len(top_k(g, QA, 50).results) == 7
+    assert len(top_k(g, QA, 2**62).results) == 7  # a k beyond the nodes allocates nothing for it
 
 
 def test_bad_arguments_raise_query_errors():
@@ -155,6 +156,8 @@ def test_beam_width_one_versus_k_changes_the_answer():
     wide = beam_search(g, chain, ["adj"], beam=2)
     assert wide.best.node_id == 4 and wide.best.score == pytest.approx(1.7, abs=1e-5)
     assert [h.node_id for h in wide.results] == [4, 3]  # the runner-up path
+    every = beam_search(g, chain, ["adj"], beam=len(g))
+    assert beam_search(g, chain, ["adj"], beam=2**62).results == every.results  # allocates nothing beyond the nodes
 
 
 def relation_graph():
