@@ -2,7 +2,7 @@
 
 The CLIs only parse arguments, call the Python API and format results (the sqlite-utils model).
 Every user-facing failure is a `LegoError` or `LegoGraphError`; `ErrorHandlingGroup` turns it into
-``Error: ...`` on stderr and exit code 2, once, here. Diagnostics go to stderr so stdout stays
+``Error: ...`` on stderr and exit code 2, once, here, and every warning into a ``Warning: ...`` line. Diagnostics go to stderr so stdout stays
 pipeable; ``--json`` output goes to stdout. Import heavy modules (torch) inside command bodies so
 ``--help`` stays fast and ``lego-query`` never needs torch.
 """
@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import sys
+import warnings
 from typing import Annotated, Any, Callable
 
 import typer
@@ -41,12 +42,19 @@ def fail(message: str, code: int = 2) -> None:
 _TRAINER_MODULES = {"torch", "scipy", "hdbscan", "PIL", "matplotlib", "sentence_transformers", "skimage"}
 
 
+def _warning_line(message, category, filename, lineno, file=None, line=None) -> None:
+    """Show a warning as ``Warning: ...`` on stderr, as it comes (no source line: it is for users)."""
+    typer.echo(f"Warning: {message}", err=True)
+
+
 class ErrorHandlingGroup(TyperGroup):
     """A Typer group that reports the project's exceptions as ``Error: ...`` with exit code 2."""
 
     def invoke(self, ctx):
         try:
-            return super().invoke(ctx)
+            with warnings.catch_warnings():
+                warnings.showwarning = _warning_line
+                return super().invoke(ctx)
         except (LegoError, LegoGraphError) as exc:
             fail(str(exc))
         except OSError as exc:  # a missing, unreadable or unwritable path (permissions, a folder, a full disk)

@@ -41,7 +41,7 @@ def build(
         except OSError as exc:
             raise ConfigError(f"cannot read vocabulary {vocabulary}: {exc.strerror}") from None
     result = build_scene(scene_dir, db=db, scene=scene, message=message, options=options, run_dir=run_dir,
-                         quiet=quiet or json_out)
+                         quiet=quiet)
     if json_out:
         print_json(result.to_json())
         return

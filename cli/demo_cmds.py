@@ -25,7 +25,7 @@ def demo(
     from lego.demo import run_demo
 
     result = run_demo(out, preset=preset, seed=seed, resolution=resolution, iterations=iterations,
-                      overwrite=overwrite, quiet=quiet or json_out)
+                      overwrite=overwrite, quiet=quiet)
     if json_out:
         print_json(result.to_json())
         return

@@ -54,7 +54,8 @@ def register(app: typer.Typer) -> None:
         set_: Annotated[Optional[list[str]], typer.Option(
             "--set", help="Change a LevelParams field, KEY=VALUE (repeatable), e.g. --set lift=gaussian.")] = None,
         histogram: Annotated[Optional[Path], typer.Option(
-            "--histogram", help="Save the region histogram of one mask (the one with the most peaks) as this PNG.")] = None,
+            "--histogram", help="Save the region histogram of one mask (the one with the most peaks) as this PNG "
+                                "(a path ending in .png; missing folders are created).")] = None,
         json_out: JsonOpt = False,
         quiet: QuietOpt = False,
     ) -> None:
@@ -65,9 +66,13 @@ def register(app: typer.Typer) -> None:
 
         if not 0.0 < min_iou <= 1.0:
             raise ConfigError(f"--min-iou must be in (0, 1], got {min_iou}")
+        if histogram is not None and histogram.suffix.lower() != ".png":
+            raise ConfigError(f"--histogram {histogram}: the histogram is a PNG, give a path ending in .png")
+        if histogram is not None and histogram.is_dir():
+            raise ConfigError(f"--histogram {histogram} is a folder; give the path of the PNG to write")
         params = parse_overrides(set_ or [])
-        masks, contribs, cameras, means, truth = load_level_inputs(scene_dir, contributions, quiet=quiet or json_out)
-        report = evaluate_levels(masks, contribs, cameras, means, truth, params, min_iou, quiet=quiet or json_out)
+        masks, contribs, cameras, means, truth = load_level_inputs(scene_dir, contributions, quiet=quiet)
+        report = evaluate_levels(masks, contribs, cameras, means, truth, params, min_iou, quiet=quiet)
         picture = None
         if histogram is not None:
             import numpy as np
@@ -77,6 +82,7 @@ def register(app: typer.Typer) -> None:
             out = assign_levels(masks, contribs, cameras, means, params, quiet=True)
             d = out.diagnostics
             t = int(np.argmax([len(p) * 1_000_000 + n for p, n in zip(d.peaks, d.n_neighbours)]))
+            histogram.parent.mkdir(parents=True, exist_ok=True)
             picture = str(save_histogram_png(out, int(d.view[t]), int(d.index[t]), histogram))
         if json_out:
             print_json({**report.to_json(), "histogram": picture})

@@ -13,10 +13,10 @@ from lego_cli._common import JsonOpt, default_command, print_json
 def scene(
     scene_dir: Annotated[Path, typer.Argument(help="A synthetic scene directory that `lego build` has run on.")],
     db: Annotated[Optional[Path], typer.Option("--db", help="Database holding the built graph (default: the run's graph).")] = None,
-    ref: Annotated[Optional[str], typer.Option("--ref", help="Version to score (default: the latest of the scene named like SCENE_DIR, or of the database's only scene).")] = None,
+    ref: Annotated[Optional[str], typer.Option("--ref", help="Version to score (default: the latest of the scene named like SCENE_DIR, or of the database's only scene); it must be a build of SCENE_DIR.")] = None,
     run_dir: Annotated[Optional[Path], typer.Option("--run-dir", help="The build's run directory (default SCENE_DIR/lego-run).")] = None,
-    queries: Annotated[Optional[int], typer.Option("--queries", help="At most this many generated queries.")] = None,
-    beam: Annotated[Optional[int], typer.Option("--beam", help="Beam width of Chain-of-Retrieval.")] = None,
+    queries: Annotated[Optional[int], typer.Option("--queries", min=1, help="At most this many generated queries (default: all).")] = None,
+    beam: Annotated[Optional[int], typer.Option("--beam", min=1, help="Beam width of Chain-of-Retrieval.")] = None,
     json_out: JsonOpt = False,
 ) -> None:
     """Level view consistency, per-level mIoU, and compound-query accuracy/mIoU with and without CoR."""
@@ -34,6 +34,8 @@ def scene(
     from rich.table import Table
 
     console = Console()
+    g = report["graph"]
+    console.print(f"graph: version {g['version']} of {g['scene']} in {g['db']}" if "db" in g else f"graph: {g['run_dir']}")
     lv = report["levels"]
     t = Table(title="Levels (Sec 3.1)")
     for col in ("method", "view consistency", "level agreement (AMI)", "masks"):

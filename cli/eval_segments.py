@@ -63,7 +63,7 @@ def register(app: typer.Typer) -> None:
             seed=seed, min_cluster_fraction=min_cluster_fraction)
         tree.validate()
         report = evaluate_segments(scene_dir, feature_config=features, tree_config=tree, ablations=ablations,
-                                   run_dir=out, levels=levels, quiet=quiet or json_out)
+                                   run_dir=out, levels=levels, quiet=quiet)
         if json_out:
             print_json(report)
             return

@@ -25,6 +25,7 @@ def register(app: typer.Typer) -> None:
         points_per_side: Annotated[int | None, typer.Option(
             "--points-per-side", help="sam-onnx only: prompt grid side (SAM's default 32).")] = None,
         device: Annotated[str, typer.Option("--device", help="sam-onnx only: cpu or cuda.")] = "cpu",
+        force: Annotated[bool, typer.Option("--force", help="Write into an --out folder that already has files.")] = False,
         json_out: JsonOpt = False,
         quiet: QuietOpt = False,
     ) -> None:
@@ -40,12 +41,19 @@ def register(app: typer.Typer) -> None:
         from lego.scene.loaders import load_scene
 
         src = parse_mask_source(source)
+        if device not in ("cpu", "cuda"):
+            raise ConfigError(f"--device must be cpu or cuda, got {device!r}")
         if points_per_side is not None and src.kind != "sam-onnx":
             raise ConfigError("--points-per-side applies to --source sam-onnx:DIR only")
         settings = SamAmgSettings(points_per_side=points_per_side) if points_per_side is not None else None
         record = load_scene(scene, downscale=downscale)
         if src.kind in ("files", "synthetic") and out.resolve() == masks_folder(record, src).resolve():
             raise ConfigError(f"--out {out} is the folder the masks are read from; choose another folder")
+        if out.exists() and not out.is_dir():
+            raise ConfigError(f"--out {out} is a file; masks are written into a folder")
+        if out.is_dir() and any(out.iterdir()) and not force:
+            raise ConfigError(f"--out {out} already has files; choose an empty folder, or pass --force to write "
+                              "into it (files of the same names are replaced)")
         names = list(record.cameras.names)
         stems = [Path(p).stem for p in record.image_paths]
         if view is not None and view not in names and view not in stems:

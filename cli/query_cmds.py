@@ -12,9 +12,6 @@ command nor a file still gets click's "No such command".
 
 from __future__ import annotations
 
-import warnings
-from collections.abc import Iterator
-from contextlib import contextmanager
 from pathlib import Path
 from typing import Annotated
 
@@ -36,18 +33,6 @@ def parse_levels(value: str | None) -> list[int] | None:
     if not levels or min(levels) < 1:
         raise typer.BadParameter(f"levels are 1-based (1 = coarsest), got {value!r}")
     return levels
-
-
-@contextmanager
-def _warnings_as_lines() -> Iterator[None]:
-    """Show warnings raised inside (LLM parser fallback, index rebuilt) as ``Warning: ...`` on stderr."""
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        try:
-            yield
-        finally:
-            for w in caught:
-                typer.echo(f"Warning: {w.message}", err=True)
 
 
 def _format_path(hit) -> str:
@@ -118,14 +103,13 @@ def register(app: typer.Typer) -> None:
             raise ParseError("the query is empty: name an object, e.g. 'the handle of the pitcher'")
         chosen_levels = parse_levels(levels)
         the_parser = None if flat else get_parser(parser)
-        with _warnings_as_lines():
-            with store.open(db) as database:
-                found = database.resolve(version)
-                graph = database.checkout(found.id)
-                model_id = model or default_model(graph)
-                index = database.index(found.id, model_id, graph=graph, quiet=json_out)
-            result = query(graph, text, mode="flat" if flat else "auto", model_id=model_id, index=index,
-                           parser=the_parser, beam=beam, descend=descend, levels=chosen_levels, ratio=ratio, top=top)
+        with store.open(db) as database:
+            found = database.resolve(version)
+            graph = database.checkout(found.id)
+            model_id = model or default_model(graph)
+            index = database.index(found.id, model_id, graph=graph, quiet=json_out)
+        result = query(graph, text, mode="flat" if flat else "auto", model_id=model_id, index=index,
+                       parser=the_parser, beam=beam, descend=descend, levels=chosen_levels, ratio=ratio, top=top)
         where = f"{found.scene}@{found.id}"
         if json_out:
             print_json({"version": {"ref": version, "id": found.id, "scene": found.scene}, **result.to_json()})
@@ -142,8 +126,7 @@ def register(app: typer.Typer) -> None:
         """Print the chain a query parses into: objects coarse to fine and the relations between them."""
         from lego_graph.query import parse
 
-        with _warnings_as_lines():
-            chain = parse(text, parser)
+        chain = parse(text, parser)
         if json_out:
             print_json(chain.to_json())
         else:

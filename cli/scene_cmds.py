@@ -31,12 +31,17 @@ def parse_color(text: str | None) -> tuple[float, float, float] | None:
     return rgb
 
 
+_MAX_SIZE = 8192  # px a side of a bare PLY's render (a CPU render of 8192^2 takes minutes)
+
+
 def _parse_size(text: str) -> tuple[int, int]:
     from lego.errors import ConfigError
 
     w, sep, h = text.lower().partition("x")
-    if not sep or not w.isdigit() or not h.isdigit() or int(w) < 1 or int(h) < 1:
+    if not sep or not (w.isascii() and w.isdigit() and h.isascii() and h.isdigit()) or int(w) < 1 or int(h) < 1:
         raise ConfigError(f"--size {text!r}: expected WIDTHxHEIGHT, e.g. 640x480")
+    if max(int(w), int(h)) > _MAX_SIZE:
+        raise ConfigError(f"--size {text!r}: at most {_MAX_SIZE} pixels a side")
     return int(w), int(h)
 
 
@@ -90,6 +95,10 @@ def register(app: typer.Typer) -> None:
 
         if out.suffix.lower() != ".png":
             raise ConfigError(f"--out {out}: the output is a PNG, give a path ending in .png")
+        if out.is_dir():
+            raise ConfigError(f"--out {out} is a folder; give the path of the PNG to write")
+        if downscale < 1:
+            raise ConfigError(f"--downscale must be an integer >= 1, got {downscale}")
         preview = render_preview(scene, view=view, gaussians=gaussians, downscale=downscale, depth=depth,
                                  size=_parse_size(size), background=parse_color(background), compare=compare)
         out.parent.mkdir(parents=True, exist_ok=True)

@@ -125,6 +125,8 @@ def run_demo(out: str | Path = "demo-out", *, preset: str = "tabletop", seed: in
     from lego_graph.encoders import resolve_text_encoder
 
     out = Path(out)
+    features = replace(BuildOptions().features, iterations=DEMO_ITERATIONS if iterations is None else iterations)
+    features.validate()  # before anything is written
     seconds: dict[str, float] = {}
     t0 = time.perf_counter()
     if overwrite or not _same_scene(out / "scene", preset, seed, resolution):
@@ -135,8 +137,7 @@ def run_demo(out: str | Path = "demo-out", *, preset: str = "tabletop", seed: in
     # Zero-shot node labels from the names of the things in the scene (what a user would list in a
     # --vocabulary file); they only make answers readable, queries never use them.
     vocabulary = sorted({n.label for n in truth.nodes if n.depth > 0})
-    options = BuildOptions(masks="synthetic", encoder="synthetic", vocabulary=vocabulary)
-    options.features = replace(options.features, iterations=DEMO_ITERATIONS if iterations is None else iterations)
+    options = BuildOptions(masks="synthetic", encoder="synthetic", vocabulary=vocabulary, features=features)
     t1 = time.perf_counter()
     db = out / "scene.db"
     built = build_scene(out / "scene", db=db, scene=f"{preset}-{seed}", message="lego demo", options=options,

@@ -66,6 +66,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import json
+import math
 import os
 import pickle
 import queue
@@ -147,6 +148,11 @@ class FeatureConfig:
         for name in positive:
             if getattr(self, name) < 1:
                 raise ConfigError(f"FeatureConfig.{name} must be >= 1, got {getattr(self, name)}")
+        reals = ("uniform_fraction", "lr", "beta1", "beta2", "eps", "w_contrast", "w_pos", "w_3d", "w_2d",
+                 "l2d_min_weight", "min_view_support")
+        for name in reals:  # NaN and infinity pass every comparison below
+            if not math.isfinite(getattr(self, name)):
+                raise ConfigError(f"FeatureConfig.{name} must be a finite number, got {getattr(self, name)}")
         if not 0.0 <= self.l2d_min_weight <= 1.0:
             raise ConfigError(f"FeatureConfig.l2d_min_weight must be in [0, 1], got {self.l2d_min_weight}")
         if not 0.0 <= self.uniform_fraction <= 1.0:
@@ -166,6 +172,8 @@ class FeatureConfig:
             raise ConfigError(f"FeatureConfig.min_view_support must be in [0, 1], got {self.min_view_support}")
         if self.checkpoint_every < 0 or self.verify_every < 0:
             raise ConfigError("FeatureConfig.checkpoint_every and verify_every must be >= 0")
+        if not 0 <= self.seed < 2**63:
+            raise ConfigError(f"FeatureConfig.seed must be in [0, 2^63), got {self.seed}")
 
 
 @dataclass

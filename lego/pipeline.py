@@ -153,8 +153,15 @@ def build_scene(
     for name in ("min_crop_iou", "sphere_margin"):
         if not 0 <= getattr(options, name) <= 1:
             raise ConfigError(f"{name} must be in 0..1, got {getattr(options, name)}")
+    from lego.language.registry import resolve_encoder
+    from lego.masks.sources import parse_mask_source
+
+    parse_mask_source(options.masks)  # every option and the database are checked before the first stage
+    if db is not None:
+        _check_db(Path(db))
     record = load_scene(scene_dir, downscale=options.downscale)
     gaussians, ply_path = _gaussians(record, options)
+    encoder = resolve_encoder(options.encoder, scene_dir=scene_dir)
     run = RunDir(run_dir if run_dir is not None else scene_dir / "lego-run")
     stems = _stems(record)
     cams = record.cameras
@@ -270,10 +277,6 @@ def build_scene(
         )
 
     # 6. grounding ---------------------------------------------------------------------------------
-    from lego.language.registry import resolve_encoder
-
-    encoder = resolve_encoder(options.encoder, scene_dir=scene_dir)
-
     def grounding_stage(folder: Path) -> list[str]:
         from lego.language.grounding import ground_segments
 
@@ -324,6 +327,19 @@ def load_run(run_dir: str | Path):
     if not path.exists():
         raise SceneError(f"{run_dir} holds no finished build (missing {path}); run `lego build` first")
     return read_json(path).graph
+
+
+def _check_db(db: Path) -> None:
+    """Refuse a database path `_commit` could not use, before any work: an existing file must be a
+    lego_graph database, a new one needs its folder."""
+    from lego_graph import store as store_mod
+    from lego_graph.errors import DatabaseNotFound
+
+    if not db.exists():
+        if not db.parent.is_dir():
+            raise DatabaseNotFound(f"cannot create the database {db}: folder {db.parent} does not exist")
+        return
+    store_mod.open(db).close()
 
 
 def _commit(db, scene: str, graph, message: str, options: BuildOptions, digest: str, run_dir: Path):

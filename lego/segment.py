@@ -169,7 +169,7 @@ class TreeConfig:
             raise ConfigError(f"TreeConfig.min_cluster_size must be >= 2, got {self.min_cluster_size}")
         if self.min_samples is not None and self.min_samples < 1:
             raise ConfigError(f"TreeConfig.min_samples must be >= 1 or None, got {self.min_samples}")
-        if self.cluster_selection_epsilon < 0:
+        if not self.cluster_selection_epsilon >= 0:  # (NaN too)
             raise ConfigError(f"TreeConfig.cluster_selection_epsilon must be >= 0, got {self.cluster_selection_epsilon}")
         if not 0.0 <= self.stray_fragment < 1.0:
             raise ConfigError(f"TreeConfig.stray_fragment must be in [0, 1), got {self.stray_fragment}")
@@ -177,6 +177,8 @@ class TreeConfig:
             raise ConfigError(f"TreeConfig.stray_typical must be in [0, 1], got {self.stray_typical}")
         if self.max_points < 2 * self.min_cluster_size:
             raise ConfigError(f"TreeConfig.max_points must be >= 2 * min_cluster_size, got {self.max_points}")
+        if self.seed < 0:
+            raise ConfigError(f"TreeConfig.seed must be >= 0, got {self.seed}")
 
 
 def segmentable_gaussians(

@@ -32,3 +32,9 @@ def test_demo_answers_and_draws_on_the_tiny_scene(tmp_path):
                                       "--run-dir", str(out / "run"), "--queries", "5", "--json"])
     assert scored.exit_code == 0, scored.output
     assert json.loads(scored.stdout)["queries"]["summary"]["queries"] <= 5
+
+
+def test_demo_checks_the_iterations_before_writing(tmp_path):
+    r = CliRunner().invoke(app, ["demo", "--preset", "tiny", "--iterations", "0", "--out", str(tmp_path / "d")])
+    assert r.exit_code == 2 and "iterations must be >= 1" in r.output
+    assert not (tmp_path / "d").exists()

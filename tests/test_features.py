@@ -146,6 +146,17 @@ def test_runs_of_known_sign_do_not_change_the_losses():
         feature_losses(F, unsorted, None, FeatureConfig())
 
 
+@pytest.mark.parametrize("change, message", [
+    ({"lr": float("nan")}, "lr must be a finite number"),
+    ({"w_pos": float("inf")}, "w_pos must be a finite number"),
+    ({"w_3d": -1.0}, "w_3d must be >= 0"),
+    ({"seed": -1}, "seed must be in"),
+])
+def test_config_refuses_values_that_would_fail_later(change, message):
+    with pytest.raises(ConfigError, match=message):
+        FeatureConfig(**change).validate()
+
+
 def test_levels_are_averaged_and_each_level_uses_its_own_indicator():
     # two levels over the same pixels: level 1 says same, level 2 says different
     F = torch.tensor([[[1.0, 0.0], [1.0, 0.0]], [[0.6, 0.8], [0.0, 1.0]]])  # [P=2, S=2, d=2]

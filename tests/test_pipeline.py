@@ -70,6 +70,7 @@ def test_eval_scene_scores_every_stage(built):
                                       str(run), "--json"])
     assert r.exit_code == 0, r.output
     report = json.loads(r.stdout)
+    assert report["graph"] == {"db": str(db), "scene": "scene", "version": 1}  # which graph was scored
     assert 0 <= report["levels"]["lego"]["view_consistency"] <= 1
     assert report["segments"]["levels"][0]["level"] == 1
     summary = report["queries"]["summary"]
@@ -99,3 +100,19 @@ def test_build_refuses_bad_options_before_writing_anything(tmp_path, change):
     with pytest.raises(ConfigError, match=name):
         build_scene(tmp_path / "missing-scene", db=tmp_path / "x.db", options=BuildOptions(**change))
     assert not any(tmp_path.iterdir())
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--encoder", "bogus"], "unknown encoder 'bogus'"),
+    (["--masks", "bogus"], "unknown mask source 'bogus'"),
+    (["--db", "{tmp}"], "is a directory, not a database file"),
+    (["--db", "{tmp}/absent/x.db"], "folder {tmp}/absent does not exist"),
+])
+def test_build_checks_its_options_and_database_before_the_first_stage(built, tmp_path, args, message):
+    scene = built[0]
+    args = [a.format(tmp=tmp_path) for a in args]
+    if "--db" not in args:
+        args += ["--db", str(tmp_path / "x.db")]
+    r = CliRunner().invoke(lego_app, ["build", str(scene), "--run-dir", str(tmp_path / "run"), *args])
+    assert r.exit_code == 2 and message.format(tmp=tmp_path) in r.output, r.output
+    assert not any(tmp_path.iterdir())  # no run directory, no database

@@ -215,9 +215,9 @@ def evaluate_levels(masks, contributions, cameras, means, truth, params=None, mi
 def load_level_inputs(scene_dir: str | Path, contributions_dir: str | Path | None = None, quiet: bool = True):
     """Masks, contributions, cameras, Gaussian means and ground truth of a `lego synth` scene.
 
-    Contributions are read from `contributions_dir` (or ``SCENE_DIR/contributions`` when it exists)
-    as ``<stem>.npz`` files (`Contributions.save`), otherwise rendered with
-    `lego.render.rasterize.render_contributions` (top-16).
+    Contributions are read from `contributions_dir` (every view's ``<stem>.npz``, `Contributions.save`;
+    `SceneError` if one is missing) or, without it, from ``SCENE_DIR/contributions`` when that holds
+    every view, otherwise rendered with `lego.render.rasterize.render_contributions` (top-16).
     """
     from lego.render.contributions import Contributions
     from lego.scene.loaders import load_scene
@@ -234,9 +234,13 @@ def load_level_inputs(scene_dir: str | Path, contributions_dir: str | Path | Non
                          f"list different views; regenerate the scene with `lego synth`")
     masks = load_masks(scene_dir)
     cdir = Path(contributions_dir) if contributions_dir is not None else scene_dir / "contributions"
-    if contributions_dir is not None and not cdir.is_dir():
-        raise SceneError(f"contributions directory {cdir} does not exist")
-    if cdir.is_dir() and all((cdir / f"{n}.npz").exists() for n in names):
+    missing = [n for n in names if not (cdir / f"{n}.npz").is_file()]
+    if contributions_dir is not None and missing:
+        why = ("does not exist" if not cdir.exists() else "is a file, not a folder" if not cdir.is_dir()
+               else f"lacks {len(missing)} of the {len(names)} views' contributions (first {missing[0]}.npz)")
+        raise SceneError(f"contributions folder {cdir} {why}: give a folder with a <view>.npz per view (a build's "
+                         f"RUN/contributions), or leave it out to use SCENE_DIR/contributions or render them")
+    if not missing:
         contributions = [Contributions.load(cdir / f"{n}.npz") for n in names]
     else:
         from lego.render.rasterize import render_contributions

@@ -28,6 +28,8 @@ from typing import Any
 
 import numpy as np
 
+from lego.errors import ConfigError
+
 __all__ = ["GeneratedQuery", "QueryScore", "generate_queries", "evaluate_queries"]
 
 
@@ -98,7 +100,10 @@ def _matches(truth, labels: tuple[str, ...], relations: tuple[str, ...], adjacen
 
 
 def generate_queries(truth, limit: int | None = None) -> list[GeneratedQuery]:
-    """Unique-answer compound queries from the ground truth (see the module docstring)."""
+    """Unique-answer compound queries from the ground truth (see the module docstring); at most
+    `limit` of them (None: all)."""
+    if limit is not None and (isinstance(limit, bool) or not isinstance(limit, (int, np.integer)) or limit < 1):
+        raise ConfigError(f"the query limit must be an integer >= 1 (or None for all), got {limit!r}")
     nodes = truth.nodes
     label_count: dict[str, int] = {}
     for n in nodes:
@@ -138,7 +143,7 @@ def generate_queries(truth, limit: int | None = None) -> list[GeneratedQuery]:
     unique = [q for q in candidates if not (q.text in seen or seen.add(q.text))]
     # compound, ambiguous-target queries first: they are the ones the paper's benchmark targets
     unique.sort(key=lambda q: (not q.ambiguous_target, q.form == "context", q.text))
-    return unique[:limit] if limit else unique
+    return unique[:limit]
 
 
 def _iou(pred: np.ndarray, truth_ids: np.ndarray, universe: np.ndarray) -> float:

@@ -18,12 +18,29 @@ from lego.errors import SceneError
 __all__ = ["evaluate_scene"]
 
 
+def _check_graph(graph, means: np.ndarray, scene_dir: Path, what: str, fix: str) -> None:
+    """Refuse a graph built from other Gaussians than the scene's: every node's bounding box (that of
+    its body, a subset of its members) must lie in the box of its members' centres in this scene."""
+    nodes = [n for n in graph.nodes.values() if n.members.size]
+    ids = np.unique(np.concatenate([n.members for n in nodes])) if nodes else np.zeros(0, np.int64)
+
+    def fits(node) -> bool:
+        pts = means[node.members]
+        return bool((pts.min(0) <= node.bbox_min + 1e-6).all() and (node.bbox_max <= pts.max(0) + 1e-6).all())
+
+    if ids.size and (ids[-1] >= len(means) or not all(fits(n) for n in nodes)):
+        raise SceneError(f"{what} was built from other Gaussians than {scene_dir}: its nodes hold {ids.size} "
+                         f"Gaussians with ids up to {ids[-1]}, the ground truth has {len(means)}, and the nodes' "
+                         f"boxes do not fit those Gaussians here; {fix}")
+
+
 def evaluate_scene(scene_dir: str | Path, *, db: str | Path | None = None, ref: str | None = None,
                    run_dir: str | Path | None = None, n_queries: int | None = None,
                    beam: int | None = None) -> dict[str, Any]:
     """Scores of the build of `scene_dir` (graph from `db` at `ref`, default the latest version of the
     scene named after the folder, or of the database's only scene; without `db`, the run directory's
-    own graph)."""
+    own graph). The graph must be made of the scene's Gaussians (`SceneError` otherwise); the result
+    says which one was scored (``graph``: db, scene and version id, or the run directory)."""
     from lego.eval.levels import match_masks, score_levels
     from lego.eval.queries import evaluate_queries, generate_queries
     from lego.eval.segments import score_tree
@@ -42,7 +59,12 @@ def evaluate_scene(scene_dir: str | Path, *, db: str | Path | None = None, ref: 
     for stage in ("masks", "levels", "contributions", "tree"):
         if not (run / stage / "manifest.json").exists():
             raise SceneError(f"{run} has no finished {stage!r} stage: run `lego build {scene_dir}` first")
-    if db is not None:  # first, so that a wrong ref fails before the scoring work
+    truth = load_ground_truth(scene_dir)
+    record = load_scene(scene_dir)
+    if record.gaussians is None:
+        raise SceneError(f"{scene_dir} has no Gaussian field (gaussians.ply): the graph cannot be checked against it")
+    queries = generate_queries(truth, limit=n_queries)  # first: a bad limit or ref fails before the scoring
+    if db is not None:
         from lego_graph import store
 
         with store.open(db) as st:
@@ -50,11 +72,17 @@ def evaluate_scene(scene_dir: str | Path, *, db: str | Path | None = None, ref: 
                 scenes = st.scenes()
                 name = scenes[0] if len(scenes) == 1 and scene_dir.name not in scenes else scene_dir.name
                 ref = f"{name}@latest"
-            graph = st.checkout(ref)
+            version = st.resolve(ref)
+            graph = st.checkout(version.id)
+        source = {"db": str(db), "scene": version.scene, "version": version.id}
+        what = f"version {version.id} of scene {version.scene!r} in {db}"
+        fix = "pass the --db / --ref of this scene's build"
     else:
         graph = load_run(run)
-    truth = load_ground_truth(scene_dir)
-    record = load_scene(scene_dir)
+        source = {"run_dir": str(run)}
+        what = f"the graph of {run}"
+        fix = "pass the --run-dir of this scene's build"
+    _check_graph(graph, np.asarray(record.gaussians.means), scene_dir, what, fix)
     stems = [Path(p).stem for p in record.image_paths]
     masks = [MaskSet.load(run / "masks" / f"{s}.npz") for s in stems]
     with np.load(run / "levels" / "levels.npz", allow_pickle=False) as z:
@@ -71,10 +99,10 @@ def evaluate_scene(scene_dir: str | Path, *, db: str | Path | None = None, ref: 
         include[node.gaussians] = True
     segments = score_tree(tree, truth, include, contributions)
 
-    queries = generate_queries(truth, limit=n_queries)
     answers = evaluate_queries(graph, truth, queries, beam=beam)
     return {
         "scene": str(scene_dir),
+        "graph": source,
         "levels": {k: v.__dict__ for k, v in level_scores.items()},
         "segments": segments.to_json(),
         "queries": answers.to_json(),

@@ -89,7 +89,11 @@ class Cameras:
 
 
 def opengl_c2w_to_viewmat(c2w: Tensor) -> Tensor:
-    """OpenGL/Blender camera-to-world ``[..., 4, 4]`` -> OpenCV world-to-camera ``[..., 4, 4]``."""
+    """OpenGL/Blender camera-to-world ``[..., 4, 4]`` -> OpenCV world-to-camera ``[..., 4, 4]``.
+
+    ``c2w`` must be a rigid pose (the parsers check file poses first, `lego.scene.transforms`); a
+    singular one raises torch's ``LinAlgError``.
+    """
     c2w = c2w.to(torch.float64)
     if c2w.shape[-2:] == (3, 4):
         bottom = torch.zeros(*c2w.shape[:-2], 1, 4, dtype=c2w.dtype)

@@ -12,9 +12,11 @@ One reader covers the family, because the files differ only in which keys they u
 - the synthetic world (`lego.synthetic`, a ``lego_synth`` key): instant-ngp keys; its
   ``lego_synth.background`` is the scene's default background.
 
-Poses are OpenGL camera-to-world ``transform_matrix`` (4x4 or 3x4) converted with
-`lego.scene.cameras.opengl_c2w_to_viewmat`. ``file_path`` is resolved against the JSON's folder;
-without an extension .png, .jpg and .jpeg are tried.
+Poses are OpenGL camera-to-world ``transform_matrix`` (4x4 or 3x4; the 3x3 block a rotation, i.e.
+orthonormal to within 1e-3 with determinant +1, and a 4x4's last row ``0 0 0 1``) converted with
+`lego.scene.cameras.opengl_c2w_to_viewmat`. ``camera_angle_x/y`` are full fields of view in radians,
+in (0, pi). ``file_path`` is resolved against the JSON's folder; without an extension .png, .jpg and
+.jpeg are tried.
 """
 
 from __future__ import annotations
@@ -36,6 +38,12 @@ __all__ = ["parse_transforms", "IMAGE_SUFFIXES"]
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".PNG", ".JPG", ".JPEG")
 _INTRINSIC_KEYS = ("fl_x", "fl_y", "cx", "cy", "camera_angle_x", "camera_angle_y")
 _PINHOLE_MODELS = {"PINHOLE", "SIMPLE_PINHOLE", "OPENCV", "SIMPLE_RADIAL", "RADIAL"}
+# How far a pose's rotation block may be from orthonormal (max |R^T R - I|). Real exports are
+# orthonormal to ~1e-6 (the shared Blender lego and instant-ngp fox scenes); 1e-3 still takes poses
+# printed with 4 decimals. Scaled blocks are refused, not tolerated: instant-ngp and nerfstudio keep
+# scene scale in separate keys, and everything downstream (viewmats, `Cameras.centers`, depths)
+# assumes rigid poses, so a scaled one would load but be silently wrong.
+_ROTATION_TOL = 1e-3
 
 
 def _number(value, what: str, where: str) -> float:
@@ -59,6 +67,15 @@ def _pose(frame: dict, where: str) -> np.ndarray:
         c2w = np.zeros(0)
     if c2w.shape not in ((4, 4), (3, 4)) or not np.isfinite(c2w).all():
         raise SceneError(f"{where}: transform_matrix must be a finite 4x4 (or 3x4) matrix, got {m!r}")
+    R = c2w[:3, :3]
+    off = np.abs(R.T @ R - np.eye(3)).max()
+    if off > _ROTATION_TOL or np.linalg.det(R) < 0:
+        raise SceneError(f"{where}: the 3x3 rotation block of transform_matrix is not a rotation (max |R^T R - I| = "
+                         f"{off:.3g}, det = {np.linalg.det(R):.3g}; a rotation has 0 and +1, within {_ROTATION_TOL}): "
+                         "the pose is zero, singular, scaled or mirrored; re-export the poses or remove this frame")
+    if c2w.shape == (4, 4) and np.abs(c2w[3] - [0.0, 0.0, 0.0, 1.0]).max() > _ROTATION_TOL:
+        raise SceneError(f"{where}: the last row of transform_matrix must be 0 0 0 1, got {c2w[3].tolist()}; "
+                         "re-export the poses or remove this frame")
     return opengl_c2w_to_viewmat(torch.from_numpy(c2w)).double().numpy()
 
 
@@ -94,6 +111,10 @@ def parse_transforms(path: Path) -> ParsedScene:
             raise SceneError(f"{where}: every frame needs a 'file_path' string")
         merged = {**data, **frame}
         intr = {k: _number(merged[k], k, where) for k in _INTRINSIC_KEYS if k in merged}
+        for k in ("camera_angle_x", "camera_angle_y"):
+            if k in intr and not 0.0 < intr[k] < math.pi:
+                raise SceneError(f"{where}: {k} must be the full field of view in radians, between 0 and pi "
+                                 f"(exclusive), got {intr[k]}; degrees are not accepted (0.69 rad is about 40 deg)")
         if not any(k in intr for k in ("fl_x", "fl_y", "camera_angle_x", "camera_angle_y")):
             raise SceneError(f"{where}: no focal length (fl_x/fl_y or camera_angle_x/camera_angle_y)")
         size = None

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import shutil
 import tempfile
 import time
@@ -95,6 +96,9 @@ def write_scene(out: str | Path, world: World, renders: list[ViewRender], maskse
         raise ConfigError(f"{V} cameras but {len(renders)} renders and {len(masksets)} mask sets")
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    umask = os.umask(0)
+    os.umask(umask)
+    tmp.chmod(0o777 & ~umask)  # mkdtemp makes 0700; give the scene the permissions mkdir would
     try:
         for sub in ("images", "depth", "masks", "gt") + (("contributions",) if contributions else ()):
             (tmp / sub).mkdir()

@@ -105,3 +105,34 @@ def test_cli(tmp_path):
     res = runner.invoke(app, ["eval", "levels", str(tmp_path / "missing")])
     assert res.exit_code == 2 and "Error:" in res.output
     assert runner.invoke(app, ["eval", "levels", "--help"]).exit_code == 0
+
+
+def test_cli_refuses_a_histogram_path_that_is_no_png_file(tmp_path):
+    scene = tmp_path / "scene"
+    write_planar_scene(scene)
+    (tmp_path / "r").mkdir()
+    runner = CliRunner()
+    for bad, message in (("r", "path ending in .png"), ("h.jpg", "path ending in .png"), ("h", "path ending in .png")):
+        res = runner.invoke(app, ["eval", "levels", str(scene), "--json", "--histogram", str(tmp_path / bad)])
+        assert res.exit_code == 2 and message in res.output and res.stdout == "", (bad, res.output)
+    (tmp_path / "d.png").mkdir()
+    res = runner.invoke(app, ["eval", "levels", str(scene), "--histogram", str(tmp_path / "d.png")])
+    assert res.exit_code == 2 and "is a folder" in res.output
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["d.png", "r", "scene"]  # nothing written
+    res = runner.invoke(app, ["eval", "levels", str(scene), "--json", "--histogram", str(tmp_path / "new" / "h.png")])
+    assert res.exit_code == 0, res.output
+    assert json.loads(res.stdout)["histogram"] == str(tmp_path / "new" / "h.png") and (tmp_path / "new" / "h.png").is_file()
+
+
+def test_cli_refuses_contributions_that_are_not_a_contributions_folder(tmp_path):
+    scene = tmp_path / "scene"
+    write_planar_scene(scene)
+    (tmp_path / "empty").mkdir()
+    (tmp_path / "half").mkdir()
+    (scene / "contributions" / "far.npz").rename(tmp_path / "half" / "far.npz")  # the scene's own: renders now
+    runner = CliRunner()
+    for bad, message in (("empty", "lacks 2 of the 2 views' contributions"), ("half", "lacks 1 of the 2"),
+                         ("half/far.npz", "is a file, not a folder"), ("missing", "does not exist")):
+        res = runner.invoke(app, ["eval", "levels", str(scene), "--json", "--contributions", str(tmp_path / bad)])
+        assert res.exit_code == 2 and f"contributions folder {tmp_path / bad} {message}" in res.output, res.output
+        assert res.stdout == ""

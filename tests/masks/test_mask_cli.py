@@ -71,6 +71,7 @@ def test_sam_onnx_and_classical_sources(scene, tmp_path, sam_dir):
     (["--source", "sam-onnx"], "needs the model directory"),
     (["--source", "classical", "--points-per-side", "8"], "--points-per-side applies to --source sam-onnx"),
     (["--view", "zzz"], "no view 'zzz'"),
+    (["--device", "tpu"], "--device must be cpu or cuda"),
 ])
 def test_bad_options_exit_2_and_write_nothing(scene, tmp_path, args, message):
     out = tmp_path / "never"
@@ -82,3 +83,18 @@ def test_bad_options_exit_2_and_write_nothing(scene, tmp_path, args, message):
 def test_out_must_not_be_the_source_folder(scene):
     result = run(scene, "--out", scene / "masks")
     assert result.exit_code == 2 and "is the folder the masks are read from" in result.output
+
+
+def test_an_out_folder_with_files_needs_force(scene, tmp_path):
+    out = tmp_path / "keep"
+    out.mkdir()
+    (out / "a.npz").write_bytes(b"mine")
+    result = run(scene, "--out", out)
+    assert result.exit_code == 2 and "already has files" in result.output and "--force" in result.output
+    assert (out / "a.npz").read_bytes() == b"mine"
+    result = run(scene, "--out", out, "--force", "--quiet")
+    assert result.exit_code == 0, result.output
+    assert MaskSet.load(out / "a.npz").masks.shape == (2, 24, 32)
+    (tmp_path / "afile").write_text("x")
+    result = run(scene, "--out", tmp_path / "afile")
+    assert result.exit_code == 2 and "is a file" in result.output

@@ -176,3 +176,41 @@ def test_malformed_scenes(tmp_path):
     write_ply(tmp_path / "g.ply", _gaussians())
     with pytest.raises(SceneError, match="PLY file, not a scene"):
         load_scene(tmp_path / "g.ply")
+
+
+def _broken(c2w: np.ndarray) -> list:
+    """A look-at pose whose 3x3 rotation block is replaced (translation kept)."""
+    m = np.array(_c2w_gl(EYES[1]))
+    m[:3, :3] = c2w
+    return m.tolist()
+
+
+@pytest.mark.parametrize("matrix, message", [
+    (np.zeros((4, 4)).tolist(), r"det = 0"),
+    (_broken([[1.0, 0, 0], [0, 1.0, 0], [1.0, 0, 0]]), r"det = 0"),  # rank 2: z axis equals x axis
+    (_broken(np.eye(3) * 2.0), r"\|R\^T R - I\| = 3"),  # scaled
+    (_broken(np.diag([1.0, 1.0, -1.0])), r"det = -1"),  # mirrored
+    (np.vstack([np.array(_c2w_gl(EYES[1]))[:3], np.zeros(4)]).tolist(), "last row .* must be 0 0 0 1"),
+])
+def test_poses_that_are_not_rigid_are_refused_naming_the_frame(tmp_path, matrix, message):
+    data = _ngp_scene(tmp_path)
+    data["frames"][1]["transform_matrix"] = matrix
+    (tmp_path / "transforms.json").write_text(json.dumps(data))
+    with pytest.raises(SceneError, match=rf"transforms.json frame 1: .*{message}") as err:
+        load_scene(tmp_path)
+    assert str(err.value).endswith("re-export the poses or remove this frame")
+    data["frames"][1]["transform_matrix"] = (np.array(_c2w_gl(EYES[1])) + 1e-5).tolist()  # rounding is tolerated
+    (tmp_path / "transforms.json").write_text(json.dumps(data))
+    assert len(load_scene(tmp_path)) == 3
+
+
+@pytest.mark.parametrize("key, value", [("camera_angle_x", 0), ("camera_angle_x", 10), ("camera_angle_x", -0.5),
+                                        ("camera_angle_y", math.pi)])
+def test_camera_angle_outside_zero_to_pi_is_refused(tmp_path, key, value):
+    data = _ngp_scene(tmp_path)
+    del data["fl_x"], data["fl_y"]
+    data["camera_angle_x"] = 0.69
+    data["frames"][2][key] = value
+    (tmp_path / "transforms.json").write_text(json.dumps(data))
+    with pytest.raises(SceneError, match=rf"transforms.json frame 2: {key} must be .* radians, between 0 and pi"):
+        load_scene(tmp_path)

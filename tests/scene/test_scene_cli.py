@@ -121,3 +121,19 @@ def test_inspect_scene_and_ply(tmp_path):
     assert r.exit_code == 0 and json.loads(r.stdout)["gaussians"]["count"] == 2
     r = runner.invoke(app, ["inspect", str(tmp_path / "nowhere")])
     assert r.exit_code == 2 and "scene not found" in r.output
+
+
+@pytest.mark.parametrize("key, value, message", [
+    ("transform_matrix", np.zeros((4, 4)).tolist(), "is not a rotation"),
+    ("camera_angle_x", 0, "camera_angle_x must be"),
+])
+def test_inspect_refuses_a_broken_camera_with_one_error_line(tmp_path, key, value, message):
+    _scene(tmp_path / "s")
+    path = tmp_path / "s" / "transforms.json"
+    data = json.loads(path.read_text())
+    data["frames"][1][key] = value
+    path.write_text(json.dumps(data))
+    r = runner.invoke(app, ["inspect", str(tmp_path / "s")])
+    assert r.exit_code == 2, r.output
+    lines = r.output.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("Error: ") and "frame 1" in lines[0] and message in lines[0], r.output
