@@ -85,17 +85,21 @@ def _is_id(text: str) -> bool:
     return text.isascii() and text.isdigit()
 
 
-def _storage_error(path: Path, exc: sqlite3.OperationalError) -> StoreError | None:
-    """The user-facing error for SQLite failing on the file itself (read-only, locked, disk full), or None."""
-    text = str(exc)
-    if "readonly" in text:
-        return StoreError(f"cannot write to {path}: it or its folder is read-only ({text}); make both writable, "
-                          "or copy the database into a writable folder")
-    if "locked" in text or "busy" in text:
-        return StoreError(f"{path} is locked by another writer ({text}): try again when it has finished")
-    if "disk" in text or "full" in text:
-        return StoreError(f"cannot write to {path} ({text}): free some space and try again")
-    return None
+@contextmanager
+def _storage_errors(path: Path) -> Iterator[None]:
+    """SQLite failing on the file itself (read-only, locked, disk full) as a user-facing `StoreError`."""
+    try:
+        yield
+    except sqlite3.OperationalError as exc:
+        text = str(exc)
+        if "readonly" in text:
+            raise StoreError(f"cannot write to {path}: it or its folder is read-only ({text}); make both "
+                             "writable, or copy the database into a writable folder") from None
+        if "locked" in text or "busy" in text:
+            raise StoreError(f"{path} is locked by another writer ({text}): try again when it has finished") from None
+        if "disk" in text or "full" in text:
+            raise StoreError(f"cannot write to {path} ({text}): free some space and try again") from None
+        raise
 _ARRAY_TABLES = ("nodes", "members", "best_views", "edges", "embeddings")
 
 
@@ -289,7 +293,7 @@ class Store:
     def _write(self) -> Iterator[None]:
         """One write transaction, taking the write lock at once (other writers wait, readers do not).
         A read-only, locked or full file raises `StoreError`, with nothing written."""
-        try:
+        with _storage_errors(self.path):
             self.conn.execute("BEGIN IMMEDIATE")
             try:
                 yield
@@ -298,11 +302,6 @@ class Store:
                     self.conn.execute("ROLLBACK")
                 raise
             self.conn.execute("COMMIT")
-        except sqlite3.OperationalError as exc:
-            error = _storage_error(self.path, exc)
-            if error is None:
-                raise
-            raise error from None
 
     @contextmanager
     def _read(self) -> Iterator[None]:
@@ -702,15 +701,10 @@ class Store:
             return sum(q.stat().st_size for q in (self.path, Path(f"{self.path}-wal")) if q.exists())
 
         before = size()
-        try:
+        with _storage_errors(self.path):
             self.conn.execute("PRAGMA wal_checkpoint(TRUNCATE)")
             self.conn.execute("VACUUM")
             self.conn.execute("PRAGMA wal_checkpoint(TRUNCATE)")
-        except sqlite3.OperationalError as exc:
-            error = _storage_error(self.path, exc)
-            if error is None:
-                raise
-            raise error from None
         return {"before": before, "after": size()}
 
     def integrity_check(self) -> list[str]:
