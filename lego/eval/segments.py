@@ -261,6 +261,8 @@ def evaluate_segments(scene_dir: str | Path, *, feature_config=None, tree_config
     from lego.viz import save_segment_renders
 
     base = feature_config or FeatureConfig()
+    if run_dir is not None and Path(run_dir).exists() and not Path(run_dir).is_dir():
+        raise ConfigError(f"run directory {run_dir} is a file; give a folder (created if absent)")
     inputs = load_segment_inputs(scene_dir, quiet=quiet, levels=levels)
     rows = ABLATIONS if ablations else {"full": {}}
     report = {"scene": str(scene_dir), "n_gaussians": len(inputs.record.gaussians), "views": len(inputs.contributions),

@@ -26,7 +26,7 @@ from lego.render.torch_rasterizer import DEFAULT_CHUNK_ELEMENTS, bin_tiles, comp
 from lego.scene.cameras import Cameras
 from lego.scene.gaussians import Gaussians
 
-__all__ = ["RenderOutput", "rasterize", "render_contributions", "resolve_backend", "BACKENDS"]
+__all__ = ["RenderOutput", "rasterize", "render_contributions", "resolve_backend", "check_backend", "BACKENDS"]
 
 BACKENDS = ("auto", "torch", "gsplat")
 
@@ -59,10 +59,15 @@ def _gsplat_importable() -> bool:
     return gsplat_available()
 
 
-def resolve_backend(backend: str, device: torch.device) -> str:
-    """The backend that ``backend`` ("auto" | "torch" | "gsplat") means for tensors on `device`."""
+def check_backend(backend: str) -> None:
+    """`ConfigError` unless `backend` is one of `BACKENDS`."""
     if backend not in BACKENDS:
         raise ConfigError(f"unknown rasterizer backend {backend!r}; choose one of {', '.join(BACKENDS)}")
+
+
+def resolve_backend(backend: str, device: torch.device) -> str:
+    """The backend that ``backend`` ("auto" | "torch" | "gsplat") means for tensors on `device`."""
+    check_backend(backend)
     if backend == "torch":
         return "torch"
     on_cuda = device.type == "cuda" and torch.cuda.is_available()

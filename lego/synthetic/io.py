@@ -183,8 +183,11 @@ def synthesize(out: str | Path, preset: str = "tabletop", seed: int = 0, *, reso
     from lego.synthetic.sensors import SamModel, SamNoise, granularity_shift, simulate_sam
     from lego.synthetic.world import generate
 
+    from lego.render.rasterize import check_backend
+
     out = Path(out)
     _check_out(out, overwrite)
+    check_backend(backend)  # before the world is built
     console = Console(stderr=True, quiet=quiet, markup=False, highlight=False)
     t0 = time.perf_counter()
     world = generate(preset, seed, resolution=resolution)

@@ -126,3 +126,7 @@ def test_cli_rejects_a_bad_scene(tmp_path):
                                       "--out", str(tmp_path / "run")])
     assert result.exit_code == 2 and "min_inherit_pixels must be >= 0" in result.output
     assert not (tmp_path / "run").exists()
+    (tmp_path / "afile").write_text("mine")
+    result = CliRunner().invoke(app, ["eval", "segments", str(tmp_path / "scene"), "--out", str(tmp_path / "afile")])
+    assert result.exit_code == 2 and "is a file; give a folder" in result.output
+    assert (tmp_path / "afile").read_text() == "mine"

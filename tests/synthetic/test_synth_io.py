@@ -90,6 +90,9 @@ def test_synth_refuses_a_non_empty_directory_and_writes_nothing(tmp_path):
     bad = CliRunner().invoke(app, ["synth", "--preset", "castle", "--out", str(tmp_path / "other")])
     assert bad.exit_code == 2 and "unknown synthetic preset" in bad.output
     assert not (tmp_path / "other").exists()
+    bad = CliRunner().invoke(app, ["synth", "--preset", "tiny", "--backend", "vulkan", "--out", str(tmp_path / "other")])
+    assert bad.exit_code == 2 and "unknown rasterizer backend 'vulkan'" in bad.output and "[synth]" not in bad.output
+    assert not (tmp_path / "other").exists()
 
 
 def test_maskset_files_match_the_contract(tiny_scene):
