@@ -74,8 +74,10 @@ def test_render_refuses_scene_without_gaussians_and_bad_input(tmp_path):
     write_ply(tmp_path / "g.ply", _field())
     r = runner.invoke(app, ["render", str(tmp_path / "s"), "--gaussians", str(tmp_path / "g.ply"), "--out", str(out)])
     assert r.exit_code == 0 and out.exists()
+    (tmp_path / "dir.png").mkdir()
     for args, message in [(["--view", "5"], "out of range"), (["--out", str(tmp_path / "x.jpg")], "PNG"),
-                          (["--background", "purple"], "--background")]:
+                          (["--background", "purple"], "--background"), (["--downscale", "0"], "--downscale"),
+                          (["--out", str(tmp_path / "dir.png")], "is a folder")]:
         r = runner.invoke(app, ["render", str(tmp_path / "s"), "--gaussians", str(tmp_path / "g.ply"),
                                 "--out", str(tmp_path / "y.png"), *args])
         assert r.exit_code == 2 and message in r.output, r.output
@@ -93,6 +95,8 @@ def test_render_a_bare_ply_with_the_framing_camera(tmp_path):
     assert red.sum() > 20 and blue.sum() > 20  # both balls are in the picture
     r = runner.invoke(app, ["render", str(tmp_path / "g.ply"), "--view", "2", "--out", str(out)])
     assert r.exit_code == 2 and "without cameras" in r.output
+    r = runner.invoke(app, ["render", str(tmp_path / "g.ply"), "--out", str(tmp_path / "big.png"), "--size", "9000x10"])
+    assert r.exit_code == 2 and "at most 8192 pixels a side" in r.output and not (tmp_path / "big.png").exists()
 
 
 def test_render_train_1000(tmp_path):

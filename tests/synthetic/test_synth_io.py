@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 
 import numpy as np
 import pytest
@@ -28,6 +29,9 @@ def test_synth_output_loads_through_the_scene_loader(tiny_scene):
     assert record.gaussians is not None and len(record.gaussians) == summary["n_gaussians"] == len(world.gaussians)
     assert torch.allclose(record.gaussians.means, world.gaussians.means)
     assert record.masks_dir == out / "masks" and record.depth_paths is not None
+    umask = os.umask(0)
+    os.umask(umask)
+    assert out.stat().st_mode & 0o777 == 0o777 & ~umask  # mkdir's permissions, not mkdtemp's 0700
     assert record.background == pytest.approx(world.preset.background)
     depth = np.load(record.depth_paths[0], allow_pickle=False)
     assert depth.shape == (48, 48) and depth.max() > 0
