@@ -10,8 +10,10 @@ pipeable; ``--json`` output goes to stdout. Import heavy modules (torch) inside 
 from __future__ import annotations
 
 import json
+import os
 import sys
 import warnings
+from pathlib import Path
 from typing import Annotated, Any, Callable
 
 import typer
@@ -75,12 +77,17 @@ def new_app(help: str) -> typer.Typer:
 
 def default_command(app: typer.Typer, command: str, accepts: Callable[[str], bool]) -> None:
     """Let ``APP ARG ...`` mean ``APP COMMAND ARG ...`` when ARG is no command name and `accepts` it
-    (e.g. an existing file); anything else still gets click's "No such command"."""
+    (e.g. an existing file) or reads as a path (a folder in it or a suffix: COMMAND then says what is
+    wrong with it); anything else, such as a mistyped command, still gets click's "No such command"."""
     base = app.info.cls or ErrorHandlingGroup
+
+    def path_like(arg: str) -> bool:
+        return "/" in arg or os.sep in arg or bool(Path(arg).suffix)
 
     class DefaultCommandGroup(base):
         def resolve_command(self, ctx, args):
-            if args and args[0] not in self.commands and command in self.commands and accepts(args[0]):
+            if (args and args[0] not in self.commands and command in self.commands
+                    and (accepts(args[0]) or path_like(args[0]))):
                 return command, self.commands[command], list(args)
             return super().resolve_command(ctx, args)
 

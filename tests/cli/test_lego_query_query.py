@@ -66,6 +66,8 @@ def test_the_shorthand_is_the_query_command(db):
     assert json.loads(out)["results"][0]["node"] == 11
     code, _, err = run("no-such-command-or-file", "text")
     assert code == 2 and "No such command" in err
+    code, _, err = run(db.parent / "missing.db", "text")  # reads as a path: the query says what is wrong
+    assert code == 2 and "no database at" in err
 
 
 def test_the_human_table_goes_to_stderr(db):
