@@ -133,8 +133,10 @@ def parse_transforms(path: Path) -> ParsedScene:
         ))
     extra = {k: data[k] for k in ("aabb_scale", "lego_synth", "camera_model") if k in data}
     ply = data.get("ply_file_path")
+    if ply is not None and not isinstance(ply, str):
+        raise SceneError(f"{path}: ply_file_path must be a path string, got {ply!r}")
     return ParsedScene(
-        format=fmt, source=path, frames=frames, ply_hint=root / ply if isinstance(ply, str) and ply else None,
+        format=fmt, source=path, frames=frames, ply_hint=root / ply if ply else None,
         default_background=_default_background(fmt, data), extra=extra,
     )
 

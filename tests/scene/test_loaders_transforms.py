@@ -168,6 +168,8 @@ def test_malformed_scenes(tmp_path):
         (json.dumps({"fl_x": "big", "frames": [{"file_path": "a.png", "transform_matrix": np.eye(4).tolist()}]}),
          "fl_x must be a finite number"),
         (json.dumps({"camera_model": "OPENCV_FISHEYE", "fl_x": 1.0, "frames": [{"file_path": "a"}]}), "not supported"),
+        (json.dumps({"fl_x": 1.0, "ply_file_path": 123, "frames": [{"file_path": "a.png", "transform_matrix":
+                                                                   np.eye(4).tolist()}]}), "ply_file_path must be"),
     ]
     for text, message in cases:
         (tmp_path / "transforms.json").write_text(text)
