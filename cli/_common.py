@@ -22,7 +22,8 @@ from typer.core import TyperGroup
 from lego.errors import LegoError
 from lego_graph.errors import LegoGraphError
 
-__all__ = ["ErrorHandlingGroup", "new_app", "default_command", "fail", "print_json", "err_console", "JsonOpt", "QuietOpt"]
+__all__ = ["ErrorHandlingGroup", "new_app", "default_command", "fail", "print_json", "check_png_path", "err_console",
+           "JsonOpt", "QuietOpt"]
 
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print machine-readable JSON on stdout.")]
 QuietOpt = Annotated[bool, typer.Option("--quiet", "-q", help="No progress output.")]
@@ -92,6 +93,16 @@ def default_command(app: typer.Typer, command: str, accepts: Callable[[str], boo
             return super().resolve_command(ctx, args)
 
     app.info.cls = DefaultCommandGroup
+
+
+def check_png_path(path: Path, option: str) -> None:
+    """`ConfigError` unless `path` can be the PNG an option names: it ends in .png and is no folder."""
+    from lego.errors import ConfigError
+
+    if path.suffix.lower() != ".png":
+        raise ConfigError(f"{option} {path}: the output is a PNG, give a path ending in .png")
+    if path.is_dir():
+        raise ConfigError(f"{option} {path} is a folder; give the path of the PNG to write")
 
 
 def print_json(obj: Any) -> None:

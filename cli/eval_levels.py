@@ -9,7 +9,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from lego_cli._common import JsonOpt, QuietOpt, err_console, print_json
+from lego_cli._common import JsonOpt, QuietOpt, check_png_path, err_console, print_json
 
 __all__ = ["register", "parse_overrides"]
 
@@ -66,10 +66,8 @@ def register(app: typer.Typer) -> None:
 
         if not 0.0 < min_iou <= 1.0:
             raise ConfigError(f"--min-iou must be in (0, 1], got {min_iou}")
-        if histogram is not None and histogram.suffix.lower() != ".png":
-            raise ConfigError(f"--histogram {histogram}: the histogram is a PNG, give a path ending in .png")
-        if histogram is not None and histogram.is_dir():
-            raise ConfigError(f"--histogram {histogram} is a folder; give the path of the PNG to write")
+        if histogram is not None:
+            check_png_path(histogram, "--histogram")
         params = parse_overrides(set_ or [])
         masks, contribs, cameras, means, truth = load_level_inputs(scene_dir, contributions, quiet=quiet)
         report = evaluate_levels(masks, contribs, cameras, means, truth, params, min_iou, quiet=quiet)

@@ -7,7 +7,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from lego_cli._common import JsonOpt, QuietOpt, err_console, print_json
+from lego_cli._common import JsonOpt, QuietOpt, check_png_path, err_console, print_json
 
 __all__ = ["register", "parse_color"]
 
@@ -93,10 +93,7 @@ def register(app: typer.Typer) -> None:
         from lego.errors import ConfigError
         from lego.render.preview import render_preview
 
-        if out.suffix.lower() != ".png":
-            raise ConfigError(f"--out {out}: the output is a PNG, give a path ending in .png")
-        if out.is_dir():
-            raise ConfigError(f"--out {out} is a folder; give the path of the PNG to write")
+        check_png_path(out, "--out")
         if downscale < 1:
             raise ConfigError(f"--downscale must be an integer >= 1, got {downscale}")
         preview = render_preview(scene, view=view, gaussians=gaussians, downscale=downscale, depth=depth,
