@@ -21,6 +21,7 @@ The Gaussian field comes with the scene (``gaussians.ply`` or the INRIA layout) 
 from __future__ import annotations
 
 import json
+import warnings
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -161,7 +162,9 @@ def build_scene(
         _check_db(Path(db))
     record = load_scene(scene_dir, downscale=options.downscale)
     gaussians, ply_path = _gaussians(record, options)
+    render = f"{scene_dir} --gaussians {options.gaussians}" if options.gaussians else str(scene_dir)
     encoder = resolve_encoder(options.encoder, scene_dir=scene_dir)
+    _warn_if_unqueryable(encoder.model_id)
     run = RunDir(run_dir if run_dir is not None else scene_dir / "lego-run")
     stems = _stems(record)
     cams = record.cameras
@@ -232,7 +235,8 @@ def build_scene(
                        {"masks": s_masks.digest, "contributions": s_contrib.digest}, levels_stage)
     n_levels = json.loads((run.stage_dir("levels") / "levels.json").read_text())["n_levels"]
     if n_levels == 0:
-        raise SceneError(f"no mask of {scene_dir} survived level assignment: check the masks ({options.masks})")
+        raise SceneError(f"no mask of {scene_dir} survived level assignment: "
+                         + _field_hint(contributions(), render, f"check the masks ({options.masks})"))
 
     # 4. features ----------------------------------------------------------------------------------
     def features_stage(folder: Path) -> list[str]:
@@ -273,7 +277,8 @@ def build_scene(
     if len(tree()) < 2:
         raise SceneError(
             f"the segmentation of {scene_dir} found no segments below the whole scene (features trained for "
-            f"{options.features.iterations} iterations): train longer (--iterations) or check the masks"
+            f"{options.features.iterations} iterations): "
+            + _field_hint(contributions(), render, "train longer (--iterations) or check the masks")
         )
 
     # 6. grounding ---------------------------------------------------------------------------------
@@ -327,6 +332,37 @@ def load_run(run_dir: str | Path):
     if not path.exists():
         raise SceneError(f"{run_dir} holds no finished build (missing {path}); run `lego build` first")
     return read_json(path).graph
+
+
+_MIN_COVERAGE = 0.05  # a field covering less of the views (alpha >= 0.5) is likely another scene's
+
+
+def _field_hint(contributions, render: str, otherwise: str) -> str:
+    """What to do when a stage finds nothing: check the Gaussian field when it covers under
+    `_MIN_COVERAGE` of the views' pixels (a field of another scene, or in other units), else `otherwise`.
+    `render`: the `lego render` arguments that show the field against the photos."""
+    covered = float(np.mean([(c.alpha >= 0.5).float().mean().item() for c in contributions]))
+    if covered >= _MIN_COVERAGE:
+        return otherwise
+    return (f"the Gaussian field covers only {100 * covered:.1f} % of the views' pixels; check that it belongs to "
+            f"these cameras (`lego render {render} --compare`)")
+
+
+def _warn_if_unqueryable(model_id: str) -> None:
+    """lego-query loads a query's text encoder from the model id the graph records (a CLIP model by
+    its name, under $LEGO_MODELS): warn at build time when that id does not resolve here."""
+    from lego_graph.clip_onnx import resolve_model_dir
+    from lego_graph.encoders import split_model_id
+    from lego_graph.errors import EncoderUnavailable
+
+    name, arg = split_model_id(model_id)
+    if name != "clip-onnx":
+        return
+    try:
+        resolve_model_dir(arg)
+    except EncoderUnavailable as exc:
+        warnings.warn(f"the graph records its embeddings as {model_id!r}, which lego-query will not find: {exc}",
+                      stacklevel=2)
 
 
 def _check_db(db: Path) -> None:

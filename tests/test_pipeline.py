@@ -5,10 +5,12 @@ levels, features, HDBSCAN, MiniLM, SQLite, FAISS); only the scene and the iterat
 from __future__ import annotations
 
 import json
+import warnings
 
 import pytest
 from typer.testing import CliRunner
 
+from fixtures.tiny_clip import tiny_clip_dir  # noqa: F401 (fixture)
 from lego_cli.lego import app as lego_app
 from lego_cli.lego_query import app as query_app
 
@@ -116,3 +118,31 @@ def test_build_checks_its_options_and_database_before_the_first_stage(built, tmp
     r = CliRunner().invoke(lego_app, ["build", str(scene), "--run-dir", str(tmp_path / "run"), *args])
     assert r.exit_code == 2 and message.format(tmp=tmp_path) in r.output, r.output
     assert not any(tmp_path.iterdir())  # no run directory, no database
+
+
+def test_a_clip_model_lego_query_cannot_find_by_name_is_warned_about(tiny_clip_dir, monkeypatch, tmp_path):
+    from lego.pipeline import _warn_if_unqueryable
+
+    monkeypatch.setenv("LEGO_MODELS", str(tmp_path))  # the model folder is elsewhere
+    monkeypatch.setenv("HOME", str(tmp_path))
+    with pytest.warns(UserWarning, match="'clip-onnx:tiny-clip', which lego-query will not find.*LEGO_MODELS"):
+        _warn_if_unqueryable("clip-onnx:tiny-clip")
+    monkeypatch.setenv("LEGO_MODELS", str(tiny_clip_dir.parent))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        _warn_if_unqueryable("clip-onnx:tiny-clip")
+        _warn_if_unqueryable("synthetic-minilm")
+
+
+def test_a_field_that_misses_the_cameras_is_named_as_the_cause(built, tmp_path):
+    import dataclasses
+
+    from lego.scene.ply import read_ply, write_ply
+
+    scene = built[0]
+    field = read_ply(scene / "gaussians.ply")
+    write_ply(tmp_path / "far.ply", dataclasses.replace(field, means=field.means + 100.0))  # another scene's place
+    r = CliRunner().invoke(lego_app, ["build", str(scene), "--gaussians", str(tmp_path / "far.ply"), "--masks",
+                                      "synthetic", "--run-dir", str(tmp_path / "run"), "--iterations", ITERATIONS])
+    assert r.exit_code == 2 and "the Gaussian field covers only 0.0 % of the views' pixels" in r.output, r.output
+    assert f"lego render {scene} --gaussians {tmp_path / 'far.ply'} --compare" in r.output
