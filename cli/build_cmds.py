@@ -45,6 +45,8 @@ def build(
     if json_out:
         print_json(result.to_json())
         return
+    stages = ", ".join(f"{r.stage} {'reused' if r.skipped else f'{r.seconds:.1f} s'}" for r in result.stages)
+    typer.echo(f"stages: {stages}", err=True)
     stats = result.graph.stats()
     typer.echo(f"graph: {stats['n_nodes']} nodes at levels {stats['levels']}, edges {stats['n_edges']}", err=True)
     if result.version is not None:

@@ -49,6 +49,9 @@ def test_a_rerun_skips_every_stage_and_reuses_the_version(built):
     assert r.exit_code == 0, r.output
     out = json.loads(r.stdout)
     assert all(s["skipped"] for s in out["stages"]) and out["reused_version"] and out["version"]["id"] == 1
+    r = CliRunner().invoke(lego_app, ["build", str(scene), "--db", str(db), "--run-dir", str(run), "--masks",
+                                      "synthetic", "--encoder", "synthetic", "--iterations", ITERATIONS, "-q"])
+    assert r.exit_code == 0 and "stages: contributions reused, masks reused" in r.stderr, r.output
 
 
 def test_lego_query_answers_flat_and_compound_queries(built):
