@@ -142,6 +142,7 @@ def render_preview(
     picture = colorize_depth(out.depth.cpu().numpy(), alpha) if depth else out.image.cpu().numpy()
     if photo is not None:
         picture = np.concatenate([photo, picture], axis=1)
-    info.update(width=width, height=height, gaussians=len(g), mode="depth" if depth else "rgb",
+    h, w = picture.shape[:2]  # the picture's size: with `compare`, photo and render side by side
+    info.update(width=w, height=h, gaussians=len(g), mode="depth" if depth else "rgb",
                 coverage=round(float((alpha > 0.5).mean()), 4))
     return Preview(to_uint8(picture), info)

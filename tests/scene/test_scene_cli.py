@@ -60,9 +60,10 @@ def test_render_a_scene_view_rgb_depth_and_compare(tmp_path):
     info = json.loads(r.stdout)
     assert info["view"] == 1 and info["name"] == "v1" and info["gaussians"] == 2 and info["mode"] == "rgb"
     assert np.asarray(Image.open(out))[16, 19, 2] > 150  # from the +y side the blue ball is on the left
-    r = runner.invoke(app, ["render", str(tmp_path / "s"), "--depth", "--compare", "--out", str(out), "-q"])
+    r = runner.invoke(app, ["render", str(tmp_path / "s"), "--depth", "--compare", "--out", str(out), "--json"])
     assert r.exit_code == 0, r.output
     assert np.asarray(Image.open(out)).shape == (32, 96, 3)
+    assert (json.loads(r.stdout)["width"], json.loads(r.stdout)["height"]) == (96, 32)  # the PNG's size
 
 
 def test_render_refuses_scene_without_gaussians_and_bad_input(tmp_path):
