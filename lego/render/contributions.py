@@ -52,7 +52,9 @@ class Contributions:
         return torch.unique(ids[ids >= 0].long())
 
     def save(self, path: str | Path) -> None:
-        np.savez(
+        """Write a compressed ``.npz`` (unused top-K slots and empty pixels compress: 2.2 MB -> 0.23 MB
+        for a 128 px view of the default scene, for ~30 ms a view)."""
+        np.savez_compressed(
             path, format=np.array(_FORMAT), ids=self.ids.numpy().astype(np.int32),
             weights=self.weights.numpy().astype(np.float32), depth=self.depth.numpy().astype(np.float32),
             alpha=self.alpha.numpy().astype(np.float32),
