@@ -1,9 +1,10 @@
 """What both command-line tools share: the error edge, output helpers, shared options.
 
 The CLIs only parse arguments, call the Python API and format results (the sqlite-utils model).
-Every user-facing failure is a `LegoError` or `LegoGraphError`; `ErrorHandlingGroup` turns it into
-``Error: ...`` on stderr and exit code 2, once, here, and every warning into a ``Warning: ...`` line. Diagnostics go to stderr so stdout stays
-pipeable; ``--json`` output goes to stdout. Import heavy modules (torch) inside command bodies so
+Every user-facing failure is a `LegoError` or `LegoGraphError` (or an `OSError` on a path);
+`ErrorHandlingGroup` turns it into ``Error: ...`` on stderr and exit code 2, once, here, and every
+warning into a ``Warning: ...`` line. Diagnostics go to stderr so stdout stays pipeable; ``--json``
+output goes to stdout. Import heavy modules (torch) inside command bodies so
 ``--help`` stays fast and ``lego-query`` never needs torch.
 """
 

@@ -68,10 +68,10 @@ def _pose(frame: dict, where: str) -> np.ndarray:
     if c2w.shape not in ((4, 4), (3, 4)) or not np.isfinite(c2w).all():
         raise SceneError(f"{where}: transform_matrix must be a finite 4x4 (or 3x4) matrix, got {m!r}")
     R = c2w[:3, :3]
-    off = np.abs(R.T @ R - np.eye(3)).max()
-    if off > _ROTATION_TOL or np.linalg.det(R) < 0:
+    off, det = np.abs(R.T @ R - np.eye(3)).max(), np.linalg.det(R)
+    if off > _ROTATION_TOL or det < 0:
         raise SceneError(f"{where}: the 3x3 rotation block of transform_matrix is not a rotation (max |R^T R - I| = "
-                         f"{off:.3g}, det = {np.linalg.det(R):.3g}; a rotation has 0 and +1, within {_ROTATION_TOL}): "
+                         f"{off:.3g}, det = {det:.3g}; a rotation has 0 and +1, within {_ROTATION_TOL}): "
                          "the pose is zero, singular, scaled or mirrored; re-export the poses or remove this frame")
     if c2w.shape == (4, 4) and np.abs(c2w[3] - [0.0, 0.0, 0.0, 1.0]).max() > _ROTATION_TOL:
         raise SceneError(f"{where}: the last row of transform_matrix must be 0 0 0 1, got {c2w[3].tolist()}; "
