@@ -353,7 +353,8 @@ def view_support(contrib: Contributions, n_gaussians: int, min_weight: float) ->
 
 
 def covisibility(hits: sp.csr_matrix, support: sp.csr_matrix, threshold: float,
-                 framed: tuple[sp.csr_matrix, np.ndarray, np.ndarray] | None = None) -> tuple[sp.csr_matrix, sp.csr_matrix]:
+                 framed: tuple[sp.csr_matrix, np.ndarray, np.ndarray] | None = None, keep: float = 0.0,
+                 block_rows: int = 2048) -> tuple[sp.csr_matrix, sp.csr_matrix]:
     """Containments and co-visible neighbours of pooled masks, by one sparse product (module doc, step 2).
 
     hits ``[T, N]``, support ``[T, N]`` (pooled over views). Returns ``contain [T, T]`` float64,
@@ -362,20 +363,35 @@ def covisibility(hits: sp.csr_matrix, support: sp.csr_matrix, threshold: float,
 
     framed = ``(seen [V, N] bool, view [T] int64, target [T] bool)``: for a target m_j, c(i -> j)
     counts only m_i's hits on Gaussians that m_j's view sees (``seen[view[j]]``).
+
+    keep: containments under it are left out of ``contain`` (0: every non-zero one). The product is
+    formed ``block_rows`` rows at a time and each block is pruned before the next, so the memory is
+    that of the kept containments, not of every overlapping pair, which grows with the square of the
+    masks per region. Pruning is exact for every use whose threshold is ``>= keep``
+    (`assign_levels` keeps the smallest of the neighbour, mutual and container thresholds).
     """
+    if not threshold >= keep >= 0:
+        raise ConfigError(f"covisibility needs threshold >= keep >= 0, got threshold={threshold}, keep={keep}")
+    T = hits.shape[0]
     rows = np.asarray(hits.sum(1)).reshape(-1)
     inv = np.divide(1.0, rows, out=np.zeros_like(rows), where=rows > 0)
-    contain = (sp.diags(inv) @ hits @ support.astype(np.float64).T).tocsr()  # [T, T] c(i -> j)
+    scaled = (sp.diags(inv) @ hits).tocsr()
+    support_t = support.astype(np.float64).T.tocsr()  # [N, T]
+    in_view = None
     if framed is not None:
         seen, view, target = framed
         in_view = np.asarray((hits @ seen.astype(np.float64).T).todense())  # [T, V] m_i's hits that view v sees
-        coo = contain.tocoo()
-        sel = target[coo.col]
-        denom = in_view[coo.row[sel], view[coo.col[sel]]]
-        coo.data[sel] = np.minimum(coo.data[sel] * rows[coo.row[sel]] / np.maximum(denom, 1e-12), 1.0)
-        contain = coo.tocsr()
-    contain.setdiag(0.0)
-    contain.eliminate_zeros()
+    blocks = [sp.csr_matrix((0, T))]
+    for start in range(0, T, block_rows):
+        block = (scaled[start:start + block_rows] @ support_t).tocoo()  # c(i -> j) of rows start..
+        r, c, x = block.row.astype(np.int64) + start, block.col.astype(np.int64), block.data
+        if framed is not None:
+            sel = target[c]
+            denom = in_view[r[sel], view[c[sel]]]
+            x[sel] = np.minimum(x[sel] * rows[r[sel]] / np.maximum(denom, 1e-12), 1.0)
+        ok = (r != c) & ((x >= keep) if keep > 0 else (x != 0))
+        blocks.append(sp.csr_matrix((x[ok], (r[ok] - start, c[ok])), shape=block.shape))
+    contain = sp.vstack(blocks, format="csr")
     overlap = contain.maximum(contain.T).tocsr()
     nb = overlap >= threshold if threshold > 0 else overlap > 0
     return contain, sp.csr_matrix(nb, dtype=bool)
@@ -544,16 +560,28 @@ def nest_levels(levels: np.ndarray, pairs: tuple[np.ndarray, np.ndarray], max_le
     return out
 
 
-def apart_from_containers(mutual: sp.csr_matrix, pairs: tuple[np.ndarray, np.ndarray]) -> sp.csr_matrix:
+def apart_from_containers(mutual: sp.csr_matrix, pairs: tuple[np.ndarray, np.ndarray],
+                          block_rows: int = 2048) -> sp.csr_matrix:
     """``[T, T]`` bool: the mutual groups less every pair that links a mask to one of its containers
     or to a member of a container's mutual group (both ways), so the consensus vote can neither pull
-    a nested part back to its whole's level nor the whole down to the part's."""
+    a nested part back to its whole's level nor the whole down to the part's.
+
+    The links are boolean products (a count of paths would wrap in a small integer type once a mask
+    has over 127 containers) formed ``block_rows`` rows at a time and kept only where the pair is
+    mutual, so the memory is that of the mutual groups.
+    """
     i, j = pairs
     T = mutual.shape[0]
-    held = sp.csr_matrix((np.ones(i.size, np.int8), (i, j)), shape=(T, T))
-    linked = held @ (mutual.astype(np.int8) + sp.identity(T, dtype=np.int8, format="csr"))
-    votes = mutual.astype(np.int8)
-    return sp.csr_matrix((votes - votes.multiply((linked + linked.T) > 0)) > 0)
+    mutual = sp.csr_matrix(mutual, dtype=bool)
+    held = sp.csr_matrix((np.ones(i.size, bool), (i, j)), shape=(T, T))
+    reach = sp.csr_matrix(mutual + sp.identity(T, dtype=bool, format="csr"), dtype=bool)  # m_j and its group
+    cut = [sp.csr_matrix((0, T), dtype=bool)]
+    for start in range(0, T, block_rows):
+        cut.append(sp.csr_matrix((held[start:start + block_rows] @ reach).multiply(mutual[start:start + block_rows]),
+                                 dtype=bool))
+    cut = sp.vstack(cut, format="csr")
+    keep = mutual.astype(np.int8) - sp.csr_matrix(cut.maximum(cut.T), dtype=np.int8)  # mutual is symmetric
+    return sp.csr_matrix(keep > 0)
 
 
 # -- the stage ---------------------------------------------------------------------------------------
@@ -623,7 +651,10 @@ def assign_levels(masks: list[MaskSet], contributions: list[Contributions], came
         if params.framed_overlap != "none" and T:
             target = cut if params.framed_overlap == "cut" else np.ones(T, bool)
             framed = (sp.vstack(seen, format="csr"), pool_view, target)
-        contain, nbrs = covisibility(H, S, params.overlap_threshold, framed)
+        used_thresholds = [params.overlap_threshold, params.mutual_threshold]
+        if params.nest_containers:
+            used_thresholds.append(params.nest_containment)
+        contain, nbrs = covisibility(H, S, params.overlap_threshold, framed, keep=min(used_thresholds))
         mutual = mutual_groups(contain, params.mutual_threshold)
         scales = np.concatenate([lf.scales for lf in lifts]) if T else np.zeros(0)
         # ln s; a zero scale (all lifted points identical) joins the smallest finite one

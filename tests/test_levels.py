@@ -153,6 +153,12 @@ def test_sparse_neighbours_equal_brute_force(near_far):
     assert (nbrs.toarray() == (np.maximum(ref, ref.T) >= 0.5)).all()
     mutual = mutual_groups(contain, 0.5).toarray()
     assert (mutual == ((ref >= 0.5) & (ref.T >= 0.5))).all()
+    # formed a few rows at a time and pruned under `keep`: the kept entries and the neighbours are the same
+    pruned, nbrs_pruned = covisibility(sp.vstack(hits).tocsr(), sp.vstack(sup).tocsr(), 0.5, keep=0.3, block_rows=3)
+    np.testing.assert_allclose(pruned.toarray(), np.where(ref >= 0.3, ref, 0.0), atol=1e-12)
+    assert (nbrs_pruned.toarray() == nbrs.toarray()).all()
+    with pytest.raises(ConfigError, match="threshold >= keep"):
+        covisibility(sp.vstack(hits).tocsr(), sp.vstack(sup).tocsr(), 0.5, keep=0.6)
     # the far and near views of A1 are the same region seen twice: mutual; A1 and its whole A are not
     assert mutual[1, 6] and not mutual[0, 1] and nbrs[0, 1]
     # framed: for target masks, only the hits on Gaussians the target's view sees count
@@ -160,7 +166,7 @@ def test_sparse_neighbours_equal_brute_force(near_far):
     view = np.repeat([0, 1], [len(masks[0]), len(masks[1])])
     target = rng.random(T) < 0.5
     framed, _ = covisibility(sp.vstack(hits).tocsr(), sp.vstack(sup).tocsr(), 0.5,
-                             (sp.vstack(seen_v).tocsr(), view, target))
+                             (sp.vstack(seen_v).tocsr(), view, target), block_rows=4)
     vis = [set(np.flatnonzero(s.toarray()[0]).tolist()) for s in seen_v]
     for a in range(T):
         for b in np.flatnonzero(target):
@@ -300,6 +306,21 @@ def test_the_vote_leaves_out_the_containers_and_their_partners():
     strength = np.array([4.0, 3.0, 2.0, 1.0])
     assert consensus_levels(nested, sp.csr_matrix(kept), strength).tolist() == [1, 1, 2, 2]
     assert consensus_levels(nested, mutual, strength)[2] == 1
+
+
+def test_the_vote_cut_holds_with_hundreds_of_containers():
+    # mask 0 is held by 256 containers (1..256) that are mutual with each other and with 257, and 0 is
+    # mutual with 257: 256 paths link 0 to 257, which a count in int8 wraps to 0
+    T = 258
+    dense = np.zeros((T, T), bool)
+    dense[1:, 1:] = True
+    dense[0, 257] = dense[257, 0] = True
+    np.fill_diagonal(dense, False)
+    pairs = (np.zeros(256, np.int64), np.arange(1, 257))
+    expected = dense.copy()
+    expected[0, 257] = expected[257, 0] = False
+    for block_rows in (2048, 7):
+        assert (apart_from_containers(sp.csr_matrix(dense), pairs, block_rows).toarray() == expected).all()
 
 
 def test_a_part_of_nearly_its_wholes_scale_is_nested_below_it():
