@@ -39,13 +39,13 @@ SWEEP: dict[str, dict] = {
 def rasterized_step(state, config, inputs, generator: torch.Generator) -> None:
     """The iteration of `lego.features.training_step` with F from a full rasterisation (timing only)."""
     from lego.feature_losses import feature_losses
-    from lego.features import render_sampled, sample_levels
+    from lego.features import render_sampled, sample_levels, view_levels
     from lego.render.rasterize import rasterize
 
     cams, g = inputs.record.cameras, inputs.record.gaussians
     view = int(torch.randint(len(inputs.contributions), (1,), generator=generator))
-    levels = sample_levels(state.n_levels, config.levels_per_iter, generator)
     sup = inputs.supervision(config)[view]
+    levels = sample_levels(view_levels(sup, state.n_levels, config), config.levels_per_iter, generator)
     batch = sup.batch(sup.sample_pixels(config.pixels_per_iter, generator, config.uniform_fraction), levels, generator)
     S, d = levels.shape[0], state.features.shape[2]
     values = state.features[:, levels - 1].reshape(len(g), S * d).clone().requires_grad_(True)  # [N, S*d]
@@ -79,7 +79,7 @@ def main() -> None:
     if args.threads:
         torch.set_num_threads(args.threads)
     from lego.eval.segments import load_segment_inputs, run_segmentation, score_tree
-    from lego.features import FeatureConfig, init_state, sample_levels, train_features, training_step
+    from lego.features import FeatureConfig, init_state, sample_levels, train_features, training_step, view_levels
 
     scene = args.scene
     if scene is None:
@@ -105,7 +105,7 @@ def main() -> None:
         v = int(torch.randint(len(sups), (1,), generator=g))
         sup = sups[v]
         sup.batch(sup.sample_pixels(config.pixels_per_iter, g, config.uniform_fraction),
-                  sample_levels(inputs.n_levels, config.levels_per_iter, g), g)
+                  sample_levels(view_levels(sup, inputs.n_levels, config), config.levels_per_iter, g), g)
 
     supervision = timed(supervision_only, repeats)
     loop_config = dataclasses.replace(config, iterations=repeats * 3)

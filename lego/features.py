@@ -50,9 +50,16 @@ on the synthetic world; the measurements are in ``docs/features.md``):
   (`lego.indicator.ViewSupervision.sample_pixels`). More uniform pixels spend the batch on large
   masks and leave the small parts fewer pairs; with none, level 1 merged two touching objects on one
   seed. Six tabletop seeds: 0.824, against 0.814 with 0.5.
-- **Levels and view sampling**: each iteration draws one view uniformly and
-  ``min(levels_per_iter, n_levels)`` distinct levels uniformly from the ``n_levels`` levels in use
-  (the level stage's count, at most L); rows above ``n_levels`` are never trained.
+- **Levels and view sampling**: each iteration draws one view uniformly, then
+  ``levels_per_iter`` distinct levels uniformly (fewer where fewer are on offer). Rows above
+  ``n_levels`` (the level stage's count, at most L) are never trained.
+- *Deviation* — **a view trains the levels of its own masks** (``level_sampling="own"``; ``"all"``
+  draws from the ``n_levels`` levels in use, the paper's "randomly sample 4 levels"). At a level
+  where a view has no mask, every pixel inherits a coarser mask (Supp A.1), so the level only
+  repeats a coarser one's pairs there; where a finer structure exists that SAM did not cut out in
+  that view, those pairs pull its parts together against the views that did (the default scene's
+  petals are cut out in 3 of its 38 views). Eight synthetic scenes: mean 3D mIoU 0.793 -> 0.829,
+  CoR mIoU 0.747 -> 0.741 (docs/features.md).
 
 Running state lives in an explicit `FeatureState` (features, Adam moments, step counts, iteration,
 random generator); `FeatureConfig` holds settings only (the gsplat strategy style). Checkpoints are
@@ -93,6 +100,7 @@ __all__ = [
     "FeatureState",
     "init_state",
     "sample_levels",
+    "view_levels",
     "render_sampled",
     "training_step",
     "train_features",
@@ -119,6 +127,8 @@ class FeatureConfig:
     dim: int = 8  # d, dimensions per level (Supp B)
     iterations: int = 10_000  # Supp B
     levels_per_iter: int = 4  # sampled levels per iteration (Supp B)
+    level_sampling: str = "own"  # which levels a view draws from: "own" (those with a mask of the view;
+    # deviation, module docstring) | "all" (the n_levels in use, Supp B)
     pixels_per_iter: int = 1500  # sampled pixels per iteration (Supp B)
     uniform_fraction: float = 0.25  # share of uniformly sampled pixels, rest by p(i) (Supp A.2; module docstring)
     lr: float = 0.01  # Adam learning rate (not given by the paper; module docstring)
@@ -164,6 +174,8 @@ class FeatureConfig:
         for name in ("w_contrast", "w_pos", "w_3d", "w_2d"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"FeatureConfig.{name} must be >= 0, got {getattr(self, name)}")
+        if self.level_sampling not in ("own", "all"):
+            raise ConfigError(f"FeatureConfig.level_sampling must be 'own' or 'all', got {self.level_sampling!r}")
         if self.inherit not in ("stepwise", "finest", "all"):
             raise ConfigError(f"FeatureConfig.inherit must be 'stepwise', 'finest' or 'all', got {self.inherit!r}")
         if self.min_inherit_pixels < 0:
@@ -215,10 +227,20 @@ def init_state(n_gaussians: int, n_levels: int, config: FeatureConfig) -> Featur
     )
 
 
-def sample_levels(n_levels: int, count: int, generator: torch.Generator) -> Tensor:
-    """``[S]`` int64 sorted distinct 1-based levels, S = min(count, n_levels), drawn uniformly."""
-    perm = torch.randperm(n_levels, generator=generator)[: min(count, n_levels)]
-    return perm.sort().values + 1
+def sample_levels(choices: Tensor, count: int, generator: torch.Generator) -> Tensor:
+    """``[S]`` int64 sorted distinct 1-based levels, S = min(count, len(choices)), drawn uniformly from
+    `choices` ``[C]`` (`view_levels`)."""
+    perm = torch.randperm(choices.numel(), generator=generator)[: min(count, choices.numel())]
+    return choices[perm].sort().values
+
+
+def view_levels(sup: "ViewSupervision", n_levels: int, config: FeatureConfig) -> Tensor:
+    """``[C]`` int64 the levels an iteration on `sup`'s view draws from (module docstring, "Levels and
+    view sampling"): the levels of its masks (``level_sampling="own"``; all of them for a view without
+    masks) or every level in use (``"all"``)."""
+    if config.level_sampling == "own" and sup.own_levels.numel():
+        return sup.own_levels
+    return torch.arange(1, n_levels + 1)
 
 
 # -- gathering the sampled levels of the contributors ----------------------------------------------
@@ -326,8 +348,8 @@ def _draw(generator: torch.Generator, n_levels: int, n_gaussians: int, config: F
           contributions: Sequence[Contributions], supervision: Sequence["ViewSupervision"]) -> _Draw:
     """Draw a view, its levels, pixels and pair batch from `generator` and index them."""
     view = int(torch.randint(len(contributions), (1,), generator=generator))
-    levels = sample_levels(n_levels, config.levels_per_iter, generator)
     sup = supervision[view]
+    levels = sample_levels(view_levels(sup, n_levels, config), config.levels_per_iter, generator)
     pixels = sup.sample_pixels(config.pixels_per_iter, generator, config.uniform_fraction)
     batch = sup.batch(pixels, levels, generator)
     gather = _gather_index(contributions[view], batch.pixels, n_gaussians)

@@ -184,6 +184,7 @@ class ViewSupervision:
         self.tau_max = float(tau_max)
         self.mask_index = mask_index  # [M'] int64 index in the MaskSet of each kept mask (bit order)
         self.mask_levels = mask_levels  # [M'] int64 1..n_levels
+        self.own_levels = torch.unique(torch.from_numpy(mask_levels))  # [C] int64 sorted: the levels with a mask
         self.mask_areas = mask_areas  # [M'] float64 area as a fraction of the view
         self.pixel_pattern = torch.from_numpy(pixel_pattern)  # [H*W] int64 pattern of each pixel
         self.pattern_cover = torch.from_numpy(pattern_cover)  # [U, words] int64 M(i) of each pattern

@@ -12,7 +12,7 @@ import torch
 from lego.errors import ConfigError, RunDirError
 from lego.features import (
     CHECKPOINT_FILE, FeatureConfig, check_against_rasterizer, init_state, load_checkpoint,
-    render_sampled, sample_levels, save_checkpoint, train_features, training_step,
+    render_sampled, sample_levels, save_checkpoint, train_features, training_step, view_levels,
 )
 from lego.feature_losses import feature_losses
 from lego.indicator import PairBatch, ViewSupervision
@@ -188,6 +188,8 @@ def test_config_validation():
         FeatureConfig(w_pos=-1.0).validate()
     with pytest.raises(ConfigError, match="inherit"):
         FeatureConfig(inherit="coarsest").validate()
+    with pytest.raises(ConfigError, match="level_sampling"):
+        FeatureConfig(level_sampling="some").validate()
 
 
 # -- gathering, gradient routing, Adam -------------------------------------------------------------
@@ -231,6 +233,25 @@ def test_a_step_moves_only_the_sampled_levels_of_the_gathered_gaussians():
     assert (state.steps[:5][:, sampled] == 1).all() and state.steps[:, ~sampled].sum() == 0
 
 
+def test_a_view_trains_only_the_levels_of_its_masks():
+    # a 4 x 4 view with masks at levels 1 and 3 of 4: "own" draws those two, "all" any of the four
+    H, W = 4, 4
+    c = _contrib([[p % 3, 3] for p in range(H * W)], [[0.6, 0.4]] * (H * W), H, W)
+    halves = np.arange(16).reshape(4, 4) % 2
+    sup = label_supervision(np.stack([halves, np.full((4, 4), -1), np.arange(16).reshape(4, 4) // 8, np.full((4, 4), -1)]))
+    assert sup.own_levels.tolist() == [1, 3]
+    drawn = {}
+    for sampling in ("own", "all"):
+        config = FeatureConfig(n_levels=4, dim=3, levels_per_iter=2, pixels_per_iter=16, level_sampling=sampling)
+        state = init_state(4, 4, config)
+        drawn[sampling] = {int(k) for _ in range(20) for k in training_step(state, config, [c], [sup])[1]}
+        assert (state.steps.sum(0) > 0).tolist() == [k in drawn[sampling] for k in (1, 2, 3, 4)]
+    assert drawn == {"own": {1, 3}, "all": {1, 2, 3, 4}}
+    # a view without masks draws from every level
+    empty = ViewSupervision.build(MaskSet.empty(H, W), np.zeros(0, np.int64), 4)
+    assert view_levels(empty, 4, FeatureConfig()).tolist() == [1, 2, 3, 4]
+
+
 def test_adam_matches_torch_adam_when_every_entry_is_touched():
     # 1 x 2 image, both pixels see both Gaussians: with all levels sampled every entry is touched, so
     # the lazy and the dense update both equal torch.optim.Adam.
@@ -248,7 +269,7 @@ def test_adam_matches_torch_adam_when_every_entry_is_touched():
             replay = torch.Generator()
             replay.set_state(g)
             torch.randint(1, (1,), generator=replay)
-            sample_levels(2, 2, replay)
+            sample_levels(view_levels(sup, 2, config), 2, replay)
             px = sup.sample_pixels(2, replay, 1.0)
             batch = sup.batch(px, levels, replay)
             opt.zero_grad()

@@ -54,6 +54,7 @@ ABLATIONS: dict[str, dict] = {
     "finest_inheritance": {"inherit": "finest"},  # the level-l* mask inherited below l* is the smallest
     "paper_inheritance": {"inherit": "all"},  # Supp A.1's inheritance: every level-l* mask
     "sam_masks": {"min_view_support": 0.0},  # SAM's masks as they are, leaks included (lego.masks.consensus)
+    "all_levels": {"level_sampling": "all"},  # every view draws from every level in use (Supp B)
 }
 
 
