@@ -3,6 +3,7 @@
     python bench/bench_levels.py                       # tabletop seeds 0-2, room seeds 0-1
     python bench/bench_levels.py --quick               # tabletop seed 0 only
     python bench/bench_levels.py --presets room --seeds 3 4 --sweep   # + the parameter sweep
+    python bench/bench_levels.py --quick --mask-counts 0 1000 3000    # + time and memory vs mask count
 
 For each (preset, seed) a scene directory is prepared once in the cache (``--cache``, default
 ``$TMPDIR/lego-bench-levels``): exactly what ``lego synth --preset P --seed S`` writes, plus the
@@ -152,6 +153,53 @@ def bench_indicator(masks, contribs, cameras, means, pixels: int = 1500, levels:
     return res
 
 
+def mask_count_row(scene: Path, per_view: float) -> dict:
+    """The level stage on the scene's masks plus `per_view` simulated spurious masks per view: its
+    seconds and its peak RSS over the RSS before it (Linux: the peak is reset through
+    ``/proc/self/clear_refs``; run in a fresh process by `bench_mask_count`)."""
+    import numpy as np
+
+    from lego.eval.levels import load_level_inputs
+    from lego.levels import assign_levels
+    from lego.masks.maskset import MaskSet
+    from lego.synthetic.sensors import SamModel, SamNoise, simulate_sam
+
+    masks, contribs, cameras, means, truth = load_level_inputs(scene)
+    if per_view:  # drop_rate 1: the simulated SAM emits only the spurious ellipses
+        extra = simulate_sam(truth, 7, SamModel(noise=SamNoise(spurious_per_view=per_view, drop_rate=1.0)))
+        masks = [MaskSet(np.concatenate([a.masks, b.masks]), np.concatenate([a.granularity, b.granularity]),
+                         np.concatenate([a.scores, b.scores])) for a, b in zip(masks, extra)]
+    Path("/proc/self/clear_refs").write_text("5")  # peak RSS (VmHWM) := current RSS
+    before = _status_kb("VmRSS")
+    t0 = time.perf_counter()
+    assign_levels(masks, contribs, cameras, means, quiet=True)
+    seconds = time.perf_counter() - t0
+    return {"spurious_per_view": per_view, "masks": sum(len(m) for m in masks), "seconds": round(seconds, 2),
+            "peak_over_inputs_gb": round((_status_kb("VmHWM") - before) / 1e6, 2)}
+
+
+def _status_kb(field: str) -> int:
+    """A ``kB`` field of ``/proc/self/status``."""
+    line = next(x for x in Path("/proc/self/status").read_text().splitlines() if x.startswith(field + ":"))
+    return int(line.split()[1])
+
+
+def bench_mask_count(scene: Path, counts: list[float]) -> list[dict]:
+    """`mask_count_row` for each count, each in its own process (peak RSS is per process)."""
+    import subprocess
+
+    print(f"\n### level stage vs mask count ({scene.name} + spurious masks)\n\n"
+          "| spurious per view | masks | seconds | peak over inputs (GB) |\n|---|---|---|---|")
+    rows = []
+    for k in counts:
+        out = subprocess.run([sys.executable, __file__, "--mask-count-row", str(scene), str(k)], check=True,
+                             capture_output=True, text=True).stdout
+        rows.append(json.loads(out.strip().splitlines()[-1]))
+        r = rows[-1]
+        print(f"| {k:g} | {r['masks']} | {r['seconds']:.1f} | {r['peak_over_inputs_gb']:.2f} |", flush=True)
+    return rows
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--presets", nargs="+", default=["tabletop", "room"])
@@ -161,7 +209,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--sweep", action="store_true", help="also one row per alternative parameter value")
     ap.add_argument("--prepare-only", action="store_true", help="only make the cached scenes")
     ap.add_argument("--json", type=Path, default=None, help="also write every figure to this JSON file")
+    ap.add_argument("--mask-counts", nargs="+", type=float, default=None, metavar="K",
+                    help="also time the level stage on the first scene with K spurious masks added per view")
+    ap.add_argument("--mask-count-row", nargs=2, default=None, help=argparse.SUPPRESS)  # one row, in a subprocess
     args = ap.parse_args(argv)
+    if args.mask_count_row is not None:
+        print(json.dumps(mask_count_row(Path(args.mask_count_row[0]), float(args.mask_count_row[1]))))
+        return 0
     plan = [("tabletop", 0)] if args.quick else [
         (p, s) for p in args.presets for s in (args.seeds if args.seeds is not None else ([0, 1, 2] if p == "tabletop" else [0, 1]))
     ]
@@ -170,6 +224,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.prepare_only:
         return 0
     results = [bench_scene(scene, args.sweep) for scene in scenes]
+    if args.mask_counts:
+        results.append({"mask_counts": bench_mask_count(scenes[0], args.mask_counts)})
     if args.json is not None:
         args.json.write_text(json.dumps(results, indent=1, default=float))
     return 0
