@@ -58,8 +58,8 @@ on the synthetic world; the measurements are in ``docs/features.md``):
   where a view has no mask, every pixel inherits a coarser mask (Supp A.1), so the level only
   repeats a coarser one's pairs there; where a finer structure exists that SAM did not cut out in
   that view, those pairs pull its parts together against the views that did (the default scene's
-  petals are cut out in 3 of its 38 views). Eight synthetic scenes: mean 3D mIoU 0.793 -> 0.829,
-  CoR mIoU 0.747 -> 0.741 (docs/features.md).
+  petals are cut out in 3 of its 38 views). Eleven synthetic scenes: mean 3D mIoU 0.803 -> 0.828,
+  CoR mIoU 0.754 -> 0.747; the default scene's level 5 0.775 -> 0.891 (docs/features.md).
 
 Running state lives in an explicit `FeatureState` (features, Adam moments, step counts, iteration,
 random generator); `FeatureConfig` holds settings only (the gsplat strategy style). Checkpoints are

@@ -355,7 +355,7 @@ def view_support(contrib: Contributions, n_gaussians: int, min_weight: float) ->
 def covisibility(hits: sp.csr_matrix, support: sp.csr_matrix, threshold: float,
                  framed: tuple[sp.csr_matrix, np.ndarray, np.ndarray] | None = None, keep: float = 0.0,
                  block_rows: int = 2048) -> tuple[sp.csr_matrix, sp.csr_matrix]:
-    """Containments and co-visible neighbours of pooled masks, by one sparse product (module doc, step 2).
+    """Containments and co-visible neighbours of pooled masks, by a sparse product (module doc, step 2).
 
     hits ``[T, N]``, support ``[T, N]`` (pooled over views). Returns ``contain [T, T]`` float64,
     ``contain[i, j] = c(i -> j)`` = share of m_i's hits on Gaussians m_j supports (diagonal 0), and
@@ -377,7 +377,6 @@ def covisibility(hits: sp.csr_matrix, support: sp.csr_matrix, threshold: float,
     inv = np.divide(1.0, rows, out=np.zeros_like(rows), where=rows > 0)
     scaled = (sp.diags(inv) @ hits).tocsr()
     support_t = support.astype(np.float64).T.tocsr()  # [N, T]
-    in_view = None
     if framed is not None:
         seen, view, target = framed
         in_view = np.asarray((hits @ seen.astype(np.float64).T).todense())  # [T, V] m_i's hits that view v sees
