@@ -383,13 +383,13 @@ def covisibility(hits: sp.csr_matrix, support: sp.csr_matrix, threshold: float,
     blocks = [sp.csr_matrix((0, T))]
     for start in range(0, T, block_rows):
         block = (scaled[start:start + block_rows] @ support_t).tocoo()  # c(i -> j) of rows start..
-        r, c, x = block.row.astype(np.int64) + start, block.col.astype(np.int64), block.data
+        r, c, x = block.row.astype(np.int64) + start, block.col.astype(np.int64), block.data  # r: pooled row
         if framed is not None:
             sel = target[c]
             denom = in_view[r[sel], view[c[sel]]]
             x[sel] = np.minimum(x[sel] * rows[r[sel]] / np.maximum(denom, 1e-12), 1.0)
         ok = (r != c) & ((x >= keep) if keep > 0 else (x != 0))
-        blocks.append(sp.csr_matrix((x[ok], (r[ok] - start, c[ok])), shape=block.shape))
+        blocks.append(sp.csr_matrix((x[ok], (block.row[ok], c[ok])), shape=block.shape))
     contain = sp.vstack(blocks, format="csr")
     overlap = contain.maximum(contain.T).tocsr()
     nb = overlap >= threshold if threshold > 0 else overlap > 0
