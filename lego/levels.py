@@ -102,6 +102,9 @@ __all__ = [
 ]
 
 MAX_LEVELS = 8  # L of the paper (Supp B)
+# peak memory of `assign_levels` per containment kept by `covisibility`: 0.49 GB over its inputs for
+# 7.05 M pairs (36,117 masks, `python bench/bench_levels.py --quick --mask-counts 1000`), rounded up
+BYTES_PER_PAIR = 80
 
 
 @dataclass
@@ -354,7 +357,7 @@ def view_support(contrib: Contributions, n_gaussians: int, min_weight: float) ->
 
 def covisibility(hits: sp.csr_matrix, support: sp.csr_matrix, threshold: float,
                  framed: tuple[sp.csr_matrix, np.ndarray, np.ndarray] | None = None, keep: float = 0.0,
-                 block_rows: int = 2048) -> tuple[sp.csr_matrix, sp.csr_matrix]:
+                 block_rows: int = 2048, max_pairs: int | None = None) -> tuple[sp.csr_matrix, sp.csr_matrix]:
     """Containments and co-visible neighbours of pooled masks, by a sparse product (module doc, step 2).
 
     hits ``[T, N]``, support ``[T, N]`` (pooled over views). Returns ``contain [T, T]`` float64,
@@ -369,6 +372,9 @@ def covisibility(hits: sp.csr_matrix, support: sp.csr_matrix, threshold: float,
     that of the kept containments, not of every overlapping pair, which grows with the square of the
     masks per region. Pruning is exact for every use whose threshold is ``>= keep``
     (`assign_levels` keeps the smallest of the neighbour, mutual and container thresholds).
+
+    max_pairs: a `MaskError` as soon as more containments than this are kept (`assign_levels`
+    sets it from the free memory), instead of the stage running the machine out of memory later.
     """
     if not threshold >= keep >= 0:
         raise ConfigError(f"covisibility needs threshold >= keep >= 0, got threshold={threshold}, keep={keep}")
@@ -380,7 +386,7 @@ def covisibility(hits: sp.csr_matrix, support: sp.csr_matrix, threshold: float,
     if framed is not None:
         seen, view, target = framed
         in_view = np.asarray((hits @ seen.astype(np.float64).T).todense())  # [T, V] m_i's hits that view v sees
-    blocks = [sp.csr_matrix((0, T))]
+    blocks, kept = [sp.csr_matrix((0, T))], 0
     for start in range(0, T, block_rows):
         block = (scaled[start:start + block_rows] @ support_t).tocoo()  # c(i -> j) of rows start..
         r, c, x = block.row.astype(np.int64) + start, block.col.astype(np.int64), block.data  # r: pooled row
@@ -390,6 +396,14 @@ def covisibility(hits: sp.csr_matrix, support: sp.csr_matrix, threshold: float,
             x[sel] = np.minimum(x[sel] * rows[r[sel]] / np.maximum(denom, 1e-12), 1.0)
         ok = (r != c) & ((x >= keep) if keep > 0 else (x != 0))
         blocks.append(sp.csr_matrix((x[ok], (block.row[ok], c[ok])), shape=block.shape))
+        kept += int(ok.sum())
+        if max_pairs is not None and kept > max_pairs:
+            done = min(start + block_rows, T)
+            raise MaskError(
+                f"too many overlapping masks for the free memory: {kept:,} overlapping pairs among the first "
+                f"{done:,} of {T:,} masks, and the level stage needs about {BYTES_PER_PAIR} bytes per pair "
+                f"(limit {max_pairs:,} pairs); give fewer masks per view (SAM: a smaller points_per_side, a higher "
+                f"pred_iou_thresh or stability_score_thresh) or fewer views, or free memory")
     contain = sp.vstack(blocks, format="csr")
     overlap = contain.maximum(contain.T).tocsr()
     nb = overlap >= threshold if threshold > 0 else overlap > 0
@@ -586,6 +600,15 @@ def apart_from_containers(mutual: sp.csr_matrix, pairs: tuple[np.ndarray, np.nda
 # -- the stage ---------------------------------------------------------------------------------------
 
 
+def _free_memory() -> int | None:
+    """Bytes of memory available to new allocations (Linux ``MemAvailable``); None where unknown."""
+    try:
+        line = next(x for x in Path("/proc/meminfo").read_text().splitlines() if x.startswith("MemAvailable:"))
+        return int(line.split()[1]) * 1024
+    except (OSError, StopIteration, ValueError, IndexError):
+        return None
+
+
 def _check_inputs(masks: list[MaskSet], contributions: list[Contributions], cameras: Cameras, means: Tensor) -> None:
     V = len(cameras)
     if len(masks) != V or len(contributions) != V:
@@ -653,7 +676,9 @@ def assign_levels(masks: list[MaskSet], contributions: list[Contributions], came
         used_thresholds = [params.overlap_threshold, params.mutual_threshold]
         if params.nest_containers:
             used_thresholds.append(params.nest_containment)
-        contain, nbrs = covisibility(H, S, params.overlap_threshold, framed, keep=min(used_thresholds))
+        free = _free_memory()
+        contain, nbrs = covisibility(H, S, params.overlap_threshold, framed, keep=min(used_thresholds),
+                                     max_pairs=None if free is None else free // BYTES_PER_PAIR)
         mutual = mutual_groups(contain, params.mutual_threshold)
         scales = np.concatenate([lf.scales for lf in lifts]) if T else np.zeros(0)
         # ln s; a zero scale (all lifted points identical) joins the smallest finite one

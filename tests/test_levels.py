@@ -159,6 +159,11 @@ def test_sparse_neighbours_equal_brute_force(near_far):
     assert (nbrs_pruned.toarray() == nbrs.toarray()).all()
     with pytest.raises(ConfigError, match="threshold >= keep"):
         covisibility(sp.vstack(hits).tocsr(), sp.vstack(sup).tocsr(), 0.5, keep=0.6)
+    # more kept containments than the memory allows: a clear error, not a machine out of memory
+    kept = int((ref >= 0.3).sum())
+    covisibility(sp.vstack(hits).tocsr(), sp.vstack(sup).tocsr(), 0.5, keep=0.3, max_pairs=kept)
+    with pytest.raises(MaskError, match="too many overlapping masks.*fewer masks per view"):
+        covisibility(sp.vstack(hits).tocsr(), sp.vstack(sup).tocsr(), 0.5, keep=0.3, block_rows=3, max_pairs=kept - 1)
     # the far and near views of A1 are the same region seen twice: mutual; A1 and its whole A are not
     assert mutual[1, 6] and not mutual[0, 1] and nbrs[0, 1]
     # framed: for target masks, only the hits on Gaussians the target's view sees count
