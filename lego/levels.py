@@ -52,9 +52,15 @@ Deviations (defaults; all off in `LevelParams.paper`):
   with it, not cut, and larger, by ``nest_margin`` in ln s with a coarser SAM tag or by
   ``nest_margin_untagged`` whatever the tags), to a fixed point (`nest_levels`). The vote then
   leaves out every mutual pair that links a mask to a container or to a container's mutual
-  partner (`apart_from_containers`), so it cannot carry the nesting onto whole objects nor undo
-  it. It trades view consistency (0.971 -> 0.923 on the default scene) for levels nearer the
+  partner (`apart_from_containers`), so it cannot carry the nesting onto whole objects nor pull a
+  part back through its container's group. It trades view consistency (0.971 -> 0.923 on the default scene) for levels nearer the
   true depths; over eleven scenes the compound-query mIoU goes up (docs/levels.md).
+- **Nesting after the vote** (``nest_after_vote=True``): the vote can move a container deeper,
+  so the nesting is applied once more to its output and no mask ends at or above a container's
+  level. Before it, a flower mask graded 2 that its group voted to 3 left its blossom, nested
+  below the 2, at the flower's own level. Over eleven scenes the compound-query mIoU goes 0.747
+  -> 0.777 and the 3D mIoU 0.828 -> 0.832; view consistency falls again (0.923 -> 0.862 on the
+  default scene).
 
 `lego.eval.levels` scores the stage against two baselines on the same masks: SAM's granularity tags
 (as LangSplat / THGS) and one set of scale thresholds for the whole scene (as GARField / SAGA).
@@ -135,6 +141,7 @@ class LevelParams:
     nest_containment: float = 0.7  # container m_j: c(i -> j) >= this, not mutual with m_i, not cut
     nest_margin: float = 0.1  # ... and ln s_j > ln s_i + this, with a coarser SAM tag than m_i's
     nest_margin_untagged: float = 0.7  # ... or ln s_j > ln s_i + this, whatever the tags
+    nest_after_vote: bool = True  # the nesting applied once more to the vote's output (deviation)
 
     @classmethod
     def paper(cls, **changes) -> "LevelParams":
@@ -189,7 +196,7 @@ class LevelDiagnostics:
     n_mutual: np.ndarray  # [T] int64 size of the mutual group (without m_i)
     peaks: list[np.ndarray]  # [T] peak scales p_1 > ... > p_L (linear units), empty for dropped masks
     argmin_levels: np.ndarray  # [T] int64 l_i of the peaks, before the nesting and the consensus-level step
-    nested: np.ndarray  # [T] bool the containment nesting graded the mask below its argmin level
+    nested: np.ndarray  # [T] bool the containment nesting graded the mask below its argmin or its voted level
     neighbours: sp.csr_matrix  # [T, T] bool co-visibility, no diagonal
     log_scales: np.ndarray  # [T] ln of the scale used in histograms and argmin (nan = dropped)
     voters: np.ndarray  # [T] bool the mask counts in the other masks' histograms
@@ -696,15 +703,16 @@ def assign_levels(masks: list[MaskSet], contributions: list[Contributions], came
             granularity = np.concatenate([m.granularity for m in masks]).astype(np.int64)
             pairs = containers(contain, mutual, used, granularity, cut, params)
             graded, electorate = nest_levels(argmin, pairs, params.max_levels), apart_from_containers(mutual, pairs)
-        pooled = graded
-        if params.consensus_level:
-            pooled = consensus_levels(graded, electorate, n_points, params.consensus_rounds)
+        voted = consensus_levels(graded, electorate, n_points, params.consensus_rounds) if params.consensus_level else graded
+        pooled = voted
+        if params.nest_containers and params.nest_after_vote and T:
+            pooled = nest_levels(voted, pairs, params.max_levels)
     diag = LevelDiagnostics(
         view=pool_view,
         index=np.concatenate([np.arange(c) for c in counts]).astype(np.int64) if T else np.zeros(0, np.int64),
         offsets=offsets, n_points=n_points,
         cut=cut, n_neighbours=np.diff(nbrs.indptr).astype(np.int64), n_mutual=np.diff(mutual.indptr).astype(np.int64),
-        peaks=[np.exp(p) for p in peaks], argmin_levels=argmin, nested=graded > argmin, neighbours=nbrs, log_scales=used, voters=voters,
+        peaks=[np.exp(p) for p in peaks], argmin_levels=argmin, nested=(graded > argmin) | (pooled > voted), neighbours=nbrs, log_scales=used, voters=voters,
         bin_edges=edges, mutual=mutual, params=params,
     )
     return LevelAssignment(

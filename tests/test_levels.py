@@ -348,6 +348,28 @@ def test_a_part_of_nearly_its_wholes_scale_is_nested_below_it():
     assert nested.diagnostics.nested.tolist() == [False, True] * 3
 
 
+def test_the_nesting_holds_after_the_vote_moves_a_container_deeper():
+    # views a and b: a whole W (SAM: whole) and its part P (part); view c: P tagged a whole and P's
+    # sub-part Q (its left 0.35). P in c has no container (same tag as W, e^0.27 smaller) and Q's
+    # container is P in c; the vote moves P in c to the level of P's other views, below W
+    W, P, Q = (-0.4, 0.4, -0.4, 0.4), (-0.4, 0.4, 0.05, 0.4), (-0.4, -0.05, 0.05, 0.4)
+    res, views = 96, []
+    for (cx, cy, height), rects, tags in (((0.0, 0.0, 3.0), (W, P), [0, 1]), ((0.1, -0.1, 2.5), (W, P), [0, 1]),
+                                          ((-0.1, 0.05, 2.8), (P, Q), [0, 1])):
+        vm, K = top_camera(cx, cy, height, 1.5, res)
+        X, contrib = plane_view(vm, K, res)
+        views.append((vm, K, MaskSet(np.stack([rect_mask(X, *r) for r in rects]), np.array(tags), np.ones(2)),
+                      contrib))
+    cams = Cameras(torch.stack([v[0] for v in views]), torch.stack([v[1] for v in views]),
+                   torch.full((3,), res), torch.full((3,), res), ["a", "b", "c"])
+    masks, contribs = [v[2] for v in views], [v[3] for v in views]
+    once = assign_levels(masks, contribs, cams, plane_means(), LevelParams(nest_after_vote=False), quiet=True)
+    assert [lv.tolist() for lv in once.levels] == [[1, 2], [1, 2], [2, 2]]  # Q at its container's level
+    final = assign_levels(masks, contribs, cams, plane_means(), quiet=True)
+    assert [lv.tolist() for lv in final.levels] == [[1, 2], [1, 2], [2, 3]]
+    assert final.diagnostics.nested.tolist() == [False, True, False, True, False, True]
+
+
 def test_cut_masks_do_not_vote():
     res = 64
     vm, K = top_camera(0.0, 0.0, 1.0, 0.5, res)
