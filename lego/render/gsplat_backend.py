@@ -5,7 +5,9 @@ Assumptions: gsplat (>= 1.4, ``pip install 'lego-toolkit[gpu]'``) is imported la
 start a JIT compile of its CUDA kernels. `gsplat_available` checks that the package is installed
 without importing it. gsplat is called in "classic" mode with the same near plane (0.01), low-pass
 (0.3) and tile size (16) as `lego.render.torch_rasterizer`, and ``render_mode="RGB+ED"`` (expected
-depth normalised by alpha, the same definition as the torch backend). gsplat has no per-pixel top-K
+depth normalised by alpha, the same definition as the torch backend); its ``meta`` dict (projected
+``means2d [1, N, 2]``, ``radii``, ...) is returned too, for the positional gradient of
+`lego.render.rasterize` (``retain_means2d``). gsplat has no per-pixel top-K
 output; `lego.render.rasterize` computes the contributions with the torch compositor on the same
 CUDA device when ``top_k > 0``.
 """
@@ -39,8 +41,8 @@ def rasterize_gsplat(
     colors: Tensor | None,  # [N, D] or None for SH colours
     sh_degree: int,
     background: Tensor,  # [C]
-) -> tuple[Tensor, Tensor, Tensor]:
-    """Render with ``gsplat.rasterization``: (image ``[H, W, C]``, alpha ``[H, W]``, depth ``[H, W]``)."""
+) -> tuple[Tensor, Tensor, Tensor, dict]:
+    """Render with ``gsplat.rasterization``: (image ``[H, W, C]``, alpha ``[H, W]``, depth ``[H, W]``, meta)."""
     if not gsplat_available():
         raise DependencyError("the gsplat backend needs CUDA and gsplat (pip install 'lego-toolkit[gpu]')")
     try:
@@ -52,10 +54,10 @@ def rasterize_gsplat(
         feats, degree = gaussians.sh[:, : (sh_degree + 1) ** 2], sh_degree
     else:
         feats, degree = colors, None
-    render, alphas, _ = gsplat.rasterization(
+    render, alphas, meta = gsplat.rasterization(
         gaussians.means, gaussians.quats, gaussians.scales, gaussians.opacities, feats,
         viewmat[None], K[None], width, height,
         near_plane=NEAR_PLANE, eps2d=EPS_2D, sh_degree=degree, packed=False, tile_size=TILE_SIZE,
         backgrounds=background[None], render_mode="RGB+ED", rasterize_mode="classic",
     )
-    return render[0, ..., :-1], alphas[0, ..., 0], render[0, ..., -1]
+    return render[0, ..., :-1], alphas[0, ..., 0], render[0, ..., -1], meta

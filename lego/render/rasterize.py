@@ -8,13 +8,18 @@ Gaussians are on a CUDA device and gsplat imports. Colours are the 3DGS view-dep
 with the very same weights (the synthetic world renders ground-truth maps that way; the feature
 gather of decision 1 is checked against it).
 
+With ``retain_means2d=True`` the render also keeps the projected 2D means of the Gaussians it drew
+with their gradient retained: after a loss on the image is backpropagated, `RenderOutput.means2d_grad`
+gives the view-space positional gradient that 3DGS adaptive density control thresholds (Kerbl et al.
+2023, Sec. 5.2; used by `lego.fit`).
+
 `render_contributions` computes `Contributions` (top-K ids and weights, depth, alpha) for many views
 without gradients.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 from torch import Tensor
@@ -40,6 +45,21 @@ class RenderOutput:
     depth: Tensor  # [H, W] expected depth sum(w*z)/alpha along camera z, 0 where alpha == 0
     ids: Tensor | None  # [H, W, K] int32 top-K contributor ids (-1 = none), when top_k > 0
     weights: Tensor | None  # [H, W, K] float32 w = alpha*T, heaviest first
+    # retain_means2d=True only: the pixel means the backend rendered from (its own layout, grad
+    # retained), the ids [M] of the Gaussians it drew, and their rows in means2d.reshape(-1, 2)
+    # (None: row m is Gaussian visible[m]).
+    means2d: Tensor | None = field(default=None, repr=False)
+    visible: Tensor | None = field(default=None, repr=False)
+    means2d_rows: Tensor | None = field(default=None, repr=False)
+
+    def means2d_grad(self) -> tuple[Tensor, Tensor]:
+        """``(ids [M], grad [M, 2])``: d loss / d (pixel mean) of each drawn Gaussian, after backward."""
+        if self.means2d is None or self.visible is None:
+            raise ConfigError("this render kept no 2D means: call rasterize(..., retain_means2d=True)")
+        if self.means2d.grad is None:
+            raise ConfigError("the 2D means have no gradient yet: backpropagate a loss on this render first")
+        grad = self.means2d.grad.reshape(-1, 2)
+        return self.visible, grad if self.means2d_rows is None else grad[self.means2d_rows]
 
     def contributions(self) -> Contributions:
         """The top-K contributions of this render (detached, float32, on the CPU)."""
@@ -123,13 +143,15 @@ def rasterize(
     top_k: int = 0,
     backend: str = "auto",
     chunk_elements: int = DEFAULT_CHUNK_ELEMENTS,
+    retain_means2d: bool = False,
 ) -> RenderOutput:
     """Render one view of `gaussians` (3DGS forward model, see `lego.render.torch_rasterizer`).
 
     Differentiable in the Gaussians' parameters and in `colors` (image, alpha and depth; ids and
     weights are detached). ``sh_degree`` defaults to the field's degree. ``background`` (default
     zeros) is added with the final transmittance. ``chunk_elements`` bounds the size of the torch
-    backend's work tensors (memory knob, see `torch_rasterizer`).
+    backend's work tensors (memory knob, see `torch_rasterizer`). ``retain_means2d`` keeps the 2D
+    means for `RenderOutput.means2d_grad` (the means must require grad).
     """
     degree = _check_inputs(gaussians, viewmat, K, width, height, colors, background, top_k, sh_degree)
     if isinstance(chunk_elements, bool) or not isinstance(chunk_elements, int) or chunk_elements < 1:
@@ -143,22 +165,34 @@ def rasterize(
     if resolve_backend(backend, dev) == "gsplat":
         from lego.render.gsplat_backend import rasterize_gsplat
 
-        image, alpha, depth = rasterize_gsplat(
+        image, alpha, depth, meta = rasterize_gsplat(
             gaussians, viewmat, K, width, height, colors=colors, sh_degree=degree, background=bg
         )
+        means2d = visible = None
+        if retain_means2d:
+            means2d = meta["means2d"]  # [1, N, 2]
+            means2d.retain_grad()
+            radii = meta["radii"][0].reshape(len(gaussians), -1)  # [N, 1] or [N, 2], by gsplat version
+            visible = torch.nonzero((radii > 0).all(-1)).squeeze(1)
         ids = weights = None
         if top_k > 0:  # gsplat has no top-K output: the torch compositor on the same device
             with torch.no_grad():
                 none = torch.zeros((len(gaussians), 0), dtype=dtype, device=dev)
                 ref = _rasterize_torch(gaussians, viewmat, K, width, height, none, degree, bg[:0], top_k, chunk_elements)
             ids, weights = ref.ids, ref.weights
-        return RenderOutput(image, alpha, depth, ids, weights)
-    return _rasterize_torch(gaussians, viewmat, K, width, height, colors, degree, bg, top_k, chunk_elements)
+        return RenderOutput(image, alpha, depth, ids, weights, means2d, visible, visible)
+    return _rasterize_torch(gaussians, viewmat, K, width, height, colors, degree, bg, top_k, chunk_elements,
+                            retain_means2d)
 
 
-def _rasterize_torch(gaussians, viewmat, K, width, height, colors, degree, bg, top_k, chunk_elements) -> RenderOutput:
+def _rasterize_torch(gaussians, viewmat, K, width, height, colors, degree, bg, top_k, chunk_elements,
+                     retain_means2d=False) -> RenderOutput:
     means = gaussians.means
     proj = project_gaussians(means, gaussians.quats, gaussians.scales, viewmat, K, width, height)
+    if retain_means2d:
+        if not proj.means2d.requires_grad:
+            raise ConfigError("retain_means2d=True needs Gaussians whose means require grad")
+        proj.means2d.retain_grad()
     if colors is None:
         R, t = viewmat[:3, :3], viewmat[:3, 3]
         feats = sh_colors(means[proj.ids], gaussians.sh[proj.ids], -(R.T @ t), degree)
@@ -176,6 +210,8 @@ def _rasterize_torch(gaussians, viewmat, K, width, height, colors, degree, bg, t
         lookup = torch.cat([proj.ids, proj.ids.new_full((1,), -1)])  # index -1 (no contributor) -> -1
         ids = lookup[comp.top_ids].to(torch.int32)
         weights = comp.top_weights.float()
+    if retain_means2d:
+        return RenderOutput(image, alpha, depth, ids, weights, proj.means2d, proj.ids)
     return RenderOutput(image, alpha, depth, ids, weights)
 
 
