@@ -1,0 +1,632 @@
+"""Training an RGB 3D Gaussian Splatting field from a scene's photos (Kerbl et al. 2023).
+
+`fit_gaussians(record, config)` optimises a Gaussian field against the training views of a
+`SceneRecord` with the differentiable rasterizer of `lego.render.rasterize`, following the paper's
+Sec. 5 and 6 (the equations cited beside each piece):
+
+- Parameters (Sec. 5.1): means, unnormalised quaternions, log scales, logit opacities and SH
+  coefficients are optimised raw; every step builds the activated `Gaussians` from them
+  (normalised quaternion, exp, sigmoid), so the field written at the end is an INRIA PLY as any.
+- Loss (Eq. 7): ``(1 - lambda) L1 + lambda D-SSIM`` with lambda = 0.2, D-SSIM taken as
+  ``1 - SSIM`` as the reference implementation does; SSIM (Wang et al. 2004) with an 11x11 Gaussian
+  window, sigma 1.5, C1 = 0.01^2, C2 = 0.03^2 (`ssim`).
+- Optimiser (Sec. 6.1 and the reference implementation's defaults): Adam (eps 1e-15) with one
+  learning rate per parameter: positions 1.6e-4 x scene extent decaying exponentially to
+  1.6e-6 x extent over the run, SH DC 2.5e-3, higher SH bands 2.5e-3 / 20, opacity 0.05,
+  scaling 5e-3, rotation 1e-3. The scene extent is 1.1 x the largest distance of a camera centre
+  from their mean (the reference's camera "radius"). One random view per step (a shuffled pass over
+  the views, reshuffled when it runs out).
+- SH warm-up (Sec. 6.1): the first 1000 iterations render degree 0 only; one band is added every
+  ``sh_every`` iterations up to ``sh_degree``.
+- Adaptive density control (Sec. 5.2): from ``densify_from`` to ``densify_until``, every
+  ``densify_every`` iterations, the Gaussians whose view-space positional gradient (the norm of
+  d loss / d 2D mean in normalised device coordinates, averaged over the views that drew them)
+  exceeds ``grad_threshold`` = 0.0002 are densified: small ones (largest scale <= ``percent_dense``
+  x extent) are cloned, large ones are split into two samples of their own distribution with
+  scales divided by 1.6. Then Gaussians with opacity < 0.005 are pruned, and, after the first
+  opacity reset, those larger than 0.1 x extent in world space. Every ``opacity_reset_every`` =
+  3000 iterations (while densifying) opacities are clamped to at most 0.01. The Adam moments of
+  cloned/split Gaussians start at zero and those of reset opacities are zeroed, as in the reference.
+- Background: ``"auto"`` renders over a random colour each step for opaque photos (which pushes
+  the field to cover every pixel) and over the scene's own background for RGBA images (the paper's
+  synthetic-scene protocol); ``"random"`` always draws a random colour (transparent target pixels
+  are composited over the same colour, so the field learns the images' alpha); ``"scene"`` always
+  uses the record's background. Reported loss and PSNR use the record's background.
+- Initialisation (Sec. 5.1): the record's COLMAP (or point-cloud PLY) ``points`` when present,
+  coloured by them; otherwise ``init_points`` uniformly random points, grey, drawn in the box of
+  the camera centres padded by the scene extent on every side and kept only where at least
+  ``init_min_views`` of the cameras see them (in front of the camera, inside its image): the
+  generic form of the paper's random cube around a synthetic object. Scales start isotropic at the
+  root mean square distance to the 3 nearest neighbours, opacities at 0.1, quaternions at identity.
+
+Deviations from the paper's defaults, all for a CPU budget (the rasterizer's torch backend takes
+about 1 s per 200x200 step at 20k Gaussians on 2 cores): ``iterations`` 3000 instead of 30,000
+(``densify_until`` defaults to half the run, as the paper's 15,000 of 30,000, and the position
+learning rate decays over the run); ``max_gaussians`` 50,000 caps densification (the highest
+gradients win when the cap binds; the paper has no cap); ``init_points`` 10,000 random points
+instead of 100,000; the image ``downscale`` of the CLI is chosen so the long side is at most 320 px
+(the paper trains at full resolution, up to 1.6k px); pruning by screen-space size (the reference's
+20 px rule) is not done, only the world-space rule. A GPU user gets gsplat through ``backend``
+("auto" picks it for CUDA tensors when installed) and should raise the settings back to the paper's.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass, replace
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from lego.errors import ConfigError, SceneError
+from lego.render.rasterize import BACKENDS, RenderOutput, rasterize, resolve_backend
+from lego.render.torch_rasterizer import quat_to_rotmat
+from lego.scene.cameras import Cameras
+from lego.scene.gaussians import Gaussians, rgb_to_sh_dc
+from lego.scene.record import SceneRecord
+
+__all__ = [
+    "FitConfig", "FitReport", "fit_gaussians", "ssim", "photometric_loss", "psnr", "evaluate_views",
+    "scene_extent", "auto_downscale", "downscaled_record", "initial_gaussians", "random_points",
+    "raw_parameters", "activate", "make_optimizer", "new_stats", "accumulate_grad", "densify", "prune",
+    "reset_opacity", "BACKGROUNDS",
+]
+
+BACKGROUNDS = ("auto", "random", "scene")
+_ADAM_EPS = 1e-15  # the reference implementation's Adam epsilon
+
+
+@dataclass
+class FitConfig:
+    """Settings of `fit_gaussians` (see the module docstring for the paper's values and deviations)."""
+
+    iterations: int = 3000  # paper 30,000 (CPU deviation)
+    sh_degree: int = 3
+    sh_every: int = 1000  # iterations per added SH band
+    lambda_dssim: float = 0.2  # Eq. 7
+    lr_means: float = 1.6e-4  # x scene extent, at the first iteration
+    lr_means_final: float = 1.6e-6  # x scene extent, at the last iteration (exponential decay)
+    lr_sh_dc: float = 2.5e-3
+    lr_sh_rest: float = 2.5e-3 / 20
+    lr_opacity: float = 0.05
+    lr_scales: float = 5e-3
+    lr_quats: float = 1e-3
+    densify_from: int = 500
+    densify_until: int | None = None  # None: iterations // 2 (paper 15,000 of 30,000)
+    densify_every: int = 100
+    grad_threshold: float = 2e-4  # mean view-space positional gradient, NDC units
+    percent_dense: float = 0.01  # x extent: clone below, split above
+    split_scale: float = 1.6  # a split child's scales are the parent's divided by this
+    prune_opacity: float = 0.005
+    prune_scale: float = 0.1  # x extent: larger Gaussians are pruned after the first opacity reset
+    opacity_reset_every: int = 3000
+    reset_opacity_to: float = 0.01
+    max_gaussians: int = 50_000  # CPU cap on densification (deviation: the paper has none)
+    init_points: int = 10_000  # random initialisation (paper 100,000 in a cube; CPU deviation)
+    init_min_views: float = 0.5  # share of the cameras that must see a random initial point
+    init_opacity: float = 0.1
+    background: str = "auto"  # auto | random | scene
+    backend: str = "auto"  # auto | torch | gsplat (lego.render.rasterize)
+    device: str = "cpu"  # where the field is optimised ("cuda" for gsplat)
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    def validate(self) -> None:
+        """`ConfigError` naming the first setting that is out of range."""
+        ints = {"iterations": 1, "sh_degree": 0, "sh_every": 1, "densify_from": 0, "densify_every": 1,
+                "opacity_reset_every": 1, "max_gaussians": 1, "init_points": 1, "seed": 0}
+        for name, low in ints.items():
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < low:
+                raise ConfigError(f"FitConfig.{name} must be an int >= {low}, got {value!r}")
+        if self.sh_degree > 3:
+            raise ConfigError(f"FitConfig.sh_degree must be 0..3, got {self.sh_degree}")
+        if self.densify_until is not None and (
+                isinstance(self.densify_until, bool) or not isinstance(self.densify_until, int) or self.densify_until < 0):
+            raise ConfigError(f"FitConfig.densify_until must be an int >= 0 or None, got {self.densify_until!r}")
+        positive = ("lr_means", "lr_means_final", "lr_sh_dc", "lr_sh_rest", "lr_opacity", "lr_scales", "lr_quats",
+                    "grad_threshold", "percent_dense", "prune_scale", "init_opacity", "reset_opacity_to")
+        for name in positive:
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not (math.isfinite(value) and value > 0):
+                raise ConfigError(f"FitConfig.{name} must be a finite number > 0, got {value!r}")
+        for name in ("lambda_dssim", "prune_opacity", "init_min_views"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0.0 <= value <= 1.0:
+                raise ConfigError(f"FitConfig.{name} must be in [0, 1], got {value!r}")
+        if not (isinstance(self.split_scale, (int, float)) and math.isfinite(self.split_scale) and self.split_scale > 1):
+            raise ConfigError(f"FitConfig.split_scale must be a finite number > 1, got {self.split_scale!r}")
+        if not self.init_opacity < 1 or not self.reset_opacity_to < 1:
+            raise ConfigError(f"FitConfig.init_opacity and reset_opacity_to must be < 1, got "
+                              f"{self.init_opacity} and {self.reset_opacity_to}")
+        if self.background not in BACKGROUNDS:
+            raise ConfigError(f"FitConfig.background must be one of {', '.join(BACKGROUNDS)}, got {self.background!r}")
+        if self.backend not in BACKENDS:
+            raise ConfigError(f"FitConfig.backend must be one of {', '.join(BACKENDS)}, got {self.backend!r}")
+        if self.seed >= 2**63:
+            raise ConfigError(f"FitConfig.seed must be < 2^63, got {self.seed}")
+
+    @property
+    def densify_stop(self) -> int:
+        """The last iteration that may densify (``densify_until``, or half the run)."""
+        return self.iterations // 2 if self.densify_until is None else self.densify_until
+
+
+@dataclass
+class FitReport:
+    """What `fit_gaussians` did."""
+
+    iterations: int
+    views: int
+    image_size: tuple[int, int]  # (width, height) of the first training view
+    init: str  # "points" | "random" | "given"
+    initial_gaussians: int
+    gaussians: int  # in the fitted field
+    loss: float  # Eq. 7 loss of the fitted field, mean over the training views (scene background)
+    psnr: float  # dB, mean over the training views (scene background)
+    seconds: float
+    backend: str  # the rasterizer backend that ran
+
+    def to_json(self) -> dict:
+        out = asdict(self)
+        out["image_size"] = list(self.image_size)
+        out["seconds_per_iteration"] = self.seconds / max(self.iterations, 1)
+        return out
+
+
+# --- image losses ----------------------------------------------------------------------------------------
+
+
+def _gaussian_window(size: int, sigma: float, dtype: torch.dtype, device: torch.device) -> Tensor:
+    """Normalised 2D Gaussian window ``[size, size]``."""
+    x = torch.arange(size, dtype=dtype, device=device) - (size - 1) / 2
+    g = torch.exp(-(x * x) / (2 * sigma * sigma))
+    g = g / g.sum()
+    return g[:, None] * g[None, :]
+
+
+def ssim(x: Tensor, y: Tensor, window: int = 11, sigma: float = 1.5) -> Tensor:
+    """Mean SSIM (Wang et al. 2004) of two images ``[H, W, C]`` in 0..1 (a scalar tensor).
+
+    Local statistics under an ``window x window`` Gaussian window (sigma 1.5), zero padded to the
+    image size, constants C1 = 0.01^2 and C2 = 0.03^2 (dynamic range 1), averaged over pixels and
+    channels: the SSIM of the 3DGS reference implementation.
+    """
+    if x.shape != y.shape or x.ndim != 3:
+        raise ConfigError(f"ssim needs two images of the same shape [H, W, C], got {tuple(x.shape)} and {tuple(y.shape)}")
+    C = x.shape[-1]
+    w = _gaussian_window(window, sigma, x.dtype, x.device).expand(C, 1, window, window)
+    a, b = x.permute(2, 0, 1)[None], y.permute(2, 0, 1)[None]  # [1, C, H, W]
+
+    def blur(t: Tensor) -> Tensor:
+        return F.conv2d(t, w, padding=window // 2, groups=C)
+
+    mu_a, mu_b = blur(a), blur(b)
+    var_a = blur(a * a) - mu_a * mu_a
+    var_b = blur(b * b) - mu_b * mu_b
+    cov = blur(a * b) - mu_a * mu_b
+    c1, c2 = 0.01**2, 0.03**2
+    s = ((2 * mu_a * mu_b + c1) * (2 * cov + c2)) / ((mu_a * mu_a + mu_b * mu_b + c1) * (var_a + var_b + c2))
+    return s.mean()
+
+
+def photometric_loss(render: Tensor, target: Tensor, lambda_dssim: float = 0.2) -> Tensor:
+    """Eq. 7: ``(1 - lambda) L1 + lambda (1 - SSIM)`` of two images ``[H, W, 3]``."""
+    l1 = (render - target).abs().mean()
+    return (1.0 - lambda_dssim) * l1 + lambda_dssim * (1.0 - ssim(render, target))
+
+
+def psnr(render: Tensor, target: Tensor) -> float:
+    """Peak signal-to-noise ratio in dB of two images in 0..1."""
+    mse = float(((render - target) ** 2).mean())
+    return float("inf") if mse == 0 else -10.0 * math.log10(mse)
+
+
+# --- scene geometry and initialisation ------------------------------------------------------------------
+
+
+def scene_extent(cameras: Cameras) -> float:
+    """1.1 x the largest distance of a camera centre from the centres' mean (1.0 for a single camera)."""
+    c = cameras.centers.double()
+    radius = float((c - c.mean(0)).norm(dim=-1).max())
+    return 1.1 * radius if radius > 0 else 1.0
+
+
+def auto_downscale(cameras: Cameras, long_side: int = 320) -> int:
+    """The smallest integer factor that brings every view's long side to at most `long_side` px."""
+    if isinstance(long_side, bool) or not isinstance(long_side, int) or long_side < 1:
+        raise ConfigError(f"long_side must be a positive int, got {long_side!r}")
+    longest = int(torch.maximum(cameras.widths, cameras.heights).max())
+    return max(1, math.ceil(longest / long_side))
+
+
+def downscaled_record(record: SceneRecord, factor: int) -> SceneRecord:
+    """`record` with its images and cameras downscaled by a further integer `factor`.
+
+    The same as loading the scene with ``downscale = record.downscale * factor`` (`load_scene`
+    divides the cameras the same way and images are resized on read), without reading it again.
+    """
+    if isinstance(factor, bool) or not isinstance(factor, int) or factor < 1:
+        raise ConfigError(f"downscale must be an int >= 1, got {factor!r}")
+    if factor == 1:
+        return record
+    cams = record.cameras.downscaled(factor)
+    if int(cams.widths.min()) < 1 or int(cams.heights.min()) < 1:
+        raise ConfigError(f"downscale {factor * record.downscale} leaves images of zero size")
+    return replace(record, cameras=cams, downscale=record.downscale * factor)
+
+
+def _seen_share(points: Tensor, cameras: Cameras) -> Tensor:
+    """Share ``[P]`` of the cameras that see each point ``[P, 3]`` (in front, inside the image)."""
+    R, t = cameras.viewmats[:, :3, :3], cameras.viewmats[:, :3, 3]  # [V, 3, 3], [V, 3]
+    cam = torch.einsum("vij,pj->vpi", R, points) + t[:, None]  # [V, P, 3]
+    z = cam[..., 2]
+    uv = torch.einsum("vij,vpj->vpi", cameras.Ks[:, :2], cam) / z.clamp_min(1e-9)[..., None]  # [V, P, 2]
+    inside = (z > 0) & (uv[..., 0] >= 0) & (uv[..., 1] >= 0)
+    inside &= (uv[..., 0] < cameras.widths[:, None]) & (uv[..., 1] < cameras.heights[:, None])
+    return inside.float().mean(0)
+
+
+def random_points(cameras: Cameras, n: int, min_views: float, generator: torch.Generator) -> Tensor:
+    """Up to `n` points ``[P, 3]`` uniform in the camera centres' box padded by the scene extent,
+    kept where at least `min_views` of the cameras see them (rejection sampling, at most 100 rounds)."""
+    centres = cameras.centers
+    pad = scene_extent(cameras)
+    lo, hi = centres.min(0).values - pad, centres.max(0).values + pad
+    batch = max(4096, 2**22 // max(len(cameras), 1))  # candidates per round, [V, batch, 3] work tensors
+    found: list[Tensor] = []
+    total = 0
+    for _ in range(100):
+        cand = lo + (hi - lo) * torch.rand(batch, 3, generator=generator)
+        keep = cand[_seen_share(cand, cameras) >= min_views]
+        found.append(keep)
+        total += len(keep)
+        if total >= n:
+            break
+    points = torch.cat(found)[:n]
+    if len(points) == 0:
+        raise SceneError(f"no random initial point is seen by {min_views:.0%} of the {len(cameras)} cameras; "
+                         "lower init_min_views or give the scene a point cloud (COLMAP points3D)")
+    return points
+
+
+def _knn_scales(points: Tensor) -> Tensor:
+    """Isotropic initial scale ``[P]``: RMS distance to the 3 nearest other points (Sec. 5.1)."""
+    import numpy as np
+    from scipy.spatial import cKDTree
+
+    xyz = points.double().numpy()
+    k = min(4, len(xyz))
+    if k < 2:
+        return torch.full((len(xyz),), 0.01, dtype=points.dtype)
+    dist, _ = cKDTree(xyz).query(xyz, k=k)
+    rms = np.sqrt(((dist[:, 1:] ** 2).mean(1)).clip(1e-7))  # the reference's floor on the squared distance
+    return torch.from_numpy(rms).to(points.dtype)
+
+
+def initial_gaussians(record: SceneRecord, config: FitConfig, generator: torch.Generator) -> tuple[Gaussians, str]:
+    """The starting field and how it was made ("points" | "random"), see the module docstring."""
+    if record.points is not None and len(record.points.xyz) > 0:
+        xyz = torch.from_numpy(record.points.xyz).float()
+        rgb = torch.from_numpy(record.points.rgb).float().clamp(0, 1)
+        if len(xyz) > config.max_gaussians:
+            pick = torch.randperm(len(xyz), generator=generator)[: config.max_gaussians]
+            xyz, rgb = xyz[pick], rgb[pick]
+        how = "points"
+    else:
+        xyz = random_points(record.cameras, min(config.init_points, config.max_gaussians), config.init_min_views,
+                            generator)
+        rgb = torch.full_like(xyz, 0.5)
+        how = "random"
+    n = len(xyz)
+    sh = torch.zeros(n, (config.sh_degree + 1) ** 2, 3)
+    sh[:, 0] = rgb_to_sh_dc(rgb)
+    quats = torch.zeros(n, 4)
+    quats[:, 0] = 1.0
+    g = Gaussians(xyz, quats, _knn_scales(xyz)[:, None].expand(n, 3).contiguous(),
+                  torch.full((n,), config.init_opacity), sh)
+    return g, how
+
+
+# --- parameters and optimiser ---------------------------------------------------------------------------
+
+_PARAMS = ("means", "quats", "log_scales", "logit_opacities", "sh_dc", "sh_rest")
+
+
+def raw_parameters(g: Gaussians) -> dict[str, Tensor]:
+    """The optimised (pre-activation) parameters of a field, as leaf tensors that require grad::
+
+        means [N, 3], quats [N, 4] (unnormalised), log_scales [N, 3], logit_opacities [N],
+        sh_dc [N, 1, 3], sh_rest [N, K - 1, 3]
+    """
+    eps = 1e-6
+    o = g.opacities.detach().double().clamp(eps, 1 - eps)
+    values = {
+        "means": g.means, "quats": g.quats, "log_scales": torch.log(g.scales.detach()),
+        "logit_opacities": torch.log(o / (1 - o)).to(g.opacities.dtype),
+        "sh_dc": g.sh[:, :1], "sh_rest": g.sh[:, 1:],
+    }
+    return {k: v.detach().clone().contiguous().requires_grad_(True) for k, v in values.items()}
+
+
+def activate(params: dict[str, Tensor]) -> Gaussians:
+    """The activated field (normalised quaternions, exp scales, sigmoid opacities) of `raw_parameters`."""
+    q = params["quats"]
+    return Gaussians(
+        params["means"], q / q.norm(dim=-1, keepdim=True).clamp_min(1e-12), torch.exp(params["log_scales"]),
+        torch.sigmoid(params["logit_opacities"]), torch.cat([params["sh_dc"], params["sh_rest"]], dim=1),
+    )
+
+
+def make_optimizer(params: dict[str, Tensor], config: FitConfig, extent: float) -> torch.optim.Adam:
+    """Adam with one group per parameter, named, at the paper's learning rates (Sec. 6.1)."""
+    lrs = {"means": config.lr_means * extent, "quats": config.lr_quats, "log_scales": config.lr_scales,
+           "logit_opacities": config.lr_opacity, "sh_dc": config.lr_sh_dc, "sh_rest": config.lr_sh_rest}
+    return torch.optim.Adam([{"params": [params[k]], "lr": lrs[k], "name": k} for k in _PARAMS], eps=_ADAM_EPS)
+
+
+def _means_lr(step: int, config: FitConfig, extent: float) -> float:
+    """Exponential decay from lr_means to lr_means_final (x extent) over iterations 1..iterations."""
+    t = 0.0 if config.iterations <= 1 else (step - 1) / (config.iterations - 1)
+    return extent * math.exp((1 - t) * math.log(config.lr_means) + t * math.log(config.lr_means_final))
+
+
+def _edit(params: dict[str, Tensor], optimizer: torch.optim.Adam, stats: dict[str, Tensor],
+          keep: Tensor | None = None, append: dict[str, Tensor] | None = None) -> None:
+    """Replace every parameter by ``cat(p[keep], append[name])``, in the optimiser (the Adam moments
+    follow their rows; appended rows start at zero) and in the gradient statistics (zeroed)."""
+
+    def rows(t: Tensor, new: Tensor) -> Tensor:
+        t = t if keep is None else t[keep]
+        return t if append is None else torch.cat([t, new])
+
+    for group in optimizer.param_groups:
+        name, old = group["name"], group["params"][0]
+        new_rows = append[name] if append is not None else None
+        state = optimizer.state.pop(old, None)
+        p = rows(old.detach(), new_rows).requires_grad_(True)
+        if state is not None:
+            for key in ("exp_avg", "exp_avg_sq"):
+                state[key] = rows(state[key], None if new_rows is None else torch.zeros_like(new_rows))
+            optimizer.state[p] = state
+        group["params"][0] = p
+        params[name] = p
+    n = len(params["means"])
+    stats.update(new_stats(n, params["means"].device))
+
+
+def new_stats(n: int, device: torch.device | str = "cpu") -> dict[str, Tensor]:
+    """Zeroed densification statistics: summed NDC gradient norms ``grad2d [N]``, views ``count [N]``."""
+    return {"grad2d": torch.zeros(n, device=device), "count": torch.zeros(n, device=device)}
+
+
+def accumulate_grad(stats: dict[str, Tensor], render: RenderOutput, width: int, height: int) -> None:
+    """Add one view's view-space positional gradient norms (NDC units, Sec. 5.2) to `stats`.
+
+    The rasterizer's gradient is per pixel; NDC spans ``width / 2`` pixels per unit in x (``height /
+    2`` in y), so d loss / d ndc = d loss / d pixel x (width / 2, height / 2), as the reference
+    renderer computes it.
+    """
+    ids, grad = render.means2d_grad()  # [M], [M, 2]
+    scale = torch.tensor([width / 2, height / 2], dtype=grad.dtype, device=grad.device)
+    stats["grad2d"].index_add_(0, ids, (grad * scale).norm(dim=-1).to(stats["grad2d"].dtype))
+    stats["count"].index_add_(0, ids, torch.ones(len(ids), dtype=stats["count"].dtype, device=ids.device))
+
+
+def _split_samples(params: dict[str, Tensor], idx: Tensor, split_scale: float,
+                   generator: torch.Generator) -> dict[str, Tensor]:
+    """Two children of each Gaussian at `idx` ``[S]``: means drawn from its distribution, scales
+    divided by `split_scale`, everything else copied (``2S`` rows per parameter)."""
+    with torch.no_grad():
+        scales = torch.exp(params["log_scales"][idx])  # [S, 3]
+        R = quat_to_rotmat(params["quats"][idx])  # [S, 3, 3]
+        noise = torch.randn(2, len(idx), 3, generator=generator).to(scales) * scales  # [2, S, 3]
+        means = (params["means"][idx] + torch.einsum("sij,ksj->ksi", R, noise)).reshape(-1, 3)
+        out = {k: params[k][idx].detach().repeat(2, *([1] * (params[k].ndim - 1))) for k in _PARAMS}
+        out["means"] = means
+        out["log_scales"] = out["log_scales"] - math.log(split_scale)
+    return out
+
+
+def densify(params: dict[str, Tensor], optimizer: torch.optim.Adam, stats: dict[str, Tensor], extent: float,
+            config: FitConfig, generator: torch.Generator) -> tuple[int, int]:
+    """Clone and split the Gaussians whose mean NDC gradient reaches ``grad_threshold`` (Sec. 5.2).
+
+    Small Gaussians (largest scale <= percent_dense x extent) are cloned (a copy is appended), large
+    ones are replaced by two `_split_samples`. When that would exceed ``max_gaussians`` only the
+    highest gradients are densified. Returns (cloned, split); the statistics are reset.
+    """
+    with torch.no_grad():
+        n = len(params["means"])
+        grad = stats["grad2d"] / stats["count"].clamp_min(1)  # [N]
+        chosen = torch.nonzero(grad >= config.grad_threshold).squeeze(1)
+        budget = max(config.max_gaussians - n, 0)  # a clone or a split adds one Gaussian each
+        if len(chosen) > budget:
+            chosen = chosen[torch.argsort(grad[chosen], descending=True)[:budget]]
+        large = torch.exp(params["log_scales"][chosen]).max(-1).values > config.percent_dense * extent
+        clone, split = chosen[~large], chosen[large]
+        children = _split_samples(params, split, config.split_scale, generator)
+        append = {k: torch.cat([params[k][clone].detach(), children[k]]) for k in _PARAMS}
+        keep = torch.ones(n, dtype=torch.bool, device=params["means"].device)
+        keep[split] = False
+    _edit(params, optimizer, stats, keep=keep, append=append)
+    return len(clone), len(split)
+
+
+def prune(params: dict[str, Tensor], optimizer: torch.optim.Adam, stats: dict[str, Tensor], extent: float,
+          config: FitConfig, prune_large: bool) -> int:
+    """Remove Gaussians with opacity < ``prune_opacity`` and, when `prune_large`, those whose
+    largest scale exceeds ``prune_scale`` x extent (Sec. 5.2). A field is never pruned to nothing.
+    Returns how many were removed."""
+    with torch.no_grad():
+        drop = torch.sigmoid(params["logit_opacities"]) < config.prune_opacity
+        if prune_large:
+            drop |= torch.exp(params["log_scales"]).max(-1).values > config.prune_scale * extent
+        removed = int(drop.sum())
+    if removed == 0 or removed == len(drop):
+        return 0
+    _edit(params, optimizer, stats, keep=~drop)
+    return removed
+
+
+def reset_opacity(params: dict[str, Tensor], optimizer: torch.optim.Adam, config: FitConfig) -> None:
+    """Clamp every opacity to at most ``reset_opacity_to`` and zero its Adam moments (Sec. 5.2)."""
+    with torch.no_grad():
+        p = params["logit_opacities"]
+        cap = math.log(config.reset_opacity_to / (1 - config.reset_opacity_to))
+        p.clamp_(max=cap)
+        state = optimizer.state.get(p)
+        if state:
+            state["exp_avg"].zero_()
+            state["exp_avg_sq"].zero_()
+
+
+# --- training -------------------------------------------------------------------------------------------
+
+
+@dataclass
+class _Target:
+    """One training view's photo, split so it can be composited over any background."""
+
+    premultiplied: Tensor  # [H, W, 3] colour x alpha
+    alpha: Tensor  # [H, W, 1]
+    opaque: bool  # alpha is 1 everywhere (a photo rather than an RGBA render)
+
+    def over(self, background: Tensor) -> Tensor:  # [3] -> [H, W, 3]
+        return self.premultiplied + (1.0 - self.alpha) * background
+
+
+def _load_target(record: SceneRecord, v: int, device: torch.device) -> _Target:
+    """View v's image and alpha, from the loader's reads over black and over white: an image with
+    alpha a composited over background b is ``c a + b (1 - a)``, so the two reads differ by 1 - a."""
+    black = torch.from_numpy(replace(record, background=(0.0, 0.0, 0.0)).image(v))
+    white = torch.from_numpy(replace(record, background=(1.0, 1.0, 1.0)).image(v))
+    alpha = (1.0 - (white - black).mean(-1, keepdim=True)).clamp(0.0, 1.0)
+    return _Target(black.to(device), alpha.to(device), bool((alpha == 1).all()))
+
+
+def evaluate_views(gaussians: Gaussians, record: SceneRecord, *, lambda_dssim: float = 0.2,
+                   backend: str = "auto", views: list[int] | None = None) -> tuple[float, float]:
+    """(Eq. 7 loss, PSNR in dB) of `gaussians` against the record's images, means over `views`
+    (default all), rendered over the record's background."""
+    views = list(range(len(record))) if views is None else views
+    dev = gaussians.means.device
+    bg = torch.tensor(record.background, dtype=gaussians.means.dtype, device=dev)
+    losses, psnrs = [], []
+    with torch.no_grad():
+        for v in views:
+            w, h = record.cameras.size(v)
+            target = torch.from_numpy(record.image(v)).to(dev)
+            image = rasterize(gaussians, record.cameras.viewmats[v], record.cameras.Ks[v], w, h, background=bg,
+                              backend=backend).image
+            losses.append(float(photometric_loss(image, target, lambda_dssim)))
+            psnrs.append(psnr(image, target))
+    return sum(losses) / len(losses), sum(psnrs) / len(psnrs)
+
+
+def _check_record(record: SceneRecord) -> None:
+    if not isinstance(record, SceneRecord):
+        raise ConfigError(f"fit_gaussians expects a SceneRecord, got {type(record).__name__}")
+    if len(record) == 0:
+        raise SceneError(f"{record.root} has no training views")
+
+
+def fit_gaussians(record: SceneRecord, config: FitConfig | None = None, *, init: Gaussians | None = None,
+                  quiet: bool = False) -> tuple[Gaussians, FitReport]:
+    """Optimise an RGB 3DGS field on the views of `record` (module docstring); returns the fitted
+    activated `Gaussians` (detached, on the CPU, SH degree ``config.sh_degree``) and a `FitReport`.
+
+    `init` starts from a given field instead of `initial_gaussians` (its SH is padded or cut to
+    ``sh_degree``). Progress is a rich bar on stderr unless `quiet`.
+    """
+    config = config or FitConfig()
+    config.validate()
+    _check_record(record)
+    t0 = time.perf_counter()
+    device = torch.device(config.device)
+    backend = resolve_backend(config.backend, device)
+    generator = torch.Generator().manual_seed(config.seed)
+    extent = scene_extent(record.cameras)
+    if init is None:
+        start, how = initial_gaussians(record, config, generator)
+    else:
+        start, how = _with_degree(init, config.sh_degree), "given"
+    params = raw_parameters(start.to(device))
+    optimizer = make_optimizer(params, config, extent)
+    stats = new_stats(len(start), device)
+    targets: dict[int, _Target] = {}
+    order: list[int] = []
+
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    progress = Progress(TextColumn("fit"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
+                        TextColumn("{task.fields[info]}"), console=Console(stderr=True), disable=quiet)
+    with progress:
+        task = progress.add_task("fit", total=config.iterations, info="")
+        for step in range(1, config.iterations + 1):
+            if not order:
+                order = torch.randperm(len(record), generator=generator).tolist()
+            v = order.pop()
+            if v not in targets:
+                targets[v] = _load_target(record, v, device)
+            loss = _step(params, optimizer, stats, record, v, targets[v], step, extent, config, backend, generator)
+            _refine(params, optimizer, stats, step, extent, config, generator)
+            if step % 10 == 0 or step == config.iterations:
+                progress.update(task, completed=step, info=f"loss {loss:.4f}, {len(params['means'])} Gaussians")
+    with torch.no_grad():
+        fitted = activate(params)
+    final_loss, final_psnr = evaluate_views(fitted, record, lambda_dssim=config.lambda_dssim, backend=backend)
+    report = FitReport(
+        iterations=config.iterations, views=len(record), image_size=record.cameras.size(0), init=how,
+        initial_gaussians=len(start), gaussians=len(fitted), loss=final_loss, psnr=final_psnr,
+        seconds=time.perf_counter() - t0, backend=backend,
+    )
+    return fitted.to("cpu"), report
+
+
+def _with_degree(g: Gaussians, degree: int) -> Gaussians:
+    """`g` with its SH padded with zeros or cut to `degree`."""
+    k = (degree + 1) ** 2
+    sh = g.sh[:, :k]
+    if sh.shape[1] < k:
+        sh = torch.cat([sh, sh.new_zeros(len(g), k - sh.shape[1], 3)], dim=1)
+    return Gaussians(g.means, g.quats, g.scales, g.opacities, sh)
+
+
+def _step(params, optimizer, stats, record: SceneRecord, v: int, target: _Target, step: int, extent: float,
+          config: FitConfig, backend: str, generator: torch.Generator) -> float:
+    """One Adam step on view v; accumulates the densification statistics while densifying."""
+    optimizer.param_groups[0]["lr"] = _means_lr(step, config, extent)  # group 0 is "means"
+    dev = params["means"].device
+    random_bg = config.background == "random" or (config.background == "auto" and target.opaque)
+    bg = torch.rand(3, generator=generator) if random_bg else torch.tensor(record.background)
+    bg = bg.to(device=dev, dtype=params["means"].dtype)
+    w, h = record.cameras.size(v)
+    densifying = step <= config.densify_stop
+    out = rasterize(activate(params), record.cameras.viewmats[v], record.cameras.Ks[v], w, h,
+                    sh_degree=min(config.sh_degree, (step - 1) // config.sh_every), background=bg, backend=backend,
+                    retain_means2d=densifying)
+    loss = photometric_loss(out.image, target.over(bg), config.lambda_dssim)
+    loss.backward()
+    if densifying:
+        accumulate_grad(stats, out, w, h)
+    optimizer.step()
+    optimizer.zero_grad(set_to_none=True)
+    return float(loss.detach())
+
+
+def _refine(params, optimizer, stats, step: int, extent: float, config: FitConfig,
+            generator: torch.Generator) -> None:
+    """Adaptive density control after iteration `step` (Sec. 5.2, schedule in the module docstring)."""
+    if step > config.densify_stop:
+        return
+    if step >= config.densify_from and step % config.densify_every == 0:
+        densify(params, optimizer, stats, extent, config, generator)
+        prune(params, optimizer, stats, extent, config, prune_large=step > config.opacity_reset_every)
+    if step % config.opacity_reset_every == 0:
+        reset_opacity(params, optimizer, config)
