@@ -56,6 +56,7 @@ import math
 import time
 from dataclasses import asdict, dataclass, replace
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor
@@ -168,13 +169,14 @@ class FitReport:
     gaussians: int  # in the fitted field
     loss: float  # Eq. 7 loss of the fitted field, mean over the training views (scene background)
     psnr: float  # dB, mean over the training views (scene background)
-    seconds: float
+    seconds: float  # in all: initialisation, optimisation (image reads included) and the final evaluation
+    train_seconds: float  # the optimisation loop alone
     backend: str  # the rasterizer backend that ran
 
     def to_json(self) -> dict:
         out = asdict(self)
         out["image_size"] = list(self.image_size)
-        out["seconds_per_iteration"] = self.seconds / max(self.iterations, 1)
+        out["seconds_per_iteration"] = self.train_seconds / self.iterations
         return out
 
 
@@ -296,7 +298,6 @@ def random_points(cameras: Cameras, n: int, min_views: float, generator: torch.G
 
 def _knn_scales(points: Tensor) -> Tensor:
     """Isotropic initial scale ``[P]``: RMS distance to the 3 nearest other points (Sec. 5.1)."""
-    import numpy as np
     from scipy.spatial import cKDTree
 
     xyz = points.double().numpy()
@@ -566,6 +567,7 @@ def fit_gaussians(record: SceneRecord, config: FitConfig | None = None, *, init:
 
     progress = Progress(TextColumn("fit"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
                         TextColumn("{task.fields[info]}"), console=Console(stderr=True), disable=quiet)
+    t_train = time.perf_counter()
     with progress:
         task = progress.add_task("fit", total=config.iterations, info="")
         for step in range(1, config.iterations + 1):
@@ -578,13 +580,14 @@ def fit_gaussians(record: SceneRecord, config: FitConfig | None = None, *, init:
             _refine(params, optimizer, stats, step, extent, config, generator)
             if step % 10 == 0 or step == config.iterations:
                 progress.update(task, completed=step, info=f"loss {loss:.4f}, {len(params['means'])} Gaussians")
+    train_seconds = time.perf_counter() - t_train
     with torch.no_grad():
         fitted = activate(params)
     final_loss, final_psnr = evaluate_views(fitted, record, lambda_dssim=config.lambda_dssim, backend=backend)
     report = FitReport(
         iterations=config.iterations, views=len(record), image_size=record.cameras.size(0), init=how,
         initial_gaussians=len(start), gaussians=len(fitted), loss=final_loss, psnr=final_psnr,
-        seconds=time.perf_counter() - t0, backend=backend,
+        seconds=time.perf_counter() - t0, train_seconds=train_seconds, backend=backend,
     )
     return fitted.to("cpu"), report
 

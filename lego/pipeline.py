@@ -15,7 +15,8 @@ stages and a changed parameter reruns exactly what depends on it):
    from the very same run digest, which is then reused).
 
 The Gaussian field comes with the scene (``gaussians.ply`` or the INRIA layout) or from
-``BuildOptions.gaussians``; training an RGB field from images is not part of this pipeline.
+``BuildOptions.gaussians``; a scene without one gets it from its photos beforehand with `lego.fit`
+(``lego fit SCENE --out FIELD.ply``, then ``BuildOptions.gaussians = FIELD.ply``), which is not a stage.
 """
 
 from __future__ import annotations
