@@ -83,7 +83,10 @@ def main(argv: list[str] | None = None) -> int:
     print(f"# torch {torch.__version__}, {torch.get_num_threads()} threads, "
           f"OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY', 'unset')}; {args.iterations} iterations, "
           f"downscale {args.downscale}", flush=True)
-    rows = [bench_scene(n, args.iterations, args.downscale, args.seed) for n in names if n not in missing]
+    rows = []
+    for name in (n for n in names if n not in missing):
+        rows.append(bench_scene(name, args.iterations, args.downscale, args.seed))
+        print(f"# {name}: {json.dumps(rows[-1])}", file=sys.stderr, flush=True)
     if rows:
         print(json.dumps(rows, indent=1) if args.json else table(rows))
     return 0

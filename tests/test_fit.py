@@ -159,6 +159,8 @@ def test_means2d_gradient_is_the_pixel_gradient_of_the_mean():
     assert float(stats["grad2d"][0]) == pytest.approx(float((grad2d[0] * SIZE / 2).norm()), rel=1e-6)
     with pytest.raises(ConfigError, match="retain_means2d"):
         rasterize(activate(params), torch.eye(4), K, SIZE, SIZE, backend="torch").means2d_grad()
+    with pytest.raises(ConfigError, match="require grad"):
+        rasterize(g, torch.eye(4), K, SIZE, SIZE, backend="torch", retain_means2d=True)
 
 
 def _four(opacities=(0.5, 0.5, 0.5, 0.5)) -> Gaussians:

@@ -156,6 +156,8 @@ def rasterize(
     degree = _check_inputs(gaussians, viewmat, K, width, height, colors, background, top_k, sh_degree)
     if isinstance(chunk_elements, bool) or not isinstance(chunk_elements, int) or chunk_elements < 1:
         raise ConfigError(f"chunk_elements must be a positive int, got {chunk_elements!r}")
+    if retain_means2d and not (torch.is_grad_enabled() and gaussians.means.requires_grad):
+        raise ConfigError("retain_means2d=True needs Gaussians whose means require grad, with autograd enabled")
     dev, dtype = gaussians.means.device, gaussians.means.dtype
     viewmat = viewmat.to(device=dev, dtype=dtype)
     K = K.to(device=dev, dtype=dtype)
@@ -190,8 +192,6 @@ def _rasterize_torch(gaussians, viewmat, K, width, height, colors, degree, bg, t
     means = gaussians.means
     proj = project_gaussians(means, gaussians.quats, gaussians.scales, viewmat, K, width, height)
     if retain_means2d:
-        if not proj.means2d.requires_grad:
-            raise ConfigError("retain_means2d=True needs Gaussians whose means require grad")
         proj.means2d.retain_grad()
     if colors is None:
         R, t = viewmat[:3, :3], viewmat[:3, 3]
