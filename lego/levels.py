@@ -53,8 +53,9 @@ Deviations (defaults; all off in `LevelParams.paper`):
   ``nest_margin_untagged`` whatever the tags), to a fixed point (`nest_levels`). The vote then
   leaves out every mutual pair that links a mask to a container or to a container's mutual
   partner (`apart_from_containers`), so it cannot carry the nesting onto whole objects nor pull a
-  part back through its container's group. It trades view consistency (0.971 -> 0.923 on the default scene) for levels nearer the
-  true depths; over eleven scenes the compound-query mIoU goes up (docs/levels.md).
+  part back through its container's group. It trades view consistency (0.971 -> 0.923 on the
+  default scene) for levels nearer the true depths; over eleven scenes the compound-query mIoU
+  goes up (docs/levels.md).
 - **Nesting after the vote** (``nest_after_vote=True``): the vote can move a container deeper,
   so the nesting is applied once more to its output and no mask ends at or above a container's
   level. Before it, a flower mask graded 2 that its group voted to 3 left its blossom, nested
@@ -704,9 +705,8 @@ def assign_levels(masks: list[MaskSet], contributions: list[Contributions], came
             pairs = containers(contain, mutual, used, granularity, cut, params)
             graded, electorate = nest_levels(argmin, pairs, params.max_levels), apart_from_containers(mutual, pairs)
         voted = consensus_levels(graded, electorate, n_points, params.consensus_rounds) if params.consensus_level else graded
-        pooled = voted
-        if params.nest_containers and params.nest_after_vote and T:
-            pooled = nest_levels(voted, pairs, params.max_levels)
+        again = params.nest_containers and params.nest_after_vote and T
+        pooled = nest_levels(voted, pairs, params.max_levels) if again else voted
     diag = LevelDiagnostics(
         view=pool_view,
         index=np.concatenate([np.arange(c) for c in counts]).astype(np.int64) if T else np.zeros(0, np.int64),
