@@ -128,7 +128,8 @@ def _gaussians(record, options: BuildOptions):
         return read_ply(record.gaussians_path), record.gaussians_path
     raise SceneError(
         f"{record.root} has no Gaussian field: put gaussians.ply (or point_cloud/iteration_*/point_cloud.ply) "
-        "in the scene directory, or pass --gaussians PLY"
+        f"in the scene directory, or pass --gaussians PLY (train one from the photos with `lego fit {record.root} "
+        "--out field.ply`)"
     )
 
 

@@ -92,7 +92,7 @@ def test_build_refuses_a_scene_without_gaussians(tmp_path):
 
     Image.new("RGB", (8, 8)).save(tmp_path / "images" / "a.png")
     r = CliRunner().invoke(lego_app, ["build", str(tmp_path), "--db", str(tmp_path / "x.db")])
-    assert r.exit_code == 2 and "no Gaussian field" in r.output
+    assert r.exit_code == 2 and "no Gaussian field" in r.output and "lego fit" in r.output
     assert not (tmp_path / "x.db").exists() and not (tmp_path / "lego-run").exists()
 
 
