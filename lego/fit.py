@@ -502,12 +502,10 @@ class _Target:
 
 
 def _load_target(record: SceneRecord, v: int, device: torch.device) -> _Target:
-    """View v's image and alpha, from the loader's reads over black and over white: an image with
-    alpha a composited over background b is ``c a + b (1 - a)``, so the two reads differ by 1 - a."""
-    black = torch.from_numpy(replace(record, background=(0.0, 0.0, 0.0)).image(v))
-    white = torch.from_numpy(replace(record, background=(1.0, 1.0, 1.0)).image(v))
-    alpha = (1.0 - (white - black).mean(-1, keepdim=True)).clamp(0.0, 1.0)
-    return _Target(black.to(device), alpha.to(device), bool((alpha == 1).all()))
+    """View v's premultiplied colour and alpha (`SceneRecord.image_alpha`)."""
+    rgba = torch.from_numpy(record.image_alpha(v)).to(device)
+    alpha = rgba[..., 3:]
+    return _Target(rgba[..., :3], alpha, bool((alpha == 1).all()))
 
 
 def evaluate_views(gaussians: Gaussians, record: SceneRecord, *, lambda_dssim: float = 0.2,

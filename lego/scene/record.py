@@ -2,7 +2,9 @@
 
 Nothing downstream of a loader reads raw scene files: stages take a `SceneRecord`. Images are
 loaded lazily (`image(v)`), downscaled by the record's integer factor, and RGBA images are
-composited over `background`. Cameras in the record already match the downscaled image size.
+composited over `background`; `image_alpha(v)` gives the colour premultiplied by alpha and the
+alpha itself, for a caller that composites over other backgrounds. Cameras in the record already
+match the downscaled image size.
 """
 
 from __future__ import annotations
@@ -16,7 +18,7 @@ from lego.errors import ImageError
 from lego.scene.cameras import Cameras
 from lego.scene.gaussians import Gaussians
 
-__all__ = ["SceneRecord", "PointCloud", "read_image"]
+__all__ = ["SceneRecord", "PointCloud", "read_image", "read_image_alpha"]
 
 
 @dataclass
@@ -47,14 +49,32 @@ class SceneRecord:
         return len(self.cameras)
 
     def image(self, v: int) -> np.ndarray:
-        """View v as float32 ``[H, W, 3]`` in 0..1 (downscaled, alpha composited)."""
+        """View v as float32 ``[H, W, 3]`` in 0..1 (downscaled, alpha composited over `background`)."""
+        return composite(self.image_alpha(v), self.background)
+
+    def image_alpha(self, v: int) -> np.ndarray:
+        """View v as float32 ``[H, W, 4]``: colour premultiplied by alpha, then alpha (1 where the file
+        has none), downscaled."""
         w, h = self.cameras.size(v)
-        return read_image(self.image_paths[v], size=(w, h), background=self.background)
+        return read_image_alpha(self.image_paths[v], size=(w, h))
+
+
+def composite(image_alpha: np.ndarray, background: tuple[float, float, float]) -> np.ndarray:
+    """``[H, W, 3]``: a premultiplied ``[H, W, 4]`` image over a constant background colour."""
+    alpha = image_alpha[..., 3:4]
+    return np.ascontiguousarray(image_alpha[..., :3] + np.asarray(background, dtype=np.float32) * (1.0 - alpha))
 
 
 def read_image(path: Path, size: tuple[int, int] | None = None,
                background: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> np.ndarray:
-    """Read an image file as float32 ``[H, W, 3]`` in 0..1, resized (area filter) to `size` = (W, H)."""
+    """Read an image file as float32 ``[H, W, 3]`` in 0..1, resized (area filter) to `size` = (W, H),
+    RGBA composited over `background`."""
+    return composite(read_image_alpha(path, size), background)
+
+
+def read_image_alpha(path: Path, size: tuple[int, int] | None = None) -> np.ndarray:
+    """Read an image file as float32 ``[H, W, 4]`` in 0..1, resized (area filter) to `size` = (W, H):
+    colour premultiplied by alpha, then alpha (1 for a file without alpha)."""
     from PIL import Image, UnidentifiedImageError
 
     try:
@@ -68,7 +88,7 @@ def read_image(path: Path, size: tuple[int, int] | None = None,
         raise ImageError(f"image not found: {path}") from None
     except (UnidentifiedImageError, OSError) as exc:
         raise ImageError(f"cannot read image {path}: {exc}") from None
-    if arr.shape[-1] == 4:
-        alpha = arr[..., 3:4]
-        arr = arr[..., :3] * alpha + np.asarray(background, dtype=np.float32) * (1.0 - alpha)
-    return np.ascontiguousarray(arr)
+    if arr.shape[-1] == 3:
+        return np.concatenate([arr, np.ones_like(arr[..., :1])], axis=-1)
+    alpha = arr[..., 3:4]
+    return np.concatenate([arr[..., :3] * alpha, alpha], axis=-1)

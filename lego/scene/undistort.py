@@ -58,12 +58,14 @@ def undistort_image(image: np.ndarray, K: np.ndarray, coeffs: np.ndarray) -> np.
 
 @dataclass
 class UndistortedSceneRecord(SceneRecord):
-    """A `SceneRecord` whose source images are distorted: `image` returns them undistorted."""
+    """A `SceneRecord` whose source images are distorted: `image` and `image_alpha` return them
+    undistorted (premultiplied colour and alpha are interpolated alike, so compositing commutes
+    with the undistortion)."""
 
     distortion: np.ndarray | None = None  # [V, 5] k1 k2 p1 p2 k3 of each source view
 
-    def image(self, v: int) -> np.ndarray:
-        img = super().image(v)
+    def image_alpha(self, v: int) -> np.ndarray:
+        img = super().image_alpha(v)
         if self.distortion is None:
             return img
         return undistort_image(img, self.cameras.Ks[v].numpy(), self.distortion[v])

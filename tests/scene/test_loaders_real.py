@@ -62,9 +62,9 @@ def test_fox_undistortion_moves_pixels_the_way_the_model_says():
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         rec = load_scene(root, downscale=4)
-    from lego.scene.record import SceneRecord
+    from lego.scene.record import read_image
 
-    raw = SceneRecord.image(rec, 0)  # the distorted source, resized only
+    raw = read_image(rec.image_paths[0], size=rec.cameras.size(0), background=rec.background)  # the distorted source, resized only
     und = rec.image(0)
     assert raw.shape == und.shape
     H, W = raw.shape[:2]
