@@ -59,6 +59,7 @@ def prepare_scene(preset: str, seed: int, cache: Path, quiet: bool = True) -> Pa
 SWEEP = [  # each changed alone from the defaults (the choices the paper leaves open)
     {"lift": "gaussian"}, {"boundary": "erode"}, {"erosion_radius": 0}, {"erosion_radius": 1},
     {"depth_margin": 0.1}, {"support_min_weight": 0.05}, {"support_min_weight": 0.0},
+    {"support_share": 0.25}, {"support_share": 0.5},
     {"overlap_threshold": 0.3}, {"overlap_threshold": 0.7}, {"mutual_threshold": 0.3}, {"mutual_threshold": 0.7},
     {"cut_masks_vote": True}, {"framed_overlap": "none"}, {"framed_overlap": "all"},
     {"consensus_scale": False}, {"consensus_level": False}, {"consensus_rounds": 1},

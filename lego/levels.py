@@ -19,10 +19,13 @@ the measured *deviations* listed after it.
    (``alpha >= min_alpha``) is dropped.
 2. **Co-visible neighbours** N(m_i): masks of every view sharing 3D region with m_i, through the
    Gaussians each mask sees (``hits``: heaviest Gaussian per pixel; ``support``: weight >=
-   ``support_min_weight`` in the top K). The containment ``c(i -> j)`` is the share of m_i's hits on
-   Gaussians m_j sees; ``m_j in N(m_i)`` iff ``max(c(i -> j), c(j -> i)) >= overlap_threshold`` (a
-   part neighbours its whole, not its siblings). The *mutual group* of m_i: the masks with both
-   containments ``>= mutual_threshold``, i.e. the same 3D region seen from other views.
+   ``support_min_weight`` in the top K at one of its pixels; with ``support_share > 0``, also at
+   least that share of the Gaussian's weight in the view on the mask's pixels, so a Gaussian that
+   only bleeds into a mask's edge is not the mask's: off by default, docs/levels.md). The
+   containment ``c(i -> j)`` is the share of m_i's hits on Gaussians m_j sees; ``m_j in N(m_i)``
+   iff ``max(c(i -> j), c(j -> i)) >= overlap_threshold`` (a part neighbours its whole, not its
+   siblings). The *mutual group* of m_i: the masks with both containments ``>=
+   mutual_threshold``, i.e. the same 3D region seen from other views.
 3. **Local peaks** (Sec 3.1, "Local Peak-based Mask Level Assignment"). A histogram of ``ln s`` over
    ``N(m_i) U {m_i}`` (log bins of ``bin_width``, smoothed by ``smoothing`` bins), peaks by
    ``scipy.signal.find_peaks`` with prominence ``>= max(min_prominence, rel_prominence * max)``, at
@@ -125,6 +128,7 @@ class LevelParams:
     min_alpha: float = 0.5  # a pixel is liftable when its rendered opacity is at least this
     min_points: int = 8  # fewer liftable pixels -> the mask is dropped (level 0)
     support_min_weight: float = 0.01  # a Gaussian is "seen" by a mask if its weight w at one mask pixel >= this
+    support_share: float = 0.0  # ... and this share of its weight in the view is on the mask's pixels (0 = off)
     overlap_threshold: float = 0.5  # m_j in N(m_i) iff max(c(i->j), c(j->i)) >= this
     mutual_threshold: float = 0.5  # mutual group: c(i->j) >= this and c(j->i) >= this
     framed_overlap: str = "cut"  # c(i -> j) over the Gaussians m_j's view sees: "cut" (m_j cut by the border) | "all" | "none"
@@ -165,8 +169,8 @@ class LevelParams:
                 raise ConfigError(f"LevelParams.{name} must be an integer >= {lo}, got {v!r}")
         if self.max_levels > MAX_LEVELS:
             raise ConfigError(f"LevelParams.max_levels must be at most {MAX_LEVELS}, got {self.max_levels}")
-        for name in ("min_alpha", "support_min_weight", "overlap_threshold", "mutual_threshold", "rel_prominence",
-                     "nest_containment"):
+        for name in ("min_alpha", "support_min_weight", "support_share", "overlap_threshold", "mutual_threshold",
+                     "rel_prominence", "nest_containment"):
             v = getattr(self, name)
             if not 0.0 <= v <= 1.0:
                 raise ConfigError(f"LevelParams.{name} must be in [0, 1], got {v!r}")
@@ -326,40 +330,47 @@ def lift_masks(masks: MaskSet, contrib: Contributions, viewmat: Tensor, K: Tenso
 # -- 2. co-visible neighbours ----------------------------------------------------------------------
 
 
-def _seen(contrib: Contributions, min_weight: float) -> tuple[np.ndarray, np.ndarray]:
-    """(pixel, Gaussian) of every top-K contribution of weight >= `min_weight` (and > 0)."""
+def _contributions(contrib: Contributions) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(pixel, Gaussian, weight) of every top-K contribution of weight > 0 (weights as stored)."""
     H, W = contrib.shape
     ids = contrib.ids.reshape(H * W, -1).numpy()
     w = contrib.weights.reshape(H * W, -1).numpy()
-    rr, kk = np.nonzero((ids >= 0) & (w >= min_weight) & (w > 0))
-    return rr, ids[rr, kk]
+    rr, kk = np.nonzero((ids >= 0) & (w > 0))
+    return rr, ids[rr, kk], w[rr, kk]
 
 
 def mask_incidence(pixels: sp.csr_matrix, contrib: Contributions, n_gaussians: int,
-                   min_weight: float) -> tuple[sp.csr_matrix, sp.csr_matrix]:
+                   min_weight: float, share: float = 0.0) -> tuple[sp.csr_matrix, sp.csr_matrix]:
     """Sparse mask x Gaussian incidence of one view (module doc, step 2).
 
     pixels: ``[M, H*W]`` bool (from `lift_masks`). Returns ``hits [M, N]`` float64 (pixels of the
-    mask whose heaviest Gaussian is g) and ``support [M, N]`` bool (g has weight >= `min_weight` at
-    one of the mask's pixels, among the top-K contributors).
+    mask whose heaviest Gaussian is g) and ``support [M, N]`` bool: g has weight >= `min_weight` at
+    one of the mask's pixels, among the top-K contributors, and the mask's pixels hold at least
+    `share` of g's summed weight over the view's pixels.
     """
     HW = pixels.shape[1]
     top = contrib.ids.reshape(HW, -1)[:, 0].numpy()
     r = np.flatnonzero(top >= 0)
     heaviest = sp.csr_matrix((np.ones(r.size), (r, top[r])), shape=(HW, n_gaussians))
-    rr, g = _seen(contrib, min_weight)
-    seen = sp.csr_matrix((np.ones(rr.size), (rr, g)), shape=(HW, n_gaussians))
+    rr, g, w = _contributions(contrib)
+    seen = w >= min_weight
     E = pixels.astype(np.float64)
     hits = (E @ heaviest).tocsr()
-    support = (E @ seen).tocsr()
-    support.data[:] = 1.0
+    support = (E @ sp.csr_matrix((np.ones(seen.sum()), (rr[seen], g[seen])), shape=(HW, n_gaussians))).tocsr()
+    if share > 0:
+        weights = sp.csr_matrix((w.astype(np.float64), (rr, g)), shape=(HW, n_gaussians))
+        total = np.bincount(g, weights=w, minlength=n_gaussians)  # [N] g's weight over the whole view
+        held = (E @ weights).tocsr()
+        held.data /= total[held.indices]
+        support = support.multiply(held >= share).tocsr()
     return hits, support.astype(bool)
 
 
 def view_support(contrib: Contributions, n_gaussians: int, min_weight: float) -> sp.csr_matrix:
     """``[1, N]`` bool: the Gaussians the view sees, weight >= `min_weight` at one of its pixels (the
     view-wide `mask_incidence` support)."""
-    g = np.unique(_seen(contrib, min_weight)[1])
+    _, g, w = _contributions(contrib)
+    g = np.unique(g[w >= min_weight])
     return sp.csr_matrix((np.ones(g.size, bool), (np.zeros(g.size, np.int64), g)), shape=(1, n_gaussians))
 
 
@@ -666,7 +677,7 @@ def assign_levels(masks: list[MaskSet], contributions: list[Contributions], came
         task = progress.add_task("levels: lifting masks", total=V)
         for v in range(V):
             lift = lift_masks(masks[v], contributions[v], cameras.viewmats[v], cameras.Ks[v], means, params)
-            h, s = mask_incidence(lift.pixels, contributions[v], N, params.support_min_weight)
+            h, s = mask_incidence(lift.pixels, contributions[v], N, params.support_min_weight, params.support_share)
             lifts.append(lift)
             hits.append(h)
             support.append(s)

@@ -116,10 +116,11 @@ def test_tiny_and_background_masks_are_dropped():
     assert out.diagnostics.n_points[1:].tolist() == [0, 0]
 
 
-def test_sparse_neighbours_equal_brute_force(near_far):
+@pytest.mark.parametrize("share", [0.0, 0.5])
+def test_sparse_neighbours_equal_brute_force(near_far, share):
     cams, names, masks, contribs, means = near_far
     rng = np.random.default_rng(3)
-    params = LevelParams(erosion_radius=0)
+    params = LevelParams(erosion_radius=0, support_share=share)
     hits, sup, pix = [], [], []
     for v in range(2):
         # give every pixel a second, random contributor so hits and support differ
@@ -129,7 +130,7 @@ def test_sparse_neighbours_equal_brute_force(near_far):
         w2 = torch.from_numpy(rng.choice([0.01, 0.2], (H, W, 1)).astype(np.float32))
         c2 = Contributions(torch.cat([c.ids, second], -1), torch.cat([c.weights * 0.7, w2], -1), c.depth, c.alpha)
         lf = lift_masks(masks[v], c2, cams.viewmats[v], cams.Ks[v], means, params)
-        h, s = mask_incidence(lf.pixels, c2, means.shape[0], params.support_min_weight)
+        h, s = mask_incidence(lf.pixels, c2, means.shape[0], params.support_min_weight, params.support_share)
         hits.append(h)
         sup.append(s)
         pix.append((lf.pixels.toarray(), c2))
@@ -139,10 +140,20 @@ def test_sparse_neighbours_equal_brute_force(near_far):
     for P, c in pix:
         ids = c.ids.reshape(-1, c.top_k).numpy()
         w = c.weights.reshape(-1, c.top_k).numpy()
+        total = {}  # each Gaussian's weight over the whole view
+        for g, x in zip(ids.ravel(), w.ravel()):
+            if g >= 0 and x > 0:
+                total[int(g)] = total.get(int(g), 0.0) + float(x)
         for row in P:
             px = np.flatnonzero(row)
             heavy.append(ids[px, 0].tolist())
-            seen.append({int(g) for p in px for g, x in zip(ids[p], w[p]) if x >= params.support_min_weight})
+            held = {}
+            for p in px:
+                for g, x in zip(ids[p], w[p]):
+                    held[int(g)] = held.get(int(g), 0.0) + float(x)
+            seen.append({int(g) for p in px for g, x in zip(ids[p], w[p])
+                         if g >= 0 and x >= params.support_min_weight and x > 0
+                         and held[int(g)] / total[int(g)] >= params.support_share})
     T = len(heavy)
     ref = np.zeros((T, T))
     for a in range(T):
@@ -179,6 +190,23 @@ def test_sparse_neighbours_equal_brute_force(near_far):
                 shown = [g for g in heavy[a] if g in vis[view[b]]]
                 ref[a, b] = np.mean([g in seen[b] for g in shown]) if shown else 0.0
     np.testing.assert_allclose(framed.toarray(), ref, atol=1e-12)
+
+
+def test_a_gaussian_bleeding_into_a_masks_edge_is_not_the_masks():
+    # one row of 4 pixels: the arm (pixels 0-1, Gaussian 0) lies beside the table (pixels 2-3,
+    # Gaussian 1), and Gaussian 0's soft edge reaches pixel 2 with a little weight
+    ids = torch.tensor([[[0, -1], [0, -1], [1, 0], [1, -1]]], dtype=torch.int32)
+    weights = torch.tensor([[[0.8, 0.0], [0.8, 0.0], [0.9, 0.05], [0.9, 0.0]]])
+    contrib = Contributions(ids, weights, torch.ones(1, 4), torch.ones(1, 4))
+    pixels = sp.csr_matrix(np.array([[1, 1, 0, 0], [0, 0, 1, 1]], bool))
+    for share, arm_in_table in ((0.0, 1.0), (0.5, 0.0)):
+        hits, support = mask_incidence(pixels, contrib, 2, min_weight=0.01, share=share)
+        contain, _ = covisibility(hits, support, 0.5)
+        assert contain[0, 1] == arm_in_table  # c(arm -> table): the arm's hits on the table's Gaussians
+        assert contain[1, 0] == 0.0  # the table's hits are on Gaussian 1 alone
+    # Gaussian 0 puts 0.05 / 1.65 of its weight on the table's pixels, so shares up to that keep it there
+    assert mask_incidence(pixels, contrib, 2, 0.01, share=0.03)[1][1, 0]
+    assert not mask_incidence(pixels, contrib, 2, 0.01, share=0.031)[1][1, 0]
 
 
 def test_local_peaks_count_adapts_and_is_capped():
