@@ -1,12 +1,14 @@
 """The eight-scene protocol behind the downstream figures in docs/: ``lego demo`` then ``lego eval
 scene`` on tabletop seeds 0-5 and room seeds 0-1, one table.
 
-    python bench/bench_scenes.py [--quick] [--scenes tabletop:0,room:1] [--iterations N] [--out DIR] [--json]
+    python bench/bench_scenes.py [--quick] [--scenes tabletop:0,room:1] [--iterations N] [--train-seed S]
+                                 [--out DIR] [--json]
 
 Each scene is built from nothing, exactly as a user would (``lego demo --seed S --preset P --out
 DIR/P_S``, 5,000 iterations by default, then ``lego eval scene DIR/P_S/scene --db ... --run-dir ...
 --json``), so a row is reproducible with those two commands. One seed of one scene moves by a few
-points with small changes, so a choice is judged on the mean row over the eight scenes. Per scene:
+points with small changes, so a choice is judged on the mean row over the eight scenes (and, with
+``--train-seed``, passed to ``lego demo``, over other seeds of training on the same scenes). Per scene:
 3D mIoU of levels 1-5 and their mean, the rendered 2D mean, tree nodes, compound-query mIoU with
 Chain-of-Retrieval and with flat retrieval, CoR accuracy, the level stage's view consistency, and
 the wall time of the two commands. ``--quick``: the tiny preset, seed 0, 300 iterations.
@@ -35,11 +37,12 @@ def _lego() -> str:
     return found
 
 
-def run_scene(preset: str, seed: int, out: Path, iterations: int | None) -> dict:
+def run_scene(preset: str, seed: int, out: Path, iterations: int | None, train_seed: int = 0) -> dict:
     """Build one scene with ``lego demo`` and score it with ``lego eval scene``; the row's figures."""
     lego, d = _lego(), out / f"{preset}_{seed}"
     env = {**os.environ, "OMP_WAIT_POLICY": "PASSIVE"}
-    demo = [lego, "demo", "--seed", str(seed), "--preset", preset, "--out", str(d), "--overwrite", "--quiet"]
+    demo = [lego, "demo", "--seed", str(seed), "--train-seed", str(train_seed), "--preset", preset, "--out", str(d),
+            "--overwrite", "--quiet"]
     if iterations is not None:
         demo += ["--iterations", str(iterations)]
     t0 = time.perf_counter()
@@ -92,6 +95,7 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="the tiny preset, seed 0, 300 iterations")
     parser.add_argument("--scenes", type=_scenes, default=None, help="PRESET:SEED,... (default: the eight)")
     parser.add_argument("--iterations", type=int, default=None, help="feature iterations (default: lego demo's)")
+    parser.add_argument("--train-seed", type=int, default=0, help="seed of feature training and of the tree (default 0)")
     parser.add_argument("--out", type=Path, default=None, help="folder for the built scenes (default: a temporary one)")
     parser.add_argument("--json", action="store_true", help="print the rows as JSON instead of a table")
     args = parser.parse_args()
@@ -101,7 +105,7 @@ def main() -> None:
         out = args.out or Path(tmp)
         rows = []
         for preset, seed in scenes:
-            rows.append(run_scene(preset, seed, out, iterations))
+            rows.append(run_scene(preset, seed, out, iterations, args.train_seed))
             print(f"[bench] {preset} {seed}: mean 3D {rows[-1]['mean_3d']:.3f}, CoR {rows[-1]['cor']:.3f} "
                   f"({rows[-1]['seconds']:.0f} s)", file=sys.stderr, flush=True)
     print(json.dumps(rows, indent=1) if args.json else table(rows))

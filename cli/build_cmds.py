@@ -20,6 +20,7 @@ def build(
     gaussians: Annotated[Optional[Path], typer.Option("--gaussians", help="Gaussian PLY to use instead of the scene's own.")] = None,
     downscale: Annotated[int, typer.Option("--downscale", help="Integer image downscale factor.")] = 1,
     iterations: Annotated[Optional[int], typer.Option("--iterations", help="Feature-learning iterations (default 10000).")] = None,
+    train_seed: Annotated[int, typer.Option("--train-seed", help="Seed of feature training and of the tree's samples.")] = 0,
     vocabulary: Annotated[Optional[Path], typer.Option("--vocabulary", help="Text file, one label per line: zero-shot node labels.")] = None,
     message: Annotated[str, typer.Option("--message", "-m", help="Version message.")] = "",
     json_out: JsonOpt = False,
@@ -32,7 +33,7 @@ def build(
     from lego.pipeline import BuildOptions, build_scene
 
     options = BuildOptions(masks=masks, encoder=encoder, downscale=downscale,
-                           gaussians=str(gaussians) if gaussians else None)
+                           gaussians=str(gaussians) if gaussians else None).with_train_seed(train_seed)
     if iterations is not None:
         options.features = replace(options.features, iterations=iterations)
     if vocabulary is not None:

@@ -14,6 +14,7 @@ def demo(
     out: Annotated[Path, typer.Option("--out", help="Folder for the scene, run, database and pictures.")] = Path("demo-out"),
     preset: Annotated[str, typer.Option("--preset", help="Synthetic preset: tabletop | room | tiny.")] = "tabletop",
     seed: Annotated[int, typer.Option("--seed", help="Scene seed.")] = 0,
+    train_seed: Annotated[int, typer.Option("--train-seed", help="Seed of feature training and of the tree's samples.")] = 0,
     resolution: Annotated[Optional[int], typer.Option("--resolution", help="Image size (default: the preset's).")] = None,
     iterations: Annotated[Optional[int], typer.Option("--iterations", help="Feature-learning iterations (default "
                                                             "5000, half of a full build's: lego.demo.DEMO_ITERATIONS).")] = None,
@@ -25,7 +26,7 @@ def demo(
     from lego.demo import run_demo
 
     result = run_demo(out, preset=preset, seed=seed, resolution=resolution, iterations=iterations,
-                      overwrite=overwrite, quiet=quiet)
+                      train_seed=train_seed, overwrite=overwrite, quiet=quiet)
     if json_out:
         print_json(result.to_json())
         return

@@ -111,9 +111,10 @@ def _same_scene(scene: Path, preset: str, seed: int, resolution: int | None) -> 
 
 
 def run_demo(out: str | Path = "demo-out", *, preset: str = "tabletop", seed: int = 0,
-             resolution: int | None = None, iterations: int | None = None, n_compound: int = 4,
-             overwrite: bool = False, quiet: bool = False) -> DemoResult:
-    """Synthesise, build, commit and query the default scene (see the module docstring)."""
+             resolution: int | None = None, iterations: int | None = None, train_seed: int = 0,
+             n_compound: int = 4, overwrite: bool = False, quiet: bool = False) -> DemoResult:
+    """Synthesise, build, commit and query the default scene (see the module docstring); `seed` is
+    the scene's, `train_seed` that of feature training and of the tree's samples."""
     from lego.eval.queries import generate_queries
     from lego.pipeline import BuildOptions, build_scene
     from lego.render.contributions import Contributions
@@ -125,8 +126,10 @@ def run_demo(out: str | Path = "demo-out", *, preset: str = "tabletop", seed: in
     from lego_graph.encoders import resolve_text_encoder
 
     out = Path(out)
-    features = replace(BuildOptions().features, iterations=DEMO_ITERATIONS if iterations is None else iterations)
-    features.validate()  # before anything is written
+    options = BuildOptions(masks="synthetic", encoder="synthetic").with_train_seed(train_seed)
+    options.features = replace(options.features, iterations=DEMO_ITERATIONS if iterations is None else iterations)
+    options.features.validate()  # before anything is written
+    options.tree.validate()
     seconds: dict[str, float] = {}
     t0 = time.perf_counter()
     if overwrite or not _same_scene(out / "scene", preset, seed, resolution):
@@ -136,8 +139,7 @@ def run_demo(out: str | Path = "demo-out", *, preset: str = "tabletop", seed: in
     truth = load_ground_truth(out / "scene")
     # Zero-shot node labels from the names of the things in the scene (what a user would list in a
     # --vocabulary file); they only make answers readable, queries never use them.
-    vocabulary = sorted({n.label for n in truth.nodes if n.depth > 0})
-    options = BuildOptions(masks="synthetic", encoder="synthetic", vocabulary=vocabulary, features=features)
+    options.vocabulary = sorted({n.label for n in truth.nodes if n.depth > 0})
     t1 = time.perf_counter()
     db = out / "scene.db"
     built = build_scene(out / "scene", db=db, scene=f"{preset}-{seed}", message="lego demo", options=options,

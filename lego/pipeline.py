@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import json
 import warnings
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -60,6 +60,11 @@ class BuildOptions:
     adjacency: str = "all-levels"
     sphere_margin: float = 0.2  # E_adj when the spheres, radii grown by this share, intersect (deviation)
     vocabulary: list[str] | None = None  # zero-shot labels for the nodes
+
+    def with_train_seed(self, seed: int) -> "BuildOptions":
+        """These options with `seed` for feature training and for the tree's samples (``--train-seed``:
+        one seed of one scene moves the per-level figures by a few points, docs/levels.md)."""
+        return replace(self, features=replace(self.features, seed=seed), tree=replace(self.tree, seed=seed))
 
 
 @dataclass

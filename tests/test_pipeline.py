@@ -54,6 +54,31 @@ def test_a_rerun_skips_every_stage_and_reuses_the_version(built):
     assert r.exit_code == 0 and "stages: contributions reused, masks reused" in r.stderr, r.output
 
 
+def test_another_train_seed_retrains_only_the_features_and_the_tree(built, tmp_path):
+    import shutil
+
+    import numpy as np
+
+    scene, _, run, _ = built
+    shutil.copytree(run, tmp_path / "run")
+    r = CliRunner().invoke(lego_app, ["build", str(scene), "--db", str(tmp_path / "x.db"), "--run-dir",
+                                      str(tmp_path / "run"), "--masks", "synthetic", "--encoder", "synthetic",
+                                      "--iterations", ITERATIONS, "--train-seed", "1", "--json"])
+    assert r.exit_code == 0, r.output
+    skipped = {s["stage"]: s["skipped"] for s in json.loads(r.stdout)["stages"]}
+    assert skipped == {"contributions": True, "masks": True, "levels": True, "features": False, "tree": False,
+                       "grounding": False, "graph": False}
+    before, after = (np.load(d / "features" / "features.npy") for d in (run, tmp_path / "run"))
+    assert before.shape == after.shape and not np.allclose(before, after)
+
+
+def test_a_negative_train_seed_is_refused_before_anything_is_written(built, tmp_path):
+    r = CliRunner().invoke(lego_app, ["build", str(built[0]), "--db", str(tmp_path / "x.db"), "--run-dir",
+                                      str(tmp_path / "run"), "--train-seed", "-1"])
+    assert r.exit_code == 2 and "seed must be" in r.output, r.output
+    assert not any(tmp_path.iterdir())
+
+
 def test_lego_query_answers_flat_and_compound_queries(built):
     _, db, _, _ = built
     flat = CliRunner().invoke(query_app, ["query", str(db), "mug", "--json"])
