@@ -22,9 +22,10 @@ until level L. Where the paper is silent:
   split only on a deeper level. ``carry_unsplit=False`` is the literal "until no split" (tabletop
   level-4 3D mIoU 0.24 literal, 0.34 carried).
 - **Minimum cluster size** is relative to the parent (``min_cluster_fraction`` = 0.02), with
-  ``root_cluster_fraction`` = 0.01 for the root and a floor ``min_cluster_size``. An object's share
-  of the scene falls as the scene grows (in the room 2 % is 832 Gaussians, more than a mug); the
-  root fraction lifts room seed 0 CoR mIoU 0.320 -> 0.466.
+  ``root_cluster_fraction`` = 0.005 for the root and a floor ``min_cluster_size``. An object's share
+  of the scene falls as the scene grows (in the room 2 % is 832 Gaussians, more than a mug): 0.01
+  lifted room seed 0 CoR mIoU 0.320 -> 0.466, and 0.005 (stop 27) the rooms' level-1 3D mIoU by
+  11 points on average, the tabletops' figures about unchanged.
 - **HDBSCAN settings**: ``allow_single_cluster`` lets a node without parts stay whole instead of
   splitting into density fragments; ``cluster_selection_epsilon`` = 0.1 merges clusters closer
   than that on the unit sphere; ``min_samples`` = 25 keeps thin bridges of blended Gaussians from
@@ -150,7 +151,7 @@ class TreeConfig:
     """Settings of `build_tree` (see the module docstring for what each choice means)."""
 
     min_cluster_fraction: float = 0.02  # minimum cluster size, relative to the clustered parent
-    root_cluster_fraction: float = 0.01  # the same for the root's split (the scene into its objects)
+    root_cluster_fraction: float = 0.005  # the same for the root's split (the scene into its objects)
     min_cluster_size: int = 10  # absolute floor of the minimum cluster size
     min_samples: int | None = 25  # HDBSCAN's density smoothing (None = the minimum cluster size)
     cluster_selection_epsilon: float = 0.1  # merge clusters closer than this on the unit sphere
