@@ -131,6 +131,49 @@ def test_strays_with_typical_features_stay():
         TreeConfig(stray_typical=1.5).validate()
 
 
+def _small_part_world(seed: int, distinct: float = 1.0, spread: float = 0.05):
+    """Features [N, 2, 8] and means of two objects of 2 parts (150 points each, in unit boxes) whose
+    object 0 has a 6-point part: under the 10 of HDBSCAN's minimum cluster size, at the corner of part
+    0, and `distinct` of the way from part 0's level-2 feature to a direction of its own. `spread`
+    is the box the small part's points lie in (the parts' median spacing is about 0.2)."""
+    rng = np.random.default_rng(seed)
+    part = np.concatenate([np.repeat([0, 1, 2, 3], 150), np.full(6, 4)])
+    obj = np.array([0, 0, 1, 1, 0])[part]
+    level1 = _directions(2, 8, rng)[obj]
+    d2 = _directions(6, 8, rng)
+    level2 = d2[part]
+    level2[part == 4] = (1 - distinct) * d2[0] + distinct * d2[5]
+    f = np.stack([level1, level2], axis=1) + 0.05 * rng.normal(size=(part.size, 2, 8))
+    means = np.array([[0.0, 0, 0], [2, 0, 0], [10, 0, 0], [12, 0, 0], [0, 0, 0]])[part] + rng.uniform(0, 1, (part.size, 3))
+    means[part == 4] = rng.uniform(0, spread, (6, 3))
+    return f.astype(np.float32), part, means
+
+
+def test_a_small_distinct_part_gets_a_node_of_its_own():
+    f, part, means = _small_part_world(12)
+    small = np.flatnonzero(part == 4)
+    tree = build_tree(f, means=means, quiet=True)
+    _check_nested(tree, np.ones(len(part), bool))
+    assert _same_partition(tree.labels(2), part)  # the 6 points are a level-2 node, a sibling of parts 0 and 1
+    assert tree.nodes[tree.labels(2)[small[0]]].parent == tree.nodes[tree.labels(2)[0]].parent
+    # the paper's rule (and a tree without means): HDBSCAN cannot make a cluster of 6, the siblings take them
+    for off in (build_tree(f, means=means, config=TreeConfig(small_part_min=0), quiet=True), build_tree(f, quiet=True)):
+        assert len(off.at_level(2)) == 4 and all(len(off.nodes[n].gaussians) > 150 for n in off.labels(2)[small])
+    # fewer members than small_part_min: no node
+    assert len(build_tree(f, means=means, config=TreeConfig(small_part_min=7), quiet=True).at_level(2)) == 4
+    with pytest.raises(ConfigError, match="small_part_min"):
+        TreeConfig(small_part_min=-1).validate()
+    with pytest.raises(ConfigError, match="small_part_cosine"):
+        TreeConfig(small_part_cosine=2.0).validate()
+
+
+def test_a_small_group_near_its_cluster_or_scattered_gets_no_node():
+    near, part, means = _small_part_world(12, distinct=0.3)  # its features lean to part 0's: a blend
+    assert len(build_tree(near, means=means, quiet=True).at_level(2)) == 4
+    far, part, means = _small_part_world(12, spread=10.0)  # distinct, but not one place: no part
+    assert len(build_tree(far, means=means, quiet=True).at_level(2)) == 4
+
+
 def test_excluded_gaussians_stay_in_the_root_only():
     f, obj, part = hierarchical_features(np.random.default_rng(3))
     include = np.ones(len(obj), bool)
