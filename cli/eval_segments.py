@@ -33,6 +33,9 @@ def register(app: typer.Typer) -> None:
             "pixels than this below its level (default 0: the paper's inheritance).")] = None,
         min_cluster_fraction: Annotated[Optional[float], typer.Option(
             "--min-cluster-fraction", help="HDBSCAN minimum cluster size relative to the parent.")] = None,
+        small_part_min: Annotated[Optional[int], typer.Option(
+            "--small-part-min", help="Smallest distinct group of Gaussians under the minimum cluster size "
+            "that gets a node of its own (default TreeConfig's; 0: the paper's rule, no such nodes).")] = None,
         levels: Annotated[str, typer.Option(
             "--levels", help="Mask levels the features learn from: 'lego' (the level stage, Sec 3.1) or "
             "'truth' (each matched mask's ground-truth depth: the ceiling of the features and the tree "
@@ -60,8 +63,12 @@ def register(app: typer.Typer) -> None:
             changes["min_inherit_pixels"] = min_inherit_pixels
         features = dataclasses.replace(FeatureConfig(), **changes)
         features.validate()
-        tree = TreeConfig(seed=seed) if min_cluster_fraction is None else TreeConfig(
-            seed=seed, min_cluster_fraction=min_cluster_fraction)
+        tree_changes = {"seed": seed}
+        if min_cluster_fraction is not None:
+            tree_changes["min_cluster_fraction"] = min_cluster_fraction
+        if small_part_min is not None:
+            tree_changes["small_part_min"] = small_part_min
+        tree = TreeConfig(**tree_changes)
         tree.validate()
         report = evaluate_segments(scene_dir, feature_config=features, tree_config=tree, ablations=ablations,
                                    run_dir=out, levels=levels, quiet=quiet)
