@@ -319,10 +319,9 @@ def _small_parts(labels: np.ndarray, x: np.ndarray, points: np.ndarray, size: in
     graph = csr_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(outliers.size,) * 2)
     _, group = connected_components(graph, directed=False)
     out, next_label = labels.copy(), n_clusters
-    for g in range(int(group.max()) + 1):
+    sizes = np.bincount(group)
+    for g in np.flatnonzero((sizes >= min_part) & (sizes < size)):  # most outliers are singletons: skip them
         members = outliers[group == g]
-        if not min_part <= members.size < size:
-            continue
         if (centroids @ _normalised(x[members].mean(axis=0, keepdims=True))[0]).max() >= cosine:
             continue  # its mean is near a cluster's: a blend of entities, not a part
         out[members] = next_label
