@@ -17,10 +17,16 @@ until level L. Where the paper is silent:
   partition of the clustered Gaussians, as the graph stage and the metrics want. HDBSCAN often
   labels boundary Gaussians, whose features blend two entities, as noise.
 - *Deviation* — **a node that does not split** on f_k is tried again on f_{k+1}, f_{k+2}, ...;
-  its children come from the first split found, one level below it, so a level-k node may come
-  from f_{k+1} or deeper. The level stage grades levels per local region, so an object's parts may
-  split only on a deeper level. ``carry_unsplit=False`` is the literal "until no split" (tabletop
-  level-4 3D mIoU 0.24 literal, 0.34 carried).
+  its children come from the first split found, so a level-k node may come from f_{k+1} or deeper.
+  The level stage grades levels per local region, so an object's parts may split only on a deeper
+  level. ``carry_unsplit=False`` is the literal "until no split" (tabletop level-4 3D mIoU 0.24
+  literal, 0.34 carried). The children of a split found on f_m sit at level ``max(j + 1, m -
+  carry_lift)`` below a level-j node (``carry_lift`` = 1): a split found one level late is lifted
+  to just below its node, one found further down keeps its depth less one, and the levels between
+  report the node (a child may then be more than one level below its parent). The root's children
+  are always level 1. ``carry_lift=None`` puts every carried split just below its node (stop 30's
+  rule), which cut level-2 leaves such as a pitcher's body into pieces at level 3 (default scene,
+  three training seeds: level-3 3D mIoU 0.846 -> 0.854 with the lift).
 - **Minimum cluster size** is relative to the parent (``min_cluster_fraction`` = 0.02), with
   ``root_cluster_fraction`` = 0.005 for the root and a floor ``min_cluster_size``. An object's share
   of the scene falls as the scene grows (in the room 2 % is 832 Gaussians, more than a mug): 0.01
@@ -99,10 +105,10 @@ class SegmentTree:
                 raise RunDirError(f"SegmentTree node at index {i} has id {node.id}")
             if i and (node.parent is None or not 0 <= node.parent < i):
                 raise RunDirError(f"SegmentTree node {i} must name an earlier node as parent, got {node.parent}")
-            if i and node.level != self.nodes[node.parent].level + 1:
+            if i and node.level <= self.nodes[node.parent].level:
                 raise RunDirError(
                     f"SegmentTree node {i} has level {node.level}, its parent {node.parent} level "
-                    f"{self.nodes[node.parent].level}: a child is exactly one level below its parent"
+                    f"{self.nodes[node.parent].level}: a child is below its parent"
                 )
 
     def __len__(self) -> int:
@@ -120,8 +126,8 @@ class SegmentTree:
         return [n for n in self.nodes if n.level == level]
 
     def labels(self, level: int) -> np.ndarray:
-        """``[N]`` int64: for each Gaussian, the id of its node at `level`, or of its deepest ancestor
-        above `level` where the branch stopped splitting earlier."""
+        """``[N]`` int64: for each Gaussian, the id of its node at `level`, or of its deepest node
+        above `level` where the branch stopped splitting earlier or its next split lies deeper."""
         out = np.zeros(self.n_gaussians, dtype=np.int64)
         for node in sorted(self.nodes, key=lambda n: n.level):
             if node.level <= level:
@@ -168,6 +174,7 @@ class TreeConfig:
     allow_single_cluster: bool = True
     max_points: int = 5_000  # parents larger than this cluster a random sample of this size (bench_tree)
     carry_unsplit: bool = True  # an unsplit node is tried again on deeper levels (module docstring)
+    carry_lift: int | None = 1  # ... and a split found on f_m has level >= m - this (None: just below its node)
     stray_fragment: float = 0.05  # with means: a child's fragments below this share rejoin a sibling (0 = off)
     stray_typical: float = 0.25  # ... unless their feature is as typical of the child as this quantile of its body's (0 = all move)
     small_part_min: int = 5  # with means: distinct groups this large, under the minimum cluster size, get a node (0 = off)
@@ -188,6 +195,8 @@ class TreeConfig:
             raise ConfigError(f"TreeConfig.stray_fragment must be in [0, 1), got {self.stray_fragment}")
         if not 0.0 <= self.stray_typical <= 1.0:
             raise ConfigError(f"TreeConfig.stray_typical must be in [0, 1], got {self.stray_typical}")
+        if self.carry_lift is not None and self.carry_lift < 0:
+            raise ConfigError(f"TreeConfig.carry_lift must be >= 0 or None, got {self.carry_lift}")
         if self.small_part_min < 0:
             raise ConfigError(f"TreeConfig.small_part_min must be >= 0 (0 = off), got {self.small_part_min}")
         if not -1.0 <= self.small_part_cosine <= 1.0:
@@ -422,9 +431,12 @@ def build_tree(
                 if labels is not None and means is not None and config.stray_fragment > 0:
                     labels = _rejoin_strays(labels, means[members], config.stray_fragment, x, config.stray_typical)
                 if labels is not None:
+                    child_level = nodes[node].level + 1
+                    if node and config.carry_lift is not None:
+                        child_level = max(child_level, level - config.carry_lift)
                     for c in range(int(labels.max()) + 1):
                         child = members[labels == c]
-                        nodes.append(SegmentNode(len(nodes), nodes[node].level + 1, node, child))
+                        nodes.append(SegmentNode(len(nodes), child_level, node, child))
                         following.append((len(nodes) - 1, child))
                 elif config.carry_unsplit and members.size and level < max_level:
                     following.append((node, members))  # tried again on f_{level+1}

@@ -275,3 +275,30 @@ def test_an_unsplit_node_is_tried_again_one_level_deeper():
     assert [n.level for n in tree.nodes] == sorted(n.level for n in tree.nodes)  # breadth first
     literal = build_tree(f, config=TreeConfig(carry_unsplit=False), quiet=True)
     assert literal.depth == 1 and _same_partition(literal.labels(3), obj)
+
+
+def test_a_split_found_two_levels_late_keeps_its_depth_less_one(tmp_path):
+    rng = np.random.default_rng(11)
+    f, obj, part = hierarchical_features(rng)
+    # levels 2 and 3 repeat level 1, level 4 holds the parts
+    same = [f[:, 0] + 0.01 * rng.normal(size=f[:, 0].shape) for _ in range(2)]
+    f = np.stack([f[:, 0], *same, f[:, 1]], axis=1).astype(np.float32)
+    tree = build_tree(f, quiet=True)  # carry_lift = 1
+    _check_nested(tree, np.ones(len(obj), bool))
+    assert tree.depth == 3 and len(tree.at_level(2)) == 0 and len(tree.at_level(3)) == 7
+    assert all(tree.nodes[n.parent].level == 1 for n in tree.at_level(3))  # two levels below their parent
+    assert _same_partition(tree.labels(2), obj) and _same_partition(tree.labels(3), part)
+    tree.save(tmp_path / TREE_FILE)  # the gap survives a save and a load
+    back = SegmentTree.load(tmp_path / TREE_FILE)
+    assert [(n.level, n.parent) for n in back.nodes] == [(n.level, n.parent) for n in tree.nodes]
+    for lift, depth in ((None, 2), (0, 4)):  # just below the node; at the level that split it
+        other = build_tree(f, config=TreeConfig(carry_lift=lift), quiet=True)
+        assert other.depth == depth and _same_partition(other.labels(depth), part)
+        assert _same_partition(other.labels(depth - 1), obj)
+    # the root's children stay at level 1 even when the root splits late
+    blob = _directions(1, f.shape[2], rng)[np.zeros(len(obj), int)] + 0.05 * rng.normal(size=f[:, 0].shape)
+    late = build_tree(np.stack([blob, blob, f[:, 0]], axis=1).astype(np.float32), config=TreeConfig(carry_lift=0),
+                      quiet=True)
+    assert late.depth == 1 and _same_partition(late.labels(1), obj)
+    with pytest.raises(ConfigError, match="carry_lift"):
+        TreeConfig(carry_lift=-1).validate()
