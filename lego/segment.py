@@ -53,6 +53,18 @@ until level L. Where the paper is silent:
   cluster's mean, becomes a child of its own. Only a node that HDBSCAN split: one that did not is
   tried again deeper, as before. ``small_part_min=0`` is the paper's rule (default scene, three
   training seeds at 10,000 iterations: mean 3D mIoU 0.864 -> 0.877).
+- *Deviation* — **a piece of the next level stays whole** (``deeper_share`` = 0.25, with
+  ``means``; Supp A.1's recursive inclusion, "identity at a fine-grained level strictly
+  necessitates identity at all coarser parent levels", applied to the tree). A split on f_k can cut
+  through a part that f_{k+1} holds together (a leaf whose f_3 follows its stem on one side and its
+  blossom on the other, while its f_4 is one), and a top-down tree never joins it again. After a
+  split below the root, the *pieces* are the connected components of the node's Gaussians linked to
+  their `DEEPER_NEIGHBOURS` (8) nearest whose f_{k+1} features have a cosine of at least
+  ``deeper_cosine`` (0.9); the members of a piece that lie in a cluster other than the piece's
+  majority move to it when they are under ``deeper_share`` of their cluster, so a cut-off fragment
+  returns and no cluster is dissolved. Not at the root: there the pieces link touching objects
+  through their blended edges. ``deeper_share=0`` is the paper's rule (default scene, three
+  training seeds: mean 3D mIoU 0.879 -> 0.887, level 4 0.813 -> 0.826).
 - **Large parents**: HDBSCAN runs on a random sample of ``max_points`` Gaussians and the rest join
   the nearest cluster mean, so a million Gaussians finish in minutes.
 
@@ -77,7 +89,7 @@ if TYPE_CHECKING:
     from lego.render.contributions import Contributions
 
 __all__ = ["SegmentNode", "SegmentTree", "TreeConfig", "build_tree", "segmentable_gaussians", "segment_body",
-           "as_array", "LINK_FACTOR", "SMALL_PART_LINK", "TREE_FILE"]
+           "as_array", "LINK_FACTOR", "SMALL_PART_LINK", "DEEPER_NEIGHBOURS", "TREE_FILE"]
 
 TREE_FILE = "segment_tree.npz"  # name of the tree in a run directory (with segment_tree.json beside it)
 
@@ -179,6 +191,8 @@ class TreeConfig:
     stray_typical: float = 0.25  # ... unless their feature is as typical of the child as this quantile of its body's (0 = all move)
     small_part_min: int = 5  # with means: distinct groups this large, under the minimum cluster size, get a node (0 = off)
     small_part_cosine: float = 0.5  # ... made of members whose cosine to their cluster's mean is under this
+    deeper_share: float = 0.25  # with means: a cut-off piece of the next level under this share of its cluster moves (0 = off)
+    deeper_cosine: float = 0.9  # ... pieces link spatial neighbours whose next-level features have this cosine
     seed: int = 0
 
     def validate(self) -> None:
@@ -201,6 +215,10 @@ class TreeConfig:
             raise ConfigError(f"TreeConfig.small_part_min must be >= 0 (0 = off), got {self.small_part_min}")
         if not -1.0 <= self.small_part_cosine <= 1.0:
             raise ConfigError(f"TreeConfig.small_part_cosine must be in [-1, 1], got {self.small_part_cosine}")
+        if not 0.0 <= self.deeper_share <= 1.0:
+            raise ConfigError(f"TreeConfig.deeper_share must be in [0, 1] (0 = off), got {self.deeper_share}")
+        if not -1.0 <= self.deeper_cosine <= 1.0:
+            raise ConfigError(f"TreeConfig.deeper_cosine must be in [-1, 1], got {self.deeper_cosine}")
         if self.max_points < 2 * self.min_cluster_size:
             raise ConfigError(f"TreeConfig.max_points must be >= 2 * min_cluster_size, got {self.max_points}")
         if self.seed < 0:
@@ -237,6 +255,7 @@ def segmentable_gaussians(
 
 LINK_FACTOR = 2.0  # body connectivity: members closer than this times the median NN spacing link
 SMALL_PART_LINK = 0.8  # small parts: neighbours link when their unit features have at least this cosine
+DEEPER_NEIGHBOURS = 8  # pieces of the next level: each member links to this many nearest (module docstring)
 
 
 def segment_body(pts: np.ndarray, min_fragment: float) -> np.ndarray:
@@ -338,6 +357,34 @@ def _small_parts(labels: np.ndarray, x: np.ndarray, points: np.ndarray, size: in
     return labels if next_label == n_clusters else _largest_first(out)
 
 
+def _deeper_pieces(labels: np.ndarray, x_next: np.ndarray, points: np.ndarray, cosine: float,
+                   share: float) -> np.ndarray:
+    """``[n]`` labels with the cut-off fragments of each piece of the next level moved to the piece's
+    majority cluster (module docstring). labels ``[n]`` 0..C-1; x_next ``[n, d]`` unit features of the
+    next level; points ``[n, 3]``."""
+    from scipy.sparse import csr_matrix
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+
+    n, C = labels.shape[0], int(labels.max()) + 1
+    k = min(DEEPER_NEIGHBOURS, n - 1)
+    _, nb = cKDTree(points).query(points, k=k + 1)  # [n, k + 1]: each member first
+    rows, cols = np.repeat(np.arange(n), k), nb[:, 1:].reshape(-1)
+    linked = np.einsum("pd,pd->p", x_next[rows], x_next[cols]) >= cosine
+    graph = csr_matrix((np.ones(int(linked.sum())), (rows[linked], cols[linked])), shape=(n, n))
+    n_pieces, piece = connected_components(graph, directed=False)
+    counts = np.zeros((n_pieces, C), np.int64)  # [P, C] members of each piece in each cluster
+    np.add.at(counts, (piece, labels), 1)
+    majority = np.argmax(counts, axis=1)[piece]  # [n]
+    move = (labels != majority) & (counts[piece, labels] < share * np.bincount(labels, minlength=C)[labels])
+    if not move.any():
+        return labels
+    out = labels.copy()
+    out[move] = majority[move]
+    kept, out = np.unique(out, return_inverse=True)
+    return labels if kept.shape[0] < 2 else _largest_first(out)
+
+
 def _largest_first(labels: np.ndarray) -> np.ndarray:
     """``[n]`` cluster labels renumbered 0..C-1 by decreasing cluster size (ties keep their order)."""
     counts = np.bincount(labels)
@@ -428,6 +475,9 @@ def build_tree(
                 if labels is not None and means is not None and config.small_part_min > 0:
                     labels = _small_parts(labels, x, means[members], _min_cluster_size(members.size, config, fraction),
                                           config.small_part_min, config.small_part_cosine)
+                if labels is not None and means is not None and node and level < max_level and config.deeper_share > 0:
+                    labels = _deeper_pieces(labels, _normalised(features[members, level]), means[members],
+                                            config.deeper_cosine, config.deeper_share)
                 if labels is not None and means is not None and config.stray_fragment > 0:
                     labels = _rejoin_strays(labels, means[members], config.stray_fragment, x, config.stray_typical)
                 if labels is not None:

@@ -3,6 +3,8 @@ enter it (segmentable_gaussians), on features with known clusters."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -172,6 +174,52 @@ def test_a_small_group_near_its_cluster_or_scattered_gets_no_node():
     assert len(build_tree(near, means=means, quiet=True).at_level(2)) == 4
     far, part, means = _small_part_world(12, spread=10.0)  # distinct, but not one place: no part
     assert len(build_tree(far, means=means, quiet=True).at_level(2)) == 4
+
+
+def _cut_leaf_world(seed: int):
+    """Features [N, 3, 8] and means of two objects; object 0 has parts A and B (150 points each,
+    interleaved in one unit box) and a leaf L of 20 points (in a small box at its corner) whose f_2
+    follows A on 12 of its points and B on 8, while its f_3 is one: f_2 cuts the leaf, f_3 holds it
+    together."""
+    rng = np.random.default_rng(seed)
+    part = np.concatenate([np.repeat([0, 1, 3], 150), np.full(20, 2)])  # 0 = A, 1 = B, 2 = L, 3 = object 1
+    obj = (part == 3).astype(int)
+    level1 = _directions(2, 8, rng)[obj]
+    d = _directions(5, 8, rng)
+    level2 = d[np.where(part == 2, 0, part)]
+    leaf = np.flatnonzero(part == 2)
+    level2[leaf[12:]] = d[1]  # 8 of the leaf's points look like B at level 2
+    level3 = d[part]  # the leaf has a level-3 feature of its own
+    f = np.stack([level1, level2, level3], axis=1) + 0.05 * rng.normal(size=(part.size, 3, 8))
+    means = np.array([[0.0, 0, 0], [0, 0, 0], [0, 0, 0], [10, 0, 0]])[part] + rng.uniform(0, 1, (part.size, 3))
+    means[leaf] = rng.uniform(0, 0.2, (20, 3))
+    return f.astype(np.float32), part, means
+
+
+def test_a_piece_of_the_next_level_cut_by_a_split_is_made_whole():
+    f, part, means = _cut_leaf_world(13)
+    leaf = np.flatnonzero(part == 2)
+    plain = TreeConfig(stray_fragment=0.0, small_part_min=0)  # the other rules that move members, off
+    tree = build_tree(f, means=means, config=plain, quiet=True)
+    _check_nested(tree, np.ones(len(part), bool))
+    whole = part.copy()
+    whole[leaf] = 0
+    assert _same_partition(tree.labels(2), whole)  # the 8 points rejoin the leaf's majority, A
+    assert _same_partition(tree.labels(3), part)  # so that level 3 finds the whole leaf
+    # the paper's rule: the 8 points stay with B, and the leaf is cut at every level
+    cut = build_tree(f, means=means, config=dataclasses.replace(plain, deeper_share=0.0), quiet=True)
+    assert len(np.unique(cut.labels(3)[leaf])) == 2
+    # a share too small for the 8 of B's 158: nothing moves (no cluster loses more than that share)
+    small = build_tree(f, means=means, config=dataclasses.replace(plain, deeper_share=0.05), quiet=True)
+    assert len(np.unique(small.labels(2)[leaf])) == 2
+    # linking any two neighbours makes one piece of A, B and the leaf; B's members are all of their
+    # cluster, so none moves: no cluster is dissolved
+    loose = build_tree(f, means=means, config=dataclasses.replace(plain, deeper_cosine=-1.0), quiet=True)
+    assert _same_partition(loose.labels(2), cut.labels(2))
+    with pytest.raises(ConfigError, match="deeper_share"):
+        TreeConfig(deeper_share=1.5).validate()
+    with pytest.raises(ConfigError, match="deeper_cosine"):
+        TreeConfig(deeper_cosine=2.0).validate()
 
 
 def test_excluded_gaussians_stay_in_the_root_only():
