@@ -373,8 +373,7 @@ def _deeper_pieces(labels: np.ndarray, x_next: np.ndarray, points: np.ndarray, c
     linked = np.einsum("pd,pd->p", x_next[rows], x_next[cols]) >= cosine
     graph = csr_matrix((np.ones(int(linked.sum())), (rows[linked], cols[linked])), shape=(n, n))
     n_pieces, piece = connected_components(graph, directed=False)
-    counts = np.zeros((n_pieces, C), np.int64)  # [P, C] members of each piece in each cluster
-    np.add.at(counts, (piece, labels), 1)
+    counts = np.bincount(piece * C + labels, minlength=n_pieces * C).reshape(n_pieces, C)  # [P, C] members
     majority = np.argmax(counts, axis=1)[piece]  # [n]
     move = (labels != majority) & (counts[piece, labels] < share * np.bincount(labels, minlength=C)[labels])
     if not move.any():
