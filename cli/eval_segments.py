@@ -36,6 +36,9 @@ def register(app: typer.Typer) -> None:
         small_part_min: Annotated[Optional[int], typer.Option(
             "--small-part-min", help="Smallest distinct group of Gaussians under the minimum cluster size "
             "that gets a node of its own (default TreeConfig's; 0: the paper's rule, no such nodes).")] = None,
+        deeper_share: Annotated[Optional[float], typer.Option(
+            "--deeper-share", help="A fragment cut off a piece of the next level rejoins it when under this "
+            "share of its cluster (default TreeConfig's; 0: the paper's rule, no such moves).")] = None,
         levels: Annotated[str, typer.Option(
             "--levels", help="Mask levels the features learn from: 'lego' (the level stage, Sec 3.1) or "
             "'truth' (each matched mask's ground-truth depth: the ceiling of the features and the tree "
@@ -68,6 +71,8 @@ def register(app: typer.Typer) -> None:
             tree_changes["min_cluster_fraction"] = min_cluster_fraction
         if small_part_min is not None:
             tree_changes["small_part_min"] = small_part_min
+        if deeper_share is not None:
+            tree_changes["deeper_share"] = deeper_share
         tree = TreeConfig(**tree_changes)
         tree.validate()
         report = evaluate_segments(scene_dir, feature_config=features, tree_config=tree, ablations=ablations,

@@ -128,6 +128,9 @@ def test_cli_rejects_a_bad_scene(tmp_path):
     result = CliRunner().invoke(app, ["eval", "segments", str(tmp_path / "scene"), "--small-part-min", "-1",
                                       "--out", str(tmp_path / "run")])
     assert result.exit_code == 2 and "small_part_min must be >= 0" in result.output
+    result = CliRunner().invoke(app, ["eval", "segments", str(tmp_path / "scene"), "--deeper-share", "2",
+                                      "--out", str(tmp_path / "run")])
+    assert result.exit_code == 2 and "deeper_share must be in [0, 1]" in result.output
     assert not (tmp_path / "run").exists()
     (tmp_path / "afile").write_text("mine")
     result = CliRunner().invoke(app, ["eval", "segments", str(tmp_path / "scene"), "--out", str(tmp_path / "afile")])
