@@ -191,7 +191,7 @@ class TreeConfig:
     stray_typical: float = 0.25  # ... unless their feature is as typical of the child as this quantile of its body's (0 = all move)
     small_part_min: int = 5  # with means: distinct groups this large, under the minimum cluster size, get a node (0 = off)
     small_part_cosine: float = 0.5  # ... made of members whose cosine to their cluster's mean is under this
-    deeper_share: float = 0.25  # with means: a cut-off piece of the next level under this share of its cluster moves (0 = off)
+    deeper_share: float = 0.25  # with means: a next-level piece's fragment under this share of its cluster moves (0 = off)
     deeper_cosine: float = 0.9  # ... pieces link spatial neighbours whose next-level features have this cosine
     seed: int = 0
 
