@@ -461,6 +461,9 @@ def query(
       registered for `model_id` (the version's model; checked against its dimension).
     """
     index, model_id = _prepare(graph, index, model_id)
+    if not len(index):
+        raise QueryError(f"no node holds a {model_id!r} embedding, so there is nothing to retrieve from (a "
+                         "lego-graph file exported without --with-embeddings holds none: export it again with them)")
     if mode not in ("auto", "flat", "chain"):
         raise QueryError(f"mode must be 'auto', 'flat' or 'chain', got {mode!r}")
     if top is not None and (isinstance(top, bool) or not isinstance(top, (int, np.integer)) or top < 1):

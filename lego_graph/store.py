@@ -765,7 +765,7 @@ class Store:
                         stored, problem = None, "does not match the embeddings"
         if stored is not None and (params is None or stored.params == params):
             return stored
-        if stored is None and not deferred:
+        if stored is None and not deferred and len(ids):  # an index of no embeddings is rebuilt silently
             warnings.warn(f"{where} {problem}: rebuilding it from the embeddings", stacklevel=2)
         if params is None:
             params = _index_params(rows[0][3]) if rows else IndexParams()

@@ -134,3 +134,15 @@ def test_queries_on_a_graph_imported_from_json(tmp_path):
     assert json.loads(out)["results"][0]["node"] == 11
     code, out, err = run("query", db, "handle", "--json")
     assert [r["node"] for r in json.loads(out)["results"]] == [13, 14]
+
+
+def test_a_graph_imported_without_embeddings_says_why_it_cannot_be_queried(tmp_path):
+    from lego_graph.export import to_json
+
+    doc = tmp_path / "kitchen.json"
+    doc.write_text(to_json(kitchen(), scene="kitchen", message="no embeddings"))
+    db = tmp_path / "imported.db"
+    assert run("import", doc, "--db", db)[0] == 0
+    code, out, err = run(db, TEXT)
+    assert code == 2 and "Traceback" not in err and "Warning" not in err
+    assert "nothing to retrieve from" in err and "--with-embeddings" in err
