@@ -217,6 +217,8 @@ def register(app: typer.Typer) -> None:
             print_json(version.to_dict())
         else:
             _say(f"imported {file} as version {version.id} of {version.scene} ({len(doc.graph)} nodes) into {db}")
+            if not any(len(doc.graph.embedding_matrix(m)[0]) for m in doc.graph.embedding_dims):
+                _say("it holds no node embeddings, so text queries need a file exported with --with-embeddings")
 
     @app.command("delete")
     def delete_cmd(db: DbArg, ref: RefArg, reparent: Annotated[bool, typer.Option(

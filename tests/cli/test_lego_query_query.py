@@ -142,7 +142,8 @@ def test_a_graph_imported_without_embeddings_says_why_it_cannot_be_queried(tmp_p
     doc = tmp_path / "kitchen.json"
     doc.write_text(to_json(kitchen(), scene="kitchen", message="no embeddings"))
     db = tmp_path / "imported.db"
-    assert run("import", doc, "--db", db)[0] == 0
+    code, _, err = run("import", doc, "--db", db)
+    assert code == 0 and "holds no node embeddings" in err
     code, out, err = run(db, TEXT)
     assert code == 2 and "Traceback" not in err and "Warning" not in err
     assert "nothing to retrieve from" in err and "--with-embeddings" in err
