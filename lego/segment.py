@@ -53,18 +53,17 @@ until level L. Where the paper is silent:
   cluster's mean, becomes a child of its own. Only a node that HDBSCAN split: one that did not is
   tried again deeper, as before. ``small_part_min=0`` is the paper's rule (default scene, three
   training seeds at 10,000 iterations: mean 3D mIoU 0.864 -> 0.877).
-- *Deviation* — **a piece of the next level stays whole** (``deeper_share`` = 0.25, with
+- *Deviation* — **a piece of the next level stays whole** (``deeper_share`` = 0.05, with
   ``means``; Supp A.1's recursive inclusion, "identity at a fine-grained level strictly
   necessitates identity at all coarser parent levels", applied to the tree). A split on f_k can cut
   through a part that f_{k+1} holds together (a leaf whose f_3 follows its stem on one side and its
-  blossom on the other, while its f_4 is one), and a top-down tree never joins it again. After a
-  split below the root, the *pieces* are the connected components of the node's Gaussians linked to
-  their `DEEPER_NEIGHBOURS` (8) nearest whose f_{k+1} features have a cosine of at least
+  blossom on the other, while its f_4 is one), and a top-down tree never joins it again. After
+  each split, the *pieces* are the connected components of the node's Gaussians linked to their
+  `DEEPER_NEIGHBOURS` (8) nearest whose f_{k+1} features have a cosine of at least
   ``deeper_cosine`` (0.9); the members of a piece that lie in a cluster other than the piece's
   majority move to it when they are under ``deeper_share`` of their cluster, so a cut-off fragment
-  returns and no cluster is dissolved. Not at the root: there the pieces link touching objects
-  through their blended edges. ``deeper_share=0`` is the paper's rule (default scene, three
-  training seeds: mean 3D mIoU 0.879 -> 0.887, level 4 0.813 -> 0.826).
+  returns and no cluster is dissolved. ``deeper_share=0`` is the paper's rule (eight runs: mean 3D
+  mIoU 0.853 -> 0.859, level 1 up on all eight).
 - **Large parents**: HDBSCAN runs on a random sample of ``max_points`` Gaussians and the rest join
   the nearest cluster mean, so a million Gaussians finish in minutes.
 
@@ -191,7 +190,7 @@ class TreeConfig:
     stray_typical: float = 0.25  # ... unless their feature is as typical of the child as this quantile of its body's (0 = all move)
     small_part_min: int = 5  # with means: distinct groups this large, under the minimum cluster size, get a node (0 = off)
     small_part_cosine: float = 0.5  # ... made of members whose cosine to their cluster's mean is under this
-    deeper_share: float = 0.25  # with means: a next-level piece's fragment under this share of its cluster moves (0 = off)
+    deeper_share: float = 0.05  # with means: a next-level piece's fragment under this share of its cluster moves (0 = off)
     deeper_cosine: float = 0.9  # ... pieces link spatial neighbours whose next-level features have this cosine
     seed: int = 0
 
@@ -474,7 +473,7 @@ def build_tree(
                 if labels is not None and means is not None and config.small_part_min > 0:
                     labels = _small_parts(labels, x, means[members], _min_cluster_size(members.size, config, fraction),
                                           config.small_part_min, config.small_part_cosine)
-                if labels is not None and means is not None and node and level < max_level and config.deeper_share > 0:
+                if labels is not None and means is not None and level < max_level and config.deeper_share > 0:
                     labels = _deeper_pieces(labels, _normalised(features[members, level]), means[members],
                                             config.deeper_cosine, config.deeper_share)
                 if labels is not None and means is not None and config.stray_fragment > 0:

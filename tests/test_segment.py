@@ -179,7 +179,7 @@ def test_a_small_group_near_its_cluster_or_scattered_gets_no_node():
 def _cut_leaf_world(seed: int):
     """Features [N, 3, 8] and means of two objects; object 0 has parts A and B (150 points each,
     interleaved in one unit box) and a leaf L of 20 points (in a small box at its corner) whose f_2
-    follows A on 12 of its points and B on 8, while its f_3 is one: f_2 cuts the leaf, f_3 holds it
+    follows A on 16 of its points and B on 4, while its f_3 is one: f_2 cuts the leaf, f_3 holds it
     together."""
     rng = np.random.default_rng(seed)
     part = np.concatenate([np.repeat([0, 1, 3], 150), np.full(20, 2)])  # 0 = A, 1 = B, 2 = L, 3 = object 1
@@ -188,7 +188,7 @@ def _cut_leaf_world(seed: int):
     d = _directions(5, 8, rng)
     level2 = d[np.where(part == 2, 0, part)]
     leaf = np.flatnonzero(part == 2)
-    level2[leaf[12:]] = d[1]  # 8 of the leaf's points look like B at level 2
+    level2[leaf[16:]] = d[1]  # 4 of the leaf's points look like B at level 2
     level3 = d[part]  # the leaf has a level-3 feature of its own
     f = np.stack([level1, level2, level3], axis=1) + 0.05 * rng.normal(size=(part.size, 3, 8))
     means = np.array([[0.0, 0, 0], [0, 0, 0], [0, 0, 0], [10, 0, 0]])[part] + rng.uniform(0, 1, (part.size, 3))
@@ -204,13 +204,13 @@ def test_a_piece_of_the_next_level_cut_by_a_split_is_made_whole():
     _check_nested(tree, np.ones(len(part), bool))
     whole = part.copy()
     whole[leaf] = 0
-    assert _same_partition(tree.labels(2), whole)  # the 8 points rejoin the leaf's majority, A
+    assert _same_partition(tree.labels(2), whole)  # the 4 points (0.026 of B's 154) rejoin the leaf's majority, A
     assert _same_partition(tree.labels(3), part)  # so that level 3 finds the whole leaf
-    # the paper's rule: the 8 points stay with B, and the leaf is cut at every level
+    # the paper's rule: the 4 points stay with B, and the leaf is cut at every level
     cut = build_tree(f, means=means, config=dataclasses.replace(plain, deeper_share=0.0), quiet=True)
     assert len(np.unique(cut.labels(3)[leaf])) == 2
-    # a share too small for the 8 of B's 158: nothing moves (no cluster loses more than that share)
-    small = build_tree(f, means=means, config=dataclasses.replace(plain, deeper_share=0.05), quiet=True)
+    # a share too small for the 4 of B's 154: nothing moves (no cluster loses more than that share)
+    small = build_tree(f, means=means, config=dataclasses.replace(plain, deeper_share=0.02), quiet=True)
     assert len(np.unique(small.labels(2)[leaf])) == 2
     # linking any two neighbours makes one piece of A, B and the leaf; B's members are all of their
     # cluster, so none moves: no cluster is dissolved
