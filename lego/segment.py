@@ -63,7 +63,7 @@ until level L. Where the paper is silent:
   ``deeper_cosine`` (0.9); the members of a piece that lie in a cluster other than the piece's
   majority move to it when they are under ``deeper_share`` of their cluster, so a cut-off fragment
   returns and no cluster is dissolved. ``deeper_share=0`` is the paper's rule (eight runs: mean 3D
-  mIoU 0.853 -> 0.859, level 1 up on all eight).
+  mIoU 0.853 -> 0.862, level 1 up on all eight).
 - **Large parents**: HDBSCAN runs on a random sample of ``max_points`` Gaussians and the rest join
   the nearest cluster mean, so a million Gaussians finish in minutes.
 
