@@ -119,18 +119,13 @@ def test_cli_rejects_a_bad_scene(tmp_path):
     result = CliRunner().invoke(app, ["eval", "segments", str(tmp_path / "missing")])
     assert result.exit_code == 2 and "Error:" in result.output
     synthesize(tmp_path / "scene", "tiny", 0, quiet=True)
-    result = CliRunner().invoke(app, ["eval", "segments", str(tmp_path / "scene"), "--levels", "oracle",
-                                      "--out", str(tmp_path / "run")])
-    assert result.exit_code == 2 and "levels must be one of lego, truth" in result.output
-    result = CliRunner().invoke(app, ["eval", "segments", str(tmp_path / "scene"), "--min-inherit-pixels", "-1",
-                                      "--out", str(tmp_path / "run")])
-    assert result.exit_code == 2 and "min_inherit_pixels must be >= 0" in result.output
-    result = CliRunner().invoke(app, ["eval", "segments", str(tmp_path / "scene"), "--small-part-min", "-1",
-                                      "--out", str(tmp_path / "run")])
-    assert result.exit_code == 2 and "small_part_min must be >= 0" in result.output
-    result = CliRunner().invoke(app, ["eval", "segments", str(tmp_path / "scene"), "--deeper-share", "2",
-                                      "--out", str(tmp_path / "run")])
-    assert result.exit_code == 2 and "deeper_share must be in [0, 1]" in result.output
+    for option, value, message in [("--levels", "oracle", "levels must be one of lego, truth"),
+                                   ("--min-inherit-pixels", "-1", "min_inherit_pixels must be >= 0"),
+                                   ("--small-part-min", "-1", "small_part_min must be >= 0"),
+                                   ("--deeper-share", "2", "deeper_share must be in [0, 1]")]:
+        result = CliRunner().invoke(app, ["eval", "segments", str(tmp_path / "scene"), option, value,
+                                          "--out", str(tmp_path / "run")])
+        assert result.exit_code == 2 and message in result.output, option
     assert not (tmp_path / "run").exists()
     (tmp_path / "afile").write_text("mine")
     result = CliRunner().invoke(app, ["eval", "segments", str(tmp_path / "scene"), "--out", str(tmp_path / "afile")])
