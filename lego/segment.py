@@ -59,7 +59,7 @@ until level L. Where the paper is silent:
   through a part that f_{k+1} holds together (a leaf whose f_3 follows its stem on one side and its
   blossom on the other, while its f_4 is one), and a top-down tree never joins it again. After
   each split, the *pieces* are the connected components of the node's Gaussians linked to their
-  `DEEPER_NEIGHBOURS` (8) nearest whose f_{k+1} features have a cosine of at least
+  `NEIGHBOURS` (8) nearest whose f_{k+1} features have a cosine of at least
   ``deeper_cosine`` (0.9); the members of a piece that lie in a cluster other than the piece's
   majority move to it when they are under ``deeper_share`` of their cluster, so a cut-off fragment
   returns and no cluster is dissolved. ``deeper_share=0`` is the paper's rule (eight runs: mean 3D
@@ -88,7 +88,7 @@ if TYPE_CHECKING:
     from lego.render.contributions import Contributions
 
 __all__ = ["SegmentNode", "SegmentTree", "TreeConfig", "build_tree", "segmentable_gaussians", "segment_body",
-           "as_array", "LINK_FACTOR", "SMALL_PART_LINK", "DEEPER_NEIGHBOURS", "TREE_FILE"]
+           "as_array", "LINK_FACTOR", "SMALL_PART_LINK", "NEIGHBOURS", "TREE_FILE"]
 
 TREE_FILE = "segment_tree.npz"  # name of the tree in a run directory (with segment_tree.json beside it)
 
@@ -254,32 +254,44 @@ def segmentable_gaussians(
 
 LINK_FACTOR = 2.0  # body connectivity: members closer than this times the median NN spacing link
 SMALL_PART_LINK = 0.8  # small parts: neighbours link when their unit features have at least this cosine
-DEEPER_NEIGHBOURS = 8  # pieces of the next level: each member links to this many nearest (module docstring)
+NEIGHBOURS = 8  # bodies and pieces of the next level: a member may link to this many nearest (module docstring)
 
 
 def segment_body(pts: np.ndarray, min_fragment: float) -> np.ndarray:
     """``[n]`` bool: the members of a segment's *body* among its points ``[n, 3]``: the union of the
     spatially connected components that hold at least `min_fragment` of the points (all points when
-    it is 0). A point links to those of its 8 nearest closer than `LINK_FACTOR` times the segment's
-    median nearest-neighbour spacing. What is left out are the small separate fragments that feature
-    clustering absorbs from other objects (a few dozen Gaussians of a bear's arm in a mug segment)."""
+    it is 0). A point links to those of its `NEIGHBOURS` nearest closer than `LINK_FACTOR` times the
+    segment's median nearest-neighbour spacing. What is left out are the small separate fragments
+    that feature clustering absorbs from other objects (a few dozen Gaussians of a bear's arm in a
+    mug segment)."""
+    n = len(pts)
+    if n <= 3 or min_fragment <= 0:
+        return np.ones(n, bool)
+
+    def close(nb: np.ndarray, dist: np.ndarray) -> np.ndarray:
+        return dist <= LINK_FACTOR * float(np.median(dist[:, 0])) * (1 + 1e-9) + 1e-12
+
+    _, label = _neighbour_components(pts, close)
+    size = np.bincount(label)
+    body = size[label] >= min_fragment * n
+    return body if body.any() else label == np.argmax(size)
+
+
+def _neighbour_components(points: np.ndarray, link) -> tuple[int, np.ndarray]:
+    """``(count, [n] component of each point)`` of the graph that links each of ``points [n, 3]`` to
+    those of its `NEIGHBOURS` nearest that ``link(nb [n, k], dist [n, k]) -> [n, k] bool`` admits."""
     from scipy.sparse import csr_matrix
     from scipy.sparse.csgraph import connected_components
     from scipy.spatial import cKDTree
 
-    n = len(pts)
-    if n <= 3 or min_fragment <= 0:
-        return np.ones(n, bool)
-    k = min(9, n)
-    dist, nb = cKDTree(pts).query(pts, k=k)  # [n, k]: each member and its 8 nearest
-    link = LINK_FACTOR * float(np.median(dist[:, 1]))
-    ok = (dist <= link * (1 + 1e-9) + 1e-12).reshape(-1)
+    n = len(points)
+    k = min(NEIGHBOURS, n - 1)
+    dist, nb = cKDTree(points).query(points, k=k + 1)
+    nb, dist = nb[:, 1:], dist[:, 1:]  # [n, k]: without the point itself
+    keep = link(nb, dist).reshape(-1)
     rows = np.repeat(np.arange(n), k)
-    graph = csr_matrix((np.ones(int(ok.sum())), (rows[ok], nb.reshape(-1)[ok])), shape=(n, n))
-    _, label = connected_components(graph, directed=False)
-    size = np.bincount(label)
-    body = size[label] >= min_fragment * n
-    return body if body.any() else label == np.argmax(size)
+    graph = csr_matrix((np.ones(int(keep.sum())), (rows[keep], nb.reshape(-1)[keep])), shape=(n, n))
+    return connected_components(graph, directed=False)
 
 
 def as_array(x, dtype) -> np.ndarray:
@@ -361,17 +373,9 @@ def _deeper_pieces(labels: np.ndarray, x_next: np.ndarray, points: np.ndarray, c
     """``[n]`` labels with the cut-off fragments of each piece of the next level moved to the piece's
     majority cluster (module docstring). labels ``[n]`` 0..C-1; x_next ``[n, d]`` unit features of the
     next level; points ``[n, 3]``."""
-    from scipy.sparse import csr_matrix
-    from scipy.sparse.csgraph import connected_components
-    from scipy.spatial import cKDTree
-
-    n, C = labels.shape[0], int(labels.max()) + 1
-    k = min(DEEPER_NEIGHBOURS, n - 1)
-    _, nb = cKDTree(points).query(points, k=k + 1)  # [n, k + 1]: each member first
-    rows, cols = np.repeat(np.arange(n), k), nb[:, 1:].reshape(-1)
-    linked = np.einsum("pd,pd->p", x_next[rows], x_next[cols]) >= cosine
-    graph = csr_matrix((np.ones(int(linked.sum())), (rows[linked], cols[linked])), shape=(n, n))
-    n_pieces, piece = connected_components(graph, directed=False)
+    C = int(labels.max()) + 1
+    n_pieces, piece = _neighbour_components(
+        points, lambda nb, dist: np.einsum("nd,nkd->nk", x_next, x_next[nb]) >= cosine)
     counts = np.bincount(piece * C + labels, minlength=n_pieces * C).reshape(n_pieces, C)  # [P, C] members
     majority = np.argmax(counts, axis=1)[piece]  # [n]
     move = (labels != majority) & (counts[piece, labels] < share * np.bincount(labels, minlength=C)[labels])
