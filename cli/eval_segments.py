@@ -39,6 +39,10 @@ def register(app: typer.Typer) -> None:
         deeper_share: Annotated[Optional[float], typer.Option(
             "--deeper-share", help="A fragment cut off a piece of the next level rejoins it when under this "
             "share of its cluster (default TreeConfig's; 0: the paper's rule, no such moves).")] = None,
+        carried_mixing: Annotated[Optional[float], typer.Option(
+            "--carried-mixing", help="A split found on a deeper level than the node's next is undone between "
+            "clusters whose members mix in space at least this much (1: as random labels; default TreeConfig's; "
+            "0: no such check).")] = None,
         levels: Annotated[str, typer.Option(
             "--levels", help="Mask levels the features learn from: 'lego' (the level stage, Sec 3.1) or "
             "'truth' (each matched mask's ground-truth depth: the ceiling of the features and the tree "
@@ -73,6 +77,8 @@ def register(app: typer.Typer) -> None:
             tree_changes["small_part_min"] = small_part_min
         if deeper_share is not None:
             tree_changes["deeper_share"] = deeper_share
+        if carried_mixing is not None:
+            tree_changes["carried_mixing"] = carried_mixing
         tree = TreeConfig(**tree_changes)
         tree.validate()
         report = evaluate_segments(scene_dir, feature_config=features, tree_config=tree, ablations=ablations,

@@ -64,6 +64,17 @@ until level L. Where the paper is silent:
   majority move to it when they are under ``deeper_share`` of their cluster, so a cut-off fragment
   returns and no cluster is dissolved. ``deeper_share=0`` is the paper's rule (eight runs: mean 3D
   mIoU 0.853 -> 0.862, level 1 up on all eight).
+- *Deviation* — **a late split must not interleave** (``carried_mixing`` = 0.4, with ``means``).
+  A split found on a deeper level than the node's next (see the carry above) has no level between
+  that agrees with it, and on the synthetic world it is often no part at all: f_5 cuts a box wall or
+  a pitcher's body into clusters spread through one another, since the few views whose masks cut
+  it disagree. After such a split, the *mixing* of two clusters is the share of the `NEIGHBOURS`-
+  nearest links among their members that join one to the other, over the share random labels of
+  the same sizes give (1: spread through one another; parts that only touch along a border stay
+  near 0). Clusters of at least `MIXING_MIN_SIZE` members that mix at least ``carried_mixing`` are
+  one cluster; if one is left, the node has not split and is tried on the next level. A split on the
+  node's next level is never touched. ``carried_mixing=0`` is stop 31's tree (eight runs: mean 3D
+  mIoU 0.862 -> 0.864, no run lower; default scene level 4 0.823 -> 0.831).
 - **Large parents**: HDBSCAN runs on a random sample of ``max_points`` Gaussians and the rest join
   the nearest cluster mean, so a million Gaussians finish in minutes.
 
@@ -192,6 +203,7 @@ class TreeConfig:
     small_part_cosine: float = 0.5  # ... made of members whose cosine to their cluster's mean is under this
     deeper_share: float = 0.05  # with means: a next-level piece's fragment under this share of its cluster moves (0 = off)
     deeper_cosine: float = 0.9  # ... pieces link spatial neighbours whose next-level features have this cosine
+    carried_mixing: float = 0.4  # with means: a late split's clusters mixing in space at least this much merge (0 = off)
     seed: int = 0
 
     def validate(self) -> None:
@@ -218,6 +230,8 @@ class TreeConfig:
             raise ConfigError(f"TreeConfig.deeper_share must be in [0, 1] (0 = off), got {self.deeper_share}")
         if not -1.0 <= self.deeper_cosine <= 1.0:
             raise ConfigError(f"TreeConfig.deeper_cosine must be in [-1, 1], got {self.deeper_cosine}")
+        if not self.carried_mixing >= 0:  # (NaN too)
+            raise ConfigError(f"TreeConfig.carried_mixing must be >= 0 (0 = off), got {self.carried_mixing}")
         if self.max_points < 2 * self.min_cluster_size:
             raise ConfigError(f"TreeConfig.max_points must be >= 2 * min_cluster_size, got {self.max_points}")
         if self.seed < 0:
@@ -254,7 +268,8 @@ def segmentable_gaussians(
 
 LINK_FACTOR = 2.0  # body connectivity: members closer than this times the median NN spacing link
 SMALL_PART_LINK = 0.8  # small parts: neighbours link when their unit features have at least this cosine
-NEIGHBOURS = 8  # bodies and pieces of the next level: a member may link to this many nearest (module docstring)
+NEIGHBOURS = 8  # bodies, pieces of the next level, mixing: a member may link to this many nearest (module docstring)
+MIXING_MIN_SIZE = 30  # a late split's clusters this large are checked for mixing (smaller ones touch mostly at a border)
 
 
 def segment_body(pts: np.ndarray, min_fragment: float) -> np.ndarray:
@@ -282,16 +297,23 @@ def _neighbour_components(points: np.ndarray, link) -> tuple[int, np.ndarray]:
     those of its `NEIGHBOURS` nearest that ``link(nb [n, k], dist [n, k]) -> [n, k] bool`` admits."""
     from scipy.sparse import csr_matrix
     from scipy.sparse.csgraph import connected_components
-    from scipy.spatial import cKDTree
 
     n = len(points)
-    k = min(NEIGHBOURS, n - 1)
-    dist, nb = cKDTree(points).query(points, k=k + 1)
-    nb, dist = nb[:, 1:], dist[:, 1:]  # [n, k]: without the point itself
+    nb, dist = _nearest(points)
     keep = link(nb, dist).reshape(-1)
-    rows = np.repeat(np.arange(n), k)
+    rows = np.repeat(np.arange(n), nb.shape[1])
     graph = csr_matrix((np.ones(int(keep.sum())), (rows[keep], nb.reshape(-1)[keep])), shape=(n, n))
     return connected_components(graph, directed=False)
+
+
+def _nearest(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(nb [n, k], dist [n, k])``: the `NEIGHBOURS` nearest of each of ``points [n, 3]`` (n >= 2),
+    without the point itself."""
+    from scipy.spatial import cKDTree
+
+    k = min(NEIGHBOURS, len(points) - 1)
+    dist, nb = cKDTree(points).query(points, k=k + 1)
+    return nb[:, 1:], dist[:, 1:]
 
 
 def as_array(x, dtype) -> np.ndarray:
@@ -387,6 +409,34 @@ def _deeper_pieces(labels: np.ndarray, x_next: np.ndarray, points: np.ndarray, c
     return labels if kept.shape[0] < 2 else _largest_first(out)
 
 
+def _merge_mixed(labels: np.ndarray, points: np.ndarray, mixing: float) -> np.ndarray | None:
+    """``[n]`` labels with the clusters of at least `MIXING_MIN_SIZE` members that mix in space at
+    least `mixing` merged, or None when one cluster is left (module docstring). labels ``[n]``
+    0..C-1; points ``[n, 3]``.
+
+    The mixing of clusters a and b: the links (each member to its `NEIGHBOURS` nearest in the node)
+    between a and b, as a share of all the links that start in a or b and end in a or b, over
+    ``2 n_a n_b / (n_a + n_b)^2``, the share random labels of those sizes would give."""
+    from scipy.sparse import csr_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    C = int(labels.max()) + 1
+    nb, _ = _nearest(points)
+    links = np.bincount((labels[:, None] * C + labels[nb]).reshape(-1), minlength=C * C).reshape(C, C)  # [C, C]
+    within = np.diag(links)
+    between = links + links.T  # [C, C] both directions
+    n = np.bincount(labels, minlength=C).astype(np.float64)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        share = between / (within[:, None] + within[None, :] + between)
+        ratio = share * (n[:, None] + n[None, :]) ** 2 / (2 * n[:, None] * n[None, :])
+    big = n >= MIXING_MIN_SIZE
+    mixed = (ratio >= mixing) & big[:, None] & big[None, :] & ~np.eye(C, dtype=bool)
+    if not mixed.any():
+        return labels
+    count, group = connected_components(csr_matrix(mixed), directed=False)
+    return None if count < 2 else _largest_first(group[labels])
+
+
 def _largest_first(labels: np.ndarray) -> np.ndarray:
     """``[n]`` cluster labels renumbered 0..C-1 by decreasing cluster size (ties keep their order)."""
     counts = np.bincount(labels)
@@ -474,6 +524,9 @@ def build_tree(
                 fraction = config.root_cluster_fraction if node == 0 else config.min_cluster_fraction
                 x = _normalised(features[members, level - 1])
                 labels = _split(x, config, rng, fraction) if members.size else None
+                late = level > nodes[node].level + 1  # carried: no split on the levels between
+                if labels is not None and means is not None and late and config.carried_mixing > 0:
+                    labels = _merge_mixed(labels, means[members], config.carried_mixing)
                 if labels is not None and means is not None and config.small_part_min > 0:
                     labels = _small_parts(labels, x, means[members], _min_cluster_size(members.size, config, fraction),
                                           config.small_part_min, config.small_part_cosine)

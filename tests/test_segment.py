@@ -222,6 +222,38 @@ def test_a_piece_of_the_next_level_cut_by_a_split_is_made_whole():
         TreeConfig(deeper_cosine=2.0).validate()
 
 
+def test_a_late_split_whose_clusters_interleave_in_space_is_no_split():
+    rng = np.random.default_rng(14)
+    xy = np.stack(np.meshgrid(np.arange(16), np.arange(16)), -1).reshape(-1, 2)  # a flat grid of 256
+    means = np.concatenate([xy, np.zeros((len(xy), 1))], 1).astype(np.float64)
+    d = 8
+    a, b, one = _directions(3, d, rng)
+    spread = rng.permutation(len(xy)) % 2  # two halves spread through one another
+    apart = (xy[:, 0] >= 8).astype(int)  # left and right
+    plain = TreeConfig(stray_fragment=0.0, small_part_min=0, deeper_share=0.0)  # the other spatial rules, off
+
+    def features(level1, level2):
+        f = np.stack([level1, level2, level2], axis=1)
+        return (f + 0.03 * rng.normal(size=f.shape)).astype(np.float32)
+
+    def split(labels):
+        return np.where(labels[:, None] == 1, b, a)
+
+    uniform = np.repeat(one[None], len(xy), 0)
+    # f_1 holds the scene whole, f_2 and f_3 split it: a late split, found on f_2 below the root
+    mixed = build_tree(features(uniform, split(spread)), means=means, config=plain, quiet=True)
+    assert len(mixed) == 1  # spread through one another on f_2 and f_3: never split
+    off = build_tree(features(uniform, split(spread)), means=means,
+                     config=dataclasses.replace(plain, carried_mixing=0.0), quiet=True)
+    assert _same_partition(off.labels(1), spread)  # the rule off: the two halves become children
+    kept = build_tree(features(uniform, split(apart)), means=means, config=plain, quiet=True)
+    assert _same_partition(kept.labels(1), apart)  # two parts that only touch along a border stay
+    direct = build_tree(features(split(spread), split(spread)), means=means, config=plain, quiet=True)
+    assert _same_partition(direct.labels(1), spread)  # a split on the node's next level is not checked
+    with pytest.raises(ConfigError, match="carried_mixing"):
+        TreeConfig(carried_mixing=-0.1).validate()
+
+
 def test_excluded_gaussians_stay_in_the_root_only():
     f, obj, part = hierarchical_features(np.random.default_rng(3))
     include = np.ones(len(obj), bool)

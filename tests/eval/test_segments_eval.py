@@ -122,7 +122,8 @@ def test_cli_rejects_a_bad_scene(tmp_path):
     for option, value, message in [("--levels", "oracle", "levels must be one of lego, truth"),
                                    ("--min-inherit-pixels", "-1", "min_inherit_pixels must be >= 0"),
                                    ("--small-part-min", "-1", "small_part_min must be >= 0"),
-                                   ("--deeper-share", "2", "deeper_share must be in [0, 1]")]:
+                                   ("--deeper-share", "2", "deeper_share must be in [0, 1]"),
+                                   ("--carried-mixing", "-1", "carried_mixing must be >= 0")]:
         result = CliRunner().invoke(app, ["eval", "segments", str(tmp_path / "scene"), option, value,
                                           "--out", str(tmp_path / "run")])
         assert result.exit_code == 2 and message in result.output, option
