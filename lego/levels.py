@@ -66,6 +66,17 @@ Deviations (defaults; all off in `LevelParams.paper`):
   -> 0.777 and the 3D mIoU 0.828 -> 0.832; view consistency falls again (0.923 -> 0.862 on the
   default scene).
 
+An option, off by default (``view_stacking``, with ``stack_containment`` = 0.9): **stacking
+within a view**. Masks of one level can nest in one view (from above a flower is mostly its
+blossom, so their masks are mutual and share a level; from the side a box, its walls and one wall
+are nearly the same pixels), and what they hold is then graded just below the stack, where the
+indicator's stepwise inheritance (`lego.indicator`) puts the stack's second step. With the option,
+last in the stage, every mask is put at least one level below each larger mask of its own view
+that holds ``stack_containment`` of its pixels (`view_holders`, `nest_levels`). On the default
+scene, masks at their true depth 0.648 -> 0.735, and over three training seeds mean 3D mIoU 0.890
+-> 0.895 (level 4 0.831 -> 0.844); but the rooms lose (room 1 0.835 -> 0.818, its level 1 0.977 ->
+0.923), so it stays off (docs/levels.md).
+
 `lego.eval.levels` scores the stage against two baselines on the same masks: SAM's granularity tags
 (as LangSplat / THGS) and one set of scale thresholds for the whole scene (as GARField / SAGA).
 
@@ -108,6 +119,7 @@ __all__ = [
     "containers",
     "nest_levels",
     "apart_from_containers",
+    "view_holders",
     "save_histogram_png",
 ]
 
@@ -147,6 +159,8 @@ class LevelParams:
     nest_margin: float = 0.1  # ... and ln s_j > ln s_i + this, with a coarser SAM tag than m_i's
     nest_margin_untagged: float = 0.7  # ... or ln s_j > ln s_i + this, whatever the tags
     nest_after_vote: bool = True  # the nesting applied once more to the vote's output (deviation)
+    view_stacking: bool = False  # a mask is graded below every larger mask of its view that holds it (option, off)
+    stack_containment: float = 0.9  # ... m_j of m_i's view holds m_i: this share of m_i's pixels, and m_j larger
 
     @classmethod
     def paper(cls, **changes) -> "LevelParams":
@@ -170,7 +184,7 @@ class LevelParams:
         if self.max_levels > MAX_LEVELS:
             raise ConfigError(f"LevelParams.max_levels must be at most {MAX_LEVELS}, got {self.max_levels}")
         for name in ("min_alpha", "support_min_weight", "support_share", "overlap_threshold", "mutual_threshold",
-                     "rel_prominence", "nest_containment"):
+                     "rel_prominence", "nest_containment", "stack_containment"):
             v = getattr(self, name)
             if not 0.0 <= v <= 1.0:
                 raise ConfigError(f"LevelParams.{name} must be in [0, 1], got {v!r}")
@@ -592,6 +606,28 @@ def nest_levels(levels: np.ndarray, pairs: tuple[np.ndarray, np.ndarray], max_le
     return out
 
 
+def view_holders(masks: list[MaskSet], containment: float) -> tuple[np.ndarray, np.ndarray]:
+    """The (mask, holder) pairs ``(i [P], j [P])``, pool indices, of the stacking within a view
+    (module doc): m_j holds m_i when both are masks of one view, at least `containment` of m_i's
+    pixels are m_j's, and m_j has more pixels."""
+    rows, cols, start = [], [], 0
+    for ms in masks:
+        M = len(ms)
+        if M < 2:  # nothing to hold or be held
+            start += M
+            continue
+        pix = sp.csr_matrix(ms.masks.reshape(M, -1), dtype=np.int32)  # [M, H*W]
+        area = np.asarray(pix.sum(axis=1)).ravel()
+        shared = (pix @ pix.T).tocoo()  # pixels in both, for the pairs that share one
+        ok = (shared.data >= containment * area[shared.row]) & (area[shared.col] > area[shared.row])
+        rows.append(shared.row[ok] + start)
+        cols.append(shared.col[ok] + start)
+        start += M
+    if not rows:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    return np.concatenate(rows).astype(np.int64), np.concatenate(cols).astype(np.int64)
+
+
 def apart_from_containers(mutual: sp.csr_matrix, pairs: tuple[np.ndarray, np.ndarray],
                           block_rows: int = 2048) -> sp.csr_matrix:
     """``[T, T]`` bool: the mutual groups less every pair that links a mask to one of its containers
@@ -717,7 +753,9 @@ def assign_levels(masks: list[MaskSet], contributions: list[Contributions], came
             graded, electorate = nest_levels(argmin, pairs, params.max_levels), apart_from_containers(mutual, pairs)
         voted = consensus_levels(graded, electorate, n_points, params.consensus_rounds) if params.consensus_level else graded
         again = params.nest_containers and params.nest_after_vote and T
-        pooled = nest_levels(voted, pairs, params.max_levels) if again else voted
+        nested = nest_levels(voted, pairs, params.max_levels) if again else voted
+        stacked = params.view_stacking and T
+        pooled = nest_levels(nested, view_holders(masks, params.stack_containment), params.max_levels) if stacked else nested
     diag = LevelDiagnostics(
         view=pool_view,
         index=np.concatenate([np.arange(c) for c in counts]).astype(np.int64) if T else np.zeros(0, np.int64),

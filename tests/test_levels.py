@@ -26,6 +26,7 @@ from lego.levels import (
     mutual_groups,
     nest_levels,
     save_histogram_png,
+    view_holders,
     view_support,
 )
 from lego.masks.maskset import MaskSet
@@ -371,9 +372,42 @@ def test_a_part_of_nearly_its_wholes_scale_is_nested_below_it():
     masks, contribs = [v[2] for v in views], [v[3] for v in views]
     flat = assign_levels(masks, contribs, cams, plane_means(), LevelParams(nest_containers=False), quiet=True)
     assert [lv.tolist() for lv in flat.levels] == [[1, 1]] * 3
-    nested = assign_levels(masks, contribs, cams, plane_means(), quiet=True)
-    assert [lv.tolist() for lv in nested.levels] == [[1, 2]] * 3
-    assert nested.diagnostics.nested.tolist() == [False, True] * 3
+    for params in (LevelParams(), LevelParams(nest_containers=False, view_stacking=True)):
+        nested = assign_levels(masks, contribs, cams, plane_means(), params, quiet=True)  # in 3D, in each view, both
+        assert [lv.tolist() for lv in nested.levels] == [[1, 2]] * 3
+        assert nested.diagnostics.nested.tolist() == [False, True] * 3
+
+
+def _three_top_views(rects, tags, res=96):
+    """Cameras, masks and contributions of three top views of the plane, each with the masks `rects`."""
+    views = []
+    for cx, cy, height in ((0.0, 0.0, 3.0), (0.1, -0.1, 2.5), (-0.1, 0.05, 2.8)):
+        vm, K = top_camera(cx, cy, height, 1.5, res)
+        X, contrib = plane_view(vm, K, res)
+        views.append((vm, K, MaskSet(np.stack([rect_mask(X, *r) for r in rects]), np.array(tags),
+                                     np.ones(len(rects))), contrib))
+    cams = Cameras(torch.stack([v[0] for v in views]), torch.stack([v[1] for v in views]),
+                   torch.full((3,), res), torch.full((3,), res), ["a", "b", "c"])
+    return cams, [v[2] for v in views], [v[3] for v in views]
+
+
+def test_masks_of_one_level_stacked_in_a_view_grade_what_they_hold_below_them_all():
+    # a whole F, its part B of 0.75 of it (mutual with F: one level by the vote) and B's part Q
+    F, B, Q = (-0.4, 0.4, -0.4, 0.4), (-0.4, 0.4, -0.4, 0.2), (-0.4, -0.1, -0.4, 0.2)
+    cams, masks, contribs = _three_top_views((F, B, Q), [0, 1, 2])
+    plain = assign_levels(masks, contribs, cams, plane_means(), quiet=True)
+    assert [lv.tolist() for lv in plain.levels] == [[1, 1, 2]] * 3  # Q below F and B, B at F's level
+    stacked = assign_levels(masks, contribs, cams, plane_means(), LevelParams(view_stacking=True), quiet=True)
+    assert [lv.tolist() for lv in stacked.levels] == [[1, 2, 3]] * 3  # each below all that hold it in its view
+    i, j = view_holders(masks, 0.9)
+    assert sorted(zip(i.tolist(), j.tolist())) == sorted((3 * v + a, 3 * v + b) for v in range(3)
+                                                         for a, b in ((1, 0), (2, 0), (2, 1)))
+    # a mask half inside another is not held, and of two equal masks neither holds the other
+    half = MaskSet(np.stack([masks[0].masks[0], masks[0].masks[0], masks[0].masks[2] | ~masks[0].masks[1]]),
+                   np.zeros(3), np.ones(3))
+    assert view_holders([half], 0.9)[0].size == 0
+    with pytest.raises(ConfigError, match="stack_containment"):
+        LevelParams(stack_containment=1.5).validate()
 
 
 def test_the_nesting_holds_after_the_vote_moves_a_container_deeper():
