@@ -286,20 +286,21 @@ def segment_body(pts: np.ndarray, min_fragment: float) -> np.ndarray:
     def close(nb: np.ndarray, dist: np.ndarray) -> np.ndarray:
         return dist <= LINK_FACTOR * float(np.median(dist[:, 0])) * (1 + 1e-9) + 1e-12
 
-    _, label = _neighbour_components(pts, close)
+    _, label = _neighbour_components(_nearest(pts), close)
     size = np.bincount(label)
     body = size[label] >= min_fragment * n
     return body if body.any() else label == np.argmax(size)
 
 
-def _neighbour_components(points: np.ndarray, link) -> tuple[int, np.ndarray]:
-    """``(count, [n] component of each point)`` of the graph that links each of ``points [n, 3]`` to
-    those of its `NEIGHBOURS` nearest that ``link(nb [n, k], dist [n, k]) -> [n, k] bool`` admits."""
+def _neighbour_components(near: tuple[np.ndarray, np.ndarray], link) -> tuple[int, np.ndarray]:
+    """``(count, [n] component of each point)`` of the graph that links each point to those of its
+    `NEIGHBOURS` nearest (``near``: `_nearest` of the points) that ``link(nb [n, k], dist [n, k]) ->
+    [n, k] bool`` admits."""
     from scipy.sparse import csr_matrix
     from scipy.sparse.csgraph import connected_components
 
-    n = len(points)
-    nb, dist = _nearest(points)
+    nb, dist = near
+    n = nb.shape[0]
     keep = link(nb, dist).reshape(-1)
     rows = np.repeat(np.arange(n), nb.shape[1])
     graph = csr_matrix((np.ones(int(keep.sum())), (rows[keep], nb.reshape(-1)[keep])), shape=(n, n))
@@ -390,14 +391,14 @@ def _small_parts(labels: np.ndarray, x: np.ndarray, points: np.ndarray, size: in
     return labels if next_label == n_clusters else _largest_first(out)
 
 
-def _deeper_pieces(labels: np.ndarray, x_next: np.ndarray, points: np.ndarray, cosine: float,
+def _deeper_pieces(labels: np.ndarray, x_next: np.ndarray, near: tuple[np.ndarray, np.ndarray], cosine: float,
                    share: float) -> np.ndarray:
     """``[n]`` labels with the cut-off fragments of each piece of the next level moved to the piece's
     majority cluster (module docstring). labels ``[n]`` 0..C-1; x_next ``[n, d]`` unit features of the
-    next level; points ``[n, 3]``."""
+    next level; near: `_nearest` of the node's points."""
     C = int(labels.max()) + 1
     n_pieces, piece = _neighbour_components(
-        points, lambda nb, dist: np.einsum("nd,nkd->nk", x_next, x_next[nb]) >= cosine)
+        near, lambda nb, dist: np.einsum("nd,nkd->nk", x_next, x_next[nb]) >= cosine)
     counts = np.bincount(piece * C + labels, minlength=n_pieces * C).reshape(n_pieces, C)  # [P, C] members
     majority = np.argmax(counts, axis=1)[piece]  # [n]
     move = (labels != majority) & (counts[piece, labels] < share * np.bincount(labels, minlength=C)[labels])
@@ -409,10 +410,10 @@ def _deeper_pieces(labels: np.ndarray, x_next: np.ndarray, points: np.ndarray, c
     return labels if kept.shape[0] < 2 else _largest_first(out)
 
 
-def _merge_mixed(labels: np.ndarray, points: np.ndarray, mixing: float) -> np.ndarray | None:
+def _merge_mixed(labels: np.ndarray, nb: np.ndarray, mixing: float) -> np.ndarray | None:
     """``[n]`` labels with the clusters of at least `MIXING_MIN_SIZE` members that mix in space at
     least `mixing` merged, or None when one cluster is left (module docstring). labels ``[n]``
-    0..C-1; points ``[n, 3]``.
+    0..C-1; nb ``[n, k]`` the `NEIGHBOURS` nearest of each member in the node (`_nearest`).
 
     The mixing of clusters a and b: the links (each member to its `NEIGHBOURS` nearest in the node)
     between a and b, as a share of all the links that start in a or b and end in a or b, over
@@ -421,7 +422,6 @@ def _merge_mixed(labels: np.ndarray, points: np.ndarray, mixing: float) -> np.nd
     from scipy.sparse.csgraph import connected_components
 
     C = int(labels.max()) + 1
-    nb, _ = _nearest(points)
     links = np.bincount((labels[:, None] * C + labels[nb]).reshape(-1), minlength=C * C).reshape(C, C)  # [C, C]
     within = np.diag(links)
     between = links + links.T  # [C, C] both directions
@@ -524,14 +524,16 @@ def build_tree(
                 fraction = config.root_cluster_fraction if node == 0 else config.min_cluster_fraction
                 x = _normalised(features[members, level - 1])
                 labels = _split(x, config, rng, fraction) if members.size else None
-                late = level > nodes[node].level + 1  # carried: no split on the levels between
-                if labels is not None and means is not None and late and config.carried_mixing > 0:
-                    labels = _merge_mixed(labels, means[members], config.carried_mixing)
+                mixing = level > nodes[node].level + 1 and config.carried_mixing > 0  # a late split, checked
+                deeper = level < max_level and config.deeper_share > 0
+                near = _nearest(means[members]) if labels is not None and means is not None and (mixing or deeper) else None
+                if near is not None and mixing:
+                    labels = _merge_mixed(labels, near[0], config.carried_mixing)
                 if labels is not None and means is not None and config.small_part_min > 0:
                     labels = _small_parts(labels, x, means[members], _min_cluster_size(members.size, config, fraction),
                                           config.small_part_min, config.small_part_cosine)
-                if labels is not None and means is not None and level < max_level and config.deeper_share > 0:
-                    labels = _deeper_pieces(labels, _normalised(features[members, level]), means[members],
+                if labels is not None and near is not None and deeper:  # the node's neighbours, found once
+                    labels = _deeper_pieces(labels, _normalised(features[members, level]), near,
                                             config.deeper_cosine, config.deeper_share)
                 if labels is not None and means is not None and config.stray_fragment > 0:
                     labels = _rejoin_strays(labels, means[members], config.stray_fragment, x, config.stray_typical)
