@@ -47,6 +47,9 @@ def register(app: typer.Typer) -> None:
             "--levels", help="Mask levels the features learn from: 'lego' (the level stage, Sec 3.1) or "
             "'truth' (each matched mask's ground-truth depth: the ceiling of the features and the tree "
             "with a perfect level stage).")] = "lego",
+        set_: Annotated[Optional[list[str]], typer.Option(
+            "--set", help="Change a LevelParams field of the level stage, KEY=VALUE (repeatable), e.g. "
+            "--set view_stacking=true (as `lego eval levels --set`).")] = None,
         json_out: JsonOpt = False,
         quiet: QuietOpt = False,
     ) -> None:
@@ -58,6 +61,7 @@ def register(app: typer.Typer) -> None:
         from lego.eval.segments import evaluate_segments
         from lego.features import FeatureConfig
         from lego.segment import TreeConfig
+        from lego_cli.eval_levels import parse_overrides
 
         changes = {"iterations": iterations, "seed": seed}
         if lr is not None:
@@ -81,8 +85,9 @@ def register(app: typer.Typer) -> None:
             tree_changes["carried_mixing"] = carried_mixing
         tree = TreeConfig(**tree_changes)
         tree.validate()
+        level_params = parse_overrides(set_ or [])
         report = evaluate_segments(scene_dir, feature_config=features, tree_config=tree, ablations=ablations,
-                                   run_dir=out, levels=levels, quiet=quiet)
+                                   run_dir=out, levels=levels, level_params=level_params, quiet=quiet)
         if json_out:
             print_json(report)
             return

@@ -609,7 +609,9 @@ def nest_levels(levels: np.ndarray, pairs: tuple[np.ndarray, np.ndarray], max_le
 def view_holders(masks: list[MaskSet], containment: float) -> tuple[np.ndarray, np.ndarray]:
     """The (mask, holder) pairs ``(i [P], j [P])``, pool indices, of the stacking within a view
     (module doc): m_j holds m_i when both are masks of one view, at least `containment` of m_i's
-    pixels are m_j's, and m_j has more pixels."""
+    pixels are m_j's, m_j has more pixels, and less than `containment` of m_j's pixels are m_i's.
+    The last condition leaves out near-copies (SAM gives one region twice, a few pixels apart):
+    each is nearly all of the other, so neither is a level below the other."""
     rows, cols, start = [], [], 0
     for ms in masks:
         M = len(ms)
@@ -619,7 +621,8 @@ def view_holders(masks: list[MaskSet], containment: float) -> tuple[np.ndarray, 
         pix = sp.csr_matrix(ms.masks.reshape(M, -1), dtype=np.int32)  # [M, H*W]
         area = np.asarray(pix.sum(axis=1)).ravel()
         shared = (pix @ pix.T).tocoo()  # pixels in both, for the pairs that share one
-        ok = (shared.data >= containment * area[shared.row]) & (area[shared.col] > area[shared.row])
+        ok = ((shared.data >= containment * area[shared.row]) & (area[shared.col] > area[shared.row])
+              & (shared.data < containment * area[shared.col]))
         rows.append(shared.row[ok] + start)
         cols.append(shared.col[ok] + start)
         start += M

@@ -406,6 +406,12 @@ def test_masks_of_one_level_stacked_in_a_view_grade_what_they_hold_below_them_al
     half = MaskSet(np.stack([masks[0].masks[0], masks[0].masks[0], masks[0].masks[2] | ~masks[0].masks[1]]),
                    np.zeros(3), np.ones(3))
     assert view_holders([half], 0.9)[0].size == 0
+    # a near-copy a few pixels smaller (SAM's one region twice) is not held either
+    copy = masks[0].masks[0].copy()
+    copy[np.flatnonzero(copy.any(1))[0]] = False  # the whole less its first row
+    assert 0.9 < copy.sum() / masks[0].masks[0].sum() < 1
+    twins = MaskSet(np.stack([masks[0].masks[0], copy]), np.zeros(2), np.ones(2))
+    assert view_holders([twins], 0.9)[0].size == 0
     with pytest.raises(ConfigError, match="stack_containment"):
         LevelParams(stack_containment=1.5).validate()
 

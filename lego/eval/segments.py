@@ -191,15 +191,17 @@ class SegmentInputs:
 LEVEL_SOURCES = ("lego", "truth")  # the level stage's levels, or `lego.eval.levels.truth_levels`
 
 
-def load_segment_inputs(scene_dir: str | Path, quiet: bool = True, levels: str = "lego") -> SegmentInputs:
+def load_segment_inputs(scene_dir: str | Path, quiet: bool = True, levels: str = "lego",
+                        level_params=None) -> SegmentInputs:
     """Contributions, levels and supervision of a `lego synth` scene (the level stage's own loader,
-    `lego.eval.levels.load_level_inputs`, then `assign_levels` and `ViewSupervision.build`).
+    `lego.eval.levels.load_level_inputs`, then `assign_levels` with `level_params`, default
+    `LevelParams()`, and `ViewSupervision.build`).
 
     ``levels="truth"`` replaces the level of every mask that matches a ground-truth node by that
     node's depth (`truth_levels`): the features and the tree then show what they reach with a perfect
     level stage, which separates the two stages' shares of the segmentation error."""
     from lego.eval.levels import load_level_inputs, match_masks, truth_levels
-    from lego.levels import assign_levels
+    from lego.levels import LevelParams, assign_levels
     from lego.scene.loaders import load_scene
 
     if levels not in LEVEL_SOURCES:
@@ -207,7 +209,7 @@ def load_segment_inputs(scene_dir: str | Path, quiet: bool = True, levels: str =
     t0 = time.perf_counter()
     masks, contributions, cameras, means, truth = load_level_inputs(scene_dir, quiet=quiet)
     t1 = time.perf_counter()
-    assignment = assign_levels(masks, contributions, cameras, means, quiet=quiet)
+    assignment = assign_levels(masks, contributions, cameras, means, level_params or LevelParams(), quiet=quiet)
     per_view, n_levels = assignment.levels, assignment.n_levels
     if levels == "truth":
         per_view = truth_levels(per_view, match_masks(masks, truth), truth)
@@ -251,23 +253,26 @@ def run_segmentation(inputs: SegmentInputs, feature_config=None, tree_config=Non
 
 def evaluate_segments(scene_dir: str | Path, *, feature_config=None, tree_config=None, ablations: bool = False,
                       run_dir: str | Path | None = None, views: list[int] | None = None, levels: str = "lego",
-                      quiet: bool = True) -> dict:
+                      level_params=None, quiet: bool = True) -> dict:
     """Run and score the segmentation of a synthetic scene; with `ablations`, every `ABLATIONS` row.
 
     Returns a JSON-able report: per row the metrics and timings, plus the scene's level source
-    (`load_segment_inputs`), level count and input timings. With `run_dir`, each row's checkpoint,
-    tree and per-level renders go to ``run_dir/<row>/``.
+    (`load_segment_inputs`), the level stage's `level_params`, level count and input timings. With `run_dir`,
+    each row's checkpoint, tree and per-level renders go to ``run_dir/<row>/``.
     """
     from lego.features import FeatureConfig
+    from lego.levels import LevelParams
     from lego.viz import save_segment_renders
 
     base = feature_config or FeatureConfig()
+    level_params = level_params or LevelParams()
     if run_dir is not None and Path(run_dir).exists() and not Path(run_dir).is_dir():
         raise ConfigError(f"run directory {run_dir} is a file; give a folder (created if absent)")
-    inputs = load_segment_inputs(scene_dir, quiet=quiet, levels=levels)
+    inputs = load_segment_inputs(scene_dir, quiet=quiet, levels=levels, level_params=level_params)
     rows = ABLATIONS if ablations else {"full": {}}
     report = {"scene": str(scene_dir), "n_gaussians": len(inputs.record.gaussians), "views": len(inputs.contributions),
-              "levels": levels, "n_levels": inputs.n_levels, "gt_depth": inputs.truth.max_depth,
+              "levels": levels, "level_params": dataclasses.asdict(level_params), "n_levels": inputs.n_levels,
+              "gt_depth": inputs.truth.max_depth,
               "seconds": inputs.seconds, "rows": {}}
     for name, changes in rows.items():
         row_dir = Path(run_dir) / name if run_dir is not None else None

@@ -102,9 +102,10 @@ def test_cli_on_the_tiny_synthetic_scene(tmp_path):
     scene = tmp_path / "scene"
     synthesize(scene, "tiny", 0, quiet=True)
     result = CliRunner().invoke(app, ["eval", "segments", str(scene), "--iterations", "300", "--json",
-                                      "--out", str(tmp_path / "run")])
+                                      "--out", str(tmp_path / "run"), "--set", "view_stacking=true"])
     assert result.exit_code == 0, result.output
     report = json.loads(result.stdout)
+    assert report["level_params"]["view_stacking"] is True
     metrics = report["rows"]["full"]["metrics"]
     assert len(metrics["levels"]) == report["gt_depth"]
     assert metrics["levels"][0]["miou3d"] > 0.5
@@ -123,7 +124,8 @@ def test_cli_rejects_a_bad_scene(tmp_path):
                                    ("--min-inherit-pixels", "-1", "min_inherit_pixels must be >= 0"),
                                    ("--small-part-min", "-1", "small_part_min must be >= 0"),
                                    ("--deeper-share", "2", "deeper_share must be in [0, 1]"),
-                                   ("--carried-mixing", "-1", "carried_mixing must be >= 0")]:
+                                   ("--carried-mixing", "-1", "carried_mixing must be >= 0"),
+                                   ("--set", "nope=1", "expected KEY=VALUE with KEY one of")]:
         result = CliRunner().invoke(app, ["eval", "segments", str(tmp_path / "scene"), option, value,
                                           "--out", str(tmp_path / "run")])
         assert result.exit_code == 2 and message in result.output, option
