@@ -49,7 +49,7 @@ def register(app: typer.Typer) -> None:
             "with a perfect level stage).")] = "lego",
         set_: Annotated[Optional[list[str]], typer.Option(
             "--set", help="Change a LevelParams field of the level stage, KEY=VALUE (repeatable), e.g. "
-            "--set view_stacking=true (as `lego eval levels --set`).")] = None,
+            "--set view_stacking=false (as `lego eval levels --set`).")] = None,
         json_out: JsonOpt = False,
         quiet: QuietOpt = False,
     ) -> None:

@@ -65,17 +65,17 @@ Deviations (defaults; all off in `LevelParams.paper`):
   below the 2, at the flower's own level. Over eleven scenes the compound-query mIoU goes 0.747
   -> 0.777 and the 3D mIoU 0.828 -> 0.832; view consistency falls again (0.923 -> 0.862 on the
   default scene).
-
-An option, off by default (``view_stacking``, with ``stack_containment`` = 0.9): **stacking
-within a view**. Masks of one level can nest in one view (from above a flower is mostly its
-blossom, so their masks are mutual and share a level; from the side a box, its walls and one wall
-are nearly the same pixels), and what they hold is then graded just below the stack, where the
-indicator's stepwise inheritance (`lego.indicator`) puts the stack's second step. With the option,
-last in the stage, every mask is put at least one level below each larger mask of its own view
-that holds ``stack_containment`` of its pixels (`view_holders`, `nest_levels`). On the default
-scene, masks at their true depth 0.648 -> 0.735, and over three training seeds mean 3D mIoU 0.890
--> 0.895 (level 4 0.831 -> 0.844); but the rooms lose (room 1 0.835 -> 0.818, its level 1 0.977 ->
-0.923), so it stays off (docs/levels.md).
+- **Stacking within a view** (``view_stacking=True``, ``stack_containment`` = 0.8; stop 33):
+  masks of one level can nest in one view (from above a flower is mostly its blossom, so their
+  masks are mutual and share a level; from the side a box, its walls and one wall are nearly the
+  same pixels), and what they hold was then graded just below the stack, where the indicator's
+  stepwise inheritance (`lego.indicator`) puts the stack's second step. Last in the stage, every
+  mask is put at least one level below each larger mask of its own view that holds
+  ``stack_containment`` of its pixels and that it does not hold back (a near-copy, SAM's one
+  region twice, is no stack; `view_holders`, `nest_levels`). On the default scene masks at their
+  true depth 0.648 -> 0.750 (room 1 0.668 -> 0.748), and over three training seeds mean 3D mIoU
+  0.890 -> 0.901 (level 4 0.831 -> 0.849); eight runs 0.8636 -> 0.8699, room 1 loses (0.835 ->
+  0.823, its level 5) (docs/levels.md).
 
 `lego.eval.levels` scores the stage against two baselines on the same masks: SAM's granularity tags
 (as LangSplat / THGS) and one set of scale thresholds for the whole scene (as GARField / SAGA).
@@ -159,15 +159,16 @@ class LevelParams:
     nest_margin: float = 0.1  # ... and ln s_j > ln s_i + this, with a coarser SAM tag than m_i's
     nest_margin_untagged: float = 0.7  # ... or ln s_j > ln s_i + this, whatever the tags
     nest_after_vote: bool = True  # the nesting applied once more to the vote's output (deviation)
-    view_stacking: bool = False  # a mask is graded below every larger mask of its view that holds it (option, off)
-    stack_containment: float = 0.9  # ... m_j of m_i's view holds m_i: this share of m_i's pixels, and m_j larger
+    view_stacking: bool = True  # a mask is graded below every larger mask of its view that holds it (deviation)
+    stack_containment: float = 0.8  # ... m_j of m_i's view holds m_i: this share of m_i's pixels, and m_j larger
 
     @classmethod
     def paper(cls, **changes) -> "LevelParams":
         """The literal reading of Sec 3.1: each mask's own s_i, every mask votes, no consensus step,
         linear ``argmin |s_i - p_l|``; the choices the paper leaves open keep their defaults."""
         return replace(cls(cut_masks_vote=True, consensus_scale=False, consensus_level=False,
-                           log_assignment=False, framed_overlap="none", nest_containers=False), **changes)
+                           log_assignment=False, framed_overlap="none", nest_containers=False,
+                           view_stacking=False), **changes)
 
     def validate(self) -> None:
         """Raise `ConfigError` naming the first invalid field."""

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import scipy.sparse as sp
@@ -370,9 +372,10 @@ def test_a_part_of_nearly_its_wholes_scale_is_nested_below_it():
     cams = Cameras(torch.stack([v[0] for v in views]), torch.stack([v[1] for v in views]),
                    torch.full((3,), res), torch.full((3,), res), ["a", "b", "c"])
     masks, contribs = [v[2] for v in views], [v[3] for v in views]
-    flat = assign_levels(masks, contribs, cams, plane_means(), LevelParams(nest_containers=False), quiet=True)
+    flat = assign_levels(masks, contribs, cams, plane_means(), LevelParams(nest_containers=False, view_stacking=False),
+                         quiet=True)
     assert [lv.tolist() for lv in flat.levels] == [[1, 1]] * 3
-    for params in (LevelParams(), LevelParams(nest_containers=False, view_stacking=True)):
+    for params in (LevelParams(), LevelParams(view_stacking=False), LevelParams(nest_containers=False)):
         nested = assign_levels(masks, contribs, cams, plane_means(), params, quiet=True)  # in 3D, in each view, both
         assert [lv.tolist() for lv in nested.levels] == [[1, 2]] * 3
         assert nested.diagnostics.nested.tolist() == [False, True] * 3
@@ -395,9 +398,9 @@ def test_masks_of_one_level_stacked_in_a_view_grade_what_they_hold_below_them_al
     # a whole F, its part B of 0.75 of it (mutual with F: one level by the vote) and B's part Q
     F, B, Q = (-0.4, 0.4, -0.4, 0.4), (-0.4, 0.4, -0.4, 0.2), (-0.4, -0.1, -0.4, 0.2)
     cams, masks, contribs = _three_top_views((F, B, Q), [0, 1, 2])
-    plain = assign_levels(masks, contribs, cams, plane_means(), quiet=True)
+    plain = assign_levels(masks, contribs, cams, plane_means(), LevelParams(view_stacking=False), quiet=True)
     assert [lv.tolist() for lv in plain.levels] == [[1, 1, 2]] * 3  # Q below F and B, B at F's level
-    stacked = assign_levels(masks, contribs, cams, plane_means(), LevelParams(view_stacking=True), quiet=True)
+    stacked = assign_levels(masks, contribs, cams, plane_means(), quiet=True)
     assert [lv.tolist() for lv in stacked.levels] == [[1, 2, 3]] * 3  # each below all that hold it in its view
     i, j = view_holders(masks, 0.9)
     assert sorted(zip(i.tolist(), j.tolist())) == sorted((3 * v + a, 3 * v + b) for v in range(3)
@@ -431,9 +434,10 @@ def test_the_nesting_holds_after_the_vote_moves_a_container_deeper():
     cams = Cameras(torch.stack([v[0] for v in views]), torch.stack([v[1] for v in views]),
                    torch.full((3,), res), torch.full((3,), res), ["a", "b", "c"])
     masks, contribs = [v[2] for v in views], [v[3] for v in views]
-    once = assign_levels(masks, contribs, cams, plane_means(), LevelParams(nest_after_vote=False), quiet=True)
+    alone = LevelParams(view_stacking=False)  # the stacking would put Q below P in c too
+    once = assign_levels(masks, contribs, cams, plane_means(), replace(alone, nest_after_vote=False), quiet=True)
     assert [lv.tolist() for lv in once.levels] == [[1, 2], [1, 2], [2, 2]]  # Q at its container's level
-    final = assign_levels(masks, contribs, cams, plane_means(), quiet=True)
+    final = assign_levels(masks, contribs, cams, plane_means(), alone, quiet=True)
     assert [lv.tolist() for lv in final.levels] == [[1, 2], [1, 2], [2, 3]]
     assert final.diagnostics.nested.tolist() == [False, True, False, True, False, True]
 
@@ -483,8 +487,8 @@ def test_a_cut_mask_is_compared_with_what_its_view_sees():
 
 def test_paper_preset_is_the_literal_reading(near_far):
     p = LevelParams.paper()
-    assert (p.consensus_scale, p.consensus_level, p.cut_masks_vote, p.log_assignment, p.framed_overlap) == (
-        False, False, True, False, "none")
+    assert (p.consensus_scale, p.consensus_level, p.cut_masks_vote, p.log_assignment, p.framed_overlap,
+            p.nest_containers, p.view_stacking) == (False, False, True, False, "none", False, False)
     assert LevelParams.paper(smoothing=2.0).smoothing == 2.0
     cams, names, masks, contribs, means = near_far
     out = assign_levels(masks, contribs, cams, means, p, quiet=True)

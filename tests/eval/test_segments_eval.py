@@ -102,10 +102,10 @@ def test_cli_on_the_tiny_synthetic_scene(tmp_path):
     scene = tmp_path / "scene"
     synthesize(scene, "tiny", 0, quiet=True)
     result = CliRunner().invoke(app, ["eval", "segments", str(scene), "--iterations", "300", "--json",
-                                      "--out", str(tmp_path / "run"), "--set", "view_stacking=true"])
+                                      "--out", str(tmp_path / "run"), "--set", "view_stacking=false"])
     assert result.exit_code == 0, result.output
     report = json.loads(result.stdout)
-    assert report["level_params"]["view_stacking"] is True
+    assert report["level_params"]["view_stacking"] is False
     metrics = report["rows"]["full"]["metrics"]
     assert len(metrics["levels"]) == report["gt_depth"]
     assert metrics["levels"][0]["miou3d"] > 0.5
