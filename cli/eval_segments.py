@@ -21,7 +21,7 @@ def register(app: typer.Typer) -> None:
             "--out", help="Run directory: per row its feature checkpoint, segment tree and per-level renders.")] = None,
         ablations: Annotated[bool, typer.Option(
             "--ablations", help="Also train without re-weighting, without L_pos, without L_3d/L_2d, with "
-            "the finest mask inherited, with Supp A.1's inheritance (every mask of the level), on SAM's masks "
+            "the stepwise inheritance, with Supp A.1's inheritance (every mask of the level), on SAM's masks "
             "as given (min_view_support=0) and with every view drawing from every level (level_sampling=all).")] = False,
         iterations: Annotated[int, typer.Option("--iterations", help="Feature iterations per row.")] = 10_000,
         lr: Annotated[Optional[float], typer.Option("--lr", help="Adam learning rate (default: FeatureConfig's).")] = None,

@@ -143,7 +143,7 @@ class FeatureConfig:
     reweight: bool = True  # area re-weighting W; False = uniform 1/|B| per level (ablation)
     pos_loss: bool = True  # L_pos; False = ablation
     normalise: bool = True  # L_3d and L_2d; False = ablation
-    inherit: str = "stepwise"  # supervision's inheritance (lego.indicator): "stepwise" | "finest" (deviations) |
+    inherit: str = "finest"  # supervision's inheritance (lego.indicator): "finest" | "stepwise" (deviations) |
     # "all" (Supp A.1)
     min_inherit_pixels: int = 0  # > 0: no contrastive positive through a smaller inherited mask (lego.indicator)
     min_view_support: float = 0.25  # a mask pixel fewer of its mutual partners confirm leaves the supervision

@@ -51,7 +51,7 @@ ABLATIONS: dict[str, dict] = {
     "no_reweight": {"reweight": False},
     "no_pos": {"pos_loss": False},
     "no_norm": {"normalise": False},
-    "finest_inheritance": {"inherit": "finest"},  # the level-l* mask inherited below l* is the smallest
+    "stepwise_inheritance": {"inherit": "stepwise"},  # below l* a pixel drops one of its level-l* masks per level
     "paper_inheritance": {"inherit": "all"},  # Supp A.1's inheritance: every level-l* mask
     "sam_masks": {"min_view_support": 0.0},  # SAM's masks as they are, leaks included (lego.masks.consensus)
     "all_levels": {"level_sampling": "all"},  # every view draws from every level in use (Supp B)
