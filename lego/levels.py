@@ -68,8 +68,8 @@ Deviations (defaults; all off in `LevelParams.paper`):
 - **Stacking within a view** (``view_stacking=True``, ``stack_containment`` = 0.8; stop 33):
   masks of one level can nest in one view (from above a flower is mostly its blossom, so their
   masks are mutual and share a level; from the side a box, its walls and one wall are nearly the
-  same pixels), and what they hold was then graded just below the stack, where the indicator's
-  stepwise inheritance (`lego.indicator`) puts the stack's second step. Last in the stage, every
+  same pixels), and what they hold was then graded just below the stack, a level the stack's own
+  masks also fill (with `lego.indicator`'s stepwise inheritance, its second step). Last in the stage, every
   mask is put at least one level below each larger mask of its own view that holds
   ``stack_containment`` of its pixels and that it does not hold back (a near-copy, SAM's one
   region twice, is no stack; `view_holders`, `nest_levels`). On the default scene masks at their
