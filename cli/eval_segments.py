@@ -53,9 +53,9 @@ def register(app: typer.Typer) -> None:
         json_out: JsonOpt = False,
         quiet: QuietOpt = False,
     ) -> None:
-        """Per-level 3D mIoU (Hungarian matching over Gaussians), rendered 2D mIoU and tree depth of the
-        segmentation of a synthetic scene; with --ablations the paper's Table 5 rows and the
-        inheritance deviation's."""
+        """Per-level 3D mIoU over every Gaussian (Hungarian matching), precision and recall at IoU >= 0.5,
+        rendered 2D mIoU and tree depth of the segmentation of a synthetic scene; with --ablations the
+        paper's Table 5 rows and the inheritance deviation's."""
         import dataclasses
 
         from lego.eval.segments import evaluate_segments
@@ -99,22 +99,23 @@ def register(app: typer.Typer) -> None:
         full = report["rows"]["full"]["metrics"]
         table = Table(title=f"segments of {scene_dir}: {report['n_gaussians']} Gaussians, {report['views']} views, "
                             f"{report['n_levels']} levels in use ({report['levels']})",
-                      caption="3D: clustered Gaussians (all Gaussians)")
-        for name in ("level", "3D mIoU", "3D all", "2D mIoU", "GT nodes", "clusters"):
+                      caption="3D mIoU, precision and recall (IoU >= 0.5) over every Gaussian; "
+                              "clustered: the 3D mIoU over the clustered Gaussians only")
+        for name in ("level", "3D mIoU", "prec.", "recall", "clustered", "2D mIoU", "GT nodes", "clusters"):
             table.add_column(name, justify="right", no_wrap=True)
         for s in full["levels"]:
-            table.add_row(str(s["level"]), f"{s['miou3d']:.3f}", f"{s['miou3d_all']:.3f}", f"{s['miou2d']:.3f}",
-                          str(s["gt_nodes"]), str(s["clusters"]))
+            table.add_row(str(s["level"]), f"{s['miou3d']:.3f}", f"{s['precision']:.3f}", f"{s['recall']:.3f}",
+                          f"{s['miou3d_clustered']:.3f}", f"{s['miou2d']:.3f}", str(s["gt_nodes"]), str(s["clusters"]))
         console.print(table)
         console.print(f"tree depth {full['tree_depth']} (ground truth {full['gt_depth']}), {full['n_nodes']} nodes, "
                       f"{full['clustered']:.1%} of the Gaussians clustered")
         rows = Table(title="ablation (mean over levels)")
-        for name in ("row", "3D mIoU", "3D all", "2D mIoU", "depth", "features s", "tree s"):
+        for name in ("row", "3D mIoU", "prec.", "clustered", "2D mIoU", "depth", "features s", "tree s"):
             rows.add_column(name, justify="right", no_wrap=True)
         for name, row in report["rows"].items():
             m = row["metrics"]
-            mean_all = sum(s["miou3d_all"] for s in m["levels"]) / max(len(m["levels"]), 1)
-            rows.add_row(name, f"{m['mean_miou3d']:.3f}", f"{mean_all:.3f}", f"{m['mean_miou2d']:.3f}",
+            rows.add_row(name, f"{m['mean_miou3d']:.3f}", f"{m['mean_precision']:.3f}",
+                         f"{m['mean_miou3d_clustered']:.3f}", f"{m['mean_miou2d']:.3f}",
                          str(m["tree_depth"]), f"{row['seconds']['features']:.0f}", f"{row['seconds']['tree']:.1f}")
         console.print(rows)
         for name, row in report["rows"].items():

@@ -455,8 +455,8 @@ def test_training_on_the_smallest_synthetic_scene(tmp_path):
     # measured 0.894 (stop 30): table 0.91, pitcher 0.98, mug 0.94, and the flowerpot 0.74, whose
     # bouquet splits from its pot at level 1 (the level stage grades 6 of the bouquet's 8 masks at 1);
     # an object merged into another or left in the root would score under 0.5
-    assert metrics.levels[0].miou3d > 0.85
+    assert metrics.levels[0].miou3d_clustered > 0.85
     _, per_object = match_clusters(run.tree.labels(1)[run.include], inputs.truth.gaussians_at(1)[run.include])
     assert len(per_object) == 4 and min(per_object.values()) > 0.6
     # measured 0.82 over the depth-2 cells at 48 px; the objects left unsplit would score 0.24
-    assert metrics.levels[1].miou3d > 0.5
+    assert metrics.levels[1].miou3d_clustered > 0.5

@@ -7,15 +7,22 @@ The run, reusing every stage as the pipeline does: scene -> top-K contributions 
 tree (`lego.segment.build_tree` on `segmentable_gaussians`, with the Gaussian means).
 
 Metrics (the ground truth uses the same deepest-ancestor rule as `SegmentTree.labels`, so at every
-depth both sides are partitions):
+depth both sides are partitions). Levels are scored from 1 to the deeper of the tree and the ground
+truth: a tree level deeper than the ground truth is scored against its deepest level (whose cells
+are carried down), a ground-truth depth the tree lacks against the tree's deepest cells.
 
-- **3D mIoU per level k**: the tree's level-k labels and the ground-truth nodes at depth k
-  (`GroundTruth.gaussians_at`) are compared over Gaussians; clusters are matched one-to-one to
-  ground-truth nodes by the Hungarian algorithm on IoU (`scipy.optimize.linear_sum_assignment`),
-  and the mean IoU over the ground-truth nodes counts an unmatched node as 0. The root is never a
-  candidate cluster. ``miou3d`` is over the Gaussians that entered clustering (the ones a 2D-
-  supervised method can segment: see `segmentable_gaussians`); ``miou3d_all`` over every Gaussian
-  (those left in the root count as missed) — ``clustered`` is their share.
+- **3D mIoU per level k** (``miou3d``, the headline): the tree's level-k labels and the ground-truth
+  nodes at depth k (`GroundTruth.gaussians_at`) are compared over **every** Gaussian; clusters are
+  matched one-to-one to ground-truth nodes by the Hungarian algorithm on IoU
+  (`scipy.optimize.linear_sum_assignment`), and the mean IoU over the ground-truth nodes counts an
+  unmatched node as 0. The root is never a candidate cluster, so a Gaussian left without a segment
+  (in the root) counts against its ground-truth node. ``miou3d_clustered`` (secondary: the figure
+  before every Gaussian was counted) is the same over the Gaussians that entered clustering only
+  (see `segmentable_gaussians`); ``clustered`` is their share.
+- **Precision and recall at IoU >= 0.5 per level k**: with the matching above, ``precision`` is the
+  share of the tree's level-k cells (root excluded) matched to a ground-truth node at IoU >= 0.5,
+  ``recall`` the share of the ground-truth nodes so matched. Over-segmentation (many small
+  clusters) lowers the precision; under-segmentation lowers the recall and the mIoU.
 - **Rendered 2D mIoU per level k**: each pixel takes the level-k node with the largest summed
   compositing weight among its top-K contributors; with the 3D matching above (one identity across
   views), each visible ground-truth node's IoU with its matched cluster's pixels, averaged over the
@@ -40,7 +47,7 @@ import numpy as np
 from lego.errors import ConfigError, SceneError
 
 __all__ = [
-    "LevelScore", "SegmentMetrics", "SegmentInputs", "SegmentRun", "ABLATIONS",
+    "LevelScore", "SegmentMetrics", "MATCH_IOU", "SegmentInputs", "SegmentRun", "ABLATIONS",
     "match_clusters", "score_tree", "render_labels", "load_segment_inputs", "run_segmentation",
     "evaluate_segments", "LEVEL_SOURCES",
 ]
@@ -58,14 +65,19 @@ ABLATIONS: dict[str, dict] = {
 }
 
 
+MATCH_IOU = 0.5  # a tree cell and a ground-truth node match at this IoU or more (precision, recall)
+
+
 @dataclass
 class LevelScore:
     level: int
-    miou3d: float  # over the clustered Gaussians
-    miou3d_all: float  # over every Gaussian
+    miou3d: float  # over every Gaussian (one left in the root counts against its node)
+    precision: float  # share of the tree's cells matched at IoU >= MATCH_IOU
+    recall: float  # share of the ground-truth nodes matched at IoU >= MATCH_IOU
+    miou3d_clustered: float  # over the clustered Gaussians only (secondary)
     miou2d: float  # rendered, over the views
     gt_nodes: int  # ground-truth partition cells at this depth
-    clusters: int  # tree partition cells at this level (leaves above carried down)
+    clusters: int  # tree partition cells at this level, root excluded (leaves above carried down)
 
 
 @dataclass
@@ -78,14 +90,31 @@ class SegmentMetrics:
 
     @property
     def mean_miou3d(self) -> float:
-        return float(np.mean([s.miou3d for s in self.levels])) if self.levels else 0.0
+        return self._mean("miou3d")
 
     @property
     def mean_miou2d(self) -> float:
-        return float(np.mean([s.miou2d for s in self.levels])) if self.levels else 0.0
+        return self._mean("miou2d")
+
+    @property
+    def mean_precision(self) -> float:
+        return self._mean("precision")
+
+    @property
+    def mean_recall(self) -> float:
+        return self._mean("recall")
+
+    @property
+    def mean_miou3d_clustered(self) -> float:
+        return self._mean("miou3d_clustered")
+
+    def _mean(self, key: str) -> float:
+        return float(np.mean([getattr(s, key) for s in self.levels])) if self.levels else 0.0
 
     def to_json(self) -> dict:
-        return {**dataclasses.asdict(self), "mean_miou3d": self.mean_miou3d, "mean_miou2d": self.mean_miou2d}
+        return {**dataclasses.asdict(self), "mean_miou3d": self.mean_miou3d, "mean_miou2d": self.mean_miou2d,
+                "mean_precision": self.mean_precision, "mean_recall": self.mean_recall,
+                "mean_miou3d_clustered": self.mean_miou3d_clustered}
 
 
 def match_clusters(pred: np.ndarray, truth: np.ndarray, exclude: tuple[int, ...] = (0,)) -> tuple[dict[int, int], dict[int, float]]:
@@ -129,19 +158,22 @@ def render_labels(labels: np.ndarray, contributions) -> np.ndarray:
 
 
 def score_tree(tree, truth, include: np.ndarray, contributions: list, views: list[int] | None = None) -> SegmentMetrics:
-    """Per-level 3D and rendered 2D mIoU of `tree` against `truth` (see the module docstring).
+    """Per-level 3D mIoU, precision and recall, and rendered 2D mIoU of `tree` against `truth` (see
+    the module docstring), levels 1 to the deeper of the two.
 
-    include: ``[N]`` bool, the Gaussians that entered clustering; contributions: per view of
-    `truth` (its view order); views: those scored in 2D (default all).
+    include: ``[N]`` bool, the Gaussians that entered clustering (for ``miou3d_clustered``);
+    contributions: per view of `truth` (its view order); views: those scored in 2D (default all).
     """
     if tree.n_gaussians != truth.n_gaussians:
         raise SceneError(f"the tree has {tree.n_gaussians} Gaussians, the ground truth {truth.n_gaussians}")
     views = list(range(len(contributions))) if views is None else views
     scores = []
-    for k in range(1, truth.max_depth + 1):
+    for k in range(1, max(truth.max_depth, tree.depth) + 1):
         pred, gt = tree.labels(k), truth.gaussians_at(k)
-        match, iou_in = match_clusters(pred[include], gt[include])
-        _, iou_all = match_clusters(pred, gt)
+        match, iou_all = match_clusters(pred, gt)
+        _, iou_in = match_clusters(pred[include], gt[include])
+        hits = sum(iou_all[g] >= MATCH_IOU for g in match)
+        cells = int(np.unique(pred[pred != 0]).size)
         per_view = []
         for v in views:
             gt_map = truth.view_map(v, k)
@@ -155,9 +187,9 @@ def score_tree(tree, truth, include: np.ndarray, contributions: list, views: lis
             if ious:
                 per_view.append(float(np.mean(ious)))
         scores.append(LevelScore(
-            level=k, miou3d=float(np.mean(list(iou_in.values()))), miou3d_all=float(np.mean(list(iou_all.values()))),
-            miou2d=float(np.mean(per_view)) if per_view else 0.0, gt_nodes=int(np.unique(gt).size),
-            clusters=int(np.unique(pred[include]).size),
+            level=k, miou3d=float(np.mean(list(iou_all.values()))), precision=hits / cells if cells else 0.0,
+            recall=hits / len(iou_all), miou3d_clustered=float(np.mean(list(iou_in.values()))) if iou_in else 0.0,
+            miou2d=float(np.mean(per_view)) if per_view else 0.0, gt_nodes=int(np.unique(gt).size), clusters=cells,
         ))
     return SegmentMetrics(scores, tree.depth, truth.max_depth, float(include.mean()), len(tree))
 

@@ -53,6 +53,7 @@ def test_perfect_tree_scores_one():
     m = score_tree(_tree(True), _truth(), np.ones(6, bool), [_view()])
     assert [s.miou3d for s in m.levels] == [1.0, 1.0]
     assert [s.miou2d for s in m.levels] == [1.0, 1.0]
+    assert [(s.precision, s.recall, s.miou3d_clustered) for s in m.levels] == [(1.0, 1.0, 1.0)] * 2
     assert (m.tree_depth, m.gt_depth, m.clustered) == (2, 2, 1.0)
 
 
@@ -61,14 +62,43 @@ def test_an_unsplit_parent_loses_one_part():
     assert m.levels[0].miou3d == 1.0
     # depth 2 cells {A1, A2, B} against {A, B}: B 1.0, one of A1/A2 gets A (IoU 0.5), the other 0
     assert m.levels[1].miou3d == pytest.approx(0.5) and m.levels[1].miou2d == pytest.approx(0.5)
+    # both tree cells are matched at IoU >= 0.5, but only two of the three parts: under-segmentation
+    # costs the recall, not the precision
+    assert (m.levels[1].precision, m.levels[1].recall) == (1.0, pytest.approx(2 / 3))
     assert m.tree_depth == 1
 
 
-def test_gaussians_left_in_the_root_count_only_in_the_all_gaussians_score():
+def test_an_over_segmented_level_has_a_precision_below_one():
+    nodes = [SegmentNode(0, 0, None, np.arange(6)), SegmentNode(1, 1, 0, np.arange(4)),
+             SegmentNode(2, 1, 0, np.array([4])), SegmentNode(3, 1, 0, np.array([5])),
+             SegmentNode(4, 2, 1, np.array([0, 1])), SegmentNode(5, 2, 1, np.array([2, 3]))]
+    m = score_tree(SegmentTree(nodes, 6), _truth(), np.ones(6, bool), [_view()])
+    # level 1 cells {A, B', B''} against {A, B}: A 1.0, B matched to one half (IoU 0.5), the other half
+    # matches nothing
+    assert m.levels[0].precision == pytest.approx(2 / 3) and m.levels[0].recall == 1.0
+    assert m.levels[0].miou3d == pytest.approx((1.0 + 0.5) / 2)
+    assert m.levels[0].clusters == 3 and m.levels[0].gt_nodes == 2
+
+
+def test_a_tree_deeper_than_the_ground_truth_is_scored_against_its_deepest_level():
+    nodes = [SegmentNode(0, 0, None, np.arange(6)), SegmentNode(1, 1, 0, np.arange(4)),
+             SegmentNode(2, 1, 0, np.array([4, 5])), SegmentNode(3, 2, 1, np.array([0, 1])),
+             SegmentNode(4, 2, 1, np.array([2, 3])), SegmentNode(5, 3, 3, np.array([0])),
+             SegmentNode(6, 3, 3, np.array([1]))]
+    m = score_tree(SegmentTree(nodes, 6), _truth(), np.ones(6, bool), [_view()])
+    assert [s.level for s in m.levels] == [1, 2, 3] and (m.tree_depth, m.gt_depth) == (3, 2)
+    # level 3 cells {a1', a1'', A2, B} against depth 2 {A1, A2, B}: A1 matched at 0.5
+    assert m.levels[2].miou3d == pytest.approx((0.5 + 1 + 1) / 3)
+    assert m.levels[2].precision == pytest.approx(3 / 4) and m.levels[2].recall == 1.0
+    assert m.mean_miou3d == pytest.approx((1 + 1 + 2.5 / 3) / 3)
+
+
+def test_a_gaussian_without_a_segment_lowers_the_iou():
     include = np.array([True] * 5 + [False])
     m = score_tree(_tree(True, b=(4,)), _truth(), include, [_view()])
-    assert m.levels[0].miou3d == 1.0
-    assert m.levels[0].miou3d_all == pytest.approx((1.0 + 0.5) / 2)
+    assert m.levels[0].miou3d == pytest.approx((1.0 + 0.5) / 2)  # Gaussian 5 (of B) is in the root
+    assert m.levels[0].miou3d_clustered == 1.0  # the secondary figure does not see it
+    assert m.levels[0].precision == 1.0 and m.levels[0].recall == 1.0  # B's cell still has IoU 0.5
     assert m.levels[0].miou2d == pytest.approx((1.0 + 0.5) / 2)  # pixel 5 renders the root
     assert m.clustered == pytest.approx(5 / 6)
 
@@ -107,8 +137,9 @@ def test_cli_on_the_tiny_synthetic_scene(tmp_path):
     report = json.loads(result.stdout)
     assert report["level_params"]["view_stacking"] is False
     metrics = report["rows"]["full"]["metrics"]
-    assert len(metrics["levels"]) == report["gt_depth"]
+    assert len(metrics["levels"]) == max(report["gt_depth"], metrics["tree_depth"])
     assert metrics["levels"][0]["miou3d"] > 0.5
+    assert metrics["levels"][0]["miou3d"] <= metrics["levels"][0]["miou3d_clustered"] + 1e-9
     assert (tmp_path / "run" / "full" / "segment_tree.npz").exists()
     assert (tmp_path / "run" / "full" / "segments.png").exists()
 
