@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import os
+import sqlite3
 import sys
 import warnings
 from pathlib import Path
@@ -63,6 +64,8 @@ class ErrorHandlingGroup(TyperGroup):
             fail(str(exc))
         except OSError as exc:  # a missing, unreadable or unwritable path (permissions, a folder, a full disk)
             fail(f"{exc.strerror or exc}: {exc.filename}" if exc.filename else f"{exc.strerror or exc}")
+        except sqlite3.Error as exc:  # a database failing in a way the store did not foresee
+            fail(f"the database cannot be used ({exc}): run `lego-query repair DB`, or restore it from a backup")
         except ModuleNotFoundError as exc:
             if (exc.name or "").split(".")[0] not in _TRAINER_MODULES:
                 raise

@@ -103,7 +103,7 @@ def register(app: typer.Typer) -> None:
             raise ParseError("the query is empty: name an object, e.g. 'the handle of the pitcher'")
         chosen_levels = parse_levels(levels)
         the_parser = None if flat else get_parser(parser)
-        with store.open(db) as database:
+        with store.open(db, readonly=True) as database:
             found = database.resolve(version)
             graph = database.checkout(found.id)
             model_id = model or default_model(graph)

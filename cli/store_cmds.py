@@ -1,4 +1,4 @@
-"""`lego-query` database commands: versions, show, diff, tag, export, import, delete, vacuum.
+"""`lego-query` database commands: versions, show, diff, tag, export, import, delete, vacuum, repair.
 
 They only parse options, call `lego_graph.store` / `lego_graph.export` and format: rich tables on
 stderr by default, JSON on stdout with ``--json``. Every refusal (missing database, not a database,
@@ -6,7 +6,8 @@ newer schema, unknown ref or tag, duplicate tag, bad JSON file, wrong embedding 
 `LegoGraphError`, printed as ``Error: ...`` with exit code 2, and nothing is written: read commands
 open the database without creating it, `export` writes its file only when complete, `import`
 validates the whole file before it opens (or creates) the database and removes a database it
-created when the commit fails.
+created when the commit fails. Reading commands (versions, show, diff, export) open the database
+read-only and write nothing; `repair` checks the file and stores the indexes they rebuilt in memory.
 """
 
 from __future__ import annotations
@@ -68,7 +69,7 @@ def register(app: typer.Typer) -> None:
         """List the versions in a database (of one scene), oldest first."""
         from lego_graph import store
 
-        with store.open(db) as database:
+        with store.open(db, readonly=True) as database:
             found = database.versions(scene)
         if json_out:
             print_json([v.to_dict() for v in found])
@@ -83,7 +84,7 @@ def register(app: typer.Typer) -> None:
         """Show a version (metadata, node counts per level) or one of its nodes."""
         from lego_graph import store
 
-        with store.open(db) as database:
+        with store.open(db, readonly=True) as database:
             version = database.resolve(ref)
             graph = database.checkout(version.id) if node is not None else None
         if node is None:
@@ -125,7 +126,7 @@ def register(app: typer.Typer) -> None:
         """Nodes and edges added, removed and changed from A to B (nodes matched by Gaussian-membership IoU)."""
         from lego_graph import store
 
-        with store.open(db) as database:
+        with store.open(db, readonly=True) as database:
             d = database.diff(a, b, threshold)
         if json_out:
             print_json(d.to_dict())
@@ -171,7 +172,7 @@ def register(app: typer.Typer) -> None:
         if out.resolve() in {Path(f"{db.resolve()}{suffix}") for suffix in ("", "-wal", "-shm")}:
             raise typer.BadParameter(f"{out} is the database being exported (or its journal): choose another file",
                                      param_hint="--out")
-        with store.open(db) as database:
+        with store.open(db, readonly=True) as database:
             version = database.resolve(ref)
             graph = database.checkout(version.id)
         text = export.render(graph, fmt, scene=version.scene, message=version.message, params=dict(version.params),
@@ -248,3 +249,18 @@ def register(app: typer.Typer) -> None:
             print_json(sizes)
         else:
             _say(f"{db}: {sizes['before']:,} -> {sizes['after']:,} bytes")
+
+    @app.command("repair")
+    def repair_cmd(db: DbArg, json_out: JsonOpt = False, quiet: QuietOpt = False) -> None:
+        """Check the file and store every index that is missing, corrupt or not built yet (writes it)."""
+        from lego_graph import store
+
+        with store.open(db) as database:
+            report = database.repair(quiet=quiet)
+        if json_out:
+            print_json(report)
+        elif not report["rebuilt"]:
+            _say(f"{db}: integrity ok, every index sound")
+        else:
+            _say(f"{db}: integrity ok; stored {len(report['rebuilt'])} rebuilt index(es): "
+                 + "; ".join(f"version {r['version']} {r['model']} ({r['problem']})" for r in report["rebuilt"]))

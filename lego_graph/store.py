@@ -28,6 +28,10 @@ becomes visible only when it commits; a process killed mid-commit leaves the dat
 (tests/lego_graph/test_store_crash.py). Readers in other processes read consistent snapshots (each
 read is one transaction) and never see a half-written version. The expensive part of a commit that
 does not need the database, building approximate indexes, runs before the write lock is taken.
+A read-only open (``open(path, readonly=True)``, what the CLI's reading commands use) writes nothing:
+no index row, no ``-wal``/``-shm`` left beside a file that cannot be written; `Store.repair` stores
+the indexes a read could only rebuild in memory. Opening checks every table and column of the
+schema, and a damaged page or table met later raises `NotADatabase` saying what to do.
 
 Migrations: `MIGRATIONS[v]` upgrades schema v to v+1 (``MIGRATIONS[0]`` creates the schema); `open`
 applies the missing ones in one transaction. A database with a newer schema raises `SchemaTooNew`.
@@ -37,6 +41,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import re
 import sqlite3
 import warnings
@@ -85,13 +90,23 @@ def _is_id(text: str) -> bool:
     return text.isascii() and text.isdigit()
 
 
+def _damaged_file(path: Path, detail: str) -> NotADatabase:
+    return NotADatabase(f"{path} is damaged ({detail}): restore the file from a backup, or import its versions "
+                        "again from exports (`lego-query export` of a sound copy)")
+
+
 @contextmanager
 def _storage_errors(path: Path) -> Iterator[None]:
-    """SQLite failing on the file itself (read-only, locked, disk full) as a user-facing `StoreError`."""
+    """SQLite failing on the file (read-only, locked, disk full, damaged pages or tables) as a user-facing
+    `StoreError`."""
     try:
         yield
-    except sqlite3.OperationalError as exc:
+    except sqlite3.DatabaseError as exc:
         text = str(exc)
+        if "malformed" in text or "no such table" in text or "no such column" in text or "not a database" in text:
+            raise _damaged_file(path, text) from None
+        if not isinstance(exc, sqlite3.OperationalError):
+            raise _damaged_file(path, text) from None
         if "readonly" in text:
             raise StoreError(f"cannot write to {path}: it or its folder is read-only ({text}); make both "
                              "writable, or copy the database into a writable folder") from None
@@ -100,6 +115,34 @@ def _storage_errors(path: Path) -> Iterator[None]:
         if "disk" in text or "full" in text:
             raise StoreError(f"cannot write to {path} ({text}): free some space and try again") from None
         raise
+
+
+def _expected_schema() -> dict[str, set[str]]:
+    """Table -> columns of a database made by `MIGRATIONS` (built in memory, so it follows every migration)."""
+    conn = sqlite3.connect(":memory:")
+    try:
+        db = sqlite_utils.Database(conn, execute_plugins=False)
+        for step in MIGRATIONS:
+            step(db)
+        return _schema_of(conn)
+    finally:
+        conn.close()
+
+
+def _schema_of(conn: sqlite3.Connection) -> dict[str, set[str]]:
+    tables = [r[0] for r in conn.execute("SELECT name FROM sqlite_master WHERE type = 'table' "
+                                         "AND name NOT LIKE 'sqlite_%'")]
+    return {t: {r[1] for r in conn.execute(f"PRAGMA table_info({json.dumps(t)})")} for t in tables}
+
+
+def _cannot_write(path: Path) -> bool:
+    """The file or its folder cannot be written (by permissions, even for a user who could override them)."""
+    def writable(q: Path) -> bool:
+        return os.access(q, os.W_OK) and bool(q.stat().st_mode & 0o222)
+
+    return not (writable(path) and writable(path.parent))
+
+
 _ARRAY_TABLES = ("nodes", "members", "best_views", "edges", "embeddings")
 
 
@@ -205,9 +248,13 @@ def _le(dtype: str) -> np.dtype:
 class Store:
     """A lego_graph database file. Use `open`; close it (or use ``with``) when done."""
 
-    def __init__(self, path: str | Path, *, create: bool = False) -> None:
+    def __init__(self, path: str | Path, *, create: bool = False, readonly: bool = False) -> None:
         self.path = Path(path)
+        self.readonly = readonly
         p = self.path
+        if create and readonly:
+            raise StoreError("a database cannot be both created and opened read-only")
+        self._create = create
         fresh = not p.exists()
         if fresh:
             if not create:
@@ -223,9 +270,8 @@ class Store:
                 raise NotADatabase(f"{p} is not a SQLite database (it does not start with the SQLite header)")
             if not head and not create:
                 raise NotADatabase(f"{p} is an empty file, not a lego_graph database")
-        mode = "rwc" if create else "rw"
         try:
-            conn = sqlite3.connect(f"file:{quote(str(p.resolve()))}?mode={mode}", uri=True, timeout=_BUSY_TIMEOUT_S)
+            conn = sqlite3.connect(self._uri(), uri=True, timeout=_BUSY_TIMEOUT_S)
         except sqlite3.Error as exc:
             raise StoreError(f"cannot open {p}: {exc}") from None
         self.db = sqlite_utils.Database(conn, execute_plugins=False)
@@ -234,21 +280,39 @@ class Store:
             self._prepare(fresh or p.stat().st_size == 0, create)
         except sqlite3.DatabaseError as exc:
             conn.close()
-            if "readonly" in str(exc):
-                raise StoreError(f"cannot open {p} ({exc}): a database in WAL mode needs to write {p.name}-wal and "
-                                 f"{p.name}-shm beside it; make its folder writable, or copy it into a writable "
-                                 "folder") from None
-            raise NotADatabase(f"{p} is not a usable SQLite database ({exc})") from None
+            if "readonly" in str(exc) or "unable to open" in str(exc):
+                raise StoreError(f"cannot open {p} for writing ({exc}): a database in WAL mode needs to write "
+                                 f"{p.name}-wal and {p.name}-shm beside it; make its folder writable, or copy it "
+                                 "into a writable folder (reading commands work as it is)") from None
+            raise NotADatabase(f"{p} is not a usable SQLite database ({exc}): restore it from a backup, or import "
+                               "its versions again from exports") from None
         except BaseException:
             conn.close()
             raise
 
+    def _uri(self) -> str:
+        """The SQLite URI to open: read-write (and create), or read-only. A read-only open of a file that
+        cannot be written (or whose folder cannot) is ``immutable`` unless a ``-wal`` beside it holds
+        commits, so it creates no ``-wal``/``-shm``; one of a writable file opens read-write with
+        ``query_only`` set (`_prepare`), so SQLite removes its ``-wal``/``-shm`` on close, as after any
+        use, and nothing of the database is written."""
+        base = f"file:{quote(str(self.path.resolve()))}"
+        if not self.readonly:
+            return f"{base}?mode={'rwc' if self._create else 'rw'}"
+        if _cannot_write(self.path):
+            wal = Path(f"{self.path}-wal")
+            return f"{base}?mode=ro" if wal.exists() and wal.stat().st_size else f"{base}?mode=ro&immutable=1"
+        return f"{base}?mode=rw"
+
     # -- opening and migrations --------------------------------------------------------------------
     def _prepare(self, empty: bool, create: bool) -> None:
         conn = self.conn
-        conn.execute("PRAGMA foreign_keys = ON")
-        conn.execute("PRAGMA synchronous = FULL")
-        conn.execute("PRAGMA journal_size_limit = 67108864")
+        if self.readonly:
+            conn.execute("PRAGMA query_only = ON")
+        else:
+            conn.execute("PRAGMA foreign_keys = ON")
+            conn.execute("PRAGMA synchronous = FULL")
+            conn.execute("PRAGMA journal_size_limit = 67108864")
         version = conn.execute("PRAGMA user_version").fetchone()[0]
         if version > SCHEMA_VERSION:
             raise SchemaTooNew(
@@ -268,7 +332,21 @@ class Store:
         elif "meta" not in tables or self._meta("format") != DB_FORMAT:
             raise NotADatabase(f"{self.path} is a SQLite database but not a lego_graph one (no lego_graph meta table)")
         if version < SCHEMA_VERSION:
+            if self.readonly:
+                raise StoreError(f"{self.path} has schema version {version}, older than this lego_graph's "
+                                 f"{SCHEMA_VERSION}: upgrade it once with `lego-query repair {self.path}` (it "
+                                 "writes the file), then read it")
             self._migrate()
+        self._check_tables()
+
+    def _check_tables(self) -> None:
+        """`NotADatabase` naming what is missing when a table or column of the schema is absent."""
+        found, expected = _schema_of(self.conn), _expected_schema()
+        missing = sorted(set(expected) - set(found))
+        columns = sorted(f"{t}.{c}" for t in expected if t in found for c in expected[t] - found[t])
+        if missing or columns:
+            what = ", ".join([*(f"table {t}" for t in missing), *(f"column {c}" for c in columns)])
+            raise _damaged_file(self.path, f"it lacks {what} of the lego_graph schema")
 
     def _meta(self, key: str) -> str | None:
         row = self.conn.execute("SELECT value FROM meta WHERE key = ?", [key]).fetchone()
@@ -293,6 +371,8 @@ class Store:
     def _write(self) -> Iterator[None]:
         """One write transaction, taking the write lock at once (other writers wait, readers do not).
         A read-only, locked or full file raises `StoreError`, with nothing written."""
+        if self.readonly:
+            raise StoreError(f"{self.path} was opened read-only: open it without readonly=True to change it")
         with _storage_errors(self.path):
             self.conn.execute("BEGIN IMMEDIATE")
             try:
@@ -305,15 +385,17 @@ class Store:
 
     @contextmanager
     def _read(self) -> Iterator[None]:
-        """One read transaction: every query inside sees the same committed snapshot."""
-        if self.conn.in_transaction:
-            yield
-            return
-        self.conn.execute("BEGIN")
-        try:
-            yield
-        finally:
-            self.conn.execute("COMMIT")
+        """One read transaction: every query inside sees the same committed snapshot. A damaged file
+        (a corrupt page, a dropped table) raises `NotADatabase` saying what to do."""
+        with _storage_errors(self.path):
+            if self.conn.in_transaction:
+                yield
+                return
+            self.conn.execute("BEGIN")
+            try:
+                yield
+            finally:
+                self.conn.execute("COMMIT")
 
     def close(self) -> None:
         self.conn.close()
@@ -345,7 +427,8 @@ class Store:
         return list(self.db.query(sql, params))
 
     def scenes(self) -> list[str]:
-        return [r[0] for r in self.conn.execute("SELECT name FROM scenes ORDER BY name")]
+        with self._read():
+            return [r[0] for r in self.conn.execute("SELECT name FROM scenes ORDER BY name")]
 
     def versions(self, scene: str | None = None) -> list[Version]:
         """Every version (of `scene`), oldest first."""
@@ -717,11 +800,13 @@ class Store:
         """The `NodeIndex` of a version's `model_id` embeddings (the only model when None).
 
         Loads the stored index and verifies its checksum; when it is missing, corrupt or does not fit
-        the embeddings, warns, rebuilds it from the embeddings (with `params`, or those it was stored
-        with, or the defaults) and stores the rebuilt one (skipped, with the warning, on a read-only file).
+        the embeddings, warns and rebuilds it from the embeddings (with `params`, or those it was stored
+        with, or the defaults). A writable store stores the rebuilt index; a read-only one (``open(...,
+        readonly=True)``) keeps it in memory and writes nothing (`repair` stores it).
         `graph`: the version's graph when already checked out, so its embeddings are not read again.
-        An index whose build `commit` deferred is built (and stored) here without a warning; a rich
-        status shows on stderr while an approximate one builds unless `quiet`.
+        An index whose build `commit` deferred is built here without a warning (stored when writable;
+        a read-only store warns when it is an approximate one, which costs seconds to build each time);
+        a rich status shows on stderr while an approximate one builds unless `quiet`.
         """
         with self._read():
             version = self.resolve(ref)
@@ -733,11 +818,36 @@ class Store:
             if model_id not in version.models:
                 raise IndexError_(f"version {version.id} has no embeddings of model {model_id!r}; "
                                   f"it has: {self._list(sorted(version.models))}")
-            if graph is None:
-                e = self._get("embeddings", version.id, {"model": model_id})
-                nodes = self._get("nodes", version.id, names=["ids", "level"])
-            rows = self.conn.execute("SELECT checksum, nbytes, data, params, kind FROM indexes WHERE version = ? AND model = ? "
-                                     "ORDER BY chunk", [version.id, model_id]).fetchall()
+            state = self._stored_index(version, model_id, graph)
+        stored, problem, deferred = state["stored"], state["problem"], state["deferred"]
+        if stored is not None and (params is None or stored.params == params):
+            return stored
+        where = f"the index of version {version.id}, model {model_id!r}"
+        if stored is None and not deferred and len(state["ids"]):  # an index of no embeddings is rebuilt silently
+            warnings.warn(f"{where} {problem}: rebuilding it from the embeddings"
+                          + (f" in memory (`lego-query repair {self.path}` stores it)" if self.readonly else ""),
+                          stacklevel=2)
+        index = self._rebuild(state, params, quiet, model_id)
+        if self.readonly:
+            if deferred and index.kind != "flat":
+                warnings.warn(f"{where} was not built at commit: built in memory for this read; "
+                              f"`lego-query repair {self.path}` stores it", stacklevel=2)
+            return index
+        try:
+            with self._write():
+                self._put_index(version.id, model_id, index)
+        except StoreError as exc:
+            warnings.warn(f"{where} was rebuilt but cannot be stored ({exc})", stacklevel=2)
+        return index
+
+    def _stored_index(self, version: Version, model_id: str, graph: SceneGraph | None) -> dict[str, Any]:
+        """The stored index of (version, model) if sound, else why not; with the embeddings it indexes.
+        Runs inside a read transaction."""
+        if graph is None:
+            e = self._get("embeddings", version.id, {"model": model_id})
+            nodes = self._get("nodes", version.id, names=["ids", "level"])
+        rows = self.conn.execute("SELECT checksum, nbytes, data, params, kind FROM indexes WHERE version = ? AND model = ? "
+                                 "ORDER BY chunk", [version.id, model_id]).fetchall()
         if graph is not None:
             if len(graph) != version.stats.get("n_nodes") or dict(graph.embedding_dims) != dict(version.models):
                 raise IndexError_(f"the graph given is not version {version.id} ({len(graph)} nodes, "
@@ -748,7 +858,6 @@ class Store:
             ids = e.get("ids", np.zeros(0, np.int64))
             vectors = e.get("vectors", np.zeros((0, version.models[model_id]), np.float32)).reshape(len(ids), -1)
             levels = nodes["level"][np.searchsorted(nodes["ids"], ids)] if len(ids) else np.zeros(0, np.int64)
-        where = f"the index of version {version.id}, model {model_id!r}"
         stored, problem = None, "is missing"
         deferred = bool(rows) and rows[0][4] == _DEFERRED
         if rows and not deferred:
@@ -763,19 +872,39 @@ class Store:
                 else:
                     if not (np.array_equal(stored.ids, ids) and np.array_equal(stored.levels, levels)):
                         stored, problem = None, "does not match the embeddings"
-        if stored is not None and (params is None or stored.params == params):
-            return stored
-        if stored is None and not deferred and len(ids):  # an index of no embeddings is rebuilt silently
-            warnings.warn(f"{where} {problem}: rebuilding it from the embeddings", stacklevel=2)
+        return {"stored": stored, "problem": problem, "deferred": deferred, "ids": ids, "vectors": vectors,
+                "levels": levels, "params": rows[0][3] if rows else None}
+
+    def _rebuild(self, state: Mapping[str, Any], params: IndexParams | None, quiet: bool, model_id: str) -> NodeIndex:
         if params is None:
-            params = _index_params(rows[0][3]) if rows else IndexParams()
-        index = self._index_blob(ids, vectors, levels, params, quiet, model_id)
-        try:
-            with self._write():
-                self._put_index(version.id, model_id, index)
-        except StoreError as exc:
-            warnings.warn(f"{where} was rebuilt but cannot be stored ({exc})", stacklevel=2)
-        return index
+            params = _index_params(state["params"]) if state["params"] is not None else IndexParams()
+        return self._index_blob(state["ids"], state["vectors"], state["levels"], params, quiet, model_id)
+
+    def repair(self, quiet: bool = True) -> dict[str, Any]:
+        """Check the file and store every index that is missing, corrupt, stale or not built yet.
+
+        ``{"integrity": "ok", "rebuilt": [{"version", "model", "problem"}, ...]}``. A file whose pages
+        fail ``PRAGMA integrity_check`` cannot be repaired here: `NotADatabase` says what to do.
+        """
+        if self.readonly:
+            raise StoreError(f"{self.path} was opened read-only: open it writable to repair it")
+        with _storage_errors(self.path):
+            problems = self.integrity_check()
+        if problems != ["ok"]:
+            raise _damaged_file(self.path, f"PRAGMA integrity_check: {'; '.join(problems[:3])}")
+        rebuilt = []
+        for version in self.versions():
+            for model_id in sorted(version.models):
+                with self._read():
+                    state = self._stored_index(version, model_id, None)
+                if state["stored"] is not None:
+                    continue
+                index = self._rebuild(state, None, quiet, model_id)
+                with self._write():
+                    self._put_index(version.id, model_id, index)
+                rebuilt.append({"version": version.id, "model": model_id,
+                                "problem": "was not built yet" if state["deferred"] else state["problem"]})
+        return {"integrity": "ok", "rebuilt": rebuilt}
 
 
 _DEFERRED = "deferred"  # `indexes.kind` of a placeholder row: built by the first `Store.index` call
@@ -789,10 +918,12 @@ def _index_params(text: str) -> IndexParams:
         return IndexParams()
 
 
-def open(path: str | Path, create: bool = False) -> Store:  # noqa: A001 - the sqlite-utils style entry point
-    """Open the database at `path`; with ``create=True`` make it (and its schema) if it does not exist.
+def open(path: str | Path, create: bool = False, readonly: bool = False) -> Store:  # noqa: A001 - sqlite-utils style
+    """Open the database at `path`; with ``create=True`` make it (and its schema) if it does not exist;
+    with ``readonly=True`` open it so that nothing of it is written (reads, queries, exports): a bad
+    index is then rebuilt in memory with a warning and `Store.repair` is where it gets stored.
 
     Raises `DatabaseNotFound` (no file; nothing is created unless `create`), `NotADatabase`
     (not SQLite, or SQLite but not lego_graph), `SchemaTooNew` (written by a newer lego_graph).
     """
-    return Store(path, create=create)
+    return Store(path, create=create, readonly=readonly)

@@ -67,7 +67,7 @@ def evaluate_scene(scene_dir: str | Path, *, db: str | Path | None = None, ref: 
     if db is not None:
         from lego_graph import store
 
-        with store.open(db) as st:
+        with store.open(db, readonly=True) as st:
             if ref is None:  # the scene named after the folder, else the database's only scene
                 scenes = st.scenes()
                 name = scenes[0] if len(scenes) == 1 and scene_dir.name not in scenes else scene_dir.name
