@@ -24,7 +24,7 @@ from typer.core import TyperGroup
 from lego.errors import LegoError
 from lego_graph.errors import LegoGraphError
 
-__all__ = ["ErrorHandlingGroup", "new_app", "default_command", "fail", "print_json", "check_png_path", "err_console",
+__all__ = ["ErrorHandlingGroup", "new_app", "default_command", "fail", "one_line", "print_json", "check_png_path", "err_console",
            "JsonOpt", "QuietOpt"]
 
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print machine-readable JSON on stdout.")]
@@ -37,10 +37,37 @@ def err_console():
     return Console(stderr=True)
 
 
-def fail(message: str, code: int = 2) -> None:
-    """Print ``Error: message`` on stderr and exit with `code`."""
-    typer.echo(f"Error: {message}", err=True)
+_MAX_ERROR = 600  # characters of one error line; longer ones keep their head and tail (what to do)
+
+
+def one_line(message: str) -> str:
+    """`message` on one line, at most about `_MAX_ERROR` characters: an echoed input of any size (a 100 kB
+    query, a whole JSON value) is cut in the middle, so the line still ends with what to do."""
+    text = " ".join(str(message).split())
+    if len(text) <= _MAX_ERROR:
+        return text
+    half = _MAX_ERROR // 2 - 20
+    return f"{text[:half]} ...[{len(text) - 2 * half:,} characters cut]... {text[-half:]}"
+
+
+def fail(message: str, code: int = 2, hint: str | None = None) -> None:
+    """Print ``Error: message`` (one line) on stderr, then `hint` if given, and exit with `code`."""
+    typer.echo(f"Error: {one_line(message)}", err=True)
+    if hint:
+        typer.echo(hint, err=True)
     raise typer.Exit(code)
+
+
+# click's usage errors, from whichever click typer runs on (its own copy in recent versions)
+_UsageError = next(c for c in typer.BadParameter.__mro__ if c.__name__ == "UsageError")
+_NoArgsIsHelp = getattr(sys.modules[_UsageError.__module__], "NoArgsIsHelpError", ())
+
+
+def _usage_error(exc) -> None:
+    """A bad option or argument: the ``Error:`` line first (click prints its usage before it), then how
+    to get help."""
+    command = exc.ctx.command_path if exc.ctx is not None else None
+    fail(exc.format_message(), exc.exit_code, f"Try '{command} --help' for help." if command else None)
 
 
 # Imported by trainer commands and absent from a query-only install (`pip install lego-toolkit`).
@@ -55,11 +82,23 @@ def _warning_line(message, category, filename, lineno, file=None, line=None) -> 
 class ErrorHandlingGroup(TyperGroup):
     """A Typer group that reports the project's exceptions as ``Error: ...`` with exit code 2."""
 
+    def make_context(self, info_name, args, parent=None, **extra):
+        try:
+            return super().make_context(info_name, args, parent=parent, **extra)
+        except _NoArgsIsHelp:
+            raise
+        except _UsageError as exc:
+            _usage_error(exc)
+
     def invoke(self, ctx):
         try:
             with warnings.catch_warnings():
                 warnings.showwarning = _warning_line
                 return super().invoke(ctx)
+        except _NoArgsIsHelp:
+            raise
+        except _UsageError as exc:
+            _usage_error(exc)
         except (LegoError, LegoGraphError) as exc:
             fail(str(exc))
         except OSError as exc:  # a missing, unreadable or unwritable path (permissions, a folder, a full disk)

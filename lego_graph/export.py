@@ -295,6 +295,10 @@ def _graph(doc: dict) -> SceneGraph:
         ))
     edges = [Edge(e[0], e[1], kind, e[2] if len(e) > 2 else {}) for kind in EDGE_KINDS for e in doc["edges"][kind]]
     graph = SceneGraph(nodes, edges, embedding_dims=dims, attrs=doc["attrs"])
+    for raw in doc["nodes"]:  # the format requires every node's children, so an empty list is checked too
+        if not raw["children"] and graph.node(raw["id"]).children:
+            raise FormatError(f"node {raw['id']}: children [] disagree with the parents of the other nodes, which "
+                              f"give {list(graph.node(raw['id']).children)}: list them, or fix those parents")
     n_hier = int((graph.table.parent >= 0).sum())
     listed = {(e[0], e[1]) for e in doc["edges"]["hier"]}
     if len(listed) != n_hier:

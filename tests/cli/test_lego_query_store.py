@@ -192,6 +192,8 @@ def _variant(graph_file: Path, change) -> Path:
     (lambda d: d["nodes"][1].update(radius="big"), "nodes[1] (node 1).radius: 'big' is not of type 'number'"),
     (lambda d: d["nodes"][5].update(parent=9), "node 5 names parent 9, which does not exist"),
     (lambda d: d.update(version=3), "has format version 3"),
+    (lambda d: d["nodes"][0].update(children=[]), "node 0: children [] disagree with the parents of the other "
+                                                   "nodes, which give [2, 3]"),
 ])
 def test_import_refuses_bad_files_and_writes_nothing(tmp_path, graph_file, db, change, message):
     bad = _variant(graph_file, change)
