@@ -13,6 +13,7 @@ app = new_app("Query and manage LEGO scene-graph databases.")
 # One line per command module: `from lego_cli import <module>; <module>.register(app)`.
 from lego_cli import query_cmds; query_cmds.register(app)  # noqa: E402, E702
 from lego_cli import store_cmds; store_cmds.register(app)  # noqa: E402, E702
+from lego_cli import serve_cmds; serve_cmds.register(app)  # noqa: E402, E702
 
 
 def main() -> None:

@@ -12,6 +12,7 @@ read-only and write nothing; `repair` checks the file and stores the indexes the
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 from typing import Annotated
 
@@ -99,16 +100,9 @@ def register(app: typer.Typer) -> None:
             if version.params:
                 _table("build parameters", ["name", "value"], [[k, v] for k, v in version.params.items()])
             return
-        from lego_graph.errors import NodeNotFound
-        from lego_graph.export import node_records
+        from lego_graph.export import node_detail
 
-        if node not in graph:
-            raise NodeNotFound(f"version {version.id} has no node {node} ({len(graph)} nodes; ids "
-                               f"{int(graph.ids.min()) if len(graph) else '-'}..{int(graph.ids.max()) if len(graph) else '-'})")
-        record = node_records(graph, [node])[0]
-        record["adj"] = list(graph.neighbours(node, "adj"))
-        record["ancestors"] = graph.ancestors(node)
-        record["embedding_models"] = sorted(graph.node(node).embeddings)
+        record = node_detail(graph, node, f"version {version.id}")
         if json_out:
             print_json({"version": version.id, "scene": version.scene, "node": record})
             return
@@ -155,28 +149,56 @@ def register(app: typer.Typer) -> None:
             _say(f"tagged version {version.id} of {version.scene} as {name} ({version.scene}@{name})")
 
     @app.command("export")
-    def export_cmd(db: DbArg, ref: RefArg,
-                   out: Annotated[Path, typer.Option("--out", "-o", help="The file to write.")],
+    def export_cmd(db: DbArg, ref: RefArg = "latest",
+                   out: Annotated[Path | None, typer.Option(
+                       "--out", "-o", help="The file to write (default: stdout).")] = None,
                    fmt: Annotated[str, typer.Option(
-                       "--format", "-f", help="json (the lego-graph format), node-link (networkx JSON) or graphml.")] = "json",
+                       "--format", "-f", help="json (the lossless lego-graph format), node-link (networkx JSON), "
+                                              "graphml, or summary (compact, for agents).")] = "json",
                    with_embeddings: Annotated[bool, typer.Option(
                        "--with-embeddings", help="Include the node embeddings (base64 float32).")] = False,
                    with_members: Annotated[bool, typer.Option(
                        "--with-members", help="Include each node's Gaussian ids (base64 uint32).")] = False,
+                   max_tokens: Annotated[int | None, typer.Option(
+                       "--max-tokens", min=1, help="summary: cut to N tokens (characters / 4), by level then size.")] = None,
+                   level: Annotated[int | None, typer.Option(
+                       "--level", min=1, help="summary: keep levels 1..K.")] = None,
+                   around: Annotated[int | None, typer.Option(
+                       "--around", min=0, help="summary: keep the neighbourhood of this node.")] = None,
+                   hops: Annotated[int, typer.Option(
+                       "--hops", min=0, help="summary: with --around, how many edges away.")] = 1,
                    json_out: JsonOpt = False) -> None:
-        """Write a version to a file (json, node-link or graphml); the file appears only when complete."""
+        """Write a version to a file or stdout (json, node-link, graphml or summary); a file appears
+        only when complete."""
         from lego_graph import export, store
+        from lego_graph.summary import dumps, summary
 
-        if fmt not in export.EXPORT_FORMATS:
-            raise typer.BadParameter(f"choose one of {', '.join(export.EXPORT_FORMATS)}", param_hint="--format")
-        if out.resolve() in {Path(f"{db.resolve()}{suffix}") for suffix in ("", "-wal", "-shm")}:
+        formats = (*export.EXPORT_FORMATS, "summary")
+        if fmt not in formats:
+            raise typer.BadParameter(f"choose one of {', '.join(formats)}", param_hint="--format")
+        if fmt != "summary":
+            given = [o for o, v in (("--max-tokens", max_tokens), ("--level", level), ("--around", around)) if v is not None]
+            if given:
+                raise typer.BadParameter(f"{', '.join(given)} apply only to --format summary", param_hint="--format")
+        elif with_embeddings or with_members:
+            raise typer.BadParameter("a summary holds no embeddings or members: use --format json", param_hint="--format")
+        if out is not None and out.resolve() in {Path(f"{db.resolve()}{suffix}") for suffix in ("", "-wal", "-shm")}:
             raise typer.BadParameter(f"{out} is the database being exported (or its journal): choose another file",
                                      param_hint="--out")
+        if json_out and out is None:
+            raise typer.BadParameter("--json reports on a written file: give --out", param_hint="--json")
         with store.open(db, readonly=True) as database:
             version = database.resolve(ref)
             graph = database.checkout(version.id)
-        text = export.render(graph, fmt, scene=version.scene, message=version.message, params=dict(version.params),
-                             with_embeddings=with_embeddings, with_members=with_members)
+        if fmt == "summary":
+            text = dumps(summary(graph, scene=version.scene, version=version.id, max_tokens=max_tokens, level=level,
+                                 around=around, hops=hops)) + "\n"
+        else:
+            text = export.render(graph, fmt, scene=version.scene, message=version.message, params=dict(version.params),
+                                 with_embeddings=with_embeddings, with_members=with_members)
+        if out is None:
+            sys.stdout.write(text)
+            return
         export.write_atomic(out, text)
         info = {"version": version.id, "scene": version.scene, "format": fmt, "out": str(out),
                 "bytes": len(text.encode("utf-8")), "nodes": len(graph)}

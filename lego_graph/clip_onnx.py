@@ -47,6 +47,7 @@ __all__ = [
     "build_clip_tokenizer",
     "check_static_dim",
     "default_providers",
+    "model_roots",
     "onnx_session",
     "read_config",
     "resolve_model_dir",
@@ -133,7 +134,7 @@ def read_config(model_dir: str | Path) -> ClipConfig:
     )
 
 
-def _model_roots() -> list[Path]:
+def model_roots() -> list[Path]:
     roots = [Path(p).expanduser() for p in os.environ.get("LEGO_MODELS", "").split(os.pathsep) if p]
     return roots + [DEFAULT_MODELS_DIR.expanduser()]
 
@@ -150,14 +151,14 @@ def resolve_model_dir(arg: str | os.PathLike | None) -> Path:
     if path.is_dir():
         return path
     if _NAME.match(text):
-        for root in _model_roots():
+        for root in model_roots():
             candidate = root / text
             if candidate.is_dir():
                 found = read_config(candidate).name
                 if found != text:
                     raise ModelError(f"{candidate} holds the CLIP model {found!r}, not {text!r}")
                 return candidate
-        searched = ", ".join(str(r) for r in _model_roots())
+        searched = ", ".join(str(r) for r in model_roots())
         raise EncoderUnavailable(
             f"CLIP model {text!r} not found in {searched}: export it there with "
             f"`lego export-clip --out <dir>/{text}` or set $LEGO_MODELS to the folder that holds it"

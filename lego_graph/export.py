@@ -50,10 +50,10 @@ from typing import Any
 
 import numpy as np
 
-from lego_graph.errors import FormatError, GraphValidationError
+from lego_graph.errors import FormatError, GraphValidationError, NodeNotFound
 from lego_graph.model import EDGE_KINDS, Edge, Node, SceneGraph
 
-__all__ = ["FORMAT", "FORMAT_VERSION", "EXPORT_FORMATS", "GraphDocument", "schema", "node_records", "to_json", "from_json",
+__all__ = ["FORMAT", "FORMAT_VERSION", "EXPORT_FORMATS", "GraphDocument", "schema", "node_records", "node_detail", "to_json", "from_json",
            "read_json", "to_node_link", "to_graphml", "render", "write_atomic"]
 
 FORMAT = "lego-graph"
@@ -173,6 +173,19 @@ def node_records(graph: SceneGraph, ids=None, *, with_embeddings: bool = False,
             node["members"] = _b64(t.members[m_off[r]:m_off[r + 1]], "<u4")
         records.append(node)
     return records
+
+
+def node_detail(graph: SceneGraph, node: int, where: str = "the graph") -> dict[str, Any]:
+    """One node's record (`node_records`) with its adjacent nodes, ancestors and embedding models;
+    `NodeNotFound` naming `where` and the graph's id range when it has no such node."""
+    if node not in graph:
+        span = f"{int(graph.ids.min())}..{int(graph.ids.max())}" if len(graph) else "-"
+        raise NodeNotFound(f"{where} has no node {node} ({len(graph)} nodes; ids {span})")
+    record = node_records(graph, [node])[0]
+    record["adj"] = list(graph.neighbours(node, "adj"))
+    record["ancestors"] = graph.ancestors(node)
+    record["embedding_models"] = sorted(graph.node(node).embeddings)
+    return record
 
 
 def to_json(graph: SceneGraph, *, scene: str | None = None, message: str = "", params: dict | None = None,

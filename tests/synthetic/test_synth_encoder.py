@@ -52,13 +52,16 @@ def test_minilm_runs_offline_from_the_package(text):
         text.encode("mug")
 
 
-def test_entry_point_resolves_the_query_encoder(text):
+def test_entry_point_resolves_the_query_encoder(text, tmp_path, monkeypatch):
     from lego_graph.encoders import resolve_text_encoder
 
     q = resolve_text_encoder("synthetic-minilm")
     assert q.model_id == "synthetic-minilm" and q.dim == 384
-    assert np.array_equal(q.encode(["handle of the pitcher"]), text.encode(["handle of the pitcher"]))
-    assert isinstance(text_encoder(None), MiniLMTextEncoder)
+    assert np.allclose(q.encode(["handle of the pitcher"]), text.encode(["handle of the pitcher"]), atol=1e-4)
+    monkeypatch.setenv("HOME", str(tmp_path))  # no ONNX export to be found: the torch model, with a hint
+    monkeypatch.delenv("LEGO_MODELS", raising=False)
+    with pytest.warns(UserWarning, match="lego export-minilm"):
+        assert isinstance(text_encoder(None), MiniLMTextEncoder)
 
 
 def test_crop_embedding_mixes_labels_by_pixel_share(encoder, text):
