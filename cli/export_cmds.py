@@ -1,4 +1,5 @@
-"""`lego export-clip`: an open_clip CLIP model -> the ONNX model directory the `clip-onnx` encoder reads."""
+"""`lego export-clip` (an open_clip CLIP model) and `lego export-minilm` (the shipped MiniLM sentence model)
+-> the ONNX model directories the query side reads without torch."""
 
 from __future__ import annotations
 
@@ -43,3 +44,28 @@ def register(app: typer.Typer) -> None:
         elif not quiet:
             err_console().print(f"exported {model} ({tag or 'random weights'}) to {path}: model id "
                                 f"{summary['model_id']}, {cfg.embed_dim} dimensions")
+
+    @app.command("export-minilm")
+    def export_minilm_cmd(
+        out: Annotated[Path | None, typer.Option(
+            "--out", help="Model directory to write (default: <first of $LEGO_MODELS or ~/.cache/lego/models>/"
+                          "all-MiniLM-L6-v2, where queries find it).")] = None,
+        force: Annotated[bool, typer.Option("--force", help="Replace model files already in --out.")] = False,
+        json_out: JsonOpt = False,
+        quiet: QuietOpt = False,
+    ) -> None:
+        """Export the shipped all-MiniLM-L6-v2 sentence model to ONNX, checked against sentence-transformers.
+
+        Queries of graphs embedded with `synthetic-minilm` (the demo's) then encode text with
+        onnxruntime, without torch: `lego-query` starts in a fraction of a second instead of seconds.
+        """
+        from lego.language.export import export_minilm
+        from lego_graph.minilm_onnx import MiniLMOnnxEncoder
+
+        path = export_minilm(out, force=force)
+        summary = {"model_dir": str(path), "model_id": "synthetic-minilm", "dim": MiniLMOnnxEncoder(path).dim}
+        if json_out:
+            print_json(summary)
+        elif not quiet:
+            err_console().print(f"exported all-MiniLM-L6-v2 to {path} ({summary['dim']} dimensions): queries of "
+                                "synthetic-minilm graphs now run without torch", markup=False, highlight=False)
