@@ -10,7 +10,8 @@ depth/<stem>.npy       float32 [H, W] expected depth along the camera z (metres)
 gaussians.ply          the Gaussian field (INRIA 3DGS PLY, `lego.scene.ply.write_ply`)
 masks/<stem>.npz       simulated SAM masks of each view (`lego.masks.maskset.MaskSet.save`)
 gt.json                ground truth: nodes (id, label, depth, parent, template, object), relation
-                       triples, per-object info, view names and kinds, generation settings
+                       triples, per-object info, view names and kinds, generation settings, the
+                       sensor profiles (sam_profile, encoder_profile; sam and encoder: their settings)
 gt/gaussians.npz       ids [N, D+1] int32: every Gaussian's node at every depth
 gt/<stem>.npz          maps [D+1, H, W] int32: every pixel's node at every depth (-1 = background)
 contributions/<stem>.npz   optional (``contributions=True``): the renders' top-K contributions
@@ -168,19 +169,25 @@ class SynthSummary:
     n_relations: dict
     n_masks: int
     masks_by_granularity: dict
-    clean: bool
+    sam_profile: str
+    encoder_profile: str
     granularity_shift: dict
+    mask_statistics: dict  # `lego.synthetic.sensors.MaskStats` of the scene's masks
     seconds: dict = field(default_factory=dict)
 
 
 def synthesize(out: str | Path, preset: str = "tabletop", seed: int = 0, *, resolution: int | None = None,
-               clean: bool = False, overwrite: bool = False, quiet: bool = False, backend: str = "auto",
-               contributions: bool = False) -> SynthSummary:
-    """Generate, render, simulate SAM on, and write one synthetic scene directory."""
+               sam_profile: str = "realistic", encoder_profile: str = "realistic", overwrite: bool = False,
+               quiet: bool = False, backend: str = "auto", contributions: bool = False) -> SynthSummary:
+    """Generate, render, simulate SAM on, and write one synthetic scene directory. The profiles
+    (`lego.synthetic.sensors.SamNoise.profile`, `lego.synthetic.encoder.EncoderMix.profile`) are
+    recorded in gt.json: the masks are made with the SAM's, and the scene's simulated encoder
+    (`SyntheticEncoder.from_scene`, what a build of the scene uses) reads the encoder's back."""
     from rich.console import Console
 
+    from lego.synthetic.encoder import EncoderMix
     from lego.synthetic.render import render_world
-    from lego.synthetic.sensors import SamModel, SamNoise, granularity_shift, simulate_sam
+    from lego.synthetic.sensors import SamModel, SamNoise, granularity_shift, mask_statistics, simulate_sam
     from lego.synthetic.world import generate
 
     from lego.render.rasterize import check_backend
@@ -188,6 +195,8 @@ def synthesize(out: str | Path, preset: str = "tabletop", seed: int = 0, *, reso
     out = Path(out)
     _check_out(out, overwrite)
     check_backend(backend)  # before the world is built
+    model = SamModel(noise=SamNoise.profile(sam_profile))
+    mix = EncoderMix.profile(encoder_profile)
     console = Console(stderr=True, quiet=quiet, markup=False, highlight=False)
     t0 = time.perf_counter()
     world = generate(preset, seed, resolution=resolution)
@@ -199,13 +208,14 @@ def synthesize(out: str | Path, preset: str = "tabletop", seed: int = 0, *, reso
         world.truth.maps[v] = r.maps
     t2 = time.perf_counter()
     console.print(f"[synth] rendered {len(renders)} views ({t2 - t1:.1f} s)")
-    model = SamModel(noise=SamNoise.clean() if clean else SamNoise())
-    masksets = simulate_sam(world.truth, seed, model)
+    masksets = simulate_sam(world.truth, seed, model, images=[r.image for r in renders])
     shift = granularity_shift(masksets, world.truth)
+    stats = mask_statistics(masksets, world.truth)
     t3 = time.perf_counter()
     n_masks = sum(len(m) for m in masksets)
     console.print(f"[synth] simulated SAM: {n_masks} masks, granularity shift {shift.fraction:.2f} of "
                   f"{shift.n_nodes} nodes seen twice ({t3 - t2:.1f} s)")
+    world.truth.meta.update({"sam_profile": sam_profile, "encoder_profile": encoder_profile, "encoder": mix.to_json()})
     write_scene(out, world, renders, masksets, overwrite=overwrite, sam_settings=model.to_json(),
                 contributions=contributions)
     t4 = time.perf_counter()
@@ -220,7 +230,8 @@ def synthesize(out: str | Path, preset: str = "tabletop", seed: int = 0, *, reso
     return SynthSummary(
         str(out), world.preset.name, seed, world.preset.resolution, len(world.gaussians), len(world.cameras), kinds,
         len(world.truth), world.truth.max_depth, len(world.truth.objects), rel, n_masks,
-        {str(g): int((grans == g).sum()) for g in (0, 1, 2)}, clean, shift.to_json(),
+        {str(g): int((grans == g).sum()) for g in (0, 1, 2)}, sam_profile, encoder_profile, shift.to_json(),
+        stats.to_json(),
         {"generate": round(t1 - t0, 2), "render": round(t2 - t1, 2), "sam": round(t3 - t2, 2),
          "write": round(t4 - t3, 2), "total": round(t4 - t0, 2)},
     )

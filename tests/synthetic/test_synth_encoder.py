@@ -111,7 +111,7 @@ def test_bad_crops_are_rejected(encoder):
 
 def test_from_scene_reads_a_synth_directory(tiny_scene, text):
     out, _ = tiny_scene
-    e = SyntheticEncoder.from_scene(out)
+    e = SyntheticEncoder.from_scene(out, EncoderMix.profile("mild"))
     truth = e.truth
     v = 0
     node = int(np.bincount(truth.view_map(v, 1)[truth.view_map(v, 1) >= 0]).argmax())
@@ -122,3 +122,93 @@ def test_from_scene_reads_a_synth_directory(tiny_scene, text):
     assert max(e.explain(c), key=e.explain(c).get) == truth.nodes[node].label
     vec = e.encode_crops([c])[0]
     assert cos(vec, text.encode([truth.nodes[node].label])[0]) > 0.8
+
+
+def test_from_scene_uses_the_recorded_profile(tiny_scene):
+    out, summary = tiny_scene
+    assert summary["encoder_profile"] == "realistic"  # the default of `lego synth`
+    assert SyntheticEncoder.from_scene(out).mix == EncoderMix.profile("realistic")
+
+
+def test_profiles():
+    assert EncoderMix.profile("mild") == EncoderMix()
+    clean = EncoderMix.profile("clean")
+    assert clean.noise == 0 and clean.context == 0 and not clean.vocabulary
+    real, harsh = EncoderMix.profile("realistic"), EncoderMix.profile("harsh")
+    assert real.vocabulary and harsh.noise > real.noise > 0 and harsh.small_noise > real.small_noise > 0
+    assert EncoderMix.from_json(real.to_json()) == real
+    with pytest.raises(ConfigError, match="unknown encoder profile 'noisy'"):
+        EncoderMix.profile("noisy")
+    with pytest.raises(ConfigError, match="malformed encoder settings"):
+        EncoderMix.from_json({"contxt": 0.1})
+
+
+CLEAN = EncoderMix.profile("clean")
+
+
+def _with(text, encoder, **changes):
+    from dataclasses import replace
+
+    return SyntheticEncoder(encoder.truth, replace(CLEAN, **changes), text=text)
+
+
+def test_synonyms_node_embeddings_use_the_encoder_words(encoder, text):
+    from lego.synthetic.vocabulary import encoder_names, query_names
+
+    mug = crop(0, 10)
+    own = _with(text, encoder).encode_crops([mug])[0]
+    assert np.allclose(own, text.encode(["mug"])[0], atol=1e-5)
+    words = _with(text, encoder, vocabulary=True).encode_crops([mug])[0]
+    mean = text.encode(list(encoder_names("mug"))).mean(0)
+    assert np.allclose(words, mean / np.linalg.norm(mean), atol=1e-5) and not np.allclose(words, own, atol=1e-3)
+    assert "cup" in query_names("mug")  # what a query says instead
+
+
+def test_noise_grows_as_crops_get_smaller_and_more_occluded(encoder, text):
+    small_only = _with(text, encoder, small_noise=0.5, size_ref_px=100)
+    body, corner = crop(0, 7), crop(0, 2, 0, 2)  # 63 px and 4 px of the mug's body
+    assert small_only.noise_norm(corner) > small_only.noise_norm(body) > 0
+    assert _with(text, encoder).noise_norm(corner) == 0
+    occ_only = _with(text, encoder, occlusion_noise=0.5)
+    handle, body_left = crop(7, 10), crop(0, 7)  # the mug's handle touches the pitcher, its body does not
+    assert occ_only.noise_norm(handle) > 0 and occ_only.noise_norm(body_left) == 0
+    t_body = text.encode(["body"])[0]
+    many = [crop(x, x + 2, y, y + 2) for x in range(0, 5) for y in range(0, 7)]
+    noisy = small_only.encode_crops(many)
+    exact = _with(text, encoder).encode_crops(many)
+    assert np.mean(noisy @ t_body) < np.mean(exact @ t_body) - 0.02
+
+
+def test_context_bleeds_in_from_the_crop_box(encoder, text):
+    # the mug's handle cut by its own mask, but in a box that spans the mug's body and the pitcher
+    mask = np.zeros((9, 8), bool)
+    mask[:, 2:5] = True
+    handle = Crop(np.zeros((9, 8, 3), np.float32), 0, (5, 0, 13, 9), mask)
+    assert set(_with(text, encoder).explain(handle)) == {"handle"}
+    w = _with(text, encoder, bleed=0.4).explain(handle)
+    assert w["handle"] == pytest.approx(1 - 0.4 * 5 / 8)
+    assert w["mug"] == pytest.approx(0.4 * 2 / 8) and w["pitcher"] == pytest.approx(0.4 * 3 / 8)
+    assert sum(w.values()) == pytest.approx(1.0)
+
+
+def test_modality_gap_moves_images_away_from_texts(encoder, text):
+    crops = [crop(0, 10), crop(10, 20)]  # the mug, the pitcher
+    plain = _with(text, encoder).encode_crops(crops)
+    gapped = _with(text, encoder, modality_gap=0.6).encode_crops(crops)
+    t = text.encode(["mug", "pitcher"])
+    assert cos(gapped[0], t[0]) < cos(plain[0], t[0]) - 0.05
+    assert cos(gapped[0], gapped[1]) > cos(plain[0], plain[1]) + 0.05  # images cluster together
+    assert cos(gapped[0], t[0]) > cos(gapped[0], t[1])  # still closest to its own label
+
+
+def test_label_shift_is_fixed_per_label(encoder, text):
+    shifted = _with(text, encoder, label_shift=0.4)
+    a, b = shifted.encode_crops([crop(0, 10), crop(0, 9, 0, 8)])  # two different crops of the mug
+    assert np.allclose(a, b, atol=1e-6) and cos(a, text.encode(["mug"])[0]) < 0.97
+
+
+def test_part_whole_confusion(encoder, text):
+    pw = _with(text, encoder, part_whole=0.2)
+    assert pw.explain(crop(7, 10)) == pytest.approx({"handle": 0.8, "mug": 0.2})  # a part looks like its object
+    assert pw.explain(crop(0, 10)) == pytest.approx({"mug": 0.8, "body": 0.2})  # an object like its largest part
+    assert _with(text, encoder).explain(crop(7, 10)) == pytest.approx({"handle": 1.0})
