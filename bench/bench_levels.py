@@ -46,7 +46,7 @@ def prepare_scene(preset: str, seed: int, cache: Path, quiet: bool = True) -> Pa
     for v, r in enumerate(renders):
         world.truth.maps[v] = r.maps
     model = SamModel(noise=SamNoise())
-    masksets = simulate_sam(world.truth, seed, model)  # as `lego synth` does
+    masksets = simulate_sam(world.truth, seed, model)  # the mild profile
     write_scene(out, world, renders, masksets, overwrite=True, sam_settings=model.to_json())
     (out / "contributions").mkdir(exist_ok=True)
     for name, r in zip(world.cameras.names, renders):

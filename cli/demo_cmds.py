@@ -18,6 +18,10 @@ def demo(
     resolution: Annotated[Optional[int], typer.Option("--resolution", help="Image size (default: the preset's).")] = None,
     iterations: Annotated[Optional[int], typer.Option("--iterations", help="Feature-learning iterations (default "
                                                             "5000, half of a full build's: lego.demo.DEMO_ITERATIONS).")] = None,
+    sam_profile: Annotated[str, typer.Option("--sam-profile", help="Simulated SAM: clean | mild | realistic | harsh "
+                                                                 "(as lego synth).")] = "realistic",
+    encoder_profile: Annotated[str, typer.Option("--encoder-profile", help="Simulated encoder: clean | mild | "
+                                                                         "realistic | harsh (as lego synth).")] = "realistic",
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing --out folder's scene.")] = False,
     json_out: JsonOpt = False,
     quiet: QuietOpt = False,
@@ -26,7 +30,8 @@ def demo(
     from lego.demo import run_demo
 
     result = run_demo(out, preset=preset, seed=seed, resolution=resolution, iterations=iterations,
-                      train_seed=train_seed, overwrite=overwrite, quiet=quiet)
+                      train_seed=train_seed, sam_profile=sam_profile, encoder_profile=encoder_profile,
+                      overwrite=overwrite, quiet=quiet)
     if json_out:
         print_json(result.to_json())
         return

@@ -95,8 +95,9 @@ def _ground_truth_match(truth, members: np.ndarray, universe: np.ndarray) -> tup
     return best, best_iou
 
 
-def _same_scene(scene: Path, preset: str, seed: int, resolution: int | None) -> bool:
-    """Is `scene` a finished `lego synth` output of this preset, seed and resolution (so a rerun reuses it)?"""
+def _same_scene(scene: Path, preset: str, seed: int, resolution: int | None, profiles: tuple[str, str]) -> bool:
+    """Is `scene` a finished `lego synth` output of this preset, seed, resolution and (SAM, encoder)
+    profiles (so a rerun reuses it)? A scene that recorded no profiles was made with ``mild`` ones."""
     import json
 
     from lego.synthetic import PRESETS
@@ -107,14 +108,17 @@ def _same_scene(scene: Path, preset: str, seed: int, resolution: int | None) -> 
         return False
     wanted = resolution or (PRESETS[preset].resolution if preset in PRESETS else None)
     return (gt.get("preset") == preset and gt.get("seed") == seed
-            and gt.get("preset_settings", {}).get("resolution") == wanted)
+            and gt.get("preset_settings", {}).get("resolution") == wanted
+            and (gt.get("sam_profile", "mild"), gt.get("encoder_profile", "mild")) == profiles)
 
 
 def run_demo(out: str | Path = "demo-out", *, preset: str = "tabletop", seed: int = 0,
              resolution: int | None = None, iterations: int | None = None, train_seed: int = 0,
-             n_compound: int = 4, overwrite: bool = False, quiet: bool = False) -> DemoResult:
+             n_compound: int = 4, sam_profile: str = "realistic", encoder_profile: str = "realistic",
+             overwrite: bool = False, quiet: bool = False) -> DemoResult:
     """Synthesise, build, commit and query the default scene (see the module docstring); `seed` is
-    the scene's, `train_seed` that of feature training and of the tree's samples."""
+    the scene's, `train_seed` that of feature training and of the tree's samples; the profiles are
+    the simulated sensors' (`lego synth --sam-profile/--encoder-profile`)."""
     from lego.eval.queries import generate_queries
     from lego.pipeline import BuildOptions, build_scene
     from lego.render.contributions import Contributions
@@ -132,8 +136,9 @@ def run_demo(out: str | Path = "demo-out", *, preset: str = "tabletop", seed: in
     options.tree.validate()
     seconds: dict[str, float] = {}
     t0 = time.perf_counter()
-    if overwrite or not _same_scene(out / "scene", preset, seed, resolution):
-        synthesize(out / "scene", preset, seed, resolution=resolution, overwrite=overwrite, quiet=quiet)
+    if overwrite or not _same_scene(out / "scene", preset, seed, resolution, (sam_profile, encoder_profile)):
+        synthesize(out / "scene", preset, seed, resolution=resolution, sam_profile=sam_profile,
+                   encoder_profile=encoder_profile, overwrite=overwrite, quiet=quiet)
     seconds["synth"] = time.perf_counter() - t0
 
     truth = load_ground_truth(out / "scene")

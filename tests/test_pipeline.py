@@ -21,7 +21,8 @@ ITERATIONS = "300"
 def built(tmp_path_factory):
     root = tmp_path_factory.mktemp("pipeline")
     scene, db, run = root / "scene", root / "scene.db", root / "run"
-    r = CliRunner().invoke(lego_app, ["synth", "--preset", "tiny", "--out", str(scene), "--quiet"])
+    r = CliRunner().invoke(lego_app, ["synth", "--preset", "tiny", "--out", str(scene), "--quiet", "--sam-profile", "mild",
+                                      "--encoder-profile", "mild"])
     assert r.exit_code == 0, r.output
     r = CliRunner().invoke(lego_app, ["build", str(scene), "--db", str(db), "--run-dir", str(run), "--masks",
                                       "synthetic", "--encoder", "synthetic", "--iterations", ITERATIONS, "--json"])

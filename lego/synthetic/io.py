@@ -208,7 +208,8 @@ def synthesize(out: str | Path, preset: str = "tabletop", seed: int = 0, *, reso
         world.truth.maps[v] = r.maps
     t2 = time.perf_counter()
     console.print(f"[synth] rendered {len(renders)} views ({t2 - t1:.1f} s)")
-    masksets = simulate_sam(world.truth, seed, model, images=[r.image for r in renders])
+    images = [np.round(r.image * 255) / 255 for r in renders]  # what images/ holds: masks reproduce from the files
+    masksets = simulate_sam(world.truth, seed, model, images=images)
     shift = granularity_shift(masksets, world.truth)
     stats = mask_statistics(masksets, world.truth)
     t3 = time.perf_counter()

@@ -21,12 +21,43 @@ reproduces it from the per-pixel ground truth of each view (`GroundTruth.view_ma
    field of ``jitter_px`` pixels std and ``jitter_smooth_px`` correlation length; it is dropped with
    probability ``drop_rate``; each view gets Poisson(``spurious_per_view``) small spurious masks
    (an ellipse of ``spurious_radius_px`` radii cut to the part under its centre, granularity 1 or 2).
-4. Score (SAM's predicted IoU): the IoU of the emitted mask with the ground-truth region it was
-   made from (for a spurious mask: with the best-matching node), plus N(0, ``score_std``), clipped
-   to [0, 1]. Clean masks score exactly 1.
+4. Failure modes of SAM's automatic mask generator (`SamNoise`, off in ``clean`` and ``mild``):
+   - *straddling parts* (``straddle_rate``): beside a part mask, a mask across its border with a
+     touching region (a disc on a border pixel cut to the two regions): overlapping, not nested;
+   - *leaking wholes* (``leak_rate``, ``leak_px``): an object mask takes the pixels of its support
+     within ``leak_px`` of it (the background below it for an object on the floor);
+   - *near-duplicates* (``duplicate_rate``, ``duplicate_shift_px``): a mask gets a copy moved by up
+     to ``duplicate_shift_px`` pixels and re-jittered (then, with the same probability, another,
+     up to three), which NMS at SAM's thresholds does not remove: several masks for one node;
+   - *stuff* (``stuff_per_view``, ``shadow_rate``): Poisson(``stuff_per_view``) background masks
+     per view, the back-wall and floor regions of a random tilted horizon (also split at a random
+     column), and per object standing on something a shadow mask: its lowest third in the image
+     moved down and sideways, cut to the support and the background;
+   - *cross-object wholes* (``cross_object_rate``): beside an object mask, a whole merging it with a
+     touching object (the mug with the box it stands on, two neighbours as one);
+   - *colour-driven splits* (``texture_split_rate``, ``texture_contrast``): a leaf part whose pixels
+     in the render fall into two brightness classes (2-means) more than ``texture_contrast`` apart
+     (stripes, checker, a printed label, a strong shading edge) is emitted as the connected pieces
+     of those classes instead of as one mask; this needs the views' renders (``images``);
+   - *thin parts missed* (``thin_px``): every mask is opened by a ``thin_px``-square, so spokes,
+     stems and handle loops narrower than that vanish from their own masks and from their wholes';
+   - *wrong tags* (``tag_error_rate``): a mask's granularity is replaced by a uniformly random one
+     (SAM's three outputs are not depths);
+   - *loose scores* (``score_quality``, ``score_floor``): the score mixes the true IoU with weight
+     ``score_quality`` and a uniform draw in [``score_floor``, 1] (SAM is confident on bad masks).
+5. Score (SAM's predicted IoU): the IoU of the emitted mask with the ground-truth region it was
+   made from (for a spurious mask: with the best-matching node; stuff and shadows: 1), mixed as in
+   step 4, plus N(0, ``score_std``), clipped to [0, 1]. Clean masks score exactly 1.
+
+Profiles (`SamNoise.profile`, `lego synth --sam-profile`): ``clean`` (none of it), ``mild`` (the
+`SamNoise` defaults: steps 3 and 5 only), ``realistic`` (every failure mode; about 95 masks per
+view on the default tabletop scene at 128 px), ``harsh`` (all of them stronger). Everything is
+seeded: a view's output is a pure function of (ground truth, render, seed, view).
 
 The output of one view is exactly a `lego.masks.maskset.MaskSet`. `granularity_shift` measures the
-view dependence on any list of MaskSets (real SAM's too) against the ground truth.
+view dependence, and `mask_statistics` what the masks look like (masks per view, non-nested pairs,
+duplicates, cross-object and background masks, tag agreement with depth, IoU with the ground truth,
+how well the scores track it), on any list of MaskSets (real SAM's too) against the ground truth.
 """
 
 from __future__ import annotations

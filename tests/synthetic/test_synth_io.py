@@ -8,11 +8,13 @@ import os
 import numpy as np
 import pytest
 import torch
+from PIL import Image
 from typer.testing import CliRunner
 
 from lego.masks.maskset import MaskSet
 from lego.render.contributions import Contributions
 from lego.synthetic.io import load_ground_truth, load_masks
+from lego.synthetic.sensors import SamModel, SamNoise, mask_statistics, simulate_sam
 from lego.synthetic.world import generate
 
 
@@ -51,11 +53,15 @@ def test_ground_truth_reads_back(tiny_scene):
     fg = maps[0] >= 0
     for d in range(1, truth.max_depth + 1):  # nested: every pixel's node at d is under its node at d - 1
         assert np.array_equal(truth.path[maps[d][fg], d - 1], maps[d - 1][fg])
-    # the simulated masks of each view are regions of that view's ground truth
+    # the masks are the simulated SAM's at the recorded profile, on the written images
     masks = load_masks(out)
     assert len(masks) == len(truth.view_names) and sum(len(m) for m in masks) == summary["n_masks"]
-    matched = [truth.match_mask(0, m).iou for m in masks[0].masks]
-    assert np.median(matched) > 0.6
+    assert meta["sam_profile"] == summary["sam_profile"] == "realistic" and meta["sam"]["noise"]["thin_px"] > 0
+    images = [np.asarray(Image.open(out / "images" / f"{n}.png"), np.float32)[..., :3] / 255 for n in truth.view_names]
+    again = simulate_sam(truth, 0, SamModel(noise=SamNoise.profile("realistic")), images=images)
+    assert all(np.array_equal(a.masks, b.masks) and np.array_equal(a.granularity, b.granularity)
+               and np.allclose(a.scores, b.scores) for a, b in zip(masks, again))
+    assert summary["mask_statistics"] == mask_statistics(masks, truth).to_json()
     for path in out.rglob("*.npz"):  # nothing is pickled
         np.load(path, allow_pickle=False).close()
     c = Contributions.load(out / "contributions" / "view_0000.npz")
@@ -94,6 +100,10 @@ def test_synth_refuses_a_non_empty_directory_and_writes_nothing(tmp_path):
     bad = CliRunner().invoke(app, ["synth", "--preset", "castle", "--out", str(tmp_path / "other")])
     assert bad.exit_code == 2 and "unknown synthetic preset" in bad.output
     assert not (tmp_path / "other").exists()
+    for flag, message in (("--sam-profile", "unknown SAM profile 'noisy'"), ("--encoder-profile", "unknown encoder profile")):
+        bad = CliRunner().invoke(app, ["synth", "--preset", "tiny", flag, "noisy", "--out", str(tmp_path / "other")])
+        assert bad.exit_code == 2 and message in bad.output and "Traceback" not in bad.output
+        assert not (tmp_path / "other").exists()
     bad = CliRunner().invoke(app, ["synth", "--preset", "tiny", "--backend", "vulkan", "--out", str(tmp_path / "other")])
     assert bad.exit_code == 2 and "unknown rasterizer backend 'vulkan'" in bad.output and "[synth]" not in bad.output
     assert not (tmp_path / "other").exists()
