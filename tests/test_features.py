@@ -448,7 +448,7 @@ def test_training_on_the_smallest_synthetic_scene(tmp_path):
     from lego.eval.segments import load_segment_inputs, match_clusters, run_segmentation, score_tree
     from lego.synthetic import synthesize
 
-    synthesize(tmp_path / "scene", "tiny", 0, quiet=True)
+    synthesize(tmp_path / "scene", "tiny", 0, quiet=True, sam_profile="mild", encoder_profile="mild")  # figures measured at mild
     inputs = load_segment_inputs(tmp_path / "scene")
     run = run_segmentation(inputs, FeatureConfig(iterations=2000))
     metrics = score_tree(run.tree, inputs.truth, run.include, inputs.contributions)

@@ -100,7 +100,7 @@ def test_cli_on_the_tiny_synthetic_scene(tmp_path):
     from lego_cli.lego import app
 
     scene = tmp_path / "scene"
-    synthesize(scene, "tiny", 0, quiet=True)
+    synthesize(scene, "tiny", 0, quiet=True, sam_profile="mild", encoder_profile="mild")  # figures measured at mild
     result = CliRunner().invoke(app, ["eval", "segments", str(scene), "--iterations", "300", "--json",
                                       "--out", str(tmp_path / "run"), "--set", "view_stacking=false"])
     assert result.exit_code == 0, result.output
