@@ -36,7 +36,8 @@ if not (CHROMIUM and DRIVER):
 def tiny_db(tmp_path_factory):
     root = tmp_path_factory.mktemp("view")
     scene, db = root / "scene", root / "scene.db"
-    r = CliRunner().invoke(lego_app, ["synth", "--preset", "tiny", "--out", str(scene), "--quiet"])
+    r = CliRunner().invoke(lego_app, ["synth", "--preset", "tiny", "--out", str(scene), "--quiet",
+                                      "--sam-profile", "mild", "--encoder-profile", "mild"])  # about the viewer, not the sensors
     assert r.exit_code == 0, r.output
     r = CliRunner().invoke(lego_app, ["build", str(scene), "--db", str(db), "--run-dir", str(root / "run"),
                                       "--masks", "synthetic", "--encoder", "synthetic", "--iterations", "300", "-q"])
