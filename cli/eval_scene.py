@@ -16,17 +16,20 @@ def scene(
     ref: Annotated[Optional[str], typer.Option("--ref", help="Version to score (default: the latest of the scene named like SCENE_DIR, or of the database's only scene); it must be a build of SCENE_DIR.")] = None,
     run_dir: Annotated[Optional[Path], typer.Option("--run-dir", help="The build's run directory (default SCENE_DIR/lego-run).")] = None,
     queries: Annotated[Optional[int], typer.Option("--queries", min=1, help="At most this many generated queries (default: all).")] = None,
+    query_seed: Annotated[int, typer.Option("--query-seed", help="Seed of the generated queries' phrasings and words.")] = 0,
     beam: Annotated[Optional[int], typer.Option("--beam", min=1, help="Beam width of Chain-of-Retrieval.")] = None,
     json_out: JsonOpt = False,
 ) -> None:
-    """Level view consistency, per-level mIoU, and compound-query accuracy/mIoU with and without CoR."""
+    """Level view consistency against two baselines, per-level 3D mIoU over every Gaussian with precision
+    and recall, and query mIoU/accuracy with and without CoR with the no-match precision and recall."""
     from lego.eval.scene import evaluate_scene
 
     if db is not None and not db.exists():
         from lego_graph.errors import DatabaseNotFound
 
         raise DatabaseNotFound(f"database {db} does not exist")
-    report = evaluate_scene(scene_dir, db=db, ref=ref, run_dir=run_dir, n_queries=queries, beam=beam)
+    report = evaluate_scene(scene_dir, db=db, ref=ref, run_dir=run_dir, n_queries=queries, beam=beam,
+                            query_seed=query_seed)
     if json_out:
         print_json(report)
         return
@@ -37,27 +40,37 @@ def scene(
     g = report["graph"]
     console.print(f"graph: version {g['version']} of {g['scene']} in {g['db']}" if "db" in g else f"graph: {g['run_dir']}")
     lv = report["levels"]
-    t = Table(title="Levels (Sec 3.1)")
+    t = Table(title="Levels (Sec 3.1) against the granularity and scale baselines")
     for col in ("method", "view consistency", "level agreement (AMI)", "masks"):
         t.add_column(col)
     for name, m in lv.items():
         t.add_row(name, f"{m['view_consistency']:.3f}", f"{m['level_agreement']:.3f}", str(m["n_masks"]))
     console.print(t)
     seg = report["segments"]
-    t = Table(title=f"Segments (Sec 3.2): tree depth {seg['tree_depth']} / ground truth {seg['gt_depth']}")
-    for col in ("level", "3D mIoU", "2D mIoU", "clusters", "GT nodes"):
+    t = Table(title=f"Segments (Sec 3.2): tree depth {seg['tree_depth']} / ground truth {seg['gt_depth']}, "
+                    f"{seg['clustered']:.1%} of the Gaussians clustered",
+              caption="3D mIoU, precision and recall (IoU >= 0.5) over every Gaussian; clustered: the 3D mIoU "
+                      "over the clustered Gaussians only")
+    for col in ("level", "3D mIoU", "precision", "recall", "clustered", "2D mIoU", "clusters", "GT nodes"):
         t.add_column(col)
     for s in seg["levels"]:
-        t.add_row(str(s["level"]), f"{s['miou3d']:.3f}", f"{s['miou2d']:.3f}", str(s["clusters"]), str(s["gt_nodes"]))
+        t.add_row(str(s["level"]), f"{s['miou3d']:.3f}", f"{s['precision']:.3f}", f"{s['recall']:.3f}",
+                  f"{s['miou3d_clustered']:.3f}", f"{s['miou2d']:.3f}", str(s["clusters"]), str(s["gt_nodes"]))
+    t.add_row("mean", f"{seg['mean_miou3d']:.3f}", f"{seg['mean_precision']:.3f}", f"{seg['mean_recall']:.3f}",
+              f"{seg['mean_miou3d_clustered']:.3f}", f"{seg['mean_miou2d']:.3f}", "", "")
     console.print(t)
     qs = report["queries"]["summary"]
-    t = Table(title=f"{qs['queries']} compound queries (Table 4 analogue)")
-    for col in ("method", "mIoU", "accuracy"):
+    t = Table(title=f"{qs['queries']} queries ({qs['negatives']} with no right answer; Table 4 analogue), "
+                    f"{qs['parsed_as_generated']:.1%} parsed as meant",
+              caption="mIoU and accuracy over every Gaussian on the positives; FP: negatives answered; "
+                      "clustered: the mIoU over the clustered Gaussians only")
+    for col in ("method", "mIoU", "accuracy", "FP", "no-match precision", "no-match recall", "clustered"):
         t.add_column(col)
-    t.add_row("LEGO w/o CoR (flat)", f"{qs['flat']['mIoU']:.3f}", f"{qs['flat']['accuracy']:.3f}")
-    t.add_row("LEGO (CoR)", f"{qs['cor']['mIoU']:.3f}", f"{qs['cor']['accuracy']:.3f}")
+    for name, key in (("LEGO w/o CoR (flat)", "flat"), ("LEGO (CoR)", "cor")):
+        m = qs[key]
+        t.add_row(name, f"{m['mIoU']:.3f}", f"{m['accuracy']:.3f}", str(m["false_positives"]),
+                  f"{m['no_match_precision']:.3f}", f"{m['no_match_recall']:.3f}", f"{m['mIoU_clustered']:.3f}")
     console.print(t)
-
 
 def register(app: typer.Typer) -> None:
     app.command("scene")(scene)

@@ -103,8 +103,16 @@ def test_eval_scene_scores_every_stage(built):
     assert report["graph"] == {"db": str(db), "scene": "scene", "version": 1}  # which graph was scored
     assert 0 <= report["levels"]["lego"]["view_consistency"] <= 1
     assert report["segments"]["levels"][0]["level"] == 1
+    assert set(report["levels"]) == {"lego", "granularity", "scale"}  # the level stage beside both baselines
+    seg = report["segments"]
+    assert len(seg["levels"]) == max(seg["tree_depth"], seg["gt_depth"])
+    assert all(0 <= s["precision"] <= 1 and s["miou3d"] <= s["miou3d_clustered"] + 1e-9 for s in seg["levels"])
     summary = report["queries"]["summary"]
-    assert summary["queries"] > 0 and 0 <= summary["cor"]["mIoU"] <= 1 and summary["parsed_as_generated"] == 1.0
+    assert summary["queries"] > 0 and 0 <= summary["cor"]["mIoU"] <= 1
+    assert summary["negatives"] > 0 and 0 <= summary["cor"]["false_positives"] <= summary["negatives"]
+    plain = [q for q in report["queries"]["queries"]  # "the P of the O", "the A on the B", "the A next to the B"
+             if (q["form"], q["phrasing"]) in {("part-of", 0), ("sub-part", 0), ("on", 0), ("near", 0)}]
+    assert plain and all(q["parsed"] == [q["chain"], q["relations"]] for q in plain)
 
 
 def test_build_refuses_a_scene_without_gaussians(tmp_path):

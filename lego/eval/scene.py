@@ -1,13 +1,16 @@
 """End-to-end evaluation of a built synthetic scene: levels, segments and compound queries.
 
-Reads the run directory a `lego build` left (masks, levels, contributions, tree) and the graph it
-committed to the database, and scores every stage against the scene's ground truth with the
-stage metrics (`lego.eval.levels`, `lego.eval.segments`, `lego.eval.queries`). Nothing is
-recomputed but the scores, so it takes seconds.
+Reads the run directory a `lego build` left (masks, levels, scales, contributions, tree) and the graph
+it committed to the database, and scores every stage against the scene's ground truth with the
+stage metrics: the level stage's view consistency and level agreement beside the granularity and
+scale baselines on the same masks (`lego.eval.levels`), the tree's per-level 3D mIoU over every
+Gaussian with precision and recall (`lego.eval.segments`), and the generated queries, negatives
+included (`lego.eval.queries`). Nothing is recomputed but the scores, so it takes seconds.
 """
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Any
 
@@ -36,17 +39,17 @@ def _check_graph(graph, means: np.ndarray, scene_dir: Path, what: str, fix: str)
 
 def evaluate_scene(scene_dir: str | Path, *, db: str | Path | None = None, ref: str | None = None,
                    run_dir: str | Path | None = None, n_queries: int | None = None,
-                   beam: int | None = None) -> dict[str, Any]:
+                   beam: int | None = None, query_seed: int = 0) -> dict[str, Any]:
     """Scores of the build of `scene_dir` (graph from `db` at `ref`, default the latest version of the
     scene named after the folder, or of the database's only scene; without `db`, the run directory's
     own graph). The graph must be made of the scene's Gaussians (`SceneError` otherwise); the result
-    says which one was scored (``graph``: db, scene and version id, or the run directory)."""
-    from lego.eval.levels import match_masks, score_levels
+    says which one was scored (``graph``: db, scene and version id, or the run directory);
+    `query_seed` draws the queries' phrasings and words (`generate_queries`)."""
+    from lego.eval.levels import global_scale_thresholds, granularity_levels, match_masks, scale_levels, score_levels
     from lego.eval.queries import evaluate_queries, generate_queries
     from lego.eval.segments import score_tree
-    from lego.eval.levels import granularity_levels
     from lego.masks.maskset import MaskSet
-    from lego.pipeline import load_run
+    from lego.pipeline import _load_list, load_run
     from lego.render.contributions import Contributions
     from lego.scene.loaders import load_scene
     from lego.segment import SegmentTree
@@ -63,7 +66,7 @@ def evaluate_scene(scene_dir: str | Path, *, db: str | Path | None = None, ref: 
     record = load_scene(scene_dir)
     if record.gaussians is None:
         raise SceneError(f"{scene_dir} has no Gaussian field (gaussians.ply): the graph cannot be checked against it")
-    queries = generate_queries(truth, limit=n_queries)  # first: a bad limit or ref fails before the scoring
+    queries = generate_queries(truth, limit=n_queries, seed=query_seed)  # first: a bad limit or ref fails before the scoring
     if db is not None:
         from lego_graph import store
 
@@ -85,12 +88,15 @@ def evaluate_scene(scene_dir: str | Path, *, db: str | Path | None = None, ref: 
     _check_graph(graph, np.asarray(record.gaussians.means), scene_dir, what, fix)
     stems = [Path(p).stem for p in record.image_paths]
     masks = [MaskSet.load(run / "masks" / f"{s}.npz") for s in stems]
-    with np.load(run / "levels" / "levels.npz", allow_pickle=False) as z:
-        levels = [z[k] for k in sorted(z.files)]
+    levels = _load_list(run / "levels" / "levels.npz")
+    scales = _load_list(run / "levels" / "scales.npz")
+    n_levels = json.loads((run / "levels" / "levels.json").read_text())["n_levels"]
     matches = match_masks(masks, truth)
     level_scores = {
         "lego": score_levels(levels, matches, truth, "lego"),
         "granularity": score_levels(granularity_levels(masks), matches, truth, "granularity"),
+        "scale": score_levels(scale_levels(masks, scales, global_scale_thresholds(scales, max(n_levels, 1))),
+                              matches, truth, "scale"),
     }
     tree = SegmentTree.load(run / "tree" / "tree.npz")
     contributions = [Contributions.load(run / "contributions" / f"{s}.npz") for s in stems]

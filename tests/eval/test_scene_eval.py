@@ -37,6 +37,8 @@ def built(tmp_path_factory):
         shutil.copytree(scene / stage, run / stage)
     (run / "levels").mkdir()
     np.savez(run / "levels" / "levels.npz", v0=np.array([1, 2, 3, 2, 1, 2]), v1=np.array([2, 3]))
+    np.savez(run / "levels" / "scales.npz", v0=np.array([0.8, 0.3, 0.1, 0.2, 0.7, 0.3]), v1=np.array([0.3, 0.1]))
+    (run / "levels" / "levels.json").write_text('{"n_levels": 3}')
     nodes = [SegmentNode(n.id, n.depth, n.parent, np.flatnonzero(truth.gaussian_ids[:, n.depth] == n.id))
              for n in truth.nodes]
     tree = SegmentTree(nodes, truth.n_gaussians)
