@@ -1,17 +1,29 @@
-"""The eight-scene protocol behind the downstream figures in docs/: ``lego demo`` then ``lego eval
-scene`` on tabletop seeds 0-5 and room seeds 0-1, one table.
+"""The scene protocol behind the downstream figures: ``lego demo`` then ``lego eval scene`` on the
+scenes of a split, one table.
 
-    python bench/bench_scenes.py [--quick] [--scenes tabletop:0,room:1] [--iterations N] [--train-seed S]
-                                 [--out DIR] [--json]
+    python bench/bench_scenes.py --split dev|test --out DIR [--jobs N] [--iterations N] [--train-seed S]
+                                 [--paper] [--set STAGE.FIELD=VALUE ...] [--sam-profile P] [--encoder-profile P]
+    python bench/bench_scenes.py --quick [--out DIR]
 
-Each scene is built from nothing, exactly as a user would (``lego demo --seed S --preset P --out
-DIR/P_S``, 5,000 iterations by default, then ``lego eval scene DIR/P_S/scene --db ... --run-dir ...
---json``), so a row is reproducible with those two commands. One seed of one scene moves by a few
-points with small changes, so a choice is judged on the mean row over the eight scenes (and, with
-``--train-seed``, passed to ``lego demo``, over other seeds of training on the same scenes). Per scene:
-3D mIoU of levels 1-5 and their mean, the rendered 2D mean, tree nodes, compound-query mIoU with
-Chain-of-Retrieval and with flat retrieval, CoR accuracy, the level stage's view consistency, and
-the wall time of the two commands. ``--quick``: the tiny preset, seed 0, 300 iterations.
+Splits: ``dev`` is tabletop seeds 0-3 and room seeds 0-1, ``test`` tabletop seeds 100-103 and room
+seeds 100-101. A default is chosen on dev only; test is run after a choice and reported beside dev,
+never used to choose. ``--scenes PRESET:SEED,...`` runs other scenes; ``--quick`` the tiny preset,
+seed 0, 300 iterations.
+
+Each scene is built from nothing, as a user would: ``lego synth --preset P --seed S [profiles] --out
+DIR/P_S/scene``, ``lego demo --seed S --preset P --out DIR/P_S [--iterations N] [--paper] [--set ...]``
+(which reuses that scene), then ``lego eval scene DIR/P_S/scene --db ... --run-dir ... --json``, so a
+row is reproducible with those three commands. Scenes run in ``--jobs`` parallel workers, each with
+``OMP_NUM_THREADS=1``. Per scene, ``DIR/results/P_S.json`` holds the options, the row and the whole
+evaluation; a rerun skips the scenes whose result is there (with the same options: other options
+need another ``--out``), and ``DIR/table.md`` is rewritten after every scene.
+
+Columns (`lego.eval.segments`, `lego.eval.queries`, `lego.eval.levels`): 3D mIoU over every Gaussian
+per level and its mean, the mean precision and recall at IoU >= 0.5, the rendered 2D mean, the
+share of Gaussians clustered and the old clustered-only 3D mean; query mIoU and accuracy with
+Chain-of-Retrieval and flat, CoR's false positives and no-match precision / recall, the share of
+queries parsed as meant, the old clustered-only CoR mIoU; the view consistency of the level stage,
+of the granularity baseline and of the scale baseline; the wall time of the three commands.
 """
 
 from __future__ import annotations
@@ -24,9 +36,15 @@ import subprocess
 import sys
 import tempfile
 import time
+from concurrent.futures import ThreadPoolExecutor, as_completed
 from pathlib import Path
 
-SCENES = [("tabletop", s) for s in range(6)] + [("room", 0), ("room", 1)]
+SPLITS = {
+    "dev": [("tabletop", s) for s in range(4)] + [("room", s) for s in range(2)],
+    "test": [("tabletop", s) for s in range(100, 104)] + [("room", s) for s in range(100, 102)],
+}
+QUICK = [("tiny", 0)]
+QUICK_ITERATIONS = 300
 
 
 def _lego() -> str:
@@ -37,46 +55,92 @@ def _lego() -> str:
     return found
 
 
-def run_scene(preset: str, seed: int, out: Path, iterations: int | None, train_seed: int = 0) -> dict:
-    """Build one scene with ``lego demo`` and score it with ``lego eval scene``; the row's figures."""
-    lego, d = _lego(), out / f"{preset}_{seed}"
-    env = {**os.environ, "OMP_WAIT_POLICY": "PASSIVE"}
-    demo = [lego, "demo", "--seed", str(seed), "--train-seed", str(train_seed), "--preset", preset, "--out", str(d),
-            "--overwrite", "--quiet"]
-    if iterations is not None:
-        demo += ["--iterations", str(iterations)]
-    t0 = time.perf_counter()
-    subprocess.run(demo, check=True, env=env, stdout=subprocess.DEVNULL)
-    evaluated = subprocess.run([lego, "eval", "scene", str(d / "scene"), "--db", str(d / "scene.db"),
-                                "--run-dir", str(d / "run"), "--json"], check=True, env=env,
-                               capture_output=True, text=True)
-    seconds = time.perf_counter() - t0
-    report = json.loads(evaluated.stdout)
-    seg, q = report["segments"], report["queries"]["summary"]
+def commands(preset: str, seed: int, d: Path, options: dict) -> list[list[str]]:
+    """The three commands of one scene (synth, demo, eval), with the options passed through."""
+    lego = _lego()
+    synth = [lego, "synth", "--preset", preset, "--seed", str(seed), "--out", str(d / "scene"), "--overwrite", "--quiet"]
+    for flag in ("sam_profile", "encoder_profile"):
+        if options[flag] is not None:
+            synth += [f"--{flag.replace('_', '-')}", options[flag]]
+    demo = [lego, "demo", "--seed", str(seed), "--train-seed", str(options["train_seed"]), "--preset", preset,
+            "--out", str(d), "--quiet"]
+    if options["iterations"] is not None:
+        demo += ["--iterations", str(options["iterations"])]
+    if options["paper"]:
+        demo.append("--paper")
+    for item in options["set"]:
+        demo += ["--set", item]
+    evaluate = [lego, "eval", "scene", str(d / "scene"), "--db", str(d / "scene.db"), "--run-dir", str(d / "run"),
+                "--json"]
+    return [synth, demo, evaluate]
+
+
+def row(scene: str, report: dict, seconds: float) -> dict:
+    """The table's figures of one scene's `lego eval scene --json` report."""
+    seg, q, lv = report["segments"], report["queries"]["summary"], report["levels"]
     return {
-        "scene": f"{preset} {seed}", "levels": [lv["miou3d"] for lv in seg["levels"]],
-        "mean_3d": seg["mean_miou3d"], "mean_2d": seg["mean_miou2d"], "nodes": seg["n_nodes"],
-        "cor": q["cor"]["mIoU"], "flat": q["flat"]["mIoU"], "cor_accuracy": q["cor"]["accuracy"],
-        "view_consistency": report["levels"]["lego"]["view_consistency"], "seconds": round(seconds, 1),
+        "scene": scene, "levels": [x["miou3d"] for x in seg["levels"]], "mean_3d": seg["mean_miou3d"],
+        "precision": seg["mean_precision"], "recall": seg["mean_recall"], "mean_2d": seg["mean_miou2d"],
+        "clustered": seg["clustered"], "mean_3d_clustered": seg["mean_miou3d_clustered"],
+        "depth": f"{seg['tree_depth']}/{seg['gt_depth']}", "nodes": seg["n_nodes"],
+        "cor": q["cor"]["mIoU"], "cor_accuracy": q["cor"]["accuracy"], "flat": q["flat"]["mIoU"],
+        "flat_accuracy": q["flat"]["accuracy"], "false_positives": q["cor"]["false_positives"],
+        "negatives": q["negatives"], "no_match_precision": q["cor"]["no_match_precision"],
+        "no_match_recall": q["cor"]["no_match_recall"], "parsed": q["parsed_as_generated"],
+        "cor_clustered": q["cor"]["mIoU_clustered"],
+        "vc_lego": lv["lego"]["view_consistency"], "vc_granularity": lv["granularity"]["view_consistency"],
+        "vc_scale": lv["scale"]["view_consistency"], "seconds": round(seconds, 1),
     }
 
 
+def run_scene(preset: str, seed: int, out: Path, options: dict) -> dict:
+    """Build and score one scene (see the module docstring); writes and returns its result."""
+    name, d = f"{preset}_{seed}", out / f"{preset}_{seed}"
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "NUMBA_NUM_THREADS": "1", "OMP_WAIT_POLICY": "PASSIVE"}
+    t0 = time.perf_counter()
+    *build, evaluate = commands(preset, seed, d, options)
+    for cmd in build:
+        subprocess.run(cmd, check=True, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    evaluated = subprocess.run(evaluate, check=True, env=env, capture_output=True, text=True)
+    seconds = time.perf_counter() - t0
+    report = json.loads(evaluated.stdout)
+    result = {"scene": name, "options": options, "row": row(f"{preset} {seed}", report, seconds), "report": report}
+    path = out / "results" / f"{name}.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(result, indent=1))
+    tmp.replace(path)
+    return result
+
+
+COLUMNS = [  # (header, key, format)
+    ("mean 3D", "mean_3d", ".3f"), ("prec.", "precision", ".3f"), ("recall", "recall", ".3f"),
+    ("mean 2D", "mean_2d", ".3f"), ("clustered", "clustered", ".3f"), ("3D clustered", "mean_3d_clustered", ".3f"),
+    ("depth", "depth", ""), ("CoR mIoU", "cor", ".3f"), ("CoR acc.", "cor_accuracy", ".3f"),
+    ("flat mIoU", "flat", ".3f"), ("flat acc.", "flat_accuracy", ".3f"), ("FP", "false_positives", "d"),
+    ("neg.", "negatives", "d"), ("no-match P", "no_match_precision", ".3f"), ("no-match R", "no_match_recall", ".3f"),
+    ("parsed", "parsed", ".3f"), ("CoR clustered", "cor_clustered", ".3f"), ("VC", "vc_lego", ".3f"),
+    ("VC gran.", "vc_granularity", ".3f"), ("VC scale", "vc_scale", ".3f"), ("s", "seconds", ".0f"),
+]
+
+
 def table(rows: list[dict]) -> str:
+    """Markdown: one line per scene, then the mean over them (the sum for the time)."""
     depth = max(len(r["levels"]) for r in rows)
     cells = lambda values: "| " + " | ".join(values) + " |"  # noqa: E731
-    head = ["scene", *(f"L{k}" for k in range(1, depth + 1)), "mean 3D", "mean 2D", "nodes", "CoR mIoU",
-            "flat mIoU", "CoR acc.", "VC", "s"]
+    head = ["scene", *(f"L{k}" for k in range(1, depth + 1)), *(h for h, _, _ in COLUMNS)]
     lines = [cells(head), cells(["---"] * len(head))]
     for r in rows:
         levels = [f"{x:.3f}" for x in r["levels"]] + [""] * (depth - len(r["levels"]))
-        lines.append(cells([r["scene"], *levels, f"{r['mean_3d']:.3f}", f"{r['mean_2d']:.3f}", str(r["nodes"]),
-                            f"{r['cor']:.3f}", f"{r['flat']:.3f}", f"{r['cor_accuracy']:.3f}",
-                            f"{r['view_consistency']:.3f}", f"{r['seconds']:.0f}"]))
+        lines.append(cells([r["scene"], *levels, *(format(r[k], f) for _, k, f in COLUMNS)]))
     if len(rows) > 1:
-        mean = lambda key: f"{sum(r[key] for r in rows) / len(rows):.3f}"  # noqa: E731
-        lines.append(cells(["**mean**", *[""] * depth, mean("mean_3d"), mean("mean_2d"), "", mean("cor"),
-                            mean("flat"), mean("cor_accuracy"), mean("view_consistency"),
-                            f"{sum(r['seconds'] for r in rows):.0f}"]))
+        def summary(key: str, fmt: str) -> str:
+            if key == "depth":
+                return ""
+            values = [r[key] for r in rows]
+            total = sum(values) if key in ("seconds", "false_positives", "negatives") else sum(values) / len(values)
+            return format(total, ".0f" if fmt in ("d", ".0f") else fmt)
+        lines.append(cells(["**mean**", *[""] * depth, *(summary(k, f) for _, k, f in COLUMNS)]))
     return "\n".join(lines)
 
 
@@ -90,25 +154,86 @@ def _scenes(text: str) -> list[tuple[str, int]]:
     return out
 
 
+def _positive(text: str) -> int:
+    if not text.isdigit() or int(text) < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}")
+    return int(text)
+
+
+def _done(out: Path, name: str, options: dict) -> dict | None:
+    """The stored result of scene `name` when it was run with `options` (None when there is none);
+    exits when it was run with other options."""
+    path = out / "results" / f"{name}.json"
+    if not path.exists():
+        return None
+    try:
+        result = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+    if result.get("options") != options:
+        sys.exit(f"bench_scenes: {path} holds a run with other options ({result.get('options')}); "
+                 f"give another --out for these ({options})")
+    return result
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="the tiny preset, seed 0, 300 iterations")
-    parser.add_argument("--scenes", type=_scenes, default=None, help="PRESET:SEED,... (default: the eight)")
-    parser.add_argument("--iterations", type=int, default=None, help="feature iterations (default: lego demo's)")
+    what = parser.add_mutually_exclusive_group(required=True)
+    what.add_argument("--split", choices=sorted(SPLITS), help="dev: tabletop 0-3, room 0-1; test: tabletop 100-103, "
+                                                              "room 100-101")
+    what.add_argument("--scenes", type=_scenes, help="PRESET:SEED,... instead of a split")
+    what.add_argument("--quick", action="store_true", help="the tiny preset, seed 0, 300 iterations")
+    parser.add_argument("--out", type=Path, default=None, help="folder of the scenes, results/ and table.md; a rerun "
+                                                               "resumes there (required but with --quick)")
+    parser.add_argument("--jobs", type=_positive, default=1, help="scenes run at once, each on one thread (default 1)")
+    parser.add_argument("--iterations", type=_positive, default=None, help="feature iterations (default: lego demo's)")
     parser.add_argument("--train-seed", type=int, default=0, help="seed of feature training and of the tree (default 0)")
-    parser.add_argument("--out", type=Path, default=None, help="folder for the built scenes (default: a temporary one)")
-    parser.add_argument("--json", action="store_true", help="print the rows as JSON instead of a table")
+    parser.add_argument("--paper", action="store_true", help="pass --paper to lego demo (the paper's method)")
+    parser.add_argument("--set", action="append", default=[], metavar="STAGE.FIELD=VALUE",
+                        help="pass --set to lego demo (repeatable)")
+    parser.add_argument("--sam-profile", default=None, help="pass --sam-profile to lego synth (default: its own)")
+    parser.add_argument("--encoder-profile", default=None, help="pass --encoder-profile to lego synth (default: its own)")
+    parser.add_argument("--json", action="store_true", help="print the rows as JSON instead of the table")
     args = parser.parse_args()
-    scenes = [("tiny", 0)] if args.quick else (args.scenes or SCENES)
-    iterations = 300 if args.quick and args.iterations is None else args.iterations
+    if args.out is None and not args.quick:
+        parser.error("--out is required (results are kept there, so a rerun resumes)")
+    if args.out is not None and args.out.exists() and not args.out.is_dir():
+        parser.error(f"--out {args.out} is a file; give a folder (created if absent)")
+    scenes = QUICK if args.quick else SPLITS[args.split] if args.split else args.scenes
+    iterations = QUICK_ITERATIONS if args.quick and args.iterations is None else args.iterations
+    options = {"iterations": iterations, "train_seed": args.train_seed, "paper": args.paper, "set": args.set,
+               "sam_profile": args.sam_profile, "encoder_profile": args.encoder_profile}
     with tempfile.TemporaryDirectory(prefix="lego-bench-scenes-") as tmp:
         out = args.out or Path(tmp)
-        rows = []
-        for preset, seed in scenes:
-            rows.append(run_scene(preset, seed, out, iterations, args.train_seed))
-            print(f"[bench] {preset} {seed}: mean 3D {rows[-1]['mean_3d']:.3f}, CoR {rows[-1]['cor']:.3f} "
-                  f"({rows[-1]['seconds']:.0f} s)", file=sys.stderr, flush=True)
-    print(json.dumps(rows, indent=1) if args.json else table(rows))
+        results = {f"{p}_{s}": _done(out, f"{p}_{s}", options) for p, s in scenes}
+        todo = [(p, s) for p, s in scenes if results[f"{p}_{s}"] is None]
+        for name, r in results.items():
+            if r is not None:
+                print(f"[bench] {name}: done before, skipped", file=sys.stderr, flush=True)
+        failed = []
+        with ThreadPoolExecutor(max_workers=args.jobs) as pool:
+            running = {pool.submit(run_scene, p, s, out, options): f"{p}_{s}" for p, s in todo}
+            for future in as_completed(running):
+                name = running[future]
+                try:
+                    results[name] = future.result()
+                except subprocess.CalledProcessError as e:
+                    failed.append(name)
+                    tail = (e.stderr or "").strip().splitlines()[-3:]
+                    print(f"[bench] {name}: `{' '.join(map(str, e.cmd[:3]))}` failed (exit {e.returncode}): "
+                          f"{' / '.join(tail)}", file=sys.stderr, flush=True)
+                    continue
+                r = results[name]["row"]
+                print(f"[bench] {name}: mean 3D {r['mean_3d']:.3f}, CoR {r['cor']:.3f}, FP {r['false_positives']} "
+                      f"({r['seconds']:.0f} s)", file=sys.stderr, flush=True)
+                done = [results[f"{p}_{s}"]["row"] for p, s in scenes if results[f"{p}_{s}"] is not None]
+                (out / "table.md").write_text(table(done) + "\n")
+        rows = [results[f"{p}_{s}"]["row"] for p, s in scenes if results[f"{p}_{s}"] is not None]
+        if rows:
+            (out / "table.md").write_text(table(rows) + "\n")
+            print(json.dumps(rows, indent=1) if args.json else table(rows))
+    if failed:
+        sys.exit(f"bench_scenes: {len(failed)} scene(s) failed: {', '.join(failed)}")
 
 
 if __name__ == "__main__":
