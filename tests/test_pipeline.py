@@ -112,7 +112,7 @@ def test_eval_scene_scores_every_stage(built):
     assert summary["negatives"] > 0 and 0 <= summary["cor"]["false_positives"] <= summary["negatives"]
     plain = [q for q in report["queries"]["queries"]  # "the P of the O", "the A on the B", "the A next to the B"
              if (q["form"], q["phrasing"]) in {("part-of", 0), ("sub-part", 0), ("on", 0), ("near", 0)}]
-    assert plain and all(q["parsed"] == [q["chain"], q["relations"]] for q in plain)
+    assert plain and all(q["parsed_as_meant"] for q in plain)
 
 
 def test_build_refuses_a_scene_without_gaussians(tmp_path):

@@ -138,7 +138,7 @@ class QueryScore:
         q = self.query
         return {"text": q.text, "form": q.form, "phrasing": q.phrasing, "target": q.target, "chain": list(q.objects),
                 "relations": list(q.relations), "parsed": None if self.parsed is None else
-                [list(self.parsed[0]), list(self.parsed[1])],
+                [list(self.parsed[0]), list(self.parsed[1])], "parsed_as_meant": _parsed_as_meant(self),
                 "cor": {"node": self.cor_node, "iou": round(self.cor_iou, 4),
                         "iou_clustered": round(self.cor_iou_clustered, 4)},
                 "flat": {"nodes": self.flat_nodes, "iou": round(self.flat_iou, 4),
@@ -166,7 +166,7 @@ class QueryReport:
     scores: list[QueryScore] = field(default_factory=list)
 
     def summary(self) -> dict[str, Any]:
-        expected = [s.parsed == (s.query.objects, s.query.relations) for s in self.scores]
+        expected = [_parsed_as_meant(s) for s in self.scores]
         out = {"queries": len(self.scores), "positives": sum(not s.query.negative for s in self.scores),
                "negatives": sum(s.query.negative for s in self.scores),
                "cor": _agg(self.scores, "cor"), "flat": _agg(self.scores, "flat"),
@@ -182,6 +182,17 @@ class QueryReport:
 
     def to_json(self) -> dict[str, Any]:
         return {"summary": self.summary(), "queries": [s.to_json() for s in self.scores]}
+
+
+def _parsed_as_meant(score: QueryScore) -> bool:
+    """Whether the parser produced the chain the query means (a noun's number aside: "petals" = "petal")."""
+    from lego_graph.parsers.rules import singularise
+
+    def norm(objects: tuple[str, ...]) -> tuple[str, ...]:
+        return tuple(" ".join([*o.split()[:-1], singularise(o.split()[-1])]) for o in objects)
+
+    q = score.query
+    return score.parsed is not None and (norm(score.parsed[0]), score.parsed[1]) == (norm(q.objects), q.relations)
 
 
 def _label_names(label: str) -> tuple[str, ...]:

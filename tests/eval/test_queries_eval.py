@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from lego.eval.queries import (NEGATIVE_FORMS, PHRASINGS, GeneratedQuery, QueryReport, QueryScore, _iou,
-                               generate_queries)
+                               _parsed_as_meant, generate_queries)
 from lego.synthetic.groundtruth import GroundTruth, GTNode
 from lego.synthetic.vocabulary import encoder_names, query_names
 
@@ -62,12 +62,10 @@ def test_each_positive_has_exactly_its_target_and_is_named_with_query_words(quer
                                            "part-in-context"}
     for q in positives:  # the chain ends at the target, named with a query word
         assert q.objects[-1] in query_names(truth.nodes[q.target].label), q
-    words = {w for q in queries for w in re.findall(r"[a-z]+(?: [a-z]+)*", q.text)}
     text = " | ".join(q.text for q in queries)
     for label in ("mug", "cardboard box", "teapot", "handle", "spout", "lid", "body"):  # never the encoder's word
         for w in encoder_names(label):
             assert not re.search(rf"\b{w}\b", text), (label, w)
-    assert words
     # the mug on the box is one of two mugs: "the cup on the carton" picks it, "the cup's handhold" none
     on = [q for q in positives if q.form == "on"]
     assert on and all(q.target == 1 for q in on)
@@ -75,9 +73,9 @@ def test_each_positive_has_exactly_its_target_and_is_named_with_query_words(quer
                    and truth.nodes[truth.nodes[q.target].parent].label == "mug" for q in positives)
     under = [q for q in positives if q.form == "under"]
     assert under and all(q.target == 4 for q in under)
-    sides = {q.text: q.target for q in positives if q.form == "left-right"}
-    assert sides and all(t in (1, 4, 8) for t in sides.values())
-    assert all("left" in t for t, target in sides.items() if target in (1, 4)) or not sides
+    # in the first view the box lies left of the teapot; "the cup left of the carton" fits both mugs
+    sides = {q.target: q.text for q in positives if q.form == "left-right"}
+    assert set(sides) == {4, 8} and "left" in sides[4] and "right" in sides[8], sides
 
 
 def test_negatives_have_no_answer_in_the_scene(queries):
@@ -119,3 +117,12 @@ def test_an_answered_negative_is_a_false_positive():
     assert cor["no_match_recall"] == pytest.approx(2 / 3)  # two of the three negatives
     assert cor["no_match_precision"] == pytest.approx(2 / 3)  # three no-match answers, one on a positive
     assert cor["mIoU"] == pytest.approx(1.2 / 3) and cor["accuracy"] == pytest.approx(1 / 3)
+
+
+def test_a_chain_is_parsed_as_meant_up_to_a_noun_s_number():
+    q = GeneratedQuery("the petals of the bloom", ("bloom", "petals"), ("hier",), 3, "part-of", 0)
+    as_meant = QueryScore(q, (("bloom", "petal"), ("hier",)), 3, 1.0, 1.0, [3], 1.0, 1.0)
+    assert _parsed_as_meant(as_meant)
+    for parsed in ((("bloom petal",), ()), (("bloom", "petal"), ("adj",)), None):
+        assert not _parsed_as_meant(QueryScore(q, parsed, 3, 1.0, 1.0, [3], 1.0, 1.0))
+    assert QueryReport([as_meant, QueryScore(q, None, None, 0, 0, [], 0, 0)]).summary()["parsed_as_generated"] == 0.5
