@@ -23,7 +23,8 @@ per level and its mean, the mean precision and recall at IoU >= 0.5, the rendere
 share of Gaussians clustered and the old clustered-only 3D mean; query mIoU and accuracy with
 Chain-of-Retrieval and flat, CoR's false positives and no-match precision / recall, the share of
 queries parsed as meant, the old clustered-only CoR mIoU; the view consistency of the level stage,
-of the granularity baseline and of the scale baseline; the wall time of the three commands.
+of the granularity baseline and of the scale baseline, and the level stage's margin over the better
+baseline (negative: a baseline is more consistent); the wall time of the three commands.
 """
 
 from __future__ import annotations
@@ -89,7 +90,10 @@ def row(scene: str, report: dict, seconds: float) -> dict:
         "no_match_recall": q["cor"]["no_match_recall"], "parsed": q["parsed_as_generated"],
         "cor_clustered": q["cor"]["mIoU_clustered"],
         "vc_lego": lv["lego"]["view_consistency"], "vc_granularity": lv["granularity"]["view_consistency"],
-        "vc_scale": lv["scale"]["view_consistency"], "seconds": round(seconds, 1),
+        "vc_scale": lv["scale"]["view_consistency"],
+        "vc_margin": lv["lego"]["view_consistency"] - max(lv["granularity"]["view_consistency"],
+                                                          lv["scale"]["view_consistency"]),
+        "seconds": round(seconds, 1),
     }
 
 
@@ -120,7 +124,8 @@ COLUMNS = [  # (header, key, format)
     ("flat mIoU", "flat", ".3f"), ("flat acc.", "flat_accuracy", ".3f"), ("FP", "false_positives", "d"),
     ("neg.", "negatives", "d"), ("no-match P", "no_match_precision", ".3f"), ("no-match R", "no_match_recall", ".3f"),
     ("parsed", "parsed", ".3f"), ("CoR clustered", "cor_clustered", ".3f"), ("VC", "vc_lego", ".3f"),
-    ("VC gran.", "vc_granularity", ".3f"), ("VC scale", "vc_scale", ".3f"), ("s", "seconds", ".0f"),
+    ("VC gran.", "vc_granularity", ".3f"), ("VC scale", "vc_scale", ".3f"), ("VC margin", "vc_margin", "+.3f"),
+    ("s", "seconds", ".0f"),
 ]
 
 

@@ -40,7 +40,9 @@ def scene(
     g = report["graph"]
     console.print(f"graph: version {g['version']} of {g['scene']} in {g['db']}" if "db" in g else f"graph: {g['run_dir']}")
     lv = report["levels"]
-    t = Table(title="Levels (Sec 3.1) against the granularity and scale baselines")
+    margin = lv["lego"]["view_consistency"] - max(lv["granularity"]["view_consistency"], lv["scale"]["view_consistency"])
+    t = Table(title="Levels (Sec 3.1) against the granularity and scale baselines",
+              caption=f"view consistency of the level stage over the better baseline: {margin:+.3f}")
     for col in ("method", "view consistency", "level agreement (AMI)", "masks"):
         t.add_column(col)
     for name, m in lv.items():

@@ -113,6 +113,12 @@ def test_eval_scene_scores_every_stage(built):
     plain = [q for q in report["queries"]["queries"]  # "the P of the O", "the A on the B", "the A next to the B"
              if (q["form"], q["phrasing"]) in {("part-of", 0), ("sub-part", 0), ("on", 0), ("near", 0)}]
     assert plain and all(q["parsed_as_meant"] for q in plain)
+    table = CliRunner().invoke(lego_app, ["eval", str(scene), "--db", str(db), "--run-dir", str(run), "--queries", "12"],
+                               env={"COLUMNS": "300"})  # one line per header
+    assert table.exit_code == 0, table.output
+    for column in ("granularity", "scale", "over the better baseline", "precision", "recall", "clustered",
+                   "no-match precision", "FP"):
+        assert column in table.stdout, column
 
 
 def test_build_refuses_a_scene_without_gaussians(tmp_path):
