@@ -12,8 +12,9 @@ seed 0, 300 iterations.
 
 Each scene is built from nothing, as a user would: ``lego synth --preset P --seed S [profiles] --out
 DIR/P_S/scene``, ``lego demo --seed S --preset P --out DIR/P_S [--iterations N] [--paper] [--set ...]``
-(which reuses that scene), then ``lego eval scene DIR/P_S/scene --db ... --run-dir ... --json``, so a
-row is reproducible with those three commands. Scenes run in ``--jobs`` parallel workers, each with
+(which reuses that scene), then ``lego eval scene DIR/P_S/scene --db ... --run-dir ... --json [--paper]
+[--set query.FIELD=VALUE ...]`` (the query stage's settings), so a row is reproducible with those three
+commands. Scenes run in ``--jobs`` parallel workers, each with
 ``OMP_NUM_THREADS=1``. Per scene, ``DIR/results/P_S.json`` holds the options, the row and the whole
 evaluation; a rerun skips the scenes whose result is there (with the same options: other options
 need another ``--out``), and ``DIR/table.md`` is rewritten after every scene.
@@ -73,6 +74,11 @@ def commands(preset: str, seed: int, d: Path, options: dict) -> list[list[str]]:
         demo += ["--set", item]
     evaluate = [lego, "eval", "scene", str(d / "scene"), "--db", str(d / "scene.db"), "--run-dir", str(d / "run"),
                 "--json"]
+    if options["paper"]:
+        evaluate.append("--paper")
+    for item in options["set"]:  # the scoring runs the query stage only
+        if item.startswith("query."):
+            evaluate += ["--set", item]
     return [synth, demo, evaluate]
 
 
@@ -193,9 +199,10 @@ def main() -> None:
     parser.add_argument("--jobs", type=_positive, default=1, help="scenes run at once, each on one thread (default 1)")
     parser.add_argument("--iterations", type=_positive, default=None, help="feature iterations (default: lego demo's)")
     parser.add_argument("--train-seed", type=int, default=0, help="seed of feature training and of the tree (default 0)")
-    parser.add_argument("--paper", action="store_true", help="pass --paper to lego demo (the paper's method)")
+    parser.add_argument("--paper", action="store_true", help="pass --paper to lego demo and lego eval scene (the "
+                                                             "paper's method)")
     parser.add_argument("--set", action="append", default=[], metavar="STAGE.FIELD=VALUE",
-                        help="pass --set to lego demo (repeatable)")
+                        help="pass --set to lego demo, and to lego eval scene for the query stage (repeatable)")
     parser.add_argument("--sam-profile", default=None, help="pass --sam-profile to lego synth (default: its own)")
     parser.add_argument("--encoder-profile", default=None, help="pass --encoder-profile to lego synth (default: its own)")
     parser.add_argument("--json", action="store_true", help="print the rows as JSON instead of the table")

@@ -209,6 +209,12 @@ def _world_words() -> set[str]:
 
 
 def _article(word: str) -> str:
+    """ "a handle", "an ear", and plurals bare ("petals")."""
+    from lego_graph.parsers.rules import singularise
+
+    last = word.split()[-1]
+    if singularise(last) != last:
+        return word
     return f"{'an' if word[0] in 'aeiou' else 'a'} {word}"
 
 
