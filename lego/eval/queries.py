@@ -225,6 +225,10 @@ class _World:
         self.truth = truth
         self.nodes = [n for n in truth.nodes if n.depth > 0]
         self.names = {n.id: _label_names(n.label) for n in self.nodes}
+        self._named: dict[str, set[int]] = {}
+        for n in self.nodes:
+            for word in {n.label, *self.names[n.id]}:
+                self._named.setdefault(word, set()).add(n.id)
         self.on = {(a, b) for a, r, b in truth.relations if r == "on"}
         self.adjacent = {(a, b) for a, r, b in truth.relations if r in ("on", "next_to")}
         self.adjacent |= {(b, a) for a, b in self.adjacent}
@@ -232,7 +236,7 @@ class _World:
 
     def _first_view_centres(self) -> dict[int, float]:
         """Object -> x of its region's centre in the first view, as a share of the width ({} without maps)."""
-        if not self.truth.view_names and 0 not in self.truth.maps:
+        if 0 not in self.truth.maps and (self.truth.scene_dir is None or not self.truth.view_names):
             return {}
         objects = self.truth.view_map(0, 1)
         out = {}
@@ -241,7 +245,8 @@ class _World:
         return out
 
     def named(self, word: str) -> set[int]:
-        return {n.id for n in self.nodes if word in self.names[n.id] or word == n.label}
+        """The nodes `word` names (its label or one of its query words)."""
+        return self._named.get(word, set())
 
     def parent(self, node: int) -> int | None:
         return self.truth.nodes[node].parent
@@ -274,13 +279,12 @@ def generate_queries(truth, limit: int | None = None, seed: int = 0) -> list[Gen
         raise ConfigError(f"the query limit must be an integer >= 1 (or None for all), got {limit!r}")
     rng = np.random.default_rng(seed)
     w = _World(truth)
-    nodes = truth.nodes
 
     def name(node: int) -> str:
         options = w.names[node]
         return options[int(rng.integers(len(options)))]
 
-    # per form: (meaning -> matching nodes, slot words, chain, relations, wanted target or None)
+    # per form kept (negatives by kind): (the form phrasing it, slot words, chain, relations, target)
     found: dict[str, list[tuple[set[int], dict[str, str], tuple[str, ...], tuple[str, ...], int | None]]] = {}
 
     def consider(form: str, meaning: set[int], words: dict[str, str], chain: tuple[str, ...],
