@@ -79,7 +79,8 @@ def main() -> None:
     if args.threads:
         torch.set_num_threads(args.threads)
     from lego.eval.segments import load_segment_inputs, run_segmentation, score_tree
-    from lego.features import FeatureConfig, init_state, sample_levels, train_features, training_step, view_levels
+    from lego.config import FeatureConfig
+    from lego.features import init_state, sample_levels, train_features, training_step, view_levels
 
     scene = args.scene
     if scene is None:

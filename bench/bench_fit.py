@@ -31,7 +31,8 @@ SCENES = ("lego", "fox")
 def bench_scene(name: str, iterations: int, downscale: int, seed: int) -> dict:
     import torch
 
-    from lego.fit import FitConfig, downscaled_record, evaluate_views, fit_gaussians, initial_gaussians
+    from lego.config import FitConfig
+    from lego.fit import downscaled_record, evaluate_views, fit_gaussians, initial_gaussians
     from lego.scene.loaders import load_scene
 
     t0 = time.perf_counter()

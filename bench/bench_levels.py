@@ -80,12 +80,12 @@ HEADER = ("| method | view consistency | pooled | level AMI | depth acc. | level
 def bench_scene(scene: Path, sweep: bool) -> dict:
     """Score the defaults, the paper-literal parameters and the baselines on one cached scene."""
     from lego.eval.levels import evaluate_levels, load_level_inputs, match_masks
-    from lego.levels import LevelParams
+    from lego.config import LevelParams, paper as paper_preset
 
     masks, contribs, cameras, means, truth = load_level_inputs(scene)
     matches = match_masks(masks, truth)
     report = evaluate_levels(masks, contribs, cameras, means, truth, LevelParams(), matches=matches)
-    paper = evaluate_levels(masks, contribs, cameras, means, truth, LevelParams.paper(), matches=matches)
+    paper = evaluate_levels(masks, contribs, cameras, means, truth, paper_preset().build.levels, matches=matches)
     print(f"\n### {scene.name}: {report.n_views} views, {report.n_masks} masks ({report.n_matched} matched), "
           f"{len(means)} Gaussians\n\n{HEADER}")
     print(_row("LEGO (defaults)", report.metrics["lego"]))

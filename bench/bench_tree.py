@@ -68,7 +68,8 @@ def main() -> None:
     parser.add_argument("--max-points", type=int, default=None, help="TreeConfig.max_points")
     parser.add_argument("--no-means", action="store_true", help="features only (no spatial stray step)")
     args = parser.parse_args()
-    from lego.segment import TreeConfig, build_tree
+    from lego.config import TreeConfig
+    from lego.segment import build_tree
 
     n = args.n or (100_000 if args.quick else 1_000_000)
     branching = [8, 4, 3]

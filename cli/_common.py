@@ -16,7 +16,7 @@ import sqlite3
 import sys
 import warnings
 from pathlib import Path
-from typing import Annotated, Any, Callable
+from typing import Annotated, Any, Callable, Optional
 
 import typer
 from typer.core import TyperGroup
@@ -25,10 +25,16 @@ from lego.errors import LegoError
 from lego_graph.errors import LegoGraphError
 
 __all__ = ["ErrorHandlingGroup", "new_app", "default_command", "fail", "one_line", "print_json", "check_png_path", "err_console",
-           "JsonOpt", "QuietOpt"]
+           "JsonOpt", "QuietOpt", "PaperOpt", "SetOpt"]
 
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print machine-readable JSON on stdout.")]
 QuietOpt = Annotated[bool, typer.Option("--quiet", "-q", help="No progress output.")]
+# The settings of the stages a command runs (lego.config): the paper's method, and any one field.
+PaperOpt = Annotated[bool, typer.Option(
+    "--paper", help="Run the paper's literal method: every deviation of docs/deviations.md set to the paper's value.")]
+SetOpt = Annotated[Optional[list[str]], typer.Option(
+    "--set", metavar="STAGE.FIELD=VALUE", help="Change one setting of a stage (repeatable, applied after --paper), "
+    "e.g. --set levels.view_stacking=false; a wrong key lists the valid stages and fields.")]
 
 
 def err_console():

@@ -7,7 +7,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from lego_cli._common import JsonOpt, QuietOpt, print_json
+from lego_cli._common import JsonOpt, PaperOpt, QuietOpt, SetOpt, print_json
 
 
 def build(
@@ -23,6 +23,8 @@ def build(
     train_seed: Annotated[int, typer.Option("--train-seed", help="Seed of feature training and of the tree's samples.")] = 0,
     vocabulary: Annotated[Optional[Path], typer.Option("--vocabulary", help="Text file, one label per line: zero-shot node labels.")] = None,
     message: Annotated[str, typer.Option("--message", "-m", help="Version message.")] = "",
+    paper: PaperOpt = False,
+    set_: SetOpt = None,
     json_out: JsonOpt = False,
     quiet: QuietOpt = False,
 ) -> None:
@@ -30,17 +32,24 @@ def build(
     from dataclasses import replace
 
     from lego.errors import ConfigError
-    from lego.pipeline import BuildOptions, build_scene
+    from lego.config import BUILD_STAGES, resolve
+    from lego.pipeline import build_scene
 
-    options = BuildOptions(masks=masks, encoder=encoder, downscale=downscale,
-                           gaussians=str(gaussians) if gaussians else None).with_train_seed(train_seed)
-    if iterations is not None:
-        options.features = replace(options.features, iterations=iterations)
+    words = None
     if vocabulary is not None:
         try:
-            options.vocabulary = [w.strip() for w in vocabulary.read_text().splitlines() if w.strip()]
+            words = [w.strip() for w in vocabulary.read_text().splitlines() if w.strip()]
         except OSError as exc:
             raise ConfigError(f"cannot read vocabulary {vocabulary}: {exc.strerror}") from None
+
+    def adjust(options):
+        options = replace(options, masks=masks, encoder=encoder, downscale=downscale, vocabulary=words,
+                          gaussians=str(gaussians) if gaussians else None).with_train_seed(train_seed)
+        if iterations is None:
+            return options
+        return replace(options, features=replace(options.features, iterations=iterations))
+
+    options = resolve(paper, set_, BUILD_STAGES, adjust).build
     result = build_scene(scene_dir, db=db, scene=scene, message=message, options=options, run_dir=run_dir,
                          quiet=quiet)
     if json_out:

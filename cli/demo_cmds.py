@@ -7,7 +7,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from lego_cli._common import JsonOpt, QuietOpt, print_json
+from lego_cli._common import JsonOpt, PaperOpt, QuietOpt, SetOpt, print_json
 
 
 def demo(
@@ -19,14 +19,18 @@ def demo(
     iterations: Annotated[Optional[int], typer.Option("--iterations", help="Feature-learning iterations (default "
                                                             "5000, half of a full build's: lego.demo.DEMO_ITERATIONS).")] = None,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing --out folder's scene.")] = False,
+    paper: PaperOpt = False,
+    set_: SetOpt = None,
     json_out: JsonOpt = False,
     quiet: QuietOpt = False,
 ) -> None:
     """Run the whole system on the embedded synthetic default and show what it answers."""
-    from lego.demo import run_demo
+    from lego.config import BUILD_STAGES, resolve
+    from lego.demo import demo_options, run_demo
 
-    result = run_demo(out, preset=preset, seed=seed, resolution=resolution, iterations=iterations,
-                      train_seed=train_seed, overwrite=overwrite, quiet=quiet)
+    settings = resolve(paper, set_, (*BUILD_STAGES, "query"), lambda o: demo_options(o, iterations, train_seed))
+    result = run_demo(out, preset=preset, seed=seed, resolution=resolution, settings=settings, overwrite=overwrite,
+                      quiet=quiet)
     if json_out:
         print_json(result.to_json())
         return

@@ -3,43 +3,14 @@ granularity-based and scale-based baselines on the same masks (`lego.eval.levels
 
 from __future__ import annotations
 
-import dataclasses
 from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
 
-from lego_cli._common import JsonOpt, QuietOpt, check_png_path, err_console, print_json
+from lego_cli._common import JsonOpt, PaperOpt, QuietOpt, SetOpt, check_png_path, err_console, print_json
 
-__all__ = ["register", "parse_overrides"]
-
-
-def parse_overrides(items: list[str]):
-    """``["key=value", ...]`` -> `LevelParams` with those fields changed (typed like the defaults)."""
-    from lego.errors import ConfigError
-    from lego.levels import LevelParams
-
-    base = LevelParams()
-    known = {f.name: type(getattr(base, f.name)) for f in dataclasses.fields(base)}
-    changes = {}
-    for item in items:
-        key, sep, value = item.partition("=")
-        key = key.strip().replace("-", "_")
-        if not sep or key not in known:
-            raise ConfigError(f"--set {item!r}: expected KEY=VALUE with KEY one of {', '.join(known)}")
-        kind = known[key]
-        try:
-            if kind is bool:
-                if value.lower() not in ("true", "false", "1", "0", "yes", "no"):
-                    raise ValueError(value)
-                changes[key] = value.lower() in ("true", "1", "yes")
-            else:
-                changes[key] = kind(value)
-        except ValueError:
-            raise ConfigError(f"--set {item!r}: {key} takes a {kind.__name__}") from None
-    params = dataclasses.replace(base, **changes)
-    params.validate()
-    return params
+__all__ = ["register"]
 
 
 def register(app: typer.Typer) -> None:
@@ -51,8 +22,8 @@ def register(app: typer.Typer) -> None:
                                     "if present, else they are rendered).")] = None,
         min_iou: Annotated[float, typer.Option(
             "--min-iou", help="A mask belongs to its best ground-truth node only at this IoU or more.")] = 0.5,
-        set_: Annotated[Optional[list[str]], typer.Option(
-            "--set", help="Change a LevelParams field, KEY=VALUE (repeatable), e.g. --set lift=gaussian.")] = None,
+        paper: PaperOpt = False,
+        set_: SetOpt = None,
         histogram: Annotated[Optional[Path], typer.Option(
             "--histogram", help="Save the region histogram of one mask (the one with the most peaks) as this PNG "
                                 "(a path ending in .png; missing folders are created).")] = None,
@@ -61,6 +32,7 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """Level view consistency and level agreement (AMI with ground-truth depth) of LEGO's local-peak
         levels versus SAM granularity tags and global scale thresholds, plus the assignment time."""
+        from lego.config import resolve
         from lego.errors import ConfigError
         from lego.eval.levels import evaluate_levels, load_level_inputs
 
@@ -68,7 +40,8 @@ def register(app: typer.Typer) -> None:
             raise ConfigError(f"--min-iou must be in (0, 1], got {min_iou}")
         if histogram is not None:
             check_png_path(histogram, "--histogram")
-        params = parse_overrides(set_ or [])
+        settings = resolve(paper, set_, ("levels",))
+        params = settings.build.levels
         masks, contribs, cameras, means, truth = load_level_inputs(scene_dir, contributions, quiet=quiet)
         report = evaluate_levels(masks, contribs, cameras, means, truth, params, min_iou, quiet=quiet)
         picture = None
@@ -83,7 +56,7 @@ def register(app: typer.Typer) -> None:
             histogram.parent.mkdir(parents=True, exist_ok=True)
             picture = str(save_histogram_png(out, int(d.view[t]), int(d.index[t]), histogram))
         if json_out:
-            print_json({**report.to_json(), "histogram": picture})
+            print_json({**report.to_json(), "settings": settings.record(), "histogram": picture})
             return
         if quiet:
             return

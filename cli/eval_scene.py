@@ -7,7 +7,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from lego_cli._common import JsonOpt, default_command, print_json
+from lego_cli._common import JsonOpt, PaperOpt, SetOpt, default_command, print_json
 
 
 def scene(
@@ -16,17 +16,23 @@ def scene(
     ref: Annotated[Optional[str], typer.Option("--ref", help="Version to score (default: the latest of the scene named like SCENE_DIR, or of the database's only scene); it must be a build of SCENE_DIR.")] = None,
     run_dir: Annotated[Optional[Path], typer.Option("--run-dir", help="The build's run directory (default SCENE_DIR/lego-run).")] = None,
     queries: Annotated[Optional[int], typer.Option("--queries", min=1, help="At most this many generated queries (default: all).")] = None,
-    beam: Annotated[Optional[int], typer.Option("--beam", min=1, help="Beam width of Chain-of-Retrieval.")] = None,
+    paper: PaperOpt = False,
+    set_: SetOpt = None,
     json_out: JsonOpt = False,
 ) -> None:
-    """Level view consistency, per-level mIoU, and compound-query accuracy/mIoU with and without CoR."""
+    """Level view consistency, per-level mIoU, and compound-query accuracy/mIoU with and without CoR.
+    The build's stages ran with its own settings (`lego build --paper/--set`, recorded in the report);
+    --paper and --set here reach the query stage, e.g. --set query.beam=16."""
+    from lego.config import resolve
     from lego.eval.scene import evaluate_scene
 
     if db is not None and not db.exists():
         from lego_graph.errors import DatabaseNotFound
 
         raise DatabaseNotFound(f"database {db} does not exist")
-    report = evaluate_scene(scene_dir, db=db, ref=ref, run_dir=run_dir, n_queries=queries, beam=beam)
+    settings = resolve(paper, set_, ("query",))
+    report = evaluate_scene(scene_dir, db=db, ref=ref, run_dir=run_dir, n_queries=queries, query=settings.query)
+    report["settings"] = {**report["settings"], **settings.record()}
     if json_out:
         print_json(report)
         return

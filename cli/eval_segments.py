@@ -8,7 +8,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from lego_cli._common import JsonOpt, QuietOpt, err_console, print_json
+from lego_cli._common import JsonOpt, PaperOpt, QuietOpt, SetOpt, err_console, print_json
 
 __all__ = ["register"]
 
@@ -23,71 +23,37 @@ def register(app: typer.Typer) -> None:
             "--ablations", help="Also train without re-weighting, without L_pos, without L_3d/L_2d, with "
             "the stepwise inheritance, with Supp A.1's inheritance (every mask of the level), on SAM's masks "
             "as given (min_view_support=0) and with every view drawing from every level (level_sampling=all).")] = False,
-        iterations: Annotated[int, typer.Option("--iterations", help="Feature iterations per row.")] = 10_000,
-        lr: Annotated[Optional[float], typer.Option("--lr", help="Adam learning rate (default: FeatureConfig's).")] = None,
-        w_pos: Annotated[Optional[float], typer.Option("--w-pos", help="Weight of L_pos.")] = None,
-        w_norm: Annotated[Optional[float], typer.Option("--w-norm", help="Weight of L_3d and of L_2d.")] = None,
+        iterations: Annotated[Optional[int], typer.Option(
+            "--iterations", help="Feature iterations per row (default 10000, features.iterations).")] = None,
         seed: Annotated[int, typer.Option("--seed", help="Seed of feature training and of the tree's samples.")] = 0,
-        min_inherit_pixels: Annotated[Optional[int], typer.Option(
-            "--min-inherit-pixels", help="Give no contrastive positive through an inherited mask of fewer "
-            "pixels than this below its level (default 0: the paper's inheritance).")] = None,
-        min_cluster_fraction: Annotated[Optional[float], typer.Option(
-            "--min-cluster-fraction", help="HDBSCAN minimum cluster size relative to the parent.")] = None,
-        small_part_min: Annotated[Optional[int], typer.Option(
-            "--small-part-min", help="Smallest distinct group of Gaussians under the minimum cluster size "
-            "that gets a node of its own (default TreeConfig's; 0: the paper's rule, no such nodes).")] = None,
-        deeper_share: Annotated[Optional[float], typer.Option(
-            "--deeper-share", help="A fragment cut off a piece of the next level rejoins it when under this "
-            "share of its cluster (default TreeConfig's; 0: the paper's rule, no such moves).")] = None,
-        carried_mixing: Annotated[Optional[float], typer.Option(
-            "--carried-mixing", help="A split found on a deeper level than the node's next is undone between "
-            "clusters whose members mix in space at least this much (1: as random labels; default TreeConfig's; "
-            "0: no such check).")] = None,
         levels: Annotated[str, typer.Option(
             "--levels", help="Mask levels the features learn from: 'lego' (the level stage, Sec 3.1) or "
             "'truth' (each matched mask's ground-truth depth: the ceiling of the features and the tree "
             "with a perfect level stage).")] = "lego",
-        set_: Annotated[Optional[list[str]], typer.Option(
-            "--set", help="Change a LevelParams field of the level stage, KEY=VALUE (repeatable), e.g. "
-            "--set view_stacking=false (as `lego eval levels --set`).")] = None,
+        paper: PaperOpt = False,
+        set_: SetOpt = None,
         json_out: JsonOpt = False,
         quiet: QuietOpt = False,
     ) -> None:
         """Per-level 3D mIoU over every Gaussian (Hungarian matching), precision and recall at IoU >= 0.5,
         rendered 2D mIoU and tree depth of the segmentation of a synthetic scene; with --ablations the
         paper's Table 5 rows and the inheritance deviation's."""
-        import dataclasses
+        from dataclasses import replace
 
+        from lego.config import resolve
         from lego.eval.segments import evaluate_segments
-        from lego.features import FeatureConfig
-        from lego.segment import TreeConfig
-        from lego_cli.eval_levels import parse_overrides
 
-        changes = {"iterations": iterations, "seed": seed}
-        if lr is not None:
-            changes["lr"] = lr
-        if w_pos is not None:
-            changes["w_pos"] = w_pos
-        if w_norm is not None:
-            changes["w_3d"] = changes["w_2d"] = w_norm
-        if min_inherit_pixels is not None:
-            changes["min_inherit_pixels"] = min_inherit_pixels
-        features = dataclasses.replace(FeatureConfig(), **changes)
-        features.validate()
-        tree_changes = {"seed": seed}
-        if min_cluster_fraction is not None:
-            tree_changes["min_cluster_fraction"] = min_cluster_fraction
-        if small_part_min is not None:
-            tree_changes["small_part_min"] = small_part_min
-        if deeper_share is not None:
-            tree_changes["deeper_share"] = deeper_share
-        if carried_mixing is not None:
-            tree_changes["carried_mixing"] = carried_mixing
-        tree = TreeConfig(**tree_changes)
-        tree.validate()
-        level_params = parse_overrides(set_ or [])
-        report = evaluate_segments(scene_dir, feature_config=features, tree_config=tree, ablations=ablations,
-                                   run_dir=out, levels=levels, level_params=level_params, quiet=quiet)
+        def adjust(options):
+            options = options.with_train_seed(seed)
+            if iterations is None:
+                return options
+            return replace(options, features=replace(options.features, iterations=iterations))
+
+        build = resolve(paper, set_, ("levels", "features", "tree"), adjust).build
+        report = evaluate_segments(scene_dir, feature_config=build.features, tree_config=build.tree,
+                                   ablations=ablations, run_dir=out, levels=levels, level_params=build.levels,
+                                   quiet=quiet)
+        report["settings"] = build.record()
         if json_out:
             print_json(report)
             return

@@ -46,7 +46,8 @@ def fit(
     import torch
 
     from lego.errors import ConfigError
-    from lego.fit import FitConfig, auto_downscale, downscaled_record, fit_gaussians
+    from lego.config import FitConfig
+    from lego.fit import auto_downscale, downscaled_record, fit_gaussians
     from lego.scene.loaders import load_scene
     from lego.scene.ply import write_ply
 

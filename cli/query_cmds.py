@@ -62,7 +62,9 @@ def _print_table(result, ref: str) -> None:
 
 
 def register(app: typer.Typer) -> None:
-    from lego_graph.query import DEFAULT_BEAM, DEFAULT_RATIO
+    from lego_graph.settings import QuerySettings
+
+    defaults = QuerySettings()
 
     @app.command("query")
     def query_cmd(
@@ -72,7 +74,7 @@ def register(app: typer.Typer) -> None:
             "--flat", help="Flat retrieval of the whole text (Supp B), even when it names several objects.")] = False,
         parser: Annotated[str, typer.Option(
             "--parser", help="Query parser: rules (offline), openai (LEGO_LLM_* settings) or a plugin.")] = "rules",
-        beam: Annotated[int, typer.Option("--beam", min=1, help="Beam width K of the chain search.")] = DEFAULT_BEAM,
+        beam: Annotated[int, typer.Option("--beam", min=1, help="Beam width K of the chain search.")] = defaults.beam,
         levels: Annotated[str | None, typer.Option(
             "--levels", help="Levels to search, e.g. 1,2,3 (flat: default the top three; chain: the entry "
                              "nodes, default all).")] = None,
@@ -81,9 +83,9 @@ def register(app: typer.Typer) -> None:
         top: Annotated[int | None, typer.Option(
             "--top", min=1, help="Flat: plain top-N instead of the 0.9 * S_max rule; chain: at most N paths.")] = None,
         descend: Annotated[int, typer.Option(
-            "--descend", min=1, help="Hier steps reach D levels down or up (1 = parent/child, the paper).")] = 1,
+            "--descend", min=1, help="Hier steps reach D levels down or up (1 = parent/child, the paper).")] = defaults.descend,
         ratio: Annotated[float, typer.Option(
-            "--ratio", min=0.0, max=1.0, help="Flat: keep nodes with S >= ratio * S_max.")] = DEFAULT_RATIO,
+            "--ratio", min=0.0, max=1.0, help="Flat: keep nodes with S >= ratio * S_max.")] = defaults.ratio,
         model: Annotated[str | None, typer.Option(
             "--model", help="Embedding model id, when the version has several.")] = None,
         json_out: JsonOpt = False,

@@ -10,13 +10,13 @@ and say for each whether the answer is the ground-truth node. Pictures: per-leve
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-__all__ = ["DEMO_ITERATIONS", "DemoResult", "run_demo", "highlight_node"]
+__all__ = ["DEMO_ITERATIONS", "DemoResult", "demo_options", "run_demo", "highlight_node"]
 
 # Single phrases whose label several parts share (flat retrieval must pick among them) and one
 # unique object; compound queries come from the ground truth (lego.eval.queries).
@@ -35,12 +35,21 @@ class DemoResult:
     out: Path
     db: Path
     seconds: dict[str, float]
+    settings: dict[str, Any] = field(default_factory=dict)  # preset, overrides and the query settings used
     answers: list[dict[str, Any]] = field(default_factory=list)
     pictures: list[str] = field(default_factory=list)
 
     def to_json(self) -> dict[str, Any]:
-        return {"out": str(self.out), "db": str(self.db), "seconds": self.seconds, "answers": self.answers,
-                "pictures": self.pictures}
+        return {"out": str(self.out), "db": str(self.db), "seconds": self.seconds, "settings": self.settings,
+                "answers": self.answers, "pictures": self.pictures}
+
+
+def demo_options(options, iterations: int | None = None, train_seed: int = 0):
+    """The demo's `lego.config.BuildOptions`: `options` on synthetic masks and encoder, with `iterations`
+    feature iterations (default `DEMO_ITERATIONS`) and `train_seed` for training and the tree."""
+    options = replace(options, masks="synthetic", encoder="synthetic").with_train_seed(train_seed)
+    return replace(options, features=replace(options.features,
+                                             iterations=DEMO_ITERATIONS if iterations is None else iterations))
 
 
 def highlight_node(image: np.ndarray, contrib, members: np.ndarray, colour=(1.0, 0.2, 0.1)) -> np.ndarray:
@@ -111,12 +120,13 @@ def _same_scene(scene: Path, preset: str, seed: int, resolution: int | None) -> 
 
 
 def run_demo(out: str | Path = "demo-out", *, preset: str = "tabletop", seed: int = 0,
-             resolution: int | None = None, iterations: int | None = None, train_seed: int = 0,
-             n_compound: int = 4, overwrite: bool = False, quiet: bool = False) -> DemoResult:
+             resolution: int | None = None, settings=None, n_compound: int = 4, overwrite: bool = False,
+             quiet: bool = False) -> DemoResult:
     """Synthesise, build, commit and query the default scene (see the module docstring); `seed` is
-    the scene's, `train_seed` that of feature training and of the tree's samples."""
+    the scene's. `settings`: a `lego.config.Settings` (default: the defaults through `demo_options`)."""
     from lego.eval.queries import generate_queries
-    from lego.pipeline import BuildOptions, build_scene
+    from lego.config import resolve
+    from lego.pipeline import build_scene
     from lego.render.contributions import Contributions
     from lego.scene.loaders import load_scene
     from lego.segment import SegmentTree
@@ -126,10 +136,9 @@ def run_demo(out: str | Path = "demo-out", *, preset: str = "tabletop", seed: in
     from lego_graph.encoders import resolve_text_encoder
 
     out = Path(out)
-    options = BuildOptions(masks="synthetic", encoder="synthetic").with_train_seed(train_seed)
-    options.features = replace(options.features, iterations=DEMO_ITERATIONS if iterations is None else iterations)
-    options.features.validate()  # before anything is written
-    options.tree.validate()
+    settings = settings or resolve(adjust=demo_options)
+    settings.validate()  # before anything is written
+    options = settings.build
     seconds: dict[str, float] = {}
     t0 = time.perf_counter()
     if overwrite or not _same_scene(out / "scene", preset, seed, resolution):
@@ -139,7 +148,7 @@ def run_demo(out: str | Path = "demo-out", *, preset: str = "tabletop", seed: in
     truth = load_ground_truth(out / "scene")
     # Zero-shot node labels from the names of the things in the scene (what a user would list in a
     # --vocabulary file); they only make answers readable, queries never use them.
-    options.vocabulary = sorted({n.label for n in truth.nodes if n.depth > 0})
+    options = replace(options, vocabulary=sorted({n.label for n in truth.nodes if n.depth > 0}))
     t1 = time.perf_counter()
     db = out / "scene.db"
     built = build_scene(out / "scene", db=db, scene=f"{preset}-{seed}", message="lego demo", options=options,
@@ -153,11 +162,12 @@ def run_demo(out: str | Path = "demo-out", *, preset: str = "tabletop", seed: in
     universe = np.unique(np.concatenate([n.members for n in graph.at_level(1)]))
     record = load_scene(out / "scene")
     stems = [Path(p).stem for p in record.image_paths]
-    result = DemoResult(out, db, seconds)
+    result = DemoResult(out, db, seconds, {**settings.record(), "query": asdict(settings.query)})
     compound = [g for g in generate_queries(truth) if len(g.objects) == 3][:n_compound]
     targets = {g.text: g.target for g in compound}
     for i, text in enumerate([*_FLAT_PHRASES, *targets]):
-        res = q.query(graph, text, encoder=encoder, model_id=model)
+        flat_levels = {"levels": settings.query.flat_levels} if text in _FLAT_PHRASES else {}
+        res = q.query(graph, text, encoder=encoder, model_id=model, **settings.query.options(), **flat_levels)
         answer: dict[str, Any] = {"query": text, "mode": res.mode, "nodes": None, "ok": False}
         result.answers.append(answer)
         if not res.results:

@@ -19,11 +19,11 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from lego.config import FeatureConfig
 from lego.errors import ConfigError
 from lego.kernels import gather_columns, order_by_j, positive_counts
 
 if TYPE_CHECKING:
-    from lego.features import FeatureConfig
     from lego.indicator import PairBatch
 
 __all__ = ["PairIndex", "pair_index", "feature_losses", "batch_losses"]

@@ -85,6 +85,7 @@ from typing import TYPE_CHECKING, Sequence
 import torch
 from torch import Tensor
 
+from lego.config import FeatureConfig
 from lego.errors import ConfigError, RunDirError
 from lego.feature_losses import PairIndex, batch_losses, pair_index
 from lego.kernels import adam_rows
@@ -96,7 +97,6 @@ if TYPE_CHECKING:  # the indicator module is the level stage's; only its types a
     from lego.scene.gaussians import Gaussians
 
 __all__ = [
-    "FeatureConfig",
     "FeatureState",
     "init_state",
     "sample_levels",
@@ -117,75 +117,6 @@ CHECKPOINT_FILE = "features_checkpoint.pt"
 # Settings that may differ between a run and its resumption (they do not change the result up to the
 # iteration reached).
 _RESUMABLE_FIELDS = {"iterations", "checkpoint_every", "verify_every"}
-
-
-@dataclass
-class FeatureConfig:
-    """Settings of the feature field and its training (no running state)."""
-
-    n_levels: int = 8  # L, rows of the composite feature (Supp B)
-    dim: int = 8  # d, dimensions per level (Supp B)
-    iterations: int = 10_000  # Supp B
-    levels_per_iter: int = 4  # sampled levels per iteration (Supp B)
-    level_sampling: str = "own"  # which levels a view draws from: "own" (those with a mask of the view;
-    # deviation, module docstring) | "all" (the n_levels in use, Supp B)
-    pixels_per_iter: int = 1500  # sampled pixels per iteration (Supp B)
-    uniform_fraction: float = 0.25  # share of uniformly sampled pixels, rest by p(i) (Supp A.2; module docstring)
-    lr: float = 0.01  # Adam learning rate (not given by the paper; module docstring)
-    beta1: float = 0.9
-    beta2: float = 0.999
-    eps: float = 1e-8
-    w_contrast: float = 1.0
-    w_pos: float = 1.0  # not given by the paper (module docstring)
-    w_3d: float = 1.0  # not given by the paper (module docstring)
-    w_2d: float = 1.0  # not given by the paper (module docstring)
-    l2d_min_weight: float = 0.9  # L_2d only on pixels whose gathered weight reaches this (opaque)
-    reweight: bool = True  # area re-weighting W; False = uniform 1/|B| per level (ablation)
-    pos_loss: bool = True  # L_pos; False = ablation
-    normalise: bool = True  # L_3d and L_2d; False = ablation
-    inherit: str = "finest"  # supervision's inheritance (lego.indicator): "finest" | "stepwise" (deviations) |
-    # "all" (Supp A.1)
-    min_inherit_pixels: int = 0  # > 0: no contrastive positive through a smaller inherited mask (lego.indicator)
-    min_view_support: float = 0.25  # a mask pixel fewer of its mutual partners confirm leaves the supervision
-    # (lego.masks.consensus, deviation; 0 = SAM's masks as they are, the paper)
-    sparse_adam: bool = True  # lazy Adam on gathered entries only (see module docstring)
-    seed: int = 0
-    checkpoint_every: int = 1000  # iterations between checkpoints (0 = only at the end)
-    verify_every: int = 0  # debug: compare gathered with rasterised features every n iterations
-
-    def validate(self) -> None:
-        positive = ("n_levels", "dim", "iterations", "levels_per_iter", "pixels_per_iter")
-        for name in positive:
-            if getattr(self, name) < 1:
-                raise ConfigError(f"FeatureConfig.{name} must be >= 1, got {getattr(self, name)}")
-        reals = ("uniform_fraction", "lr", "beta1", "beta2", "eps", "w_contrast", "w_pos", "w_3d", "w_2d",
-                 "l2d_min_weight", "min_view_support")
-        for name in reals:  # NaN and infinity pass every comparison below
-            if not math.isfinite(getattr(self, name)):
-                raise ConfigError(f"FeatureConfig.{name} must be a finite number, got {getattr(self, name)}")
-        if not 0.0 <= self.l2d_min_weight <= 1.0:
-            raise ConfigError(f"FeatureConfig.l2d_min_weight must be in [0, 1], got {self.l2d_min_weight}")
-        if not 0.0 <= self.uniform_fraction <= 1.0:
-            raise ConfigError(f"FeatureConfig.uniform_fraction must be in [0, 1], got {self.uniform_fraction}")
-        if not (self.lr > 0 and 0 <= self.beta1 < 1 and 0 <= self.beta2 < 1 and self.eps > 0):
-            raise ConfigError(
-                f"Adam settings out of range: lr={self.lr}, betas=({self.beta1}, {self.beta2}), eps={self.eps}"
-            )
-        for name in ("w_contrast", "w_pos", "w_3d", "w_2d"):
-            if getattr(self, name) < 0:
-                raise ConfigError(f"FeatureConfig.{name} must be >= 0, got {getattr(self, name)}")
-        if self.level_sampling not in ("own", "all"):
-            raise ConfigError(f"FeatureConfig.level_sampling must be 'own' or 'all', got {self.level_sampling!r}")
-        if self.inherit not in ("stepwise", "finest", "all"):
-            raise ConfigError(f"FeatureConfig.inherit must be 'stepwise', 'finest' or 'all', got {self.inherit!r}")
-        if self.min_inherit_pixels < 0:
-            raise ConfigError(f"FeatureConfig.min_inherit_pixels must be >= 0, got {self.min_inherit_pixels}")
-        if not 0.0 <= self.min_view_support <= 1.0:
-            raise ConfigError(f"FeatureConfig.min_view_support must be in [0, 1], got {self.min_view_support}")
-        if self.checkpoint_every < 0 or self.verify_every < 0:
-            raise ConfigError("FeatureConfig.checkpoint_every and verify_every must be >= 0")
-        if not 0 <= self.seed < 2**63:
-            raise ConfigError(f"FeatureConfig.seed must be in [0, 2^63), got {self.seed}")
 
 
 @dataclass

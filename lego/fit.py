@@ -61,100 +61,22 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from lego.config import FitConfig
 from lego.errors import ConfigError, SceneError
-from lego.render.rasterize import BACKENDS, RenderOutput, rasterize, resolve_backend
+from lego.render.rasterize import RenderOutput, rasterize, resolve_backend
 from lego.render.torch_rasterizer import quat_to_rotmat
 from lego.scene.cameras import Cameras
 from lego.scene.gaussians import Gaussians, rgb_to_sh_dc
 from lego.scene.record import SceneRecord
 
 __all__ = [
-    "FitConfig", "FitReport", "fit_gaussians", "ssim", "photometric_loss", "psnr", "evaluate_views",
+    "FitReport", "fit_gaussians", "ssim", "photometric_loss", "psnr", "evaluate_views",
     "scene_extent", "auto_downscale", "downscaled_record", "initial_gaussians", "random_points",
     "raw_parameters", "activate", "make_optimizer", "new_stats", "accumulate_grad", "densify", "prune",
-    "reset_opacity", "BACKGROUNDS",
+    "reset_opacity",
 ]
 
-BACKGROUNDS = ("auto", "random", "scene")
 _ADAM_EPS = 1e-15  # the reference implementation's Adam epsilon
-
-
-@dataclass
-class FitConfig:
-    """Settings of `fit_gaussians` (see the module docstring for the paper's values and deviations)."""
-
-    iterations: int = 3000  # paper 30,000 (CPU deviation)
-    sh_degree: int = 3
-    sh_every: int = 1000  # iterations per added SH band
-    lambda_dssim: float = 0.2  # Eq. 7
-    lr_means: float = 1.6e-4  # x scene extent, at the first iteration
-    lr_means_final: float = 1.6e-6  # x scene extent, at the last iteration (exponential decay)
-    lr_sh_dc: float = 2.5e-3
-    lr_sh_rest: float = 2.5e-3 / 20
-    lr_opacity: float = 0.05
-    lr_scales: float = 5e-3
-    lr_quats: float = 1e-3
-    densify_from: int = 500
-    densify_until: int | None = None  # None: iterations // 2 (paper 15,000 of 30,000)
-    densify_every: int = 100
-    grad_threshold: float = 2e-4  # mean view-space positional gradient, NDC units
-    percent_dense: float = 0.01  # x extent: clone below, split above
-    split_scale: float = 1.6  # a split child's scales are the parent's divided by this
-    prune_opacity: float = 0.005
-    prune_scale: float = 0.1  # x extent: larger Gaussians are pruned after the first opacity reset
-    opacity_reset_every: int = 3000
-    reset_opacity_to: float = 0.01
-    max_gaussians: int = 50_000  # CPU cap on densification (deviation: the paper has none)
-    init_points: int = 10_000  # random initialisation (paper 100,000 in a cube; CPU deviation)
-    init_min_views: float = 0.5  # share of the cameras that must see a random initial point
-    init_opacity: float = 0.1
-    background: str = "auto"  # auto | random | scene
-    backend: str = "auto"  # auto | torch | gsplat (lego.render.rasterize)
-    device: str = "cpu"  # where the field is optimised ("cuda" for gsplat)
-    seed: int = 0
-
-    def __post_init__(self) -> None:
-        self.validate()
-
-    def validate(self) -> None:
-        """`ConfigError` naming the first setting that is out of range."""
-        ints = {"iterations": 1, "sh_degree": 0, "sh_every": 1, "densify_from": 0, "densify_every": 1,
-                "opacity_reset_every": 1, "max_gaussians": 1, "init_points": 1, "seed": 0}
-        for name, low in ints.items():
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < low:
-                raise ConfigError(f"FitConfig.{name} must be an int >= {low}, got {value!r}")
-        if self.sh_degree > 3:
-            raise ConfigError(f"FitConfig.sh_degree must be 0..3, got {self.sh_degree}")
-        if self.densify_until is not None and (
-                isinstance(self.densify_until, bool) or not isinstance(self.densify_until, int) or self.densify_until < 0):
-            raise ConfigError(f"FitConfig.densify_until must be an int >= 0 or None, got {self.densify_until!r}")
-        positive = ("lr_means", "lr_means_final", "lr_sh_dc", "lr_sh_rest", "lr_opacity", "lr_scales", "lr_quats",
-                    "grad_threshold", "percent_dense", "prune_scale", "init_opacity", "reset_opacity_to")
-        for name in positive:
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not (math.isfinite(value) and value > 0):
-                raise ConfigError(f"FitConfig.{name} must be a finite number > 0, got {value!r}")
-        for name in ("lambda_dssim", "prune_opacity", "init_min_views"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0.0 <= value <= 1.0:
-                raise ConfigError(f"FitConfig.{name} must be in [0, 1], got {value!r}")
-        if not (isinstance(self.split_scale, (int, float)) and math.isfinite(self.split_scale) and self.split_scale > 1):
-            raise ConfigError(f"FitConfig.split_scale must be a finite number > 1, got {self.split_scale!r}")
-        if not self.init_opacity < 1 or not self.reset_opacity_to < 1:
-            raise ConfigError(f"FitConfig.init_opacity and reset_opacity_to must be < 1, got "
-                              f"{self.init_opacity} and {self.reset_opacity_to}")
-        if self.background not in BACKGROUNDS:
-            raise ConfigError(f"FitConfig.background must be one of {', '.join(BACKGROUNDS)}, got {self.background!r}")
-        if self.backend not in BACKENDS:
-            raise ConfigError(f"FitConfig.backend must be one of {', '.join(BACKENDS)}, got {self.backend!r}")
-        if self.seed >= 2**63:
-            raise ConfigError(f"FitConfig.seed must be < 2^63, got {self.seed}")
-
-    @property
-    def densify_stop(self) -> int:
-        """The last iteration that may densify (``densify_until``, or half the run)."""
-        return self.iterations // 2 if self.densify_until is None else self.densify_until
 
 
 @dataclass

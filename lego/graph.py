@@ -53,16 +53,14 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from lego.config import ADJACENCY_MODES
 from lego.errors import ConfigError, RunDirError
 from lego.language.grounding import Grounding
 from lego.segment import SegmentTree, as_array, segment_body
 from lego_graph.model import NodeTable, SceneGraph
 
-__all__ = ["ADJACENCY_MODES", "node_geometry", "adjacency_pairs", "load_vocabulary",
+__all__ = ["node_geometry", "adjacency_pairs", "load_vocabulary",
            "label_nodes", "build_graph"]
-
-ADJACENCY_MODES = ("all-levels", "same-level")
-
 
 def node_geometry(means: np.ndarray, members: Sequence[np.ndarray], min_fragment: float = 0.05):
     """Per node: ``(centroid [n, 3], radius [n], bbox_min [n, 3], bbox_max [n, 3])`` float64 of the

@@ -59,7 +59,7 @@ Choices where the paper is silent:
   the coarsest finer level present at i; when several masks of that level cover i, the smallest
   (the most specific). Areas are fractions of the view's pixels, so ``tau_max`` does not depend on
   resolution.
-- ``tau_max`` = `TAU_MAX` = 1e5 caps ``1 / (A_i A_j)`` at the value of a pair of masks that each
+- ``tau_max`` (``FeatureConfig.tau_max``) = 1e5 caps ``1 / (A_i A_j)`` at the value of a pair of masks that each
   cover ~0.32 % of the view (~200 px of a 256x256 view), the smallest parts the simulated SAM emits.
 - **Pair sets over the sampled levels** (default, ``q_levels="sampled"``): Q_in / Q_pos / Q_neg
   (Supp A.2) quantify over the S levels of the batch, the ones the loss is computed on, so that
@@ -71,7 +71,7 @@ Choices where the paper is silent:
 - Pair sampling from Q_pos / Q_neg is without replacement; all of a set is taken when it holds
   fewer pairs than asked.
 
-`supervise` builds a scene's supervision as a `lego.features.FeatureConfig` asks; by default the masks
+`supervise` builds a scene's supervision as a `lego.config.FeatureConfig` asks; by default the masks
 first lose the pixels their other views do not confirm (`lego.masks.consensus`, a deviation).
 
 The design notes and all measurements behind these choices are in ``docs/indicator.md``.
@@ -86,15 +86,14 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from lego.config import MAX_LEVELS, FeatureConfig
 from lego.errors import ConfigError, MaskError
-from lego.levels import MAX_LEVELS
 from lego.masks.consensus import confirmed_masks
 from lego.masks.maskset import MaskSet
 from lego.kernels import expand_pairs
 
-__all__ = ["TAU_MAX", "PairBatch", "PairSets", "ViewSupervision", "supervise"]
+__all__ = ["PairBatch", "PairSets", "ViewSupervision", "supervise"]
 
-TAU_MAX = 1e5  # cap of 1 / (A_i A_j), areas as fractions of the view (module doc)
 _CHUNK = 2048  # patterns processed at once in `build` (bounds memory at [chunk, L, M] bools)
 
 
@@ -206,7 +205,7 @@ class ViewSupervision:
         return int(self.pattern_cover.shape[1])
 
     @classmethod
-    def build(cls, masks: MaskSet, levels: np.ndarray, n_levels: int, tau_max: float = TAU_MAX,
+    def build(cls, masks: MaskSet, levels: np.ndarray, n_levels: int, tau_max: float = FeatureConfig.tau_max,
               inherit: str = "finest", min_inherit_pixels: int = 0) -> "ViewSupervision":
         """Precompute the view's covering patterns and their active sets / areas at every level.
 
@@ -428,13 +427,14 @@ class ViewSupervision:
 
 def supervise(masks: list[MaskSet], levels: list[np.ndarray], n_levels: int, config, contributions: list,
               mutual) -> list[ViewSupervision]:
-    """Per view, the `ViewSupervision` that `config` (a `lego.features.FeatureConfig`) asks for: its
+    """Per view, the `ViewSupervision` that `config` (a `lego.config.FeatureConfig`) asks for: its
     inheritance and, with ``min_view_support > 0``, only the mask pixels that the masks' mutual
     partners confirm (`lego.masks.consensus.confirmed_masks`; mutual: the level stage's
     `LevelDiagnostics.mutual`). The levels stay those assigned on the masks as given."""
     if config.min_view_support > 0:
         masks = confirmed_masks(masks, contributions, mutual, config.min_view_support)
-    return [ViewSupervision.build(m, lv, n_levels, inherit=config.inherit, min_inherit_pixels=config.min_inherit_pixels)
+    return [ViewSupervision.build(m, lv, n_levels, tau_max=config.tau_max, inherit=config.inherit,
+                                  min_inherit_pixels=config.min_inherit_pixels)
             for m, lv in zip(masks, levels)]
 
 

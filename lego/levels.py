@@ -5,8 +5,8 @@ Level convention (used everywhere in the project, the database included): levels
 whole scene) and is never a mask level. In a `LevelAssignment` a mask with level 0 was *dropped*
 (too few liftable pixels), and every consumer ignores it.
 
-The stage as the paper describes it; `LevelParams.paper` is its literal reading, the defaults add
-the measured *deviations* listed after it.
+The stage as the paper describes it; the `paper` preset (`lego.config`) is its literal reading, the
+defaults (`lego.config.LevelParams`) add the measured *deviations* listed after it.
 
 1. **Mask lifting** (Sec 3.1, "Mask Lifting and 3D Scale Estimation"). Each mask's pixels are lifted
    to 3D and its scale is ``s_i = 2 * sqrt(sum_d std_d(P_i)^2)`` (population std of the lifted
@@ -32,7 +32,7 @@ the measured *deviations* listed after it.
    most ``max_levels`` of them, coarse to fine, and ``l_i = argmin_l |ln s_i - ln p_l|``
    (``log_assignment=False``: the paper's literal ``|s_i - p_l|``).
 
-Deviations (defaults; all off in `LevelParams.paper`):
+Deviations (defaults; all off in the `paper` preset, rows of `lego.config.DEVIATIONS`):
 
 - **Cut masks do not vote** (``cut_masks_vote=False``): a mask touching the image border sees part
   of its region, so its s_i is a lower bound (median ln error -0.37). It stays out of the other
@@ -87,7 +87,7 @@ kept (wider histogram regions, connected components, nesting orders, ICM / Potts
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -96,14 +96,13 @@ from scipy.ndimage import binary_erosion, gaussian_filter1d
 from scipy.signal import find_peaks
 from torch import Tensor
 
+from lego.config import MAX_LEVELS, LevelParams
 from lego.errors import ConfigError, MaskError
 from lego.masks.maskset import MaskSet
 from lego.render.contributions import Contributions
 from lego.scene.cameras import Cameras
 
 __all__ = [
-    "MAX_LEVELS",
-    "LevelParams",
     "LevelDiagnostics",
     "LevelAssignment",
     "MaskLift",
@@ -123,80 +122,9 @@ __all__ = [
     "save_histogram_png",
 ]
 
-MAX_LEVELS = 8  # L of the paper (Supp B)
 # peak memory of `assign_levels` per containment kept by `covisibility`: 0.49 GB over its inputs for
 # 7.05 M pairs (36,117 masks, `python bench/bench_levels.py --quick --mask-counts 1000`), rounded up
 BYTES_PER_PAIR = 80
-
-
-@dataclass
-class LevelParams:
-    """Every knob of the level stage (defaults measured on the synthetic world, see the module doc)."""
-
-    lift: str = "depth"  # "depth" (expected depth through the camera) | "gaussian" (heaviest Gaussian's centre)
-    erosion_radius: int = 2  # px, disk radius of the mask erosion before lifting (0 = none)
-    boundary: str = "core"  # "core": drop pixels outside the eroded core's depth range | "erode": lift the eroded mask
-    depth_margin: float = 0.05  # "core": the core's depth range widened by this share of its far end
-    min_alpha: float = 0.5  # a pixel is liftable when its rendered opacity is at least this
-    min_points: int = 8  # fewer liftable pixels -> the mask is dropped (level 0)
-    support_min_weight: float = 0.01  # a Gaussian is "seen" by a mask if its weight w at one mask pixel >= this
-    support_share: float = 0.0  # ... and this share of its weight in the view is on the mask's pixels (0 = off)
-    overlap_threshold: float = 0.5  # m_j in N(m_i) iff max(c(i->j), c(j->i)) >= this
-    mutual_threshold: float = 0.5  # mutual group: c(i->j) >= this and c(j->i) >= this
-    framed_overlap: str = "cut"  # c(i -> j) over the Gaussians m_j's view sees: "cut" (m_j cut by the border) | "all" | "none"
-    cut_masks_vote: bool = False  # masks touching the image border vote in other masks' histograms
-    consensus_scale: bool = True  # use the median scale of the mutual group (deviation, module doc)
-    consensus_level: bool = True  # each mask takes its mutual group's most common level (deviation)
-    consensus_rounds: int = 10  # the vote repeated on its own output until no level changes, at most this often
-    bin_width: float = 0.1  # width of a histogram bin in ln(scale) (0.1 = 10.5 % steps)
-    smoothing: float = 1.0  # std of the Gaussian smoothing of the histogram, in bins (0 = raw histogram)
-    min_prominence: float = 0.5  # a peak's prominence must be >= this many masks ...
-    rel_prominence: float = 0.2  # ... and >= this share of the histogram's maximum
-    max_levels: int = MAX_LEVELS  # at most this many peaks (levels) per region
-    log_assignment: bool = True  # l_i = argmin |ln s_i - ln p_l| (True) or |s_i - p_l| (False, literal)
-    nest_containers: bool = True  # a mask held by a larger, coarser mask is graded below it (deviation)
-    nest_containment: float = 0.7  # container m_j: c(i -> j) >= this, not mutual with m_i, not cut
-    nest_margin: float = 0.1  # ... and ln s_j > ln s_i + this, with a coarser SAM tag than m_i's
-    nest_margin_untagged: float = 0.7  # ... or ln s_j > ln s_i + this, whatever the tags
-    nest_after_vote: bool = True  # the nesting applied once more to the vote's output (deviation)
-    view_stacking: bool = True  # a mask is graded below every larger mask of its view that holds it (deviation)
-    stack_containment: float = 0.8  # ... m_j of m_i's view holds m_i: this share of m_i's pixels, and m_j larger
-
-    @classmethod
-    def paper(cls, **changes) -> "LevelParams":
-        """The literal reading of Sec 3.1: each mask's own s_i, every mask votes, no consensus step,
-        linear ``argmin |s_i - p_l|``; the choices the paper leaves open keep their defaults."""
-        return replace(cls(cut_masks_vote=True, consensus_scale=False, consensus_level=False,
-                           log_assignment=False, framed_overlap="none", nest_containers=False,
-                           view_stacking=False), **changes)
-
-    def validate(self) -> None:
-        """Raise `ConfigError` naming the first invalid field."""
-        if self.lift not in ("depth", "gaussian"):
-            raise ConfigError(f"LevelParams.lift must be 'depth' or 'gaussian', got {self.lift!r}")
-        if self.framed_overlap not in ("cut", "all", "none"):
-            raise ConfigError(f"LevelParams.framed_overlap must be 'cut', 'all' or 'none', got {self.framed_overlap!r}")
-        if self.boundary not in ("core", "erode"):
-            raise ConfigError(f"LevelParams.boundary must be 'core' or 'erode', got {self.boundary!r}")
-        for name, lo in (("erosion_radius", 0), ("min_points", 2), ("max_levels", 1), ("consensus_rounds", 1)):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
-                raise ConfigError(f"LevelParams.{name} must be an integer >= {lo}, got {v!r}")
-        if self.max_levels > MAX_LEVELS:
-            raise ConfigError(f"LevelParams.max_levels must be at most {MAX_LEVELS}, got {self.max_levels}")
-        for name in ("min_alpha", "support_min_weight", "support_share", "overlap_threshold", "mutual_threshold",
-                     "rel_prominence", "nest_containment", "stack_containment"):
-            v = getattr(self, name)
-            if not 0.0 <= v <= 1.0:
-                raise ConfigError(f"LevelParams.{name} must be in [0, 1], got {v!r}")
-        for name in ("depth_margin", "smoothing", "min_prominence", "nest_margin", "nest_margin_untagged"):
-            if not getattr(self, name) >= 0:
-                raise ConfigError(f"LevelParams.{name} must be >= 0, got {getattr(self, name)!r}")
-        if not self.bin_width > 0:
-            raise ConfigError(f"LevelParams.bin_width must be > 0, got {self.bin_width!r}")
-
-    def to_dict(self) -> dict:
-        return {f.name: getattr(self, f.name) for f in fields(self)}
 
 
 @dataclass

@@ -23,48 +23,18 @@ from __future__ import annotations
 
 import json
 import warnings
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
-from lego.errors import ConfigError, SceneError
-from lego.features import FeatureConfig
-from lego.levels import LevelParams
+from lego.config import BuildOptions
+from lego.errors import SceneError
 from lego.rundir import RunDir, StageRecord, digest_files, digest_params
-from lego.segment import TreeConfig
 
-__all__ = ["BuildOptions", "BuildResult", "build_scene", "load_run"]
-
-
-@dataclass
-class BuildOptions:
-    """Every setting of a build (saved with the version's parameters)."""
-
-    masks: str = "files"  # files | files:DIR | synthetic | sam-onnx:DIR | classical
-    encoder: str = "synthetic"  # synthetic | clip-onnx:DIR
-    gaussians: str | None = None  # a PLY to use instead of the scene's own field
-    downscale: int = 1
-    top_k: int = 16  # contributors kept per pixel
-    levels: LevelParams = field(default_factory=LevelParams)
-    features: FeatureConfig = field(default_factory=FeatureConfig)
-    tree: TreeConfig = field(default_factory=TreeConfig)
-    min_opacity: float = 0.05  # Gaussians below this opacity do not enter clustering
-    tau: int = 3  # optimal views per segment (Sec 3.3)
-    complete_views_first: bool = True  # rank views where the segment is cut by the border last (deviation)
-    crop_background: tuple[float, float, float] = (1.0, 1.0, 1.0)
-    min_crop_iou: float = 0.2  # a view grounds a segment only if IoU(m_c^v, m*) >= this (deviation)
-    min_fragment: float = 0.05  # the graph's spheres enclose the segment's body (lego.graph)
-    adjacency: str = "all-levels"
-    sphere_margin: float = 0.2  # E_adj when the spheres, radii grown by this share, intersect (deviation)
-    vocabulary: list[str] | None = None  # zero-shot labels for the nodes
-
-    def with_train_seed(self, seed: int) -> "BuildOptions":
-        """These options with `seed` for feature training and for the tree's samples (``--train-seed``:
-        one seed of one scene moves the per-level figures by a few points, docs/levels.md)."""
-        return replace(self, features=replace(self.features, seed=seed), tree=replace(self.tree, seed=seed))
+__all__ = ["BuildResult", "build_scene", "load_run"]
 
 
 @dataclass
@@ -153,14 +123,7 @@ def build_scene(
 
     options = options or BuildOptions()
     scene_dir = Path(scene_dir)
-    options.levels.validate()
-    options.features.validate()
-    options.tree.validate()
-    if options.tau < 1:
-        raise ConfigError(f"tau must be >= 1, got {options.tau}")
-    for name in ("min_crop_iou", "sphere_margin"):
-        if not 0 <= getattr(options, name) <= 1:
-            raise ConfigError(f"{name} must be in 0..1, got {getattr(options, name)}")
+    options.validate()
     from lego.language.registry import resolve_encoder
     from lego.masks.sources import parse_mask_source
 
@@ -173,6 +136,7 @@ def build_scene(
     encoder = resolve_encoder(options.encoder, scene_dir=scene_dir)
     _warn_if_unqueryable(encoder.model_id)
     run = RunDir(run_dir if run_dir is not None else scene_dir / "lego-run")
+    (run.root / "settings.json").write_text(json.dumps(asdict(options), indent=1))  # the resolved settings, preset and overrides
     stems = _stems(record)
     cams = record.cameras
     geometry = digest_params({
@@ -289,19 +253,20 @@ def build_scene(
         )
 
     # 6. grounding ---------------------------------------------------------------------------------
+    grounding, graph_config = options.grounding, options.graph
     def grounding_stage(folder: Path) -> list[str]:
         from lego.language.grounding import ground_segments
 
-        g = ground_segments(tree(), contributions(), masks(), record.image, encoder, tau=options.tau,
-                            background=options.crop_background, complete_first=options.complete_views_first,
-                            min_iou=options.min_crop_iou, quiet=quiet)
+        g = ground_segments(tree(), contributions(), masks(), record.image, encoder, tau=grounding.tau,
+                            background=grounding.crop_background, complete_first=grounding.complete_views_first,
+                            min_iou=grounding.min_crop_iou, quiet=quiet)
         g.save(folder / "grounding.npz")
         return ["grounding.npz"]
 
     _progress(quiet, "grounding")
     s_ground = run.run(
-        "grounding", {"encoder": encoder.model_id, "tau": options.tau, "background": options.crop_background,
-                      "complete_first": options.complete_views_first, "min_iou": options.min_crop_iou},
+        "grounding", {"encoder": encoder.model_id, "tau": grounding.tau, "background": grounding.crop_background,
+                      "complete_first": grounding.complete_views_first, "min_iou": grounding.min_crop_iou},
         {"tree": s_tree.digest, "masks": s_masks.digest, "images": images}, grounding_stage,
     )
 
@@ -312,15 +277,16 @@ def build_scene(
         from lego_graph.export import to_json, write_atomic
 
         g = build_graph(tree(), gaussians.means, Grounding.load(folder.parent / "grounding" / "grounding.npz"),
-                        view_names=list(cams.names), min_fragment=options.min_fragment,
-                        sphere_margin=options.sphere_margin, adjacency=options.adjacency, vocabulary=options.vocabulary,
+                        view_names=list(cams.names), min_fragment=graph_config.min_fragment,
+                        sphere_margin=graph_config.sphere_margin, adjacency=graph_config.adjacency,
+                        vocabulary=options.vocabulary,
                         encoder=encoder if options.vocabulary else None)
         write_atomic(folder / "graph.json", to_json(g, with_embeddings=True, with_members=True))
         return ["graph.json"]
 
     _progress(quiet, "graph")
-    s_graph = run.run("graph", {"min_fragment": options.min_fragment, "adjacency": options.adjacency,
-                                "sphere_margin": options.sphere_margin,
+    s_graph = run.run("graph", {"min_fragment": graph_config.min_fragment, "adjacency": graph_config.adjacency,
+                                "sphere_margin": graph_config.sphere_margin,
                                 "vocabulary": options.vocabulary},
                       {"grounding": s_ground.digest, "tree": s_tree.digest}, graph_stage)
     graph = load_run(run.root)

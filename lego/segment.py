@@ -47,8 +47,8 @@ until level L. Where the paper is silent:
   the minimum cluster size (a teapot's knob is 18 Gaussians, 0.014 of its teapot) has no cluster of
   its own, and HDBSCAN gives it to a sibling. After a split, the members whose cosine to their
   cluster's mean is under ``small_part_cosine`` (0.5) are linked to their spatial neighbours
-  (`LINK_FACTOR` times the parent's median spacing) whose features have a cosine of at least
-  `SMALL_PART_LINK` (0.8) with theirs; each connected group of at least ``small_part_min`` members and
+  (``link_factor`` = 2 times the parent's median spacing) whose features have a cosine of at least
+  ``small_part_link`` (0.8) with theirs; each connected group of at least ``small_part_min`` members and
   fewer than the minimum cluster size, whose mean has a cosine under ``small_part_cosine`` with every
   cluster's mean, becomes a child of its own. Only a node that HDBSCAN split: one that did not is
   tried again deeper, as before. ``small_part_min=0`` is the paper's rule (default scene, three
@@ -59,7 +59,7 @@ until level L. Where the paper is silent:
   through a part that f_{k+1} holds together (a leaf whose f_3 follows its stem on one side and its
   blossom on the other, while its f_4 is one), and a top-down tree never joins it again. After
   each split, the *pieces* are the connected components of the node's Gaussians linked to their
-  `NEIGHBOURS` (8) nearest whose f_{k+1} features have a cosine of at least
+  ``neighbours`` (8) nearest whose f_{k+1} features have a cosine of at least
   ``deeper_cosine`` (0.9); the members of a piece that lie in a cluster other than the piece's
   majority move to it when they are under ``deeper_share`` of their cluster, so a cut-off fragment
   returns and no cluster is dissolved. ``deeper_share=0`` is the paper's rule (eight runs: mean 3D
@@ -68,10 +68,10 @@ until level L. Where the paper is silent:
   A split found on a deeper level than the node's next (see the carry above) has no level between
   that agrees with it, and on the synthetic world it is often no part at all: f_5 cuts a box wall or
   a pitcher's body into clusters spread through one another, since the few views whose masks cut
-  it disagree. After such a split, the *mixing* of two clusters is the share of the `NEIGHBOURS`-
+  it disagree. After such a split, the *mixing* of two clusters is the share of the ``neighbours``-
   nearest links among their members that join one to the other, over the share random labels of
   the same sizes give (1: spread through one another; parts that only touch along a border stay
-  near 0). Clusters of at least `MIXING_MIN_SIZE` members that mix at least ``carried_mixing`` are
+  near 0). Clusters of at least ``mixing_min_size`` (30) members that mix at least ``carried_mixing`` are
   one cluster; if one is left, the node has not split and is tried on the next level. A split on the
   node's next level is never touched. ``carried_mixing=0`` is stop 31's tree (eight runs: mean 3D
   mIoU 0.862 -> 0.864, no run lower; default scene level 4 0.823 -> 0.831).
@@ -93,13 +93,14 @@ from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
 
+from lego.config import TreeConfig
 from lego.errors import ConfigError, RunDirError
 
 if TYPE_CHECKING:
     from lego.render.contributions import Contributions
 
-__all__ = ["SegmentNode", "SegmentTree", "TreeConfig", "build_tree", "segmentable_gaussians", "segment_body",
-           "as_array", "LINK_FACTOR", "SMALL_PART_LINK", "NEIGHBOURS", "TREE_FILE"]
+__all__ = ["SegmentNode", "SegmentTree", "build_tree", "segmentable_gaussians", "segment_body", "as_array",
+           "TREE_FILE"]
 
 TREE_FILE = "segment_tree.npz"  # name of the tree in a run directory (with segment_tree.json beside it)
 
@@ -184,60 +185,6 @@ class SegmentTree:
         return cls(nodes, int(meta["n_gaussians"]))
 
 
-@dataclass
-class TreeConfig:
-    """Settings of `build_tree` (see the module docstring for what each choice means)."""
-
-    min_cluster_fraction: float = 0.02  # minimum cluster size, relative to the clustered parent
-    root_cluster_fraction: float = 0.005  # the same for the root's split (the scene into its objects)
-    min_cluster_size: int = 10  # absolute floor of the minimum cluster size
-    min_samples: int | None = 25  # HDBSCAN's density smoothing (None = the minimum cluster size)
-    cluster_selection_epsilon: float = 0.1  # merge clusters closer than this on the unit sphere
-    allow_single_cluster: bool = True
-    max_points: int = 5_000  # parents larger than this cluster a random sample of this size (bench_tree)
-    carry_unsplit: bool = True  # an unsplit node is tried again on deeper levels (module docstring)
-    carry_lift: int | None = 1  # ... and a split found on f_m has level >= m - this (None: just below its node)
-    stray_fragment: float = 0.05  # with means: a child's fragments below this share rejoin a sibling (0 = off)
-    stray_typical: float = 0.25  # ... unless their feature is as typical of the child as this quantile of its body's (0 = all move)
-    small_part_min: int = 5  # with means: distinct groups this large, under the minimum cluster size, get a node (0 = off)
-    small_part_cosine: float = 0.5  # ... made of members whose cosine to their cluster's mean is under this
-    deeper_share: float = 0.05  # with means: a next-level piece's fragment under this share of its cluster moves (0 = off)
-    deeper_cosine: float = 0.9  # ... pieces link spatial neighbours whose next-level features have this cosine
-    carried_mixing: float = 0.4  # with means: a late split's clusters mixing in space at least this much merge (0 = off)
-    seed: int = 0
-
-    def validate(self) -> None:
-        for name in ("min_cluster_fraction", "root_cluster_fraction"):
-            if not 0.0 <= getattr(self, name) < 0.5:
-                raise ConfigError(f"TreeConfig.{name} must be in [0, 0.5), got {getattr(self, name)}")
-        if self.min_cluster_size < 2:
-            raise ConfigError(f"TreeConfig.min_cluster_size must be >= 2, got {self.min_cluster_size}")
-        if self.min_samples is not None and self.min_samples < 1:
-            raise ConfigError(f"TreeConfig.min_samples must be >= 1 or None, got {self.min_samples}")
-        if not self.cluster_selection_epsilon >= 0:  # (NaN too)
-            raise ConfigError(f"TreeConfig.cluster_selection_epsilon must be >= 0, got {self.cluster_selection_epsilon}")
-        if not 0.0 <= self.stray_fragment < 1.0:
-            raise ConfigError(f"TreeConfig.stray_fragment must be in [0, 1), got {self.stray_fragment}")
-        if not 0.0 <= self.stray_typical <= 1.0:
-            raise ConfigError(f"TreeConfig.stray_typical must be in [0, 1], got {self.stray_typical}")
-        if self.carry_lift is not None and self.carry_lift < 0:
-            raise ConfigError(f"TreeConfig.carry_lift must be >= 0 or None, got {self.carry_lift}")
-        if self.small_part_min < 0:
-            raise ConfigError(f"TreeConfig.small_part_min must be >= 0 (0 = off), got {self.small_part_min}")
-        if not -1.0 <= self.small_part_cosine <= 1.0:
-            raise ConfigError(f"TreeConfig.small_part_cosine must be in [-1, 1], got {self.small_part_cosine}")
-        if not 0.0 <= self.deeper_share <= 1.0:
-            raise ConfigError(f"TreeConfig.deeper_share must be in [0, 1] (0 = off), got {self.deeper_share}")
-        if not -1.0 <= self.deeper_cosine <= 1.0:
-            raise ConfigError(f"TreeConfig.deeper_cosine must be in [-1, 1], got {self.deeper_cosine}")
-        if not self.carried_mixing >= 0:  # (NaN too)
-            raise ConfigError(f"TreeConfig.carried_mixing must be >= 0 (0 = off), got {self.carried_mixing}")
-        if self.max_points < 2 * self.min_cluster_size:
-            raise ConfigError(f"TreeConfig.max_points must be >= 2 * min_cluster_size, got {self.max_points}")
-        if self.seed < 0:
-            raise ConfigError(f"TreeConfig.seed must be >= 0, got {self.seed}")
-
-
 def segmentable_gaussians(
     opacities: np.ndarray,  # [N] in 0..1
     contributions: "Sequence[Contributions]",  # the training views
@@ -266,27 +213,23 @@ def segmentable_gaussians(
     return (shown >= min_pixels) & (opacities >= min_opacity)
 
 
-LINK_FACTOR = 2.0  # body connectivity: members closer than this times the median NN spacing link
-SMALL_PART_LINK = 0.8  # small parts: neighbours link when their unit features have at least this cosine
-NEIGHBOURS = 8  # bodies, pieces of the next level, mixing: a member may link to this many nearest (module docstring)
-MIXING_MIN_SIZE = 30  # a late split's clusters this large are checked for mixing (smaller ones touch mostly at a border)
-
-
-def segment_body(pts: np.ndarray, min_fragment: float) -> np.ndarray:
+def segment_body(pts: np.ndarray, min_fragment: float, config: TreeConfig | None = None) -> np.ndarray:
     """``[n]`` bool: the members of a segment's *body* among its points ``[n, 3]``: the union of the
     spatially connected components that hold at least `min_fragment` of the points (all points when
-    it is 0). A point links to those of its `NEIGHBOURS` nearest closer than `LINK_FACTOR` times the
-    segment's median nearest-neighbour spacing. What is left out are the small separate fragments
+    it is 0). A point links to those of its ``config.neighbours`` nearest closer than
+    ``config.link_factor`` times the segment's median nearest-neighbour spacing (`TreeConfig`, default
+    its defaults). What is left out are the small separate fragments
     that feature clustering absorbs from other objects (a few dozen Gaussians of a bear's arm in a
     mug segment)."""
     n = len(pts)
     if n <= 3 or min_fragment <= 0:
         return np.ones(n, bool)
+    config = config or TreeConfig()
 
     def close(nb: np.ndarray, dist: np.ndarray) -> np.ndarray:
-        return dist <= LINK_FACTOR * float(np.median(dist[:, 0])) * (1 + 1e-9) + 1e-12
+        return dist <= config.link_factor * float(np.median(dist[:, 0])) * (1 + 1e-9) + 1e-12
 
-    _, label = _neighbour_components(_nearest(pts), close)
+    _, label = _neighbour_components(_nearest(pts, config.neighbours), close)
     size = np.bincount(label)
     body = size[label] >= min_fragment * n
     return body if body.any() else label == np.argmax(size)
@@ -294,7 +237,7 @@ def segment_body(pts: np.ndarray, min_fragment: float) -> np.ndarray:
 
 def _neighbour_components(near: tuple[np.ndarray, np.ndarray], link) -> tuple[int, np.ndarray]:
     """``(count, [n] component of each point)`` of the graph that links each point to those of its
-    `NEIGHBOURS` nearest (``near``: `_nearest` of the points) that ``link(nb [n, k], dist [n, k]) ->
+    nearest (``near``: `_nearest` of the points) that ``link(nb [n, k], dist [n, k]) ->
     [n, k] bool`` admits."""
     from scipy.sparse import csr_matrix
     from scipy.sparse.csgraph import connected_components
@@ -307,12 +250,12 @@ def _neighbour_components(near: tuple[np.ndarray, np.ndarray], link) -> tuple[in
     return connected_components(graph, directed=False)
 
 
-def _nearest(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``(nb [n, k], dist [n, k])``: the `NEIGHBOURS` nearest of each of ``points [n, 3]`` (n >= 2),
+def _nearest(points: np.ndarray, neighbours: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(nb [n, k], dist [n, k])``: the `neighbours` nearest of each of ``points [n, 3]`` (n >= 2),
     without the point itself."""
     from scipy.spatial import cKDTree
 
-    k = min(NEIGHBOURS, len(points) - 1)
+    k = min(neighbours, len(points) - 1)
     dist, nb = cKDTree(points).query(points, k=k + 1)
     return nb[:, 1:], dist[:, 1:]
 
@@ -360,24 +303,24 @@ def _min_cluster_size(n: int, config: TreeConfig, fraction: float) -> int:
     return max(config.min_cluster_size, math.ceil(fraction * min(n, config.max_points)))
 
 
-def _small_parts(labels: np.ndarray, x: np.ndarray, points: np.ndarray, size: int, min_part: int,
-                 cosine: float) -> np.ndarray:
+def _small_parts(labels: np.ndarray, x: np.ndarray, points: np.ndarray, size: int, config: TreeConfig) -> np.ndarray:
     """``[n]`` labels with the small parts of a split as clusters of their own (module docstring).
 
     labels ``[n]`` 0..C-1 (HDBSCAN's clusters); x ``[n, d]`` unit features; points ``[n, 3]``; a part
-    has ``min_part <= members < size`` (HDBSCAN's minimum cluster size)."""
+    has ``config.small_part_min <= members < size`` (HDBSCAN's minimum cluster size)."""
     from scipy.sparse import csr_matrix
     from scipy.sparse.csgraph import connected_components
     from scipy.spatial import cKDTree
 
+    min_part, cosine = config.small_part_min, config.small_part_cosine
     n_clusters = int(labels.max()) + 1
     centroids = _normalised(np.stack([x[labels == c].mean(axis=0) for c in range(n_clusters)]))  # [C, d]
     outliers = np.flatnonzero(np.einsum("nd,nd->n", x, centroids[labels]) < cosine)
     if outliers.size < min_part:
         return labels
     spacing = float(np.median(cKDTree(points).query(points, k=2)[0][:, 1]))
-    pairs = cKDTree(points[outliers]).query_pairs(LINK_FACTOR * spacing, output_type="ndarray")  # [P, 2]
-    pairs = pairs[np.einsum("pd,pd->p", x[outliers[pairs[:, 0]]], x[outliers[pairs[:, 1]]]) >= SMALL_PART_LINK]
+    pairs = cKDTree(points[outliers]).query_pairs(config.link_factor * spacing, output_type="ndarray")  # [P, 2]
+    pairs = pairs[np.einsum("pd,pd->p", x[outliers[pairs[:, 0]]], x[outliers[pairs[:, 1]]]) >= config.small_part_link]
     graph = csr_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(outliers.size,) * 2)
     _, group = connected_components(graph, directed=False)
     out, next_label = labels.copy(), n_clusters
@@ -410,12 +353,12 @@ def _deeper_pieces(labels: np.ndarray, x_next: np.ndarray, near: tuple[np.ndarra
     return labels if kept.shape[0] < 2 else _largest_first(out)
 
 
-def _merge_mixed(labels: np.ndarray, nb: np.ndarray, mixing: float) -> np.ndarray | None:
-    """``[n]`` labels with the clusters of at least `MIXING_MIN_SIZE` members that mix in space at
-    least `mixing` merged, or None when one cluster is left (module docstring). labels ``[n]``
-    0..C-1; nb ``[n, k]`` the `NEIGHBOURS` nearest of each member in the node (`_nearest`).
+def _merge_mixed(labels: np.ndarray, nb: np.ndarray, mixing: float, min_size: int) -> np.ndarray | None:
+    """``[n]`` labels with the clusters of at least `min_size` members that mix in space at least
+    `mixing` merged, or None when one cluster is left (module docstring). labels ``[n]`` 0..C-1; nb
+    ``[n, k]`` the nearest of each member in the node (`_nearest`).
 
-    The mixing of clusters a and b: the links (each member to its `NEIGHBOURS` nearest in the node)
+    The mixing of clusters a and b: the links (each member to its nearest in the node)
     between a and b, as a share of all the links that start in a or b and end in a or b, over
     ``2 n_a n_b / (n_a + n_b)^2``, the share random labels of those sizes would give."""
     from scipy.sparse import csr_matrix
@@ -429,7 +372,7 @@ def _merge_mixed(labels: np.ndarray, nb: np.ndarray, mixing: float) -> np.ndarra
     with np.errstate(divide="ignore", invalid="ignore"):
         share = between / (within[:, None] + within[None, :] + between)
         ratio = share * (n[:, None] + n[None, :]) ** 2 / (2 * n[:, None] * n[None, :])
-    big = n >= MIXING_MIN_SIZE
+    big = n >= min_size
     mixed = (ratio >= mixing) & big[:, None] & big[None, :] & ~np.eye(C, dtype=bool)
     if not mixed.any():
         return labels
@@ -445,20 +388,20 @@ def _largest_first(labels: np.ndarray) -> np.ndarray:
     return rank[labels]
 
 
-def _rejoin_strays(labels: np.ndarray, points: np.ndarray, min_fragment: float, x: np.ndarray,
-                   typical: float) -> np.ndarray:
+def _rejoin_strays(labels: np.ndarray, points: np.ndarray, x: np.ndarray, config: TreeConfig) -> np.ndarray:
     """``[n]`` labels with each cluster's strays (members outside its `segment_body`) moved to the
     cluster of their nearest body member among the siblings. labels ``[n]``; points ``[n, 3]``.
 
-    With ``typical > 0``, a stray whose cosine (on the unit features ``x [n, d]``) to its cluster's
-    body mean is at least the `typical` quantile of the body members' cosines counts as body and
+    With ``config.stray_typical > 0``, a stray whose cosine (on the unit features ``x [n, d]``) to its
+    cluster's body mean is at least that quantile of the body members' cosines counts as body and
     stays (module docstring)."""
     from scipy.spatial import cKDTree
 
+    typical = config.stray_typical
     body = np.zeros(labels.shape[0], dtype=bool)
     for c in range(int(labels.max()) + 1):
         idx = np.flatnonzero(labels == c)
-        member = segment_body(points[idx], min_fragment)
+        member = segment_body(points[idx], config.stray_fragment, config)
         if typical > 0 and not member.all():
             cos = x[idx] @ _normalised(x[idx[member]].mean(axis=0, keepdims=True))[0]
             member |= cos >= np.quantile(cos[member], typical)
@@ -526,17 +469,17 @@ def build_tree(
                 labels = _split(x, config, rng, fraction) if members.size else None
                 mixing = level > nodes[node].level + 1 and config.carried_mixing > 0  # a late split, checked
                 deeper = level < max_level and config.deeper_share > 0
-                near = _nearest(means[members]) if labels is not None and means is not None and (mixing or deeper) else None
+                near = _nearest(means[members], config.neighbours) if labels is not None and means is not None and (mixing or deeper) else None
                 if near is not None and mixing:
-                    labels = _merge_mixed(labels, near[0], config.carried_mixing)
+                    labels = _merge_mixed(labels, near[0], config.carried_mixing, config.mixing_min_size)
                 if labels is not None and means is not None and config.small_part_min > 0:
                     labels = _small_parts(labels, x, means[members], _min_cluster_size(members.size, config, fraction),
-                                          config.small_part_min, config.small_part_cosine)
+                                          config)
                 if labels is not None and near is not None and deeper:  # the node's neighbours, found once
                     labels = _deeper_pieces(labels, _normalised(features[members, level]), near,
                                             config.deeper_cosine, config.deeper_share)
                 if labels is not None and means is not None and config.stray_fragment > 0:
-                    labels = _rejoin_strays(labels, means[members], config.stray_fragment, x, config.stray_typical)
+                    labels = _rejoin_strays(labels, means[members], x, config)
                 if labels is not None:
                     child_level = nodes[node].level + 1
                     if node and config.carry_lift is not None:

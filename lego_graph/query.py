@@ -57,11 +57,9 @@ from lego_graph.errors import DimensionMismatch, LegoGraphError, NodeNotFound, P
 from lego_graph.index import NodeIndex, normalise_rows
 from lego_graph.model import SceneGraph
 from lego_graph.parsers.base import RELATIONS, Chain, QueryParser, get_parser
+from lego_graph.settings import QuerySettings
 
 __all__ = [
-    "DEFAULT_BEAM",
-    "DEFAULT_LEVELS",
-    "DEFAULT_RATIO",
     "Step",
     "Hit",
     "QueryResult",
@@ -74,9 +72,7 @@ __all__ = [
     "query",
 ]
 
-DEFAULT_BEAM = 8  # measured on crafted confusable scenes: see the module docstring
-DEFAULT_LEVELS = 3  # Supp B: the top three levels
-DEFAULT_RATIO = 0.9  # Supp B: S >= 0.9 * S_max
+_DEFAULTS = QuerySettings()  # beam width, descend, flat levels and ratio (lego_graph.settings)
 Mode = Literal["flat", "top-k", "chain"]
 
 
@@ -260,8 +256,8 @@ def flat(
     *,
     index: NodeIndex | None = None,
     model_id: str | None = None,
-    levels: int | Sequence[int] | None = DEFAULT_LEVELS,
-    ratio: float = DEFAULT_RATIO,
+    levels: int | Sequence[int] | None = _DEFAULTS.flat_levels,
+    ratio: float = _DEFAULTS.ratio,
     text: str | None = None,
 ) -> QueryResult:
     """Supp B's protocol: best level among `levels` by S_max, then all its nodes with S >= ratio * S_max."""
@@ -271,7 +267,7 @@ def flat(
     q = _vectors(query_vector, index.dim, "the query vector")
     if q.shape[0] != 1:
         raise QueryError(f"flat retrieval takes one query vector, got {q.shape[0]}")
-    chosen = _resolve_levels(levels, index, DEFAULT_LEVELS)
+    chosen = _resolve_levels(levels, index, _DEFAULTS.flat_levels)
     params = {"levels": chosen, "ratio": float(ratio)}
     ids, scores = index.search(q, 1, levels=chosen)
     if ids[0, 0] < 0:
@@ -351,8 +347,8 @@ def beam_search(
     objects: Sequence[str] | None = None,  # [T] names of the chain objects, for the output
     index: NodeIndex | None = None,
     model_id: str | None = None,
-    beam: int = DEFAULT_BEAM,
-    descend: int = 1,
+    beam: int = _DEFAULTS.beam,
+    descend: int = _DEFAULTS.descend,
     levels: int | Sequence[int] | None = None,
     text: str | None = None,
 ) -> QueryResult:
@@ -442,10 +438,10 @@ def query(
     index: NodeIndex | None = None,
     parser: str | QueryParser | None = None,
     parser_options: Mapping[str, Any] | None = None,
-    beam: int = DEFAULT_BEAM,
-    descend: int = 1,
+    beam: int = _DEFAULTS.beam,
+    descend: int = _DEFAULTS.descend,
     levels: int | Sequence[int] | None = None,
-    ratio: float = DEFAULT_RATIO,
+    ratio: float = _DEFAULTS.ratio,
     top: int | None = None,
 ) -> QueryResult:
     """Answer a query: text, a `Chain`, or precomputed query vectors.

@@ -6,7 +6,7 @@ import scipy.sparse as sp
 import torch
 
 from lego.errors import ConfigError, MaskError
-from lego.features import FeatureConfig
+from lego.config import FeatureConfig
 from lego.indicator import supervise
 from lego.masks.consensus import confirmed_masks
 from lego.masks.maskset import MaskSet

@@ -9,9 +9,10 @@ import numpy as np
 import pytest
 import torch
 
+from lego.config import FeatureConfig, TreeConfig
 from lego.errors import ConfigError, RunDirError
 from lego.features import (
-    CHECKPOINT_FILE, FeatureConfig, check_against_rasterizer, init_state, load_checkpoint,
+    CHECKPOINT_FILE, check_against_rasterizer, init_state, load_checkpoint,
     render_sampled, sample_levels, save_checkpoint, train_features, training_step, view_levels,
 )
 from lego.feature_losses import feature_losses
@@ -20,7 +21,7 @@ from lego.masks.maskset import MaskSet
 from lego.render.contributions import Contributions
 from lego.scene.cameras import Cameras, look_at
 from lego.scene.gaussians import Gaussians, rgb_to_sh_dc
-from lego.segment import TreeConfig, build_tree, segmentable_gaussians
+from lego.segment import build_tree, segmentable_gaussians
 
 
 @pytest.fixture(autouse=True, scope="module")

@@ -16,9 +16,10 @@ from PIL import Image
 from typer.testing import CliRunner
 
 from _support import shared_data
+from lego.config import FitConfig
 from lego.errors import ConfigError
 from lego.fit import (
-    FitConfig, accumulate_grad, activate, densify, evaluate_views, fit_gaussians, initial_gaussians,
+    accumulate_grad, activate, densify, evaluate_views, fit_gaussians, initial_gaussians,
     make_optimizer, new_stats, photometric_loss, prune, psnr, raw_parameters, reset_opacity, ssim,
 )
 from lego.render.rasterize import rasterize

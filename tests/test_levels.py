@@ -11,10 +11,10 @@ import torch
 from PIL import Image
 from planar_world import near_far_scene, plane_means, plane_view, rect_mask, square_scale, top_camera
 
+from lego.config import LevelParams, paper
 from lego.errors import ConfigError, MaskError
 from lego.eval.levels import global_scale_thresholds, granularity_levels, scale_levels
 from lego.levels import (
-    LevelParams,
     assign_levels,
     LevelAssignment,
     apart_from_containers,
@@ -486,10 +486,9 @@ def test_a_cut_mask_is_compared_with_what_its_view_sees():
 
 
 def test_paper_preset_is_the_literal_reading(near_far):
-    p = LevelParams.paper()
+    p = paper().build.levels
     assert (p.consensus_scale, p.consensus_level, p.cut_masks_vote, p.log_assignment, p.framed_overlap,
             p.nest_containers, p.view_stacking) == (False, False, True, False, "none", False, False)
-    assert LevelParams.paper(smoothing=2.0).smoothing == 2.0
     cams, names, masks, contribs, means = near_far
     out = assign_levels(masks, contribs, cams, means, p, quiet=True)
     assert isinstance(out, LevelAssignment)

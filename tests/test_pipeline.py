@@ -72,6 +72,29 @@ def test_another_train_seed_retrains_only_the_features_and_the_tree(built, tmp_p
     assert before.shape == after.shape and not np.allclose(before, after)
 
 
+def test_a_set_override_reruns_only_its_stage_and_is_recorded(built, tmp_path):
+    import shutil
+
+    from lego_graph import store
+
+    scene, _, run, _ = built
+    shutil.copytree(run, tmp_path / "run")
+    r = CliRunner().invoke(lego_app, ["build", str(scene), "--db", str(tmp_path / "x.db"), "--run-dir",
+                                      str(tmp_path / "run"), "--masks", "synthetic", "--encoder", "synthetic",
+                                      "--iterations", ITERATIONS, "--set", "graph.sphere_margin=0", "--json"])
+    assert r.exit_code == 0, r.output
+    out = json.loads(r.stdout)
+    assert [s["stage"] for s in out["stages"] if not s["skipped"]] == ["graph"]
+    manifest = json.loads((tmp_path / "run" / "graph" / "manifest.json").read_text())
+    assert manifest["params"]["sphere_margin"] == 0.0
+    settings = json.loads((tmp_path / "run" / "settings.json").read_text())
+    assert settings["preset"] == "default" and settings["overrides"] == ["graph.sphere_margin=0"]
+    assert settings["graph"]["sphere_margin"] == 0.0 and settings["features"]["iterations"] == int(ITERATIONS)
+    with store.open(tmp_path / "x.db") as st:
+        params = st.resolve("scene@latest").params
+    assert params["build"]["overrides"] == ["graph.sphere_margin=0"] and params["build"]["preset"] == "default"
+
+
 def test_a_negative_train_seed_is_refused_before_anything_is_written(built, tmp_path):
     r = CliRunner().invoke(lego_app, ["build", str(built[0]), "--db", str(tmp_path / "x.db"), "--run-dir",
                                       str(tmp_path / "run"), "--train-seed", "-1"])
@@ -101,6 +124,8 @@ def test_eval_scene_scores_every_stage(built):
     assert r.exit_code == 0, r.output
     report = json.loads(r.stdout)
     assert report["graph"] == {"db": str(db), "scene": "scene", "version": 1}  # which graph was scored
+    assert report["settings"] == {"build": {"preset": "default", "overrides": []}, "query": {
+        "beam": 8, "descend": 1, "flat_levels": 3, "ratio": 0.9}, "preset": "default", "overrides": []}
     assert 0 <= report["levels"]["lego"]["view_consistency"] <= 1
     assert report["segments"]["levels"][0]["level"] == 1
     summary = report["queries"]["summary"]
@@ -121,14 +146,17 @@ def test_build_refuses_a_scene_without_gaussians(tmp_path):
     assert not (tmp_path / "x.db").exists() and not (tmp_path / "lego-run").exists()
 
 
-@pytest.mark.parametrize("change", [{"tau": 0}, {"min_crop_iou": 1.5}, {"sphere_margin": -0.2}])
+@pytest.mark.parametrize("change", [("grounding", "tau", 0), ("grounding", "min_crop_iou", 1.5),
+                                    ("graph", "sphere_margin", -0.2)])
 def test_build_refuses_bad_options_before_writing_anything(tmp_path, change):
     from lego.errors import ConfigError
-    from lego.pipeline import BuildOptions, build_scene
+    from lego.config import BuildOptions, GraphConfig, GroundingConfig
+    from lego.pipeline import build_scene
 
-    name = next(iter(change))
+    stage, name, value = change
+    kind = {"grounding": GroundingConfig, "graph": GraphConfig}[stage]
     with pytest.raises(ConfigError, match=name):
-        build_scene(tmp_path / "missing-scene", db=tmp_path / "x.db", options=BuildOptions(**change))
+        build_scene(tmp_path / "missing-scene", db=tmp_path / "x.db", options=BuildOptions(**{stage: kind(**{name: value})}))
     assert not any(tmp_path.iterdir())
 
 

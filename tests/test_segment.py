@@ -11,7 +11,8 @@ import torch
 
 from lego.errors import ConfigError
 from lego.render.contributions import Contributions
-from lego.segment import TREE_FILE, SegmentTree, TreeConfig, build_tree, segmentable_gaussians
+from lego.config import TreeConfig
+from lego.segment import TREE_FILE, SegmentTree, build_tree, segmentable_gaussians
 
 
 def _directions(n: int, d: int, rng) -> np.ndarray:

@@ -189,7 +189,8 @@ def evaluate_levels(masks, contributions, cameras, means, truth, params=None, mi
     masks / contributions: per view; cameras: `Cameras`; means ``[N, 3]``; truth: `GroundTruth`.
     `matches` (from `match_masks`) may be passed to score several parameter sets without re-matching.
     """
-    from lego.levels import LevelParams, assign_levels
+    from lego.config import LevelParams
+    from lego.levels import assign_levels
 
     params = LevelParams() if params is None else params
     if matches is None:

@@ -154,23 +154,27 @@ def _iou(pred: np.ndarray, truth_ids: np.ndarray, universe: np.ndarray) -> float
 
 
 def evaluate_queries(graph, truth, queries: list[GeneratedQuery], *, parser: str = "rules",
-                     beam: int | None = None, encoder=None) -> QueryReport:
-    """Answer every query with CoR (parsed chain, beam search) and flat retrieval (Supp B) and score both."""
+                     query=None, encoder=None) -> QueryReport:
+    """Answer every query with CoR (parsed chain, beam search) and flat retrieval (Supp B) and score both,
+    with the `lego_graph.settings.QuerySettings` `query` (default its defaults)."""
     from lego_graph import query as q
     from lego_graph.encoders import resolve_text_encoder
+    from lego_graph.settings import QuerySettings
 
     model = q.default_model(graph)
     encoder = encoder or resolve_text_encoder(model)
     universe = np.unique(np.concatenate([n.members for n in graph.at_level(1)])) if graph.levels else np.zeros(0)
     report = QueryReport()
-    options = {} if beam is None else {"beam": beam}
+    query = query or QuerySettings()
     for gq in queries:
         target_ids = np.flatnonzero(truth.gaussian_ids[:, truth.nodes[gq.target].depth] == gq.target)
         chain = q.parse(gq.text, parser)
-        cor = q.query(graph, chain, mode="chain", encoder=encoder, model_id=model, **options)
+        cor = q.query(graph, chain, mode="chain", encoder=encoder, model_id=model, beam=query.beam,
+                      descend=query.descend)
         cor_node = cor.best.node_id if cor.best else None
         cor_iou = _iou(graph.node(cor_node).members, target_ids, universe) if cor_node is not None else 0.0
-        flat = q.query(graph, gq.text, mode="flat", encoder=encoder, model_id=model)
+        flat = q.query(graph, gq.text, mode="flat", encoder=encoder, model_id=model, levels=query.flat_levels,
+                       ratio=query.ratio)
         flat_nodes = [h.node_id for h in flat.results]
         members = np.concatenate([graph.node(i).members for i in flat_nodes]) if flat_nodes else np.zeros(0, np.int64)
         report.scores.append(QueryScore(gq, (tuple(chain.objects), tuple(chain.relations)), cor_node, cor_iou,

@@ -34,13 +34,30 @@ def _check_graph(graph, means: np.ndarray, scene_dir: Path, what: str, fix: str)
                          f"boxes do not fit those Gaussians here; {fix}")
 
 
+def _build_record(run: Path) -> dict | None:
+    """The preset and overrides the build in `run` recorded (`lego.config.BuildOptions.record`), or None."""
+    import json
+
+    try:
+        settings = json.loads((run / "settings.json").read_text())
+    except (OSError, ValueError):
+        return None
+    return {"preset": settings.get("preset"), "overrides": settings.get("overrides")}
+
+
 def evaluate_scene(scene_dir: str | Path, *, db: str | Path | None = None, ref: str | None = None,
                    run_dir: str | Path | None = None, n_queries: int | None = None,
-                   beam: int | None = None) -> dict[str, Any]:
+                   query=None) -> dict[str, Any]:
     """Scores of the build of `scene_dir` (graph from `db` at `ref`, default the latest version of the
     scene named after the folder, or of the database's only scene; without `db`, the run directory's
     own graph). The graph must be made of the scene's Gaussians (`SceneError` otherwise); the result
-    says which one was scored (``graph``: db, scene and version id, or the run directory)."""
+    says which one was scored (``graph``: db, scene and version id, or the run directory). `query`: a
+    `lego_graph.settings.QuerySettings` (default its defaults); ``settings`` in the result holds it and
+    the preset and overrides the run's build recorded (``<run>/settings.json``, None when absent)."""
+    from dataclasses import asdict
+
+    from lego_graph.settings import QuerySettings
+
     from lego.eval.levels import match_masks, score_levels
     from lego.eval.queries import evaluate_queries, generate_queries
     from lego.eval.segments import score_tree
@@ -99,10 +116,12 @@ def evaluate_scene(scene_dir: str | Path, *, db: str | Path | None = None, ref: 
         include[node.gaussians] = True
     segments = score_tree(tree, truth, include, contributions)
 
-    answers = evaluate_queries(graph, truth, queries, beam=beam)
+    query = query or QuerySettings()
+    answers = evaluate_queries(graph, truth, queries, query=query)
     return {
         "scene": str(scene_dir),
         "graph": source,
+        "settings": {"build": _build_record(run), "query": asdict(query)},
         "levels": {k: v.__dict__ for k, v in level_scores.items()},
         "segments": segments.to_json(),
         "queries": answers.to_json(),

@@ -210,10 +210,10 @@ class SegmentInputs:
 
     def supervision(self, config) -> list:
         """``[V]`` `ViewSupervision` of the views as `config` (a `FeatureConfig`: ``inherit``,
-        ``min_inherit_pixels``, ``min_view_support``) asks (`lego.indicator.supervise`; built once each)."""
+        ``min_inherit_pixels``, ``min_view_support``, ``tau_max``) asks (`lego.indicator.supervise`; built once each)."""
         from lego.indicator import supervise
 
-        key = (config.inherit, config.min_inherit_pixels, config.min_view_support)
+        key = (config.inherit, config.min_inherit_pixels, config.min_view_support, config.tau_max)
         if key not in self._supervision:
             self._supervision[key] = supervise(self.masks, self.levels, self.n_levels, config, self.contributions,
                                                self.mutual)
@@ -233,7 +233,8 @@ def load_segment_inputs(scene_dir: str | Path, quiet: bool = True, levels: str =
     node's depth (`truth_levels`): the features and the tree then show what they reach with a perfect
     level stage, which separates the two stages' shares of the segmentation error."""
     from lego.eval.levels import load_level_inputs, match_masks, truth_levels
-    from lego.levels import LevelParams, assign_levels
+    from lego.config import LevelParams
+    from lego.levels import assign_levels
     from lego.scene.loaders import load_scene
 
     if levels not in LEVEL_SOURCES:
@@ -265,7 +266,8 @@ class SegmentRun:
 def run_segmentation(inputs: SegmentInputs, feature_config=None, tree_config=None, *, run_dir: str | Path | None = None,
                      quiet: bool = True) -> SegmentRun:
     """Features then tree for one scene; with `run_dir`, the checkpoint and the tree are saved there."""
-    from lego.features import FeatureConfig, train_features
+    from lego.config import FeatureConfig
+    from lego.features import train_features
     from lego.segment import TREE_FILE, build_tree, segmentable_gaussians
 
     t0 = time.perf_counter()
@@ -292,8 +294,7 @@ def evaluate_segments(scene_dir: str | Path, *, feature_config=None, tree_config
     (`load_segment_inputs`), the level stage's `level_params`, level count and input timings. With `run_dir`,
     each row's checkpoint, tree and per-level renders go to ``run_dir/<row>/``.
     """
-    from lego.features import FeatureConfig
-    from lego.levels import LevelParams
+    from lego.config import FeatureConfig, LevelParams
     from lego.viz import save_segment_renders
 
     base = feature_config or FeatureConfig()

@@ -92,14 +92,21 @@ def test_cli(tmp_path):
     out = json.loads(res.stdout)
     assert out["metrics"]["lego"]["view_consistency"] == 1.0
     assert out["params"]["lift"] == "depth" and (tmp_path / "h.png").stat().st_size > 0
-    res = runner.invoke(app, ["eval", "levels", str(scene), "--set", "lift=gaussian", "--set", "log_assignment=no",
-                              "--json"])
+    assert out["settings"] == {"preset": "default", "overrides": []}
+    res = runner.invoke(app, ["eval", "levels", str(scene), "--set", "levels.lift=gaussian", "--set",
+                              "levels.log_assignment=no", "--json"])
     assert res.exit_code == 0, res.output
     out = json.loads(res.stdout)
     assert out["params"]["lift"] == "gaussian" and out["params"]["log_assignment"] is False
+    res = runner.invoke(app, ["eval", "levels", str(scene), "--paper", "--set", "levels.view_stacking=true", "--json"])
+    assert res.exit_code == 0, res.output
+    out = json.loads(res.stdout)
+    assert out["params"]["consensus_level"] is False and out["params"]["view_stacking"] is True
+    assert out["settings"] == {"preset": "paper", "overrides": ["levels.view_stacking=true"]}
     res = runner.invoke(app, ["eval", "levels", str(scene)])
     assert res.exit_code == 0 and "granularity" in res.output and "masks/s" in res.output
-    for bad in (["--set", "lift=mesh"], ["--set", "nope=1"], ["--set", "erosion_radius=two"], ["--min-iou", "0"]):
+    for bad in (["--set", "levels.lift=mesh"], ["--set", "nope=1"], ["--set", "levels.erosion_radius=two"],
+                ["--set", "tree.seed=1"], ["--min-iou", "0"]):
         res = runner.invoke(app, ["eval", "levels", str(scene), *bad])
         assert res.exit_code == 2 and "Error:" in res.output, bad
     res = runner.invoke(app, ["eval", "levels", str(tmp_path / "missing")])

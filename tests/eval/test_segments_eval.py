@@ -132,10 +132,11 @@ def test_cli_on_the_tiny_synthetic_scene(tmp_path):
     scene = tmp_path / "scene"
     synthesize(scene, "tiny", 0, quiet=True)
     result = CliRunner().invoke(app, ["eval", "segments", str(scene), "--iterations", "300", "--json",
-                                      "--out", str(tmp_path / "run"), "--set", "view_stacking=false"])
+                                      "--out", str(tmp_path / "run"), "--set", "levels.view_stacking=false"])
     assert result.exit_code == 0, result.output
     report = json.loads(result.stdout)
     assert report["level_params"]["view_stacking"] is False
+    assert report["settings"] == {"preset": "default", "overrides": ["levels.view_stacking=false"]}
     metrics = report["rows"]["full"]["metrics"]
     assert len(metrics["levels"]) == max(report["gt_depth"], metrics["tree_depth"])
     assert metrics["levels"][0]["miou3d"] > 0.5
@@ -152,11 +153,14 @@ def test_cli_rejects_a_bad_scene(tmp_path):
     assert result.exit_code == 2 and "Error:" in result.output
     synthesize(tmp_path / "scene", "tiny", 0, quiet=True)
     for option, value, message in [("--levels", "oracle", "levels must be one of lego, truth"),
-                                   ("--min-inherit-pixels", "-1", "min_inherit_pixels must be >= 0"),
-                                   ("--small-part-min", "-1", "small_part_min must be >= 0"),
-                                   ("--deeper-share", "2", "deeper_share must be in [0, 1]"),
-                                   ("--carried-mixing", "-1", "carried_mixing must be >= 0"),
-                                   ("--set", "nope=1", "expected KEY=VALUE with KEY one of")]:
+                                   ("--set", "features.min_inherit_pixels=-1", "min_inherit_pixels must be >= 0"),
+                                   ("--set", "tree.small_part_min=-1", "small_part_min must be >= 0"),
+                                   ("--set", "tree.deeper_share=2", "deeper_share must be in [0, 1]"),
+                                   ("--set", "tree.carried_mixing=-1", "carried_mixing must be >= 0"),
+                                   ("--set", "nope=1", "expected STAGE.FIELD=VALUE"),
+                                   ("--set", "query.beam=2", "valid stages: levels, features, tree"),
+                                   ("--set", "tree.nope=1", "valid fields: min_cluster_fraction"),
+                                   ("--set", "tree.small_part_min=a", "takes an integer")]:
         result = CliRunner().invoke(app, ["eval", "segments", str(tmp_path / "scene"), option, value,
                                           "--out", str(tmp_path / "run")])
         assert result.exit_code == 2 and message in result.output, option
