@@ -54,18 +54,24 @@ def test_a_rerun_skips_every_stage_and_reuses_the_version(built):
     assert r.exit_code == 0 and "stages: contributions reused, masks reused" in r.stderr, r.output
 
 
-def test_another_train_seed_retrains_only_the_features_and_the_tree(built, tmp_path):
+def _rebuild_a_copy(built, tmp_path, *args) -> dict:
+    """`lego build --json` of the built scene into a copy of its run directory (``tmp_path/run``), with `args`."""
     import shutil
-
-    import numpy as np
 
     scene, _, run, _ = built
     shutil.copytree(run, tmp_path / "run")
     r = CliRunner().invoke(lego_app, ["build", str(scene), "--db", str(tmp_path / "x.db"), "--run-dir",
                                       str(tmp_path / "run"), "--masks", "synthetic", "--encoder", "synthetic",
-                                      "--iterations", ITERATIONS, "--train-seed", "1", "--json"])
+                                      "--iterations", ITERATIONS, *args, "--json"])
     assert r.exit_code == 0, r.output
-    skipped = {s["stage"]: s["skipped"] for s in json.loads(r.stdout)["stages"]}
+    return json.loads(r.stdout)
+
+
+def test_another_train_seed_retrains_only_the_features_and_the_tree(built, tmp_path):
+    import numpy as np
+
+    run = built[2]
+    skipped = {s["stage"]: s["skipped"] for s in _rebuild_a_copy(built, tmp_path, "--train-seed", "1")["stages"]}
     assert skipped == {"contributions": True, "masks": True, "levels": True, "features": False, "tree": False,
                        "grounding": False, "graph": False}
     before, after = (np.load(d / "features" / "features.npy") for d in (run, tmp_path / "run"))
@@ -73,17 +79,9 @@ def test_another_train_seed_retrains_only_the_features_and_the_tree(built, tmp_p
 
 
 def test_a_set_override_reruns_only_its_stage_and_is_recorded(built, tmp_path):
-    import shutil
-
     from lego_graph import store
 
-    scene, _, run, _ = built
-    shutil.copytree(run, tmp_path / "run")
-    r = CliRunner().invoke(lego_app, ["build", str(scene), "--db", str(tmp_path / "x.db"), "--run-dir",
-                                      str(tmp_path / "run"), "--masks", "synthetic", "--encoder", "synthetic",
-                                      "--iterations", ITERATIONS, "--set", "graph.sphere_margin=0", "--json"])
-    assert r.exit_code == 0, r.output
-    out = json.loads(r.stdout)
+    out = _rebuild_a_copy(built, tmp_path, "--set", "graph.sphere_margin=0")
     assert [s["stage"] for s in out["stages"] if not s["skipped"]] == ["graph"]
     manifest = json.loads((tmp_path / "run" / "graph" / "manifest.json").read_text())
     assert manifest["params"]["sphere_margin"] == 0.0
