@@ -149,8 +149,6 @@ class FeatureConfig:
         for name in positive:
             if getattr(self, name) < 1:
                 raise ConfigError(f"FeatureConfig.{name} must be >= 1, got {getattr(self, name)}")
-        if self.n_levels > MAX_LEVELS:
-            raise ConfigError(f"FeatureConfig.n_levels must be at most {MAX_LEVELS}, got {self.n_levels}")
         reals = ("uniform_fraction", "lr", "beta1", "beta2", "eps", "w_contrast", "w_pos", "w_3d", "w_2d",
                  "l2d_min_weight", "min_view_support", "tau_max")
         for name in reals:  # NaN and infinity pass every comparison below
@@ -317,6 +315,9 @@ class BuildOptions:
         """`ConfigError` naming the first invalid setting of any stage."""
         for stage in (self.levels, self.features, self.tree, self.grounding, self.graph):
             stage.validate()
+        if self.levels.max_levels > self.features.n_levels:  # one count of levels L for both stages
+            raise ConfigError(f"levels.max_levels ({self.levels.max_levels}) must be at most features.n_levels "
+                              f"({self.features.n_levels}), the feature field's rows: lower one or raise the other")
         if isinstance(self.downscale, bool) or not isinstance(self.downscale, int) or self.downscale < 1:
             raise ConfigError(f"downscale must be an integer >= 1, got {self.downscale!r}")
         if isinstance(self.top_k, bool) or not isinstance(self.top_k, int) or self.top_k < 1:
@@ -684,6 +685,10 @@ def _cell(value: Any) -> str:
     return f"`{json.dumps(value)}`"
 
 
+def _text(text: str) -> str:
+    return text.replace("|", "\\|")  # a table cell's own bars
+
+
 def deviations_markdown() -> str:
     """`DEVIATIONS` as the markdown page ``docs/deviations.md`` (defaults read from the dataclasses)."""
     defaults = Settings()
@@ -700,8 +705,8 @@ def deviations_markdown() -> str:
     ]
     for row in DEVIATIONS:
         default = getattr(_stage_object(defaults, row.stage), row.field)
-        lines.append(f"| {row.stage} | `{row.field}` | {_cell(row.paper)} | {_cell(default)} | {row.principle} | "
-                     f"{row.figure} | {row.doc} |")
+        lines.append(f"| {row.stage} | `{row.field}` | {_cell(row.paper)} | {_cell(default)} | {_text(row.principle)} | "
+                     f"{_text(row.figure)} | {_text(row.doc)} |")
     return "\n".join(lines) + "\n"
 
 

@@ -173,6 +173,13 @@ def test_resolve_applies_the_preset_then_adjust_then_the_overrides_in_order():
         resolve(False, ["levels.min_points=1"])
 
 
+def test_one_count_of_levels():
+    assert Settings().build.levels.max_levels == config.MAX_LEVELS == Settings().build.features.n_levels
+    with pytest.raises(ConfigError, match=r"levels.max_levels \(8\) must be at most features.n_levels \(4\)"):
+        resolve(False, ["features.n_levels=4"])
+    assert resolve(False, ["features.n_levels=4", "levels.max_levels=4"]).build.features.n_levels == 4
+
+
 def test_the_docs_table_is_up_to_date():
     page = ROOT / "docs" / "deviations.md"
     assert page.read_text() == config.deviations_markdown(), (
