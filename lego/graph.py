@@ -53,7 +53,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from lego.config import ADJACENCY_MODES
+from lego.config import ADJACENCY_MODES, TreeConfig
 from lego.errors import ConfigError, RunDirError
 from lego.language.grounding import Grounding
 from lego.segment import SegmentTree, as_array, segment_body
@@ -62,9 +62,10 @@ from lego_graph.model import NodeTable, SceneGraph
 __all__ = ["node_geometry", "adjacency_pairs", "load_vocabulary",
            "label_nodes", "build_graph"]
 
-def node_geometry(means: np.ndarray, members: Sequence[np.ndarray], min_fragment: float = 0.05):
+def node_geometry(means: np.ndarray, members: Sequence[np.ndarray], min_fragment: float = 0.05,
+                  body: TreeConfig | None = None):
     """Per node: ``(centroid [n, 3], radius [n], bbox_min [n, 3], bbox_max [n, 3])`` float64 of the
-    sphere enclosing the node's body (`segment_body`).
+    sphere enclosing the node's body (`segment_body`, linked as the tree's `body` settings say).
 
     means: ``[N, 3]`` Gaussian centres; members[i]: the Gaussian ids of node i (non-empty).
     """
@@ -77,7 +78,7 @@ def node_geometry(means: np.ndarray, members: Sequence[np.ndarray], min_fragment
         pts = means[ids].astype(np.float64)
         if not len(pts):
             raise RunDirError(f"segment {i} has no Gaussians: a segment tree node must hold at least one")
-        pts = pts[segment_body(pts, min_fragment)]
+        pts = pts[segment_body(pts, min_fragment, body)]
         centroid[i] = pts.mean(0)
         radius[i] = np.linalg.norm(pts - centroid[i], axis=1).max()
         bmin[i], bmax[i] = pts.min(0), pts.max(0)
@@ -165,12 +166,13 @@ def build_graph(tree: SegmentTree, means: np.ndarray, grounding: Grounding | Non
                 view_names: Sequence[str] | None = None, min_fragment: float = 0.05,
                 adjacency: str = "all-levels", sphere_margin: float = 0.2,
                 vocabulary: str | Path | Sequence[str] | None = None, encoder=None, prompt: str = "{}",
-                attrs: dict[str, Any] | None = None) -> SceneGraph:
+                attrs: dict[str, Any] | None = None, body: TreeConfig | None = None) -> SceneGraph:
     """The scene graph of `tree` (Sec 3.3, Supp A.3). See the module docstring for the rules.
 
     means: ``[N, 3]`` Gaussian centres (``Gaussians.means``); grounding: embeddings and optimal views
     (nodes it did not embed have no embedding); view_names: image name per view, for `ViewRef.name`;
-    vocabulary + encoder: zero-shot labels (the encoder must be the grounding's model).
+    vocabulary + encoder: zero-shot labels (the encoder must be the grounding's model); body: the
+    `TreeConfig` whose ``link_factor`` and ``neighbours`` find a segment's body (default its defaults).
     """
     if not 0 <= sphere_margin <= 1:
         raise ConfigError(f"sphere_margin must be in 0..1 (a share of the radius), got {sphere_margin}")
@@ -182,7 +184,7 @@ def build_graph(tree: SegmentTree, means: np.ndarray, grounding: Grounding | Non
     ids = np.array([x.id for x in nodes], np.int64)
     level = np.array([x.level for x in nodes], np.int64)
     parent = np.array([-1 if x.parent == 0 else x.parent for x in nodes], np.int64)
-    centroid, radius, bmin, bmax = node_geometry(means, [x.gaussians for x in nodes], min_fragment)
+    centroid, radius, bmin, bmax = node_geometry(means, [x.gaussians for x in nodes], min_fragment, body)
     parent_row = np.where(parent >= 0, parent - 1, -1)  # tree ids are rows + 1 here (root left out)
     adj = ids[adjacency_pairs(centroid, radius * (1 + sphere_margin), level, parent_row, adjacency)]
 

@@ -279,7 +279,7 @@ def build_scene(
         g = build_graph(tree(), gaussians.means, Grounding.load(folder.parent / "grounding" / "grounding.npz"),
                         view_names=list(cams.names), min_fragment=graph_config.min_fragment,
                         sphere_margin=graph_config.sphere_margin, adjacency=graph_config.adjacency,
-                        vocabulary=options.vocabulary,
+                        vocabulary=options.vocabulary, body=options.tree,
                         encoder=encoder if options.vocabulary else None)
         write_atomic(folder / "graph.json", to_json(g, with_embeddings=True, with_members=True))
         return ["graph.json"]
