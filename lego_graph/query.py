@@ -72,7 +72,6 @@ __all__ = [
     "query",
 ]
 
-_DEFAULTS = QuerySettings()  # beam width, descend, flat levels and ratio (lego_graph.settings)
 Mode = Literal["flat", "top-k", "chain"]
 
 
@@ -256,8 +255,8 @@ def flat(
     *,
     index: NodeIndex | None = None,
     model_id: str | None = None,
-    levels: int | Sequence[int] | None = _DEFAULTS.flat_levels,
-    ratio: float = _DEFAULTS.ratio,
+    levels: int | Sequence[int] | None = QuerySettings.flat_levels,
+    ratio: float = QuerySettings.ratio,
     text: str | None = None,
 ) -> QueryResult:
     """Supp B's protocol: best level among `levels` by S_max, then all its nodes with S >= ratio * S_max."""
@@ -267,7 +266,7 @@ def flat(
     q = _vectors(query_vector, index.dim, "the query vector")
     if q.shape[0] != 1:
         raise QueryError(f"flat retrieval takes one query vector, got {q.shape[0]}")
-    chosen = _resolve_levels(levels, index, _DEFAULTS.flat_levels)
+    chosen = _resolve_levels(levels, index, QuerySettings.flat_levels)
     params = {"levels": chosen, "ratio": float(ratio)}
     ids, scores = index.search(q, 1, levels=chosen)
     if ids[0, 0] < 0:
@@ -347,8 +346,8 @@ def beam_search(
     objects: Sequence[str] | None = None,  # [T] names of the chain objects, for the output
     index: NodeIndex | None = None,
     model_id: str | None = None,
-    beam: int = _DEFAULTS.beam,
-    descend: int = _DEFAULTS.descend,
+    beam: int = QuerySettings.beam,
+    descend: int = QuerySettings.descend,
     levels: int | Sequence[int] | None = None,
     text: str | None = None,
 ) -> QueryResult:
@@ -438,10 +437,10 @@ def query(
     index: NodeIndex | None = None,
     parser: str | QueryParser | None = None,
     parser_options: Mapping[str, Any] | None = None,
-    beam: int = _DEFAULTS.beam,
-    descend: int = _DEFAULTS.descend,
+    beam: int = QuerySettings.beam,
+    descend: int = QuerySettings.descend,
     levels: int | Sequence[int] | None = None,
-    ratio: float = _DEFAULTS.ratio,
+    ratio: float = QuerySettings.ratio,
     top: int | None = None,
 ) -> QueryResult:
     """Answer a query: text, a `Chain`, or precomputed query vectors.

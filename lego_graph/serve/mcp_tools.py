@@ -23,10 +23,10 @@ from pydantic import Field
 
 from lego_graph.errors import LegoGraphError
 
-from lego_graph.query import DEFAULT_BEAM, DEFAULT_RATIO
 from lego_graph.serve.params import (Around, Beam, Descend, Flat, Hops, Kind, Level, Levels, MaxTokens, Model, NodeId,
                                      Ratio, Ref, Text, Top)
 from lego_graph.serve.service import GraphService
+from lego_graph.settings import QuerySettings
 
 __all__ = ["create_mcp", "SUMMARY_TOKENS"]
 
@@ -76,8 +76,8 @@ def create_mcp(service: GraphService) -> MCPServer:
         return service.describe(ref)
 
     @tool
-    def query(text: Text, ref: Ref = None, flat: Flat = False, beam: Beam = DEFAULT_BEAM, levels: Levels = None,
-              top: Top = None, descend: Descend = 1, ratio: Ratio = DEFAULT_RATIO, model: Model = None) -> dict:
+    def query(text: Text, ref: Ref = None, flat: Flat = False, beam: Beam = QuerySettings.beam, levels: Levels = None,
+              top: Top = None, descend: Descend = QuerySettings.descend, ratio: Ratio = QuerySettings.ratio, model: Model = None) -> dict:
         """Answer a text query on the scene graph. A compound query ('the handle of the mug on the box')
         runs Chain-of-Retrieval and returns paths; a single phrase runs flat retrieval."""
         return service.query(text, ref, flat=flat, beam=beam, levels=levels, top=top, descend=descend,

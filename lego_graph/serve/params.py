@@ -10,7 +10,7 @@ from typing import Annotated
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from lego_graph.query import DEFAULT_BEAM, DEFAULT_RATIO
+from lego_graph.settings import QuerySettings
 
 __all__ = ["Ref", "NodeId", "Kind", "Hops", "Level", "MaxTokens", "Around", "Text", "Flat", "Parser", "Beam", "Levels",
            "Top", "Descend", "Ratio", "Model", "QueryRequest"]
@@ -48,9 +48,9 @@ class QueryRequest(BaseModel):
     ref: Ref = None
     flat: Flat = False
     parser: Parser = "rules"
-    beam: Beam = DEFAULT_BEAM
+    beam: Beam = QuerySettings.beam
     levels: Levels = None
     top: Top = None
-    descend: Descend = 1
-    ratio: Ratio = DEFAULT_RATIO
+    descend: Descend = QuerySettings.descend
+    ratio: Ratio = QuerySettings.ratio
     model: Model = None

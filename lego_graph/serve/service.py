@@ -27,8 +27,9 @@ from lego_graph.export import node_detail
 from lego_graph.index import NodeIndex
 from lego_graph.model import EDGE_KINDS, SceneGraph
 from lego_graph.parsers import get_parser
-from lego_graph.query import DEFAULT_BEAM, DEFAULT_RATIO, default_model, query
+from lego_graph.query import default_model, query
 from lego_graph.serve.render import plan_svg
+from lego_graph.settings import QuerySettings
 from lego_graph.store import Version
 from lego_graph.summary import summary
 
@@ -136,8 +137,8 @@ class GraphService:
         return {**loaded.version.to_dict(), "graph": loaded.graph.stats()}
 
     def query(self, text: str, ref: str | int | None = None, *, flat: bool = False, parser: str = "rules",
-              beam: int = DEFAULT_BEAM, levels: Sequence[int] | None = None, top: int | None = None,
-              descend: int = 1, ratio: float = DEFAULT_RATIO, model: str | None = None) -> dict[str, Any]:
+              beam: int = QuerySettings.beam, levels: Sequence[int] | None = None, top: int | None = None,
+              descend: int = QuerySettings.descend, ratio: float = QuerySettings.ratio, model: str | None = None) -> dict[str, Any]:
         """Answer `text` on a version: what `lego_graph.query.query` returns (its ``to_json()``),
         with the version it ran on."""
         loaded = self._load(ref)
