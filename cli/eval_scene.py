@@ -7,7 +7,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from lego_cli._common import JsonOpt, default_command, print_json
+from lego_cli._common import JsonOpt, PaperOpt, SetOpt, default_command, print_json
 
 
 def scene(
@@ -17,19 +17,25 @@ def scene(
     run_dir: Annotated[Optional[Path], typer.Option("--run-dir", help="The build's run directory (default SCENE_DIR/lego-run).")] = None,
     queries: Annotated[Optional[int], typer.Option("--queries", min=1, help="At most this many generated queries (default: all).")] = None,
     query_seed: Annotated[int, typer.Option("--query-seed", help="Seed of the generated queries' phrasings and words.")] = 0,
-    beam: Annotated[Optional[int], typer.Option("--beam", min=1, help="Beam width of Chain-of-Retrieval.")] = None,
+    paper: PaperOpt = False,
+    set_: SetOpt = None,
     json_out: JsonOpt = False,
 ) -> None:
     """Level view consistency against two baselines, per-level 3D mIoU over every Gaussian with precision
-    and recall, and query mIoU/accuracy with and without CoR with the no-match precision and recall."""
+    and recall, and query mIoU/accuracy with and without CoR with the no-match precision and recall.
+    The build's stages ran with its own settings (`lego build --paper/--set`, recorded in the report);
+    --paper and --set here reach the query stage, e.g. --set query.beam=16."""
+    from lego.config import resolve
     from lego.eval.scene import evaluate_scene
 
     if db is not None and not db.exists():
         from lego_graph.errors import DatabaseNotFound
 
         raise DatabaseNotFound(f"database {db} does not exist")
-    report = evaluate_scene(scene_dir, db=db, ref=ref, run_dir=run_dir, n_queries=queries, beam=beam,
+    settings = resolve(paper, set_, ("query",))
+    report = evaluate_scene(scene_dir, db=db, ref=ref, run_dir=run_dir, n_queries=queries, query=settings.query,
                             query_seed=query_seed)
+    report["settings"] = {**report["settings"], **settings.record()}
     if json_out:
         print_json(report)
         return

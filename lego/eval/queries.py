@@ -392,18 +392,20 @@ def _iou(pred: np.ndarray, target: np.ndarray, universe: np.ndarray | None = Non
 
 
 def evaluate_queries(graph, truth, queries: list[GeneratedQuery], *, parser: str = "rules",
-                     beam: int | None = None, encoder=None) -> QueryReport:
+                     query=None, encoder=None) -> QueryReport:
     """Answer every query with CoR (parsed chain, beam search) and flat retrieval (Supp B) and score both
-    (see the module docstring). A text the parser refuses gets no CoR answer (a no-match)."""
+    (see the module docstring), with the `lego_graph.settings.QuerySettings` `query` (default its
+    defaults). A text the parser refuses gets no CoR answer (a no-match)."""
     from lego_graph import query as q
     from lego_graph.encoders import resolve_text_encoder
     from lego_graph.errors import ParseError
+    from lego_graph.settings import QuerySettings
 
     model = q.default_model(graph)
     encoder = encoder or resolve_text_encoder(model)
     universe = np.unique(np.concatenate([n.members for n in graph.at_level(1)])) if graph.levels else np.zeros(0)
     report = QueryReport()
-    options = {} if beam is None else {"beam": beam}
+    query = query or QuerySettings()
     none = np.zeros(0, np.int64)
     for gq in queries:
         target = none if gq.negative else np.flatnonzero(
@@ -415,11 +417,13 @@ def evaluate_queries(graph, truth, queries: list[GeneratedQuery], *, parser: str
             chain = None
         if chain is not None:
             parsed = (tuple(chain.objects), tuple(chain.relations))
-            cor = q.query(graph, chain, mode="chain", encoder=encoder, model_id=model, **options)
+            cor = q.query(graph, chain, mode="chain", encoder=encoder, model_id=model, beam=query.beam,
+                          descend=query.descend)
             if cor.best is not None and not cor.no_match:
                 cor_node = cor.best.node_id
                 cor_members = graph.node(cor_node).members
-        flat = q.query(graph, gq.text, mode="flat", encoder=encoder, model_id=model)
+        flat = q.query(graph, gq.text, mode="flat", encoder=encoder, model_id=model, levels=query.flat_levels,
+                       ratio=query.ratio)
         flat_nodes = [] if flat.no_match else [h.node_id for h in flat.results]
         flat_members = np.concatenate([graph.node(i).members for i in flat_nodes]) if flat_nodes else none
         ious = [0.0 if gq.negative else _iou(m, target, u) for m in (cor_members, flat_members) for u in (None, universe)]
