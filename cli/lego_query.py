@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from lego_cli._common import new_app
 
-app = new_app("Query and manage LEGO scene-graph databases.")
+app = new_app("Query and manage LEGO scene-graph databases.\n\nExit status: 0 done; 1 a query was answered but nothing in the scene matches it (no-match); 2 bad input (nothing done).")
 
 # One line per command module: `from lego_cli import <module>; <module>.register(app)`.
 from lego_cli import query_cmds; query_cmds.register(app)  # noqa: E402, E702

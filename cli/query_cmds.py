@@ -3,7 +3,9 @@
 The commands only parse options, call `lego_graph.query` / `lego_graph.parsers` and format: JSON on
 stdout with ``--json``, a table on stderr otherwise. Every refusal (unknown parser, missing database,
 unknown version, encoder unavailable, dimension mismatch, empty query) is a `LegoGraphError`, which
-the app prints as ``Error: ...`` with exit code 2.
+the app prints as ``Error: ...`` with exit code 2. A query answered with a calibrated no-match
+(`lego_graph.query`: nothing in the scene matches) prints its reason and exits with code 1, so a
+script can tell "nothing matches" (1) from an answer (0) and from bad input (2).
 
 The shorthand: when the first argument of `lego-query` is not a command name but an existing file,
 it is read as ``query FILE ...`` (`lego_cli._common.default_command`). A name that is neither a
@@ -52,6 +54,8 @@ def _print_table(result, ref: str) -> None:
         console.print(f"{title}: no node matches" + (" (no path follows the chain's relations)"
                                                       if result.mode == "chain" else ""))
         return
+    if result.no_match:
+        console.print(f"no match: {escape(result.no_match_reason or '')}; the closest nodes follow")
     table = Table(title=title)
     for col in ("rank", "node", "level", "label", "score") + (("path",) if result.mode == "chain" else ()):
         table.add_column(col, justify="right" if col in ("rank", "node", "level", "score") else "left")
@@ -93,6 +97,10 @@ def register(app: typer.Typer) -> None:
         A compound query ("the mug on the box next to the bicycle") is parsed into a chain and answered
         by relation-constrained beam search (Chain-of-Retrieval, Supp A.3); a single phrase ("pirate
         hat") by flat retrieval (Supp B). Shorthand: `lego-query DB "text"`.
+
+        Exit status: 0 answered; 1 answered, but nothing in the scene matches (no node is closer to the
+        query than to the generic phrases "object", "things", "stuff", "texture"; the reason is
+        printed, and is `no_match_reason` in --json); 2 bad input.
         """
         from lego_graph import store
         from lego_graph.errors import ParseError
@@ -115,6 +123,8 @@ def register(app: typer.Typer) -> None:
             print_json({"version": {"ref": version, "id": found.id, "scene": found.scene}, **result.to_json()})
         else:
             _print_table(result, where)
+        if result.no_match:
+            raise typer.Exit(1)
 
     @app.command("parse")
     def parse_cmd(

@@ -37,6 +37,24 @@ The functions take a `SceneGraph` (in memory or checked out of a store) and, opt
   3) CoR mIoU is 0.685 / 0.782 / 0.549 / 0.534 with D = 1, 0.685 / 0.785 / 0.588 / 0.530 with
   D = 2 and 0.652 / 0.785 / 0.588 / 0.530 with D = 3: too small and uneven a gain to leave the paper.
 
+Scores share one scale: a flat hit's score is its cosine, a chain hit's the mean of its step
+cosines, S(path) / T (every kept path has T steps, so ranking by the mean is the paper's ranking by
+the sum; the sum is ``path_sum`` in the JSON).
+
+**No match** (the paper is silent: its queries always name something present). A node *matches* a
+query object o when it is closer to o than to each of the canonical phrases ``CANONICAL_PHRASES``
+("object", "things", "stuff", "texture"): ``cos(E_v, E_o) > max_c cos(E_v, E_c)``, i.e. LERF's
+relevancy ``min_c exp(E_v.E_o) / (exp(E_v.E_o) + exp(E_v.E_c)) > 0.5`` (Kerr et al. 2023, the same
+four phrases). It is a property of the text encoder's own space, fitted to no scene: a node that
+answers "laptop" no better than it answers "stuff" does not show a laptop. A flat result is a no-match
+when none of its hits matches; a chain result when no returned path matches at every step. Each step
+carries its ``margin`` (``cos(E_v, E_o) - max_c cos(E_v, E_c)``), each hit ``match``. The
+``no_match_reason`` names the first chain object that no node of the scene matches ("nothing in this
+scene matches 'laptop'"), or says that matching nodes exist but no path through them follows the
+relations. The canonical phrases are embedded with the query's encoder; a query given as bare vectors
+without an encoder is not calibrated (``no_match`` False, ``params["calibrated"]`` False).
+Measured in ``docs/query.md``.
+
 Results are `QueryResult` objects holding `Hit`s with their `Step` paths; ``to_json()`` gives the
 machine form printed by ``lego-query --json``. `query` is the entry point taking text (parsed into a
 chain; one object -> flat, several -> beam search), a `Chain`, or precomputed query vectors; it is
@@ -62,6 +80,7 @@ __all__ = [
     "DEFAULT_BEAM",
     "DEFAULT_LEVELS",
     "DEFAULT_RATIO",
+    "CANONICAL_PHRASES",
     "Step",
     "Hit",
     "QueryResult",
@@ -71,12 +90,14 @@ __all__ = [
     "top_k",
     "beam_search",
     "parse",
+    "calibrate",
     "query",
 ]
 
 DEFAULT_BEAM = 8  # measured on crafted confusable scenes: see the module docstring
 DEFAULT_LEVELS = 3  # Supp B: the top three levels
 DEFAULT_RATIO = 0.9  # Supp B: S >= 0.9 * S_max
+CANONICAL_PHRASES: tuple[str, ...] = ("object", "things", "stuff", "texture")  # LERF's: see the docstring
 Mode = Literal["flat", "top-k", "chain"]
 
 
@@ -89,16 +110,22 @@ class Step:
     label: str | None
     object: str | None  # the chain object o_t (flat / top-k: the query text), None for bare vectors
     score: float  # cos(E_v, E_o)
+    margin: float | None = None  # cos(E_v, E_o) - max_c cos(E_v, E_c) over CANONICAL_PHRASES; None: not calibrated
+
+    @property
+    def match(self) -> bool | None:
+        return None if self.margin is None else self.margin > 0
 
     def to_json(self) -> dict[str, Any]:
         return {"node": self.node_id, "level": self.level, "label": self.label, "object": self.object,
-                "score": round(self.score, 6)}
+                "score": round(self.score, 6), "margin": None if self.margin is None else round(self.margin, 6),
+                "match": self.match}
 
 
 @dataclass(frozen=True)
 class Hit:
-    """A returned node: its score (flat: the cosine; chain: S(path), the sum of the step cosines) and
-    the path that led to it (flat: the node alone)."""
+    """A returned node: its score (flat: the cosine; chain: S(path) / T, the mean of the step cosines)
+    and the path that led to it (flat: the node alone)."""
 
     node_id: int
     level: int
@@ -106,8 +133,15 @@ class Hit:
     score: float
     path: tuple[Step, ...]
 
+    @property
+    def match(self) -> bool | None:
+        """Every step's node matches its object (None: not calibrated)."""
+        m = [s.match for s in self.path]
+        return None if None in m else all(m)
+
     def to_json(self) -> dict[str, Any]:
         return {"node": self.node_id, "level": self.level, "label": self.label, "score": round(self.score, 6),
+                "path_sum": round(sum(s.score for s in self.path), 6), "match": self.match,
                 "path": [s.to_json() for s in self.path]}
 
 
@@ -121,6 +155,8 @@ class QueryResult:
     chain: Chain | None = None
     model_id: str | None = None
     params: Mapping[str, Any] = field(default_factory=dict)
+    no_match: bool = False  # calibrated: nothing returned matches (see the module docstring)
+    no_match_reason: str | None = None
 
     @property
     def best(self) -> Hit | None:
@@ -136,6 +172,8 @@ class QueryResult:
             "chain": self.chain.to_json() if self.chain is not None else None,
             "model": self.model_id,
             "params": dict(self.params),
+            "no_match": self.no_match,
+            "no_match_reason": self.no_match_reason,
             "results": [h.to_json() for h in self.results],
         }
 
@@ -409,8 +447,54 @@ def beam_search(
             for k in range(T)
         )
         last = steps[-1]
-        hits.append(Hit(last.node_id, last.level, last.label, float(total[p]), steps))
+        hits.append(Hit(last.node_id, last.level, last.label, float(total[p]) / T, steps))
     return QueryResult("chain", tuple(hits), text, chain, model_id, params)
+
+
+# -- calibration: does anything in the scene match? ------------------------------------------------
+_backgrounds: "weakref.WeakKeyDictionary[NodeIndex, dict[bytes, np.ndarray]]" = weakref.WeakKeyDictionary()
+
+
+def _background(index: NodeIndex, canonical: np.ndarray) -> np.ndarray:
+    """``[n]``: max_c cos(E_v, E_c) of each index row over the canonical phrase vectors (cached)."""
+    per_index = _backgrounds.setdefault(index, {})
+    key = canonical.tobytes()
+    if key not in per_index:
+        per_index[key] = (index.vectors @ canonical.T).max(axis=1) if len(index) else np.zeros(0, np.float32)
+    return per_index[key]
+
+
+def calibrate(result: QueryResult, index: NodeIndex, vectors: np.ndarray, canonical: np.ndarray) -> QueryResult:
+    """`result` with each step's margin over the canonical phrases and ``no_match`` set (module docstring).
+
+    vectors: ``[T, d]`` the query objects' embeddings (T = 1 for flat / top-k); canonical: ``[C, d]``
+    the embeddings of `CANONICAL_PHRASES` in the same space.
+    """
+    q = _vectors(vectors, index.dim, "the query vectors")
+    c = _vectors(canonical, index.dim, "the canonical phrase vectors")
+    background = _background(index, c)
+    step_ids = np.array([s.node_id for h in result.results for s in h.path], np.int64)
+    step_bg = iter(background[index._positions(step_ids)].tolist())
+    hits = tuple(
+        Hit(h.node_id, h.level, h.label, h.score,
+            tuple(Step(s.node_id, s.level, s.label, s.object, s.score, s.score - next(step_bg)) for s in h.path))
+        for h in result.results
+    )
+    names = list(result.chain.objects) if result.chain is not None else [result.query or "the query"] * len(q)
+    reason = None
+    if not any(h.match for h in hits):
+        present = ((index.vectors @ q.T) - background[:, None] > 0).any(axis=0) if len(index) else np.zeros(len(q), bool)
+        missing = [names[t] for t in range(len(q)) if not present[t]]
+        if missing:
+            reason = f"nothing in this scene matches {missing[0]!r}"
+        elif result.mode == "chain":
+            reason = (f"every object has matching nodes, but no path through them follows the chain "
+                      f"{result.chain if result.chain is not None else ''}".rstrip())
+        else:
+            reason = f"no node of the searched levels matches {names[0]!r}"
+    params = {**result.params, "calibrated": True}
+    return QueryResult(result.mode, hits, result.query, result.chain, result.model_id, params,
+                       reason is not None, reason)
 
 
 # -- the entry point -------------------------------------------------------------------------------
@@ -488,25 +572,47 @@ def query(
             raise ParseError("the query is empty: name an object, e.g. 'the handle of the pitcher'")
         enc = _encoder(encoder, model_id, index)
         if mode == "flat" and text is not None:
-            return single(encode_texts(enc, [" ".join(text.split())])[0], text)
-        c = q if isinstance(q, Chain) else parse(q, parser, **dict(parser_options or {}))
-        vecs = encode_texts(enc, list(c.objects))
-        if len(c) == 1 and mode != "chain":
-            return _with_chain(single(vecs[0], text if text is not None else c.objects[0]), c)
-        return multi(vecs, c, text)
+            vecs = encode_texts(enc, [" ".join(text.split())])
+            res = single(vecs[0], text)
+        else:
+            c = q if isinstance(q, Chain) else parse(q, parser, **dict(parser_options or {}))
+            vecs = encode_texts(enc, list(c.objects))
+            if len(c) == 1 and mode != "chain":
+                res = _with_chain(single(vecs[0], text if text is not None else c.objects[0]), c)
+            else:
+                res = multi(vecs, c, text)
+        return calibrate(res, index, vecs, _canonical(enc))
 
     vecs = _vectors(q, index.dim, "the query vectors")
     if vecs.shape[0] == 1 and chain is None and mode != "chain":
-        return single(vecs[0], None)
-    if chain is None:
+        res = single(vecs[0], None)
+    elif chain is None:
         raise QueryError(f"{vecs.shape[0]} query vectors need chain=Chain(objects, relations) for the relations")
-    if len(chain) != vecs.shape[0]:
+    elif len(chain) != vecs.shape[0]:
         raise QueryError(f"{vecs.shape[0]} query vectors but the chain has {len(chain)} objects")
-    if len(chain) == 1 and mode == "auto":
-        return _with_chain(single(vecs[0], chain.objects[0]), chain)
-    if mode == "flat":
+    elif len(chain) == 1 and mode == "auto":
+        res = _with_chain(single(vecs[0], chain.objects[0]), chain)
+    elif mode == "flat":
         raise QueryError("mode='flat' with a chain of vectors: pass one query vector instead")
-    return multi(vecs, chain, None)
+    else:
+        res = multi(vecs, chain, None)
+    if encoder is None:  # bare vectors: no encoder to embed the canonical phrases with
+        return QueryResult(res.mode, res.results, res.query, res.chain, res.model_id, {**res.params, "calibrated": False})
+    return calibrate(res, index, vecs, _canonical(_encoder(encoder, model_id, index)))
+
+
+_canonicals: "weakref.WeakKeyDictionary[Any, np.ndarray]" = weakref.WeakKeyDictionary()
+
+
+def _canonical(enc: TextEncoder) -> np.ndarray:
+    """``[C, d]``: `CANONICAL_PHRASES` embedded by `enc` (cached per encoder object)."""
+    try:
+        found = _canonicals.get(enc)
+    except TypeError:  # an encoder that cannot be weakly referenced is not cached
+        return encode_texts(enc, list(CANONICAL_PHRASES))
+    if found is None:
+        found = _canonicals[enc] = encode_texts(enc, list(CANONICAL_PHRASES))
+    return found
 
 
 def _with_chain(res: QueryResult, c: Chain) -> QueryResult:

@@ -45,7 +45,18 @@ def test_a_compound_query_runs_the_chain(db):
     best = data["results"][0]
     assert best["node"] == 11 and best["label"] == "handle" and best["level"] == 2
     assert [(s["node"], s["object"]) for s in best["path"]] == [(1, "rolling pin"), (2, "pitcher"), (11, "handle")]
-    assert best["score"] == pytest.approx(sum(s["score"] for s in best["path"]), abs=1e-5)
+    assert best["score"] == pytest.approx(sum(s["score"] for s in best["path"]) / 3, abs=1e-5)  # the mean
+    assert data["no_match"] is False and best["match"] is True
+
+
+def test_a_calibrated_no_match_exits_with_status_1(db):
+    code, out, err = run("query", db, "bicycle", "--json")  # no kitchen node is closer to it than to "stuff"
+    data = json.loads(out)
+    assert code == 1 and data["no_match"] is True
+    assert data["no_match_reason"] == "nothing in this scene matches 'bicycle'" and data["results"]
+    code, out, err = run("query", db, "the saddle of the pitcher")
+    assert code == 1 and out == "" and "no match: nothing in this scene matches 'saddle'" in err
+    assert "Exit status: 0 done; 1" in run("--help")[1] and "2 bad input" in run("query", "--help")[1]
 
 
 def test_a_single_phrase_runs_flat_and_the_options_apply(db):

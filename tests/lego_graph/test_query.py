@@ -132,7 +132,7 @@ def test_flat_returns_the_wrong_handle_and_the_chain_the_right_one():
     assert r.best.node_id == 11
     assert [s.node_id for s in r.best.path] == [1, 2, 11]
     assert [s.object for s in r.best.path] == ["rolling pin", "pitcher", "handle"]
-    assert r.best.score == pytest.approx(sum(s.score for s in r.best.path))
+    assert r.best.score == pytest.approx(np.mean([s.score for s in r.best.path]))  # S(path) / T
     assert r.best.path[2].score == pytest.approx(1 / np.sqrt(1 + 0.6**2), abs=1e-5)
     assert len(r.results) > 1 and all(a.score >= b.score for a, b in zip(r.results, r.results[1:]))
 
@@ -151,10 +151,10 @@ def test_beam_width_one_versus_k_changes_the_answer():
     g = crafted_beam_graph()
     chain = np.stack([QA, QB])
     greedy = beam_search(g, chain, ["adj"], beam=1)
-    assert greedy.best.node_id == 3 and greedy.best.score == pytest.approx(1.0, abs=1e-5)
+    assert greedy.best.node_id == 3 and greedy.best.score == pytest.approx(1.0 / 2, abs=1e-5)
     assert len(greedy.results) == 1
     wide = beam_search(g, chain, ["adj"], beam=2)
-    assert wide.best.node_id == 4 and wide.best.score == pytest.approx(1.7, abs=1e-5)
+    assert wide.best.node_id == 4 and wide.best.score == pytest.approx(1.7 / 2, abs=1e-5)
     assert [h.node_id for h in wide.results] == [4, 3]  # the runner-up path
     every = beam_search(g, chain, ["adj"], beam=len(g))
     assert beam_search(g, chain, ["adj"], beam=2**62).results == every.results  # allocates nothing beyond the nodes
@@ -300,7 +300,7 @@ def test_query_accepts_a_chain_and_precomputed_vectors():
     enc = WordEncoder()
     chain = Chain(("rolling pin", "pitcher", "handle"), ("adj", "hier"))
     by_chain = query(g, chain)
-    by_vectors = query(g, enc.encode(list(chain.objects)), chain=chain)
+    by_vectors = query(g, enc.encode(list(chain.objects)), chain=chain, encoder=enc)  # the encoder calibrates
     assert by_chain.to_json()["results"] == by_vectors.to_json()["results"] and by_chain.best.node_id == 11
     assert query(g, enc.encode(["handle"])[0]).mode == "flat"
     with pytest.raises(QueryError, match="chain="):
@@ -326,7 +326,7 @@ def test_query_uses_the_recorded_model_and_checks_the_encoder():
 def test_results_serialise_to_json():
     r = query(kitchen(), "the handle of the pitcher beside the rolling pin")
     data = json.loads(json.dumps(r.to_json()))
-    assert set(data) == {"query", "mode", "chain", "model", "params", "results"}
+    assert set(data) == {"query", "mode", "chain", "model", "params", "no_match", "no_match_reason", "results"}
     assert data["chain"] == {"objects": ["rolling pin", "pitcher", "handle"], "relations": ["adj", "hier"]}
     best = data["results"][0]
     assert (best["node"], best["level"], best["label"]) == (11, 2, "handle")
@@ -382,3 +382,74 @@ def test_the_chain_with_a_real_sentence_encoder():
     assert r.model_id == "synthetic-minilm" and [s.node_id for s in r.best.path] == [1, 2, 11]
     flat_handles = {h.node_id for h in query(g, "handle").results}
     assert flat_handles <= {11, 13, 14} and len(flat_handles) >= 2  # flat cannot tell the three apart
+
+
+# -- calibrated no-match -----------------------------------------------------------------------------
+class TableEncoder:
+    """A real `TextEncoder` over a fixed word table (basis vectors of `D` dimensions; unknown words
+    raise), so that the canonical phrases' place in the space is set by the test."""
+
+    model_id = "m"
+    dim = D
+
+    def __init__(self, table: dict[str, np.ndarray]) -> None:
+        self.table = table
+
+    def encode(self, texts):
+        return np.stack([self.table[t] for t in texts]).astype(np.float32)
+
+
+CANON = {"object": E[12], "things": E[13], "stuff": E[14], "texture": E[15]}
+
+
+def calibrated_graph():
+    """Node 1 is an apple with a little 'object' in it; node 2 is mostly generic (closer to 'stuff' than to 'apple')."""
+    return graph([
+        (1, 1, None, vec((QA, 0.9), (E[12], 0.3), k=5)),
+        (2, 1, None, vec((QA, 0.3), (E[14], 0.6), k=6)),
+        (3, 2, 1, vec((QB, 0.2), (E[13], 0.5), k=7)),
+    ], adj=[(1, 2)])
+
+
+def test_a_present_object_matches_and_an_absent_one_is_a_calibrated_no_match():
+    enc = TableEncoder({**CANON, "apple": QA, "bottle": QB, "laptop": vec((E[12], 0.2), k=9)})
+    present = query(calibrated_graph(), "apple", encoder=enc)
+    assert not present.no_match and present.no_match_reason is None
+    assert present.best.node_id == 1 and present.best.match
+    assert present.best.path[0].margin == pytest.approx(0.9 - 0.3, abs=1e-5)
+    absent = query(calibrated_graph(), "laptop", encoder=enc)
+    assert absent.no_match and absent.no_match_reason == "nothing in this scene matches 'laptop'"
+    assert absent.results and not any(h.match for h in absent.results)  # the closest nodes are still given
+    data = absent.to_json()
+    assert data["no_match"] is True and data["results"][0]["match"] is False
+
+
+def test_a_chain_is_a_no_match_when_an_object_is_absent_or_no_matching_path_exists():
+    enc = TableEncoder({**CANON, "apple": QA, "bottle": QB, "laptop": vec((E[12], 0.2), k=9)})
+    g = calibrated_graph()
+    r = query(g, Chain(("laptop", "apple"), ("adj",)), encoder=enc)
+    assert r.no_match and r.no_match_reason == "nothing in this scene matches 'laptop'"
+    # each object has one matching node (1: apple, 3: bottle), but they are not adjacent: 1-4 and 2-3 are
+    enc.table["bottle"] = vec((QB, 0.9), k=10)
+    g2 = graph([(1, 1, None, vec((QA, 0.9), k=5)), (2, 1, None, vec((QA, 0.1), (E[14], 0.5), k=6)),
+                (3, 1, None, vec((QB, 0.9), k=7)), (4, 1, None, vec((QB, 0.1), (E[14], 0.5), k=8))],
+               adj=[(1, 4), (2, 3)])
+    r = query(g2, Chain(("apple", "bottle"), ("adj",)), encoder=enc)
+    assert r.no_match and "no path through them" in r.no_match_reason
+    assert r.best is not None and r.best.match is False
+    ok = query(graph([(1, 1, None, vec((QA, 0.9), k=5)), (3, 1, None, vec((QB, 0.9), k=7))], adj=[(1, 3)]),
+               Chain(("apple", "bottle"), ("adj",)), encoder=enc)
+    assert not ok.no_match and ok.best.match
+
+
+def test_chain_scores_are_the_mean_of_the_steps_on_the_flat_scale():
+    r = query(kitchen(), "the handle of the pitcher beside the rolling pin")
+    steps = [s.score for s in r.best.path]
+    assert r.best.score == pytest.approx(np.mean(steps)) and -1 <= r.best.score <= 1
+    assert r.to_json()["results"][0]["path_sum"] == pytest.approx(sum(steps), abs=1e-5)
+
+
+def test_bare_vectors_without_an_encoder_are_not_calibrated():
+    r = query(calibrated_graph(), QA)
+    assert r.params["calibrated"] is False and not r.no_match and r.best.match is None
+    assert query(calibrated_graph(), QA, encoder=TableEncoder(CANON)).params["calibrated"] is True
