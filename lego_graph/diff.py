@@ -271,7 +271,7 @@ def _edges(g: SceneGraph, kind: str) -> np.ndarray:
     if kind == "hier":
         kids = t.parent >= 0
         return np.stack([t.parent[kids], t.ids[kids]], 1).astype(np.int64)
-    return g.adjacency()
+    return g.relations()[0] if kind == "rel" else g.adjacency()
 
 
 def _codes(pairs: np.ndarray, kind: str, base: int) -> np.ndarray:

@@ -16,7 +16,8 @@ The ``lego-graph`` format, version 1 (JSON Schema: ``lego_graph/schema/graph-v1.
                 "attrs": {...},                                       # only when not empty
                 "embeddings": {"clip": "<base64 float32 LE>"},        # only with embeddings
                 "members": "<base64 uint32 LE, sorted>"}, ...],       # only with members
-     "edges": {"hier": [[parent, child], ...], "adj": [[a, b], ...]}} # [a, b, {attrs}] when it has some
+     "edges": {"hier": [[parent, child], ...], "adj": [[a, b], ...],  # [a, b, {attrs}] when it has some
+               "rel": [[src, dst, {"type": "on"}], ...]}}             # only when the graph has rel edges
 
 The file is canonical: keys in the order above (free ``attrs``/``params`` objects with sorted keys),
 nodes by id, edges sorted, floats written as the shortest repr of their float64 value, compact
@@ -189,6 +190,10 @@ def to_json(graph: SceneGraph, *, scene: str | None = None, message: str = "", p
         "edges": {"hier": _edge_list(graph, "hier", np.stack([t.parent[kids], t.ids[kids]], 1)),
                   "adj": _edge_list(graph, "adj", graph.adjacency())},
     }
+    rel_ids, rel_types = graph.relations()
+    if len(rel_types):
+        doc["edges"]["rel"] = [[a, b, _canonical({**dict(graph.edge_attrs(a, b, "rel")), "type": ty})]
+                               for (a, b), ty in zip(rel_ids.tolist(), rel_types)]
     try:
         return _dumps(doc)
     except (TypeError, ValueError) as exc:
@@ -293,7 +298,9 @@ def _graph(doc: dict) -> SceneGraph:
             label=raw.get("label"), caption=raw.get("caption"), score=raw.get("score"), attrs=raw.get("attrs", {}),
             children=tuple(raw["children"]),
         ))
-    edges = [Edge(e[0], e[1], kind, e[2] if len(e) > 2 else {}) for kind in EDGE_KINDS for e in doc["edges"][kind]]
+    edges = [Edge(e[0], e[1], kind, e[2] if len(e) > 2 else {}) for kind in ("hier", "adj") for e in doc["edges"][kind]]
+    edges += [Edge(e[0], e[1], "rel", {k: v for k, v in e[2].items() if k != "type"}, e[2]["type"])
+              for e in doc["edges"].get("rel", ())]
     graph = SceneGraph(nodes, edges, embedding_dims=dims, attrs=doc["attrs"])
     n_hier = int((graph.table.parent >= 0).sum())
     listed = {(e[0], e[1]) for e in doc["edges"]["hier"]}
@@ -365,7 +372,9 @@ def to_graphml(graph: SceneGraph, *, with_embeddings: bool = False, with_members
             data["members"] = _b64(node.members, "<u4")
         g.add_node(node.id, **data)
     for e in graph.edges:
-        g.add_edge(e.src, e.dst, kind=e.kind, attrs=json.dumps(_canonical(dict(e.attrs))))
+        if e.kind != "rel":
+            g.add_edge(e.src, e.dst, kind=e.kind, attrs=json.dumps(_canonical(dict(e.attrs))))
+    g.graph["rel"] = json.dumps(graph.to_networkx().graph["rel"]) if graph.relations()[1] else "[]"
     return "\n".join(nx.generate_graphml(g)) + "\n"
 
 

@@ -3,14 +3,17 @@
 A `SceneGraph` is an immutable snapshot of one version of a scene. Nodes are 3D segments at
 structural levels 1..L (1 = coarsest; the tree's root, the whole scene, is not a node). The
 hierarchy is given by each node's ``parent``; ``hier`` edges (parent -> child) are derived from it,
-and ``adj`` edges (spatial adjacency, undirected, stored with ``src < dst``) join nodes that are
-not ancestor and descendant. Construction validates every invariant and raises
+``adj`` edges (spatial adjacency, undirected, stored with ``src < dst``) join nodes that are
+not ancestor and descendant, and ``rel`` edges (beyond the paper: directed spatial relations, each
+with a ``type`` in `REL_TYPES`: ``src`` is *on* / *above* / *inside* ``dst``, or *beside* it,
+stored once with ``src < dst``) type some of those pairs (`lego.graph.relation_edges`). Construction validates every invariant and raises
 `GraphValidationError` naming the offending node or edge:
 
 - ids are unique non-negative ints; a parent exists and has a strictly lower level (which also
   rules out cycles; a cycle is reported as such);
-- edges name existing nodes; a ``hier`` edge agrees with the child's parent; no ``adj`` edge joins
-  an ancestor and its descendant (Supp A.3 drops those) and no edge joins a node to itself;
+- edges name existing nodes; a ``hier`` edge agrees with the child's parent; no ``adj`` or ``rel``
+  edge joins an ancestor and its descendant (Supp A.3 drops those) and no edge joins a node to
+  itself; a ``rel`` edge has a known type and one ordered pair has at most one;
 - every embedding of one model id has one dimension (and the one given in ``embedding_dims``).
 
 Arrays are float32 (geometry float64 where given) and read-only; nodes are frozen dataclasses.
@@ -19,7 +22,7 @@ Arrays are float32 (geometry float64 where given) and read-only; nodes are froze
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from types import MappingProxyType
 from typing import Any, Literal
@@ -28,10 +31,11 @@ import numpy as np
 
 from lego_graph.errors import GraphValidationError, NodeNotFound
 
-__all__ = ["EDGE_KINDS", "EdgeKind", "ViewRef", "Node", "Edge", "NodeTable", "SceneGraph"]
+__all__ = ["EDGE_KINDS", "REL_TYPES", "EdgeKind", "ViewRef", "Node", "Edge", "NodeTable", "SceneGraph"]
 
-EdgeKind = Literal["hier", "adj"]
-EDGE_KINDS: tuple[str, ...] = ("hier", "adj")
+EdgeKind = Literal["hier", "adj", "rel"]
+EDGE_KINDS: tuple[str, ...] = ("hier", "adj", "rel")
+REL_TYPES: tuple[str, ...] = ("on", "above", "beside", "inside")  # src on / above / beside / inside dst
 
 
 def _is_int(x: Any) -> bool:
@@ -164,6 +168,7 @@ class Edge:
     dst: int
     kind: EdgeKind
     attrs: Mapping[str, Any] = field(default_factory=dict, compare=False)
+    type: str | None = None  # rel edges only: one of REL_TYPES
 
     def __post_init__(self) -> None:
         if self.kind not in EDGE_KINDS:
@@ -171,7 +176,10 @@ class Edge:
         src, dst = int(self.src), int(self.dst)
         if src == dst:
             raise GraphValidationError(f"edge {src}-{dst} ({self.kind}) joins a node to itself")
-        if self.kind == "adj" and src > dst:  # undirected: canonical order
+        if (self.kind == "rel") != (self.type is not None) or (self.type is not None and self.type not in REL_TYPES):
+            raise GraphValidationError(f"edge {src}-{dst} ({self.kind}): a rel edge needs a type in {REL_TYPES} "
+                                       f"and other kinds none, got {self.type!r}")
+        if (self.kind == "adj" or self.type == "beside") and src > dst:  # undirected: canonical order
             src, dst = dst, src
         object.__setattr__(self, "src", src)
         object.__setattr__(self, "dst", dst)
@@ -332,15 +340,19 @@ class SceneGraph:
         nodes = list(nodes)
         table = NodeTable.from_nodes(nodes)
         given_children = {n.id: tuple(sorted(n.children)) for n in nodes if n.children}
-        adj, edge_attrs, hier_given = [], {}, []
+        adj, rel, edge_attrs, hier_given = [], [], {}, []
         for e in edges:
             if e.kind == "hier":
                 hier_given.append(e)
+            elif e.kind == "rel":
+                rel.append((e.src, e.dst, e.type))
             else:
                 adj.append((e.src, e.dst))
             if e.attrs:
                 edge_attrs[e.key] = dict(e.attrs)
-        self._init(table, np.array(adj, np.int64).reshape(-1, 2), edge_attrs, embedding_dims, attrs)
+        rel_pairs = np.array([r[:2] for r in rel], np.int64).reshape(-1, 2)
+        self._init(table, np.array(adj, np.int64).reshape(-1, 2), edge_attrs, embedding_dims, attrs,
+                   (rel_pairs, [r[2] for r in rel]))
         for e in hier_given:
             if self._parent_of(e.dst) != e.src:
                 raise GraphValidationError(
@@ -363,13 +375,15 @@ class SceneGraph:
         edge_attrs: Mapping[tuple[int, int, str], Mapping[str, Any]] | None = None,
         embedding_dims: Mapping[str, int] | None = None,
         attrs: Mapping[str, Any] | None = None,
+        rel: tuple[np.ndarray, Sequence[str]] | None = None,  # ([E, 2] int64 node ids src, dst; [E] types)
     ) -> "SceneGraph":
         self = cls.__new__(cls)
-        self._init(table, np.asarray(adj, np.int64).reshape(-1, 2), dict(edge_attrs or {}), embedding_dims, attrs)
+        self._init(table, np.asarray(adj, np.int64).reshape(-1, 2), dict(edge_attrs or {}), embedding_dims, attrs,
+                   rel)
         return self
 
     # -- construction and validation ---------------------------------------------------------------
-    def _init(self, t: NodeTable, adj: np.ndarray, edge_attrs, embedding_dims, attrs) -> None:
+    def _init(self, t: NodeTable, adj: np.ndarray, edge_attrs, embedding_dims, attrs, rel=None) -> None:
         n = len(t.ids)
         _check_columns(t)
         if n > 1 and not (np.diff(t.ids) > 0).all():
@@ -424,6 +438,7 @@ class SceneGraph:
         self._adj_pairs = pairs  # [E, 2] rows, src row < dst row
         both = np.concatenate([pairs, pairs[:, ::-1]])
         self._adj_off, self._adj_rows = _csr(both[:, 0], both[:, 1], n)
+        self._init_rel(rel)
         # embeddings
         dims = dict(embedding_dims or {})
         for model, (eids, mat) in t.embeddings.items():
@@ -444,12 +459,16 @@ class SceneGraph:
         self._edge_attrs = {}
         if edge_attrs:
             adj_codes = set((pairs[:, 0] * max(n, 1) + pairs[:, 1]).tolist())
+            rel_codes = set((self._rel_pairs[:, 0] * max(n, 1) + self._rel_pairs[:, 1]).tolist())
             for key, value in edge_attrs.items():
                 src, dst, kind = key
                 if kind == "adj":
                     src, dst = min(src, dst), max(src, dst)
                     r = self._rows([src, dst], check=False)
                     ok = (r >= 0).all() and int(r[0] * max(n, 1) + r[1]) in adj_codes
+                elif kind == "rel":
+                    r = self._rows([src, dst], check=False)
+                    ok = (r >= 0).all() and int(r[0] * max(n, 1) + r[1]) in rel_codes
                 else:
                     r = self._rows([dst], check=False)
                     ok = kind == "hier" and r[0] >= 0 and t.parent[r[0]] == src
@@ -462,6 +481,47 @@ class SceneGraph:
         self._level_rows = {int(l): order[s:e] for l, s, e in zip(lv, starts, list(starts[1:]) + [n])}
         self._cache: dict[int, Node] = {}
         self._edges: tuple[Edge, ...] | None = None
+
+    def _init_rel(self, rel) -> None:
+        """The rel edges: ``_rel_pairs [E, 2]`` rows (src, dst), ``_rel_types [E]`` codes into
+        REL_TYPES, and CSRs by source and by destination row."""
+        t, n = self._t, len(self._t.ids)
+        pairs_ids, types = (np.zeros((0, 2), np.int64), []) if rel is None else rel
+        pairs_ids = np.asarray(pairs_ids, np.int64).reshape(-1, 2)
+        types = list(types)
+        if len(types) != len(pairs_ids):
+            raise GraphValidationError(f"{len(pairs_ids)} rel edges but {len(types)} rel types")
+        bad = [x for x in types if x not in REL_TYPES]
+        if bad:
+            raise GraphValidationError(f"rel edge type must be one of {REL_TYPES}, got {bad[0]!r}")
+        codes = np.array([REL_TYPES.index(x) for x in types], np.int64)
+        if len(pairs_ids):
+            beside = codes == REL_TYPES.index("beside")
+            pairs_ids = np.where(beside[:, None], np.sort(pairs_ids, axis=1), pairs_ids)
+            if (pairs_ids[:, 0] == pairs_ids[:, 1]).any():
+                i = int(np.flatnonzero(pairs_ids[:, 0] == pairs_ids[:, 1])[0])
+                raise GraphValidationError(f"rel edge {int(pairs_ids[i, 0])}-{int(pairs_ids[i, 1])} joins a node to itself")
+            rows = self._rows(pairs_ids, check=False)
+            if (rows < 0).any():
+                i = int(np.flatnonzero((rows < 0).any(1))[0])
+                raise GraphValidationError(f"rel edge {int(pairs_ids[i, 0])}-{int(pairs_ids[i, 1])} names a node that does not exist")
+            code = rows[:, 0] * max(n, 1) + rows[:, 1]
+            order = np.argsort(code, kind="stable")
+            rows, codes, code = rows[order], codes[order], code[order]
+            if (code[1:] == code[:-1]).any():
+                i = int(np.flatnonzero(code[1:] == code[:-1])[0])
+                raise GraphValidationError(f"rel edge {int(t.ids[rows[i, 0]])}->{int(t.ids[rows[i, 1]])} is given twice: "
+                                           "an ordered pair has at most one rel type")
+            anc = self._ancestor_pairs(rows)
+            if anc.any():
+                i = int(np.flatnonzero(anc)[0])
+                raise GraphValidationError(f"rel edge {int(t.ids[rows[i, 0]])}-{int(t.ids[rows[i, 1]])} joins an ancestor "
+                                           "and its descendant (their relation is the hierarchy)")
+        else:
+            rows = np.zeros((0, 2), np.int64)
+        self._rel_pairs, self._rel_types = rows, codes
+        self._rel_out = _csr(rows[:, 0], np.arange(len(rows)), n)  # by source row: edge numbers
+        self._rel_in = _csr(rows[:, 1], np.arange(len(rows)), n)  # by destination row
 
     def _raise_cycle_or_level(self, r: int) -> None:
         t, prow = self._t, self._prow
@@ -547,12 +607,38 @@ class SceneGraph:
             src, dst = t.ids[self._adj_pairs[:, 0]], t.ids[self._adj_pairs[:, 1]]
             adj = [Edge(int(a), int(b), "adj", self._edge_attrs.get((int(a), int(b), "adj"), {}))
                    for a, b in zip(src, dst)]
-            self._edges = tuple(hier) + tuple(adj)
+            rel_ids, rel_types = self.relations()
+            rel = [Edge(int(a), int(b), "rel", self._edge_attrs.get((int(a), int(b), "rel"), {}), ty)
+                   for (a, b), ty in zip(rel_ids.tolist(), rel_types)]
+            self._edges = tuple(hier) + tuple(adj) + tuple(rel)
         return self._edges
 
     def adjacency(self) -> np.ndarray:
         """``[E, 2]`` int64 node ids of the adj edges, src < dst."""
         return self._t.ids[self._adj_pairs]
+
+    def relations(self) -> tuple[np.ndarray, tuple[str, ...]]:
+        """The rel edges: ``(node ids [E, 2] int64 (src, dst), types [E])``, sorted by (src, dst) row."""
+        return self._t.ids[self._rel_pairs], tuple(REL_TYPES[c] for c in self._rel_types.tolist())
+
+    def related(self, node_id: int, types: Iterable[str], side: Literal["src", "dst", "any"]) -> tuple[int, ...]:
+        """The other ends of the node's rel edges of `types`, taken from `side`: ``"src"`` -> the nodes
+        that are (on / above / inside / beside) this one, ``"dst"`` -> those this one is (on, ...),
+        ``"any"`` -> both."""
+        wanted = [REL_TYPES.index(x) for x in types if x in REL_TYPES]
+        if len(wanted) != len(tuple(types)) or side not in ("src", "dst", "any"):
+            raise GraphValidationError(f"rel types must be in {REL_TYPES} and side src, dst or any, got {types!r}, {side!r}")
+        r = int(self._rows([node_id])[0])
+        found: list[np.ndarray] = []
+        if side in ("src", "any"):  # edges into this node: their sources
+            off, e = self._rel_in
+            e = e[off[r]:off[r + 1]]
+            found.append(self._rel_pairs[e[np.isin(self._rel_types[e], wanted)], 0])
+        if side in ("dst", "any"):
+            off, e = self._rel_out
+            e = e[off[r]:off[r + 1]]
+            found.append(self._rel_pairs[e[np.isin(self._rel_types[e], wanted)], 1])
+        return tuple(int(i) for i in self._t.ids[np.concatenate(found)])
 
     @property
     def edge_attributes(self) -> Mapping[tuple[int, int, str], Mapping[str, Any]]:
@@ -565,6 +651,8 @@ class SceneGraph:
 
     def edge_attrs(self, src: int, dst: int, kind: EdgeKind) -> Mapping[str, Any]:
         key = (min(src, dst), max(src, dst), kind) if kind == "adj" else (src, dst, kind)
+        if kind == "rel" and key not in self._edge_attrs:  # a beside edge is stored with src < dst
+            key = (min(src, dst), max(src, dst), kind)
         return self._edge_attrs.get(key, MappingProxyType({}))
 
     @property
@@ -646,6 +734,8 @@ class SceneGraph:
             rows += [np.array([p] if p >= 0 else [], np.int64), self._child_off_rows(r)]
         if kind in (None, "adj"):
             rows.append(self._adj_rows[self._adj_off[r]:self._adj_off[r + 1]])
+        if kind == "rel":
+            return self.related(node_id, REL_TYPES, "any")
         return tuple(int(i) for i in self._t.ids[np.concatenate(rows)])
 
     def ancestors(self, node_id: int) -> list[int]:
@@ -708,12 +798,17 @@ class SceneGraph:
         adj = adj[np.isin(adj[:, 0], keep_ids) & np.isin(adj[:, 1], keep_ids)]
         kept = set(keep_ids.tolist())
         attrs = {k: v for k, v in self._edge_attrs.items() if k[0] in kept and k[1] in kept}
-        return SceneGraph.from_table(table, adj, edge_attrs=attrs, embedding_dims=dict(self._dims), attrs=self._attrs)
+        rel_ids, rel_types = self.relations()
+        inside = np.isin(rel_ids, keep_ids).all(1)
+        rel = (rel_ids[inside], [ty for ty, ok in zip(rel_types, inside) if ok])
+        return SceneGraph.from_table(table, adj, edge_attrs=attrs, embedding_dims=dict(self._dims), attrs=self._attrs,
+                                     rel=rel)
 
     def stats(self) -> dict[str, Any]:
         return {
             "n_nodes": len(self),
-            "n_edges": {"hier": int((self._t.parent >= 0).sum()), "adj": int(len(self._adj_pairs))},
+            "n_edges": {"hier": int((self._t.parent >= 0).sum()), "adj": int(len(self._adj_pairs)),
+                        "rel": int(len(self._rel_pairs))},
             "levels": {str(level): int(len(rows)) for level, rows in sorted(self._level_rows.items())},
             "depth": max(self._level_rows) if self._level_rows else 0,
             "embedding_dims": dict(self._dims),
@@ -730,7 +825,8 @@ class SceneGraph:
     def to_networkx(self):
         """A `networkx.DiGraph`: node attributes are the Node fields (arrays as lists, embeddings as
         lists keyed by model id); hier edges parent -> child, adj edges once (src < dst); every edge
-        has a ``kind`` attribute. Graph attributes hold ``attrs`` and ``embedding_dims``."""
+        has a ``kind`` attribute. Graph attributes hold ``attrs``, ``embedding_dims`` and ``rel`` (the
+        rel edges as ``[src, dst, type, attrs]``: a DiGraph holds one edge per ordered pair)."""
         import networkx as nx
 
         g = nx.DiGraph(attrs=dict(self._attrs), embedding_dims=dict(self._dims))
@@ -743,7 +839,10 @@ class SceneGraph:
                 caption=n.caption, score=n.score, attrs=dict(n.attrs),
             )
         for e in self.edges:
-            g.add_edge(e.src, e.dst, kind=e.kind, **dict(e.attrs))
+            if e.kind != "rel":
+                g.add_edge(e.src, e.dst, kind=e.kind, **dict(e.attrs))
+        rel_ids, rel_types = self.relations()  # a DiGraph holds one edge per ordered pair: rel edges apart
+        g.graph["rel"] = [[a, b, ty, dict(self.edge_attrs(a, b, "rel"))] for (a, b), ty in zip(rel_ids.tolist(), rel_types)]
         return g
 
     @classmethod
@@ -770,4 +869,5 @@ class SceneGraph:
             if "kind" not in d:
                 raise GraphValidationError(f"networkx edge {u!r}-{v!r} has no 'kind' attribute")
             edges.append(Edge(u, v, d["kind"], {k: x for k, x in d.items() if k != "kind"}))
+        edges += [Edge(a, b, "rel", attrs, ty) for a, b, ty, attrs in g.graph.get("rel", ())]
         return cls(nodes, edges, embedding_dims=g.graph.get("embedding_dims"), attrs=g.graph.get("attrs"))

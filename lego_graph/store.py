@@ -515,6 +515,10 @@ class Store:
             self._put("best_views", vid, {}, "score", np.asarray(t.view_scores, np.float64))
             self._put("best_views", vid, {}, "name", text["view_names"])
             self._put("edges", vid, {"kind": "adj"}, "pairs", graph.adjacency().astype(np.int64))
+            rel_ids, rel_types = graph.relations()
+            if len(rel_types):
+                self._put("edges", vid, {"kind": "rel"}, "pairs", rel_ids.astype(np.int64))
+                self._put("edges", vid, {"kind": "rel"}, "types", json.dumps(list(rel_types)))
             for kind, attrs_json in text["edge_attrs"].items():
                 self._put("edges", vid, {"kind": kind}, "attrs", attrs_json)
             for model, (ids, mat) in t.embeddings.items():
@@ -631,7 +635,7 @@ class Store:
             nodes = self._get("nodes", vid)
             members = self._get("members", vid)
             views = self._get("best_views", vid)
-            edges = {kind: self._get("edges", vid, {"kind": kind}) for kind in ("hier", "adj")}
+            edges = {kind: self._get("edges", vid, {"kind": kind}) for kind in ("hier", "adj", "rel")}
             models = json.loads(row["models"])
             embeddings = {}
             for (model,) in self.conn.execute("SELECT DISTINCT model FROM embeddings WHERE version = ? ORDER BY model", [vid]):
@@ -647,9 +651,10 @@ class Store:
         )
         edge_attrs = {(int(s), int(d), kind): a for kind, e in edges.items() for s, d, a in e.get("attrs", [])}
         adj = edges["adj"].get("pairs", np.zeros((0, 2), np.int64))
+        rel = (edges["rel"].get("pairs", np.zeros((0, 2), np.int64)).reshape(-1, 2), edges["rel"].get("types", []))
         try:
             return SceneGraph.from_table(table, adj.reshape(-1, 2), edge_attrs=edge_attrs, embedding_dims=models,
-                                         attrs=json.loads(row["attrs"]))
+                                         attrs=json.loads(row["attrs"]), rel=rel)
         except GraphValidationError as exc:
             raise StoreError(f"version {vid} in {self.path} is damaged: {exc}") from None
 

@@ -63,6 +63,7 @@ def assert_same_graph(a: SceneGraph, b: SceneGraph) -> None:
         ids_b, mat_b = tb.embeddings[model]
         assert np.array_equal(ids, ids_b) and mat.dtype == mat_b.dtype and np.array_equal(mat, mat_b), model
     assert np.array_equal(a.adjacency(), b.adjacency())
+    assert np.array_equal(a.relations()[0], b.relations()[0]) and a.relations()[1] == b.relations()[1]
     assert {k: dict(v) for k, v in a.edge_attributes.items()} == {k: dict(v) for k, v in b.edge_attributes.items()}
     assert dict(a.attrs) == dict(b.attrs)
     assert dict(a.embedding_dims) == dict(b.embedding_dims)

@@ -268,3 +268,18 @@ def test_render_and_write_atomic(tmp_path):
     assert out.read_text() == "second\n" and [p.name for p in tmp_path.iterdir()] == ["g.json"]
     with pytest.raises(FileNotFoundError, match="the folder to write into does not exist"):
         write_atomic(tmp_path / "no" / "g.json", "x")
+
+
+def test_rel_edges_round_trip_and_old_documents_stay_as_they_were():
+    from test_model import rel_graph
+
+    g = rel_graph()
+    text = full(g)
+    doc = json.loads(text)
+    assert doc["edges"]["rel"] == [[2, 4, {"gap": 0.1, "type": "on"}], [3, 4, {"type": "beside"}], [5, 1, {"type": "inside"}]]
+    jsonschema.validate(doc, schema())
+    assert_same_graph(from_json(text).graph, g) and full(from_json(text).graph) == text
+    assert "rel" not in json.loads(full(table_graph()))["edges"]  # a graph without them: the file is unchanged
+    doc["edges"]["rel"][0][2]["type"] = "onto"
+    with pytest.raises(FormatError):
+        from_json(json.dumps(doc))

@@ -152,7 +152,7 @@ def test_from_table_equals_the_node_constructor():
 def test_empty_graph():
     g = SceneGraph([])
     assert len(g) == 0 and g.levels == [] and g.edges == () and g.roots() == [] and list(g) == []
-    assert g.stats() == {"n_nodes": 0, "n_edges": {"hier": 0, "adj": 0}, "levels": {}, "depth": 0, "embedding_dims": {}}
+    assert g.stats() == {"n_nodes": 0, "n_edges": {"hier": 0, "adj": 0, "rel": 0}, "levels": {}, "depth": 0, "embedding_dims": {}}
     assert g.adjacency().shape == (0, 2) and g.ids_at_level(1).tolist() == [] and 0 not in g
     assert len(g.subgraph([])) == 0
     assert len(SceneGraph.from_networkx(g.to_networkx())) == 0
@@ -190,7 +190,7 @@ def test_lookups_on_the_table_graph():
     assert ids.tolist() == [2, 3, 4] and mat.shape == (3, 4)
     assert g.embedding_matrix("other")[0].tolist() == []
     s = g.stats()
-    assert s["n_edges"] == {"hier": 4, "adj": 3} and s["levels"] == {"1": 2, "2": 3, "3": 1} and s["depth"] == 3
+    assert s["n_edges"] == {"hier": 4, "adj": 3, "rel": 0} and s["levels"] == {"1": 2, "2": 3, "3": 1} and s["depth"] == 3
     with pytest.raises(NodeNotFound, match="node 9 is not in the graph"):
         g.neighbours(9)
     with pytest.raises(GraphValidationError, match="edge kind must be one of"):
@@ -232,3 +232,46 @@ def test_from_networkx_needs_levels_and_kinds():
         SceneGraph.from_networkx(g)
     g.edges[0, 1]["kind"] = "hier"  # the parent comes from the hier edge when no 'parent' attribute is set
     assert SceneGraph.from_networkx(g).node(1).parent == 0
+
+
+# -- rel edges (directed spatial relations) ------------------------------------------------------------
+def rel_graph() -> SceneGraph:
+    g = table_graph()
+    return SceneGraph.from_table(g.table, g.adjacency(), edge_attrs={**g.edge_attributes, (2, 4, "rel"): {"gap": 0.1}},
+                                 attrs=g.attrs, rel=(np.array([[2, 4], [4, 3], [5, 1]]), ["on", "beside", "inside"]))
+
+
+def test_rel_edges_are_typed_directed_and_looked_up_by_side():
+    g = rel_graph()
+    ids, types = g.relations()
+    assert ids.tolist() == [[2, 4], [3, 4], [5, 1]] and types == ("on", "beside", "inside")  # beside: src < dst
+    assert g.related(4, ["on"], "src") == (2,) and g.related(2, ["on"], "dst") == (4,)
+    assert g.related(2, ["on"], "src") == () and g.related(4, ["beside"], "any") == (3,)
+    assert g.related(3, ["beside"], "any") == (4,) and g.related(1, ["inside", "on"], "src") == (5,)
+    assert sorted(g.neighbours(4, "rel")) == [2, 3] and g.stats()["n_edges"]["rel"] == 3
+    rel = [e for e in g.edges if e.kind == "rel"]
+    assert rel[0] == Edge(2, 4, "rel", type="on") and dict(rel[0].attrs) == {"gap": 0.1}
+    assert dict(g.edge_attrs(2, 4, "rel")) == {"gap": 0.1}
+    sub = g.subgraph([1, 2, 3, 4])
+    assert sub.relations()[0].tolist() == [[2, 4], [3, 4]]
+    back = SceneGraph.from_networkx(g.to_networkx())
+    assert_same_graph(back, g)
+    assert_same_graph(SceneGraph(list(g), g.edges, attrs=g.attrs), g)
+
+
+@pytest.mark.parametrize("rel, message", [
+    (([[2, 9]], ["on"]), "names a node that does not exist"),
+    (([[2, 2]], ["on"]), "joins a node to itself"),
+    (([[2, 4]], ["onto"]), "rel edge type must be one of"),
+    (([[2, 4], [2, 4]], ["on", "above"]), "is given twice"),
+    (([[5, 0]], ["inside"]), "joins an ancestor and its descendant"),
+    (([[2, 4]], []), "1 rel edges but 0 rel types"),
+])
+def test_bad_rel_edges_are_refused(rel, message):
+    g = table_graph()
+    with pytest.raises(GraphValidationError, match=message):
+        SceneGraph.from_table(g.table, g.adjacency(), rel=(np.array(rel[0]), rel[1]))
+    with pytest.raises(GraphValidationError, match="a rel edge needs a type"):
+        Edge(1, 2, "rel")
+    with pytest.raises(GraphValidationError, match="a rel edge needs a type"):
+        Edge(1, 2, "adj", type="on")

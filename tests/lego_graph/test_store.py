@@ -361,3 +361,14 @@ def test_index_model_choice(db):
     assert db.index(v.id, "b").dim == 3
     assert db.index(v.id, "a", params=IndexParams(exact_threshold=0)).kind == "ivf"  # asked for: rebuilt, stored
     assert db.index(v.id, "a").kind == "ivf"
+
+
+def test_rel_edges_are_stored_and_checked_out(db):
+    from test_model import rel_graph
+
+    g = rel_graph()
+    db.commit("kitchen", g, "with relations", {})
+    back = db.checkout(1)
+    assert_same_graph(back, g)
+    assert back.related(4, ["on"], "src") == (2,) and dict(back.edge_attrs(2, 4, "rel")) == {"gap": 0.1}
+    assert db.resolve(1).stats["n_edges"]["rel"] == 3
