@@ -37,6 +37,14 @@ The functions take a `SceneGraph` (in memory or checked out of a store) and, opt
   3) CoR mIoU is 0.685 / 0.782 / 0.549 / 0.534 with D = 1, 0.685 / 0.785 / 0.588 / 0.530 with
   D = 2 and 0.652 / 0.785 / 0.588 / 0.530 with D = 3: too small and uneven a gain to leave the paper.
 
+Directed relations (beyond the paper): a chain relation typed ``on`` / ``above`` / ``under`` /
+``beside`` / ``inside`` (`lego_graph.parsers.RELATION_TYPES`, from the rules parser) steps through
+the graph's ``rel`` edges of that type (`REL_STEPS`: "the mug on the box" -> the nodes with an ``on``
+edge into the box; "under" reads the on/above edges backwards; ``inside`` adds the hier step, the
+paper's reading of "the flowers in the pot") when the graph has rel edges; a graph without them
+(built before them, or imported) falls back to the relation's kind, adj or hier. ``rel=False`` is
+the paper's CoR on any graph. ``params["relations"]`` says which ran ("rel" or "paper").
+
 Scores share one scale: a flat hit's score is its cosine, a chain hit's the mean of its step
 cosines, S(path) / T (every kept path has T steps, so ranking by the mean is the paper's ranking by
 the sum; the sum is ``path_sum`` in the JSON).
@@ -74,13 +82,14 @@ from lego_graph.encoders import TextEncoder, encode_texts, resolve_text_encoder
 from lego_graph.errors import DimensionMismatch, LegoGraphError, NodeNotFound, ParseError, QueryError
 from lego_graph.index import NodeIndex, normalise_rows
 from lego_graph.model import SceneGraph
-from lego_graph.parsers.base import RELATIONS, Chain, QueryParser, get_parser
+from lego_graph.parsers.base import RELATION_TYPES, RELATIONS, Chain, QueryParser, get_parser
 
 __all__ = [
     "DEFAULT_BEAM",
     "DEFAULT_LEVELS",
     "DEFAULT_RATIO",
     "CANONICAL_PHRASES",
+    "REL_STEPS",
     "Step",
     "Hit",
     "QueryResult",
@@ -97,6 +106,13 @@ __all__ = [
 DEFAULT_BEAM = 8  # measured on crafted confusable scenes: see the module docstring
 DEFAULT_LEVELS = 3  # Supp B: the top three levels
 DEFAULT_RATIO = 0.9  # Supp B: S >= 0.9 * S_max
+REL_STEPS: dict[str, tuple[tuple[str, ...], str]] = {  # chain type -> (rel edge types, side of the found nodes)
+    "on": (("on",), "src"),  # "the mug on the box": the nodes on the box
+    "above": (("on", "above"), "src"),
+    "under": (("on", "above"), "dst"),  # "the box under the mug": the nodes the mug is on or above
+    "beside": (("beside",), "any"),
+    "inside": (("inside",), "src"),  # and the hier step
+}
 CANONICAL_PHRASES: tuple[str, ...] = ("object", "things", "stuff", "texture")  # LERF's: see the docstring
 Mode = Literal["flat", "top-k", "chain"]
 
@@ -367,12 +383,24 @@ def _hier_candidates(graph: SceneGraph, node: int, descend: int) -> list[int]:
     return up + graph.descendants(node, descend)
 
 
-def _gather(graph: SceneGraph, last: np.ndarray, kind: str, descend: int) -> tuple[np.ndarray, np.ndarray]:
-    """``(beam rows [c], candidate node ids [c])``: the `kind` neighbourhood of each path's last node."""
+def _step_candidates(graph: SceneGraph, v: int, kind: str, rel_type: str | None, descend: int) -> Sequence[int]:
+    """The nodes one step of relation `kind` (typed `rel_type`: through the rel edges) leads to from `v`."""
+    if rel_type is None:
+        return graph.neighbours(v, "adj") if kind == "adj" else _hier_candidates(graph, v, descend)
+    types, side = REL_STEPS[rel_type]
+    found = graph.related(v, types, side)
+    if rel_type == "inside":  # a part inside its whole is a hier step (the paper's "flowers in the pot")
+        found = tuple(dict.fromkeys((*found, *_hier_candidates(graph, v, descend))))
+    return found
+
+
+def _gather(graph: SceneGraph, last: np.ndarray, kind: str, rel_type: str | None,
+            descend: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(beam rows [c], candidate node ids [c])``: the step's neighbourhood of each path's last node."""
     rows: list[np.ndarray] = []
     nodes: list[np.ndarray] = []
     for b, v in enumerate(last.tolist()):
-        nb = graph.neighbours(v, "adj") if kind == "adj" else _hier_candidates(graph, v, descend)
+        nb = _step_candidates(graph, v, kind, rel_type, descend)
         if len(nb):
             nodes.append(np.asarray(nb, np.int64))
             rows.append(np.full(len(nb), b, np.int64))
@@ -387,17 +415,21 @@ def beam_search(
     relations: Sequence[str],  # [T - 1] in {hier, adj}
     *,
     objects: Sequence[str] | None = None,  # [T] names of the chain objects, for the output
+    types: Sequence[str | None] | None = None,  # [T - 1] directed types (RELATION_TYPES) or None
     index: NodeIndex | None = None,
     model_id: str | None = None,
     beam: int = DEFAULT_BEAM,
     descend: int = 1,
     levels: int | Sequence[int] | None = None,
     text: str | None = None,
+    rel: bool = True,
 ) -> QueryResult:
     """Relation-constrained beam search (Supp A.3) with beam width `beam`.
 
     `levels` restricts the entry nodes (step 1) only; None (the paper) enters at every level.
-    Returns up to `beam` paths, best first (ties: earlier kept path, then smaller node id).
+    A typed relation follows the graph's rel edges of its type when `rel` is True and the graph has
+    rel edges; otherwise (``rel=False``: the paper's CoR) its kind. Returns up to `beam` paths, best
+    first (ties: earlier kept path, then smaller node id).
     """
     index, model_id = _prepare(graph, index, model_id)
     if isinstance(beam, bool) or not isinstance(beam, (int, np.integer)) or beam < 1:
@@ -411,10 +443,17 @@ def beam_search(
         raise QueryError(f"{T} query vectors need {T - 1} relations from {list(RELATIONS)}, got {list(relations)}")
     if objects is not None and len(objects) != T:
         raise QueryError(f"{T} query vectors but {len(objects)} object names")
-    chain = Chain(tuple(objects), relations) if objects is not None else None
+    types = tuple(types) if types else (None,) * (T - 1)
+    if len(types) != T - 1 or any(ty is not None and RELATION_TYPES.get(ty) != r for r, ty in zip(relations, types)):
+        raise QueryError(f"the types {list(types)} do not fit the relations {list(relations)}: each is None or one of "
+                         + ", ".join(f"{k} ({v})" for k, v in RELATION_TYPES.items()))
+    chain = Chain(tuple(objects), relations, types) if objects is not None else None
+    use_rel = bool(rel) and len(graph.relations()[1]) > 0
+    step_types = types if use_rel else (None,) * (T - 1)
     lookup = _lookup(index)
     start_levels = _resolve_levels(levels, index, None)
-    params = {"beam": int(beam), "descend": int(descend), "levels": start_levels}
+    params = {"beam": int(beam), "descend": int(descend), "levels": start_levels,
+              "relations": "rel" if use_rel and any(step_types) else "paper"}
 
     ids, scores = index.search(q[0], min(int(beam), max(len(index), 1)), levels=start_levels)
     ids, scores = ids[0][ids[0] >= 0], scores[0][ids[0] >= 0]
@@ -425,7 +464,7 @@ def beam_search(
     for t in range(1, T):
         if not len(paths):
             break
-        b, cand = _gather(graph, paths[:, -1], relations[t - 1], int(descend))
+        b, cand = _gather(graph, paths[:, -1], relations[t - 1], step_types[t - 1], int(descend))
         keep = lookup.contains(cand) & ~(paths[b] == cand[:, None]).any(axis=1)  # embedded, not on the path
         b, cand = b[keep], cand[keep]
         s = index.scores(q[t], cand).astype(np.float64) if len(cand) else np.zeros(0)  # one mat-vec
@@ -531,6 +570,7 @@ def query(
     levels: int | Sequence[int] | None = None,
     ratio: float = DEFAULT_RATIO,
     top: int | None = None,
+    rel: bool = True,
 ) -> QueryResult:
     """Answer a query: text, a `Chain`, or precomputed query vectors.
 
@@ -543,6 +583,8 @@ def query(
       `top` paths returned. `levels`: flat -> the levels searched (default the top three); chain ->
       the levels of the entry nodes (default all). Text is embedded with `encoder`, or the encoder
       registered for `model_id` (the version's model; checked against its dimension).
+    - `rel`: typed relations ("on", "under", "beside", "inside") follow the graph's rel edges when it
+      has them; False gives the paper's Chain-of-Retrieval (hier and adj only).
     """
     index, model_id = _prepare(graph, index, model_id)
     if not len(index):
@@ -559,8 +601,8 @@ def query(
         return flat(graph, vec, index=index, model_id=model_id, levels=levels, ratio=ratio, text=text)
 
     def multi(vecs: np.ndarray, c: Chain, text: str | None) -> QueryResult:
-        res = beam_search(graph, vecs, c.relations, objects=c.objects, index=index, model_id=model_id,
-                          beam=beam, descend=descend, levels=levels, text=text)
+        res = beam_search(graph, vecs, c.relations, objects=c.objects, types=c.types, index=index, model_id=model_id,
+                          beam=beam, descend=descend, levels=levels, text=text, rel=rel)
         if top is not None:
             res = QueryResult(res.mode, res.results[: int(top)], res.query, res.chain, res.model_id,
                               {**res.params, "top": int(top)})

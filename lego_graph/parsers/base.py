@@ -5,6 +5,12 @@ coarse-to-fine `Chain`: objects ``O = (o_1, ..., o_T)`` and relations ``R = (r_1
 ``r_t`` in {hier, adj} joining ``o_t`` to ``o_{t+1}`` (here ``O = [rolling pin, pitcher, handle]``,
 ``R = [adj, hier]``). The last object ``o_T`` is the target: beam search returns the node matched to it.
 
+Beyond the paper, each relation may carry a directed **type** (`RELATION_TYPES`): ``on``, ``above``,
+``under``, ``beside`` (kind adj) or ``inside`` (kind hier); type t of relation r_t reads "o_{t+1} is
+<type> o_t" ("the mug on the box": ``[box, mug]``, type ``on``). The beam search follows the graph's
+``rel`` edges of that type when the graph has rel edges and the relations are asked for, and the
+relation's paper kind otherwise; a chain's ``relations`` are always the paper's kinds.
+
 Parsers are plugins. `get_parser(name)` looks ``name`` up in the runtime registrations
 (`register_parser`), then the built-ins (``rules``, ``openai``), then the entry-point group
 ``lego_graph.parsers``, whose objects are factories (a class or a function) called with the
@@ -23,6 +29,7 @@ from lego_graph.errors import ParseError, ParserUnavailable
 
 __all__ = [
     "RELATIONS",
+    "RELATION_TYPES",
     "MAX_OBJECTS",
     "MAX_OBJECT_CHARS",
     "ENTRY_POINT_GROUP",
@@ -35,6 +42,7 @@ __all__ = [
 ]
 
 RELATIONS: tuple[str, ...] = ("hier", "adj")
+RELATION_TYPES: dict[str, str] = {"on": "adj", "above": "adj", "under": "adj", "beside": "adj", "inside": "hier"}
 MAX_OBJECTS = 16  # a longer chain is not a query a person writes; refusing it bounds the search
 MAX_OBJECT_CHARS = 200
 ENTRY_POINT_GROUP = "lego_graph.parsers"
@@ -43,10 +51,12 @@ DEFAULT_PARSER = "rules"
 
 @dataclass(frozen=True)
 class Chain:
-    """``objects [T]`` coarse to fine and ``relations [T - 1]``; ``relations[t]`` joins objects t, t+1."""
+    """``objects [T]`` coarse to fine and ``relations [T - 1]``; ``relations[t]`` joins objects t, t+1;
+    ``types [T - 1]`` (or empty: all None) the directed type of each relation, None = the kind only."""
 
     objects: tuple[str, ...]
     relations: tuple[str, ...] = ()
+    types: tuple[str | None, ...] = ()
 
     def __post_init__(self) -> None:
         if isinstance(self.objects, str) or not isinstance(self.objects, Sequence):
@@ -72,8 +82,18 @@ class Chain:
         for i, r in enumerate(relations):
             if r not in RELATIONS:
                 raise ParseError(f"chain relation {i + 1} must be one of {list(RELATIONS)}, got {r!r}")
+        if isinstance(self.types, str) or not isinstance(self.types, Sequence):
+            raise ParseError(f"a chain's types must be a list of strings or nulls, got {self.types!r}")
+        types = tuple(self.types) or (None,) * len(relations)
+        if len(types) != len(relations):
+            raise ParseError(f"a chain of {len(relations)} relations needs {len(relations)} types (or none), got {len(types)}")
+        for i, (r, ty) in enumerate(zip(relations, types)):
+            if ty is not None and RELATION_TYPES.get(ty) != r:
+                raise ParseError(f"chain relation {i + 1} ({r}) cannot have type {ty!r}: the types are "
+                                 + ", ".join(f"{k} ({v})" for k, v in RELATION_TYPES.items()))
         object.__setattr__(self, "objects", tuple(cleaned))
         object.__setattr__(self, "relations", relations)
+        object.__setattr__(self, "types", types)
 
     def __len__(self) -> int:
         return len(self.objects)
@@ -83,19 +103,23 @@ class Chain:
         """The object whose node the query returns (the last one)."""
         return self.objects[-1]
 
-    def to_json(self) -> dict[str, list[str]]:
-        return {"objects": list(self.objects), "relations": list(self.relations)}
+    def to_json(self) -> dict[str, list]:
+        return {"objects": list(self.objects), "relations": list(self.relations), "types": list(self.types)}
 
     @classmethod
     def from_json(cls, data: Mapping[str, Any]) -> "Chain":
         if not isinstance(data, Mapping) or "objects" not in data:
             raise ParseError(f"a chain is an object with 'objects' and 'relations', got {data!r}")
-        return cls(tuple(data["objects"]), tuple(data.get("relations", ())))
+        return cls(tuple(data["objects"]), tuple(data.get("relations", ())), tuple(data.get("types") or ()))
+
+    def paper(self) -> "Chain":
+        """The same chain without types (the paper's two relation kinds)."""
+        return Chain(self.objects, self.relations)
 
     def __str__(self) -> str:
         out = self.objects[0]
-        for r, o in zip(self.relations, self.objects[1:]):
-            out += f" -{r}-> {o}"
+        for r, ty, o in zip(self.relations, self.types, self.objects[1:]):
+            out += f" -{ty or r}-> {o}"
         return out
 
 

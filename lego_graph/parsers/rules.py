@@ -34,6 +34,15 @@ Relation kinds (the paper is silent beyond its examples; the decisions):
   "close to", "under", "below", "beneath", "above", "over", "behind", "in front of", "at",
   "against", "around", "left of", "right of", "opposite", "between", "among", ...
 
+Directed types (beyond the paper; `RELATION_TYPES`, used by the beam search where the graph has
+``rel`` edges, see `lego_graph.query`): ``on`` ("on", "onto", "upon", "on top of", "atop", and
+"sitting on" / "resting on" by the filler rule), ``above`` ("above", "over"), ``under`` ("under",
+"underneath", "beneath", "below"), ``beside`` ("beside", "next to", "alongside", "adjacent to",
+"left of", "right of", ...) and ``inside`` (the containment words above, kind hier). "near", "by",
+"close to", "nearby", "behind", "in front of", "against", ... stay untyped: plain adjacency, which
+is what "near" means here (bounding spheres that meet). "... with a vase on it" gives the inverse
+type: the table is *under* the vase.
+
 Known limits: chains are linear, so "the mug on the box next to the bicycle" reads "box next to the
 bicycle" (right-branching, the paper's reading); "and" is not a separator ("salt and pepper shaker"
 stays one phrase); an "of" inside a name ("cup of coffee") becomes a hier step.
@@ -47,7 +56,7 @@ import unicodedata
 from lego_graph.errors import ParseError
 from lego_graph.parsers.base import Chain
 
-__all__ = ["RulesParser", "HIER_PHRASES", "ADJ_PHRASES", "singularise", "parse_rules"]
+__all__ = ["RulesParser", "HIER_PHRASES", "ADJ_PHRASES", "TYPED_PHRASES", "singularise", "parse_rules"]
 
 HIER_PHRASES: tuple[str, ...] = (
     "of", "from", "part of", "a part of", "belonging to", "that belongs to", "which belongs to",
@@ -63,6 +72,16 @@ ADJ_PHRASES: tuple[str, ...] = (
     "right of", "to the left of", "to the right of", "on the left of", "on the right of",
     "opposite", "opposite to", "across from", "facing", "between", "among", "amid",
 )
+TYPED_PHRASES: dict[str, tuple[str, ...]] = {  # directed types (RELATION_TYPES) of some of the phrases
+    "on": ("on", "onto", "upon", "on top of", "atop"),
+    "above": ("above", "over"),
+    "under": ("under", "underneath", "beneath", "below"),
+    "beside": ("beside", "next to", "alongside", "adjacent to", "to the left of", "to the right of", "left of",
+               "right of", "on the left of", "on the right of"),
+    "inside": ("in", "inside", "inside of", "within", "into"),
+}
+_TYPE_OF = {tuple(p.split()): ty for ty, phrases in TYPED_PHRASES.items() for p in phrases}
+_INVERSE = {"on": "under", "above": "under", "under": "above", "beside": "beside"}  # "the table with a vase on it"
 _RELATIONS: dict[tuple[str, ...], str] = {
     **{tuple(p.split()): "hier" for p in HIER_PHRASES},
     **{tuple(p.split()): "adj" for p in ADJ_PHRASES},
@@ -167,16 +186,19 @@ def _strip_affixes(tokens: list[str]) -> list[str]:
     return tokens
 
 
-def _split(tokens: list[str]) -> tuple[list[list[str]], list[str], list[str]]:
-    """Noun phrases ``[n + 1]`` (token lists), relation kinds ``[n]`` and the words that made them."""
+def _split(tokens: list[str]) -> tuple[list[list[str]], list[str], list[str | None], list[str]]:
+    """Noun phrases ``[n + 1]`` (token lists), relation kinds ``[n]``, their types ``[n]`` (None:
+    untyped) and the words that made them."""
     phrases: list[list[str]] = [[]]
     kinds: list[str] = []
+    types: list[str | None] = []
     words: list[str] = []
     i = 0
     while i < len(tokens):
         if tokens[i] == _POSSESSIVE:
             phrases.append([])
             kinds.append(_POSSESSIVE)
+            types.append(None)
             words.append(_POSSESSIVE)
             i += 1
             continue
@@ -187,13 +209,14 @@ def _split(tokens: list[str]) -> tuple[list[list[str]], list[str], list[str]]:
                     phrases[-1].pop()
                 phrases.append([])
                 kinds.append(_RELATIONS[key])
+                types.append(_TYPE_OF.get(key))
                 words.append(" ".join(key))
                 i += n
                 break
         else:
             phrases[-1].append(tokens[i])
             i += 1
-    return phrases, kinds, words
+    return phrases, kinds, types, words
 
 
 def _noun_phrase(tokens: list[str]) -> str:
@@ -212,14 +235,14 @@ def parse_rules(text: str) -> Chain:
     tokens = _strip_affixes(_normalise(text))
     if not tokens:
         raise ParseError(f"the query {text!r} names no object (only request words or punctuation)")
-    raw, kinds, words = _split(tokens)
+    raw, kinds, types, words = _split(tokens)
     phrases = [_noun_phrase(p) for p in raw]
-    if len(phrases) > 1 and phrases[-1] in _PRONOUNS:  # "... with a vase on it"
+    if len(phrases) > 1 and phrases[-1] in _PRONOUNS:  # "... with a vase on it": the table is under the vase
         phrases.pop()
-        last = kinds.pop()
+        last, last_type = kinds.pop(), types.pop()
         words.pop()
         if kinds and kinds[-1] != _POSSESSIVE:
-            kinds[-1] = last
+            kinds[-1], types[-1] = last, _INVERSE.get(last_type)
     if phrases == [""]:
         raise ParseError(f"the query {text!r} names no object (only request words and articles)")
     for k, p in enumerate(phrases):
@@ -232,16 +255,19 @@ def parse_rules(text: str) -> Chain:
     # "A 's B 's C" -> "C of B of A": reverse each run joined by possessives
     out_p: list[str] = [phrases[0]]
     out_k: list[str] = []
+    out_t: list[str | None] = []
     run_start = 0
-    for kind, p in zip(kinds, phrases[1:]):
+    for kind, ty, p in zip(kinds, types, phrases[1:]):
         if kind == _POSSESSIVE:
             out_p.insert(run_start, p)
             out_k.insert(run_start, "hier")
+            out_t.insert(run_start, None)
         else:
             out_p.append(p)
             out_k.append(kind)
+            out_t.append(ty)
             run_start = len(out_p) - 1
-    return Chain(tuple(reversed(out_p)), tuple(reversed(out_k)))
+    return Chain(tuple(reversed(out_p)), tuple(reversed(out_k)), tuple(reversed(out_t)))
 
 
 class RulesParser:

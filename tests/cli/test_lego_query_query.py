@@ -41,7 +41,8 @@ def test_a_compound_query_runs_the_chain(db):
     assert code == 0, err
     data = json.loads(out)
     assert data["mode"] == "chain" and data["version"] == {"ref": "latest", "id": 1, "scene": "kitchen"}
-    assert data["chain"] == {"objects": ["rolling pin", "pitcher", "handle"], "relations": ["adj", "hier"]}
+    assert data["chain"] == {"objects": ["rolling pin", "pitcher", "handle"], "relations": ["adj", "hier"],
+                             "types": ["beside", None]}
     best = data["results"][0]
     assert best["node"] == 11 and best["label"] == "handle" and best["level"] == 2
     assert [(s["node"], s["object"]) for s in best["path"]] == [(1, "rolling pin"), (2, "pitcher"), (11, "handle")]
@@ -84,7 +85,7 @@ def test_the_shorthand_is_the_query_command(db):
 def test_the_human_table_goes_to_stderr(db):
     code, out, err = run("query", db, TEXT)
     assert code == 0 and out == ""
-    assert "rolling pin -adj-> pitcher -hier-> handle" in err and "handle -> #11" in err
+    assert "rolling pin -beside-> pitcher -hier-> handle" in err and "handle -> #11" in err
 
 
 @pytest.mark.parametrize(("args", "message"), [
@@ -111,9 +112,9 @@ def test_an_unavailable_encoder_is_an_error(db):
 
 def test_parse_prints_the_chain():
     code, out, err = run("parse", TEXT)
-    assert code == 0 and err.strip() == "rolling pin -adj-> pitcher -hier-> handle"
+    assert code == 0 and err.strip() == "rolling pin -beside-> pitcher -hier-> handle"
     code, out, _ = run("parse", "the dried flowers in the flowerpot", "--json")
-    assert json.loads(out) == {"objects": ["flowerpot", "dried flower"], "relations": ["hier"]}
+    assert json.loads(out) == {"objects": ["flowerpot", "dried flower"], "relations": ["hier"], "types": ["inside"]}
     code, _, err = run("parse", "find the")
     assert code == 2 and err.startswith("Error: the query 'find the' names no object")
     code, _, err = run("parse", "mug", "--parser", "nope")

@@ -128,7 +128,7 @@ def test_flat_returns_the_wrong_handle_and_the_chain_the_right_one():
     bag = query(g, "Find the handle of the pitcher beside the rolling pin", mode="flat")
     assert bag.mode == "flat" and bag.best.node_id != 11
     r = query(g, "Find the handle of the pitcher beside the rolling pin")
-    assert r.mode == "chain" and r.chain == Chain(("rolling pin", "pitcher", "handle"), ("adj", "hier"))
+    assert r.mode == "chain" and r.chain == Chain(("rolling pin", "pitcher", "handle"), ("adj", "hier"), ("beside", None))
     assert r.best.node_id == 11
     assert [s.node_id for s in r.best.path] == [1, 2, 11]
     assert [s.object for s in r.best.path] == ["rolling pin", "pitcher", "handle"]
@@ -327,7 +327,8 @@ def test_results_serialise_to_json():
     r = query(kitchen(), "the handle of the pitcher beside the rolling pin")
     data = json.loads(json.dumps(r.to_json()))
     assert set(data) == {"query", "mode", "chain", "model", "params", "no_match", "no_match_reason", "results"}
-    assert data["chain"] == {"objects": ["rolling pin", "pitcher", "handle"], "relations": ["adj", "hier"]}
+    assert data["chain"] == {"objects": ["rolling pin", "pitcher", "handle"], "relations": ["adj", "hier"],
+                             "types": ["beside", None]}
     best = data["results"][0]
     assert (best["node"], best["level"], best["label"]) == (11, 2, "handle")
     assert [(s["node"], s["object"]) for s in best["path"]] == [(1, "rolling pin"), (2, "pitcher"), (11, "handle")]
@@ -453,3 +454,41 @@ def test_bare_vectors_without_an_encoder_are_not_calibrated():
     r = query(calibrated_graph(), QA)
     assert r.params["calibrated"] is False and not r.no_match and r.best.match is None
     assert query(calibrated_graph(), QA, encoder=TableEncoder(CANON)).params["calibrated"] is True
+
+
+# -- directed relations (rel edges) ------------------------------------------------------------------
+def stacked_graph(with_rel: bool = True):
+    """Two boxes (1, 2) and two mugs: mug 3 is *on* box 1, mug 4 stands *beside* box 2; both mugs
+    are adjacent to both boxes (spheres meet), and mug 4 looks a little more like a mug."""
+    g = graph([
+        (1, 1, None, vec((QA, 1.0), k=5)),
+        (2, 1, None, vec((QA, 1.0), k=6)),
+        (3, 1, None, vec((QB, 0.8), k=7)),
+        (4, 1, None, vec((QB, 0.9), k=8)),
+    ], adj=[(1, 3), (1, 4), (2, 3), (2, 4)])
+    if not with_rel:
+        return g
+    return SceneGraph.from_table(g.table, g.adjacency(), rel=(np.array([[3, 1], [2, 4]]), ["on", "beside"]))
+
+
+def test_typed_relations_follow_the_rel_edges_and_the_paper_mode_ignores_them():
+    q = np.stack([QA, QB])
+    on = beam_search(stacked_graph(), q, ["adj"], types=["on"])
+    assert on.best.node_id == 3 and on.params["relations"] == "rel"  # the mug on a box, not the better-looking one
+    assert beam_search(stacked_graph(), q, ["adj"], types=["beside"]).best.node_id == 4
+    under = beam_search(stacked_graph(), np.stack([QB, QA]), ["adj"], types=["under"])
+    assert [s.node_id for s in under.best.path] == [3, 1]  # the box under the mug
+    paper = beam_search(stacked_graph(), q, ["adj"], types=["on"], rel=False)
+    assert paper.best.node_id == 4 and paper.params["relations"] == "paper"
+    fallback = beam_search(stacked_graph(with_rel=False), q, ["adj"], types=["on"])
+    assert fallback.best.node_id == 4 and fallback.params["relations"] == "paper"
+    with pytest.raises(QueryError, match="do not fit the relations"):
+        beam_search(stacked_graph(), q, ["hier"], types=["on"])
+
+
+def test_inside_steps_through_rel_edges_and_the_hierarchy():
+    g = graph([(1, 1, None, vec((QA, 1.0), k=5)), (2, 2, 1, vec((QB, 0.9), k=6)),
+               (3, 1, None, vec((QB, 0.95), k=7))], adj=[(1, 3)])
+    g = SceneGraph.from_table(g.table, g.adjacency(), rel=(np.array([[3, 1]]), ["inside"]))
+    r = beam_search(g, np.stack([QA, QB]), ["hier"], types=["inside"], beam=4)
+    assert sorted(h.node_id for h in r.results if h.path[0].node_id == 1) == [2, 3] and r.best.node_id == 3

@@ -176,7 +176,7 @@ def test_no_server_falls_back_and_the_rules_may_still_refuse():
         port = s.getsockname()[1]  # closed again: nothing listens there
     p = fast(f"http://127.0.0.1:{port}/v1", retries=0)
     with pytest.warns(LLMParserWarning, match="cannot connect"):
-        assert p.parse("the mug on the box") == Chain(("box", "mug"), ("adj",))
+        assert p.parse("the mug on the box") == Chain(("box", "mug"), ("adj",), ("on",))
     with pytest.warns(LLMParserWarning), pytest.raises(ParseError, match="nothing follows 'on'"):
         p.parse("the mug on")
 

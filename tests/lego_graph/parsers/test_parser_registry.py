@@ -19,7 +19,15 @@ def test_chain_validates_and_normalises():
     assert c.target == "handle" and len(c) == 3
     assert str(c) == "rolling pin -adj-> pitcher -hier-> handle"
     assert Chain.from_json(c.to_json()) == c
-    assert c.to_json() == {"objects": ["rolling pin", "pitcher", "handle"], "relations": ["adj", "hier"]}
+    assert c.to_json() == {"objects": ["rolling pin", "pitcher", "handle"], "relations": ["adj", "hier"],
+                           "types": [None, None]}
+    typed = Chain(c.objects, c.relations, ("beside", None))
+    assert str(typed) == "rolling pin -beside-> pitcher -hier-> handle" and Chain.from_json(typed.to_json()) == typed
+    assert typed != c and typed.paper() == c
+    with pytest.raises(ParseError, match="cannot have type 'on'"):
+        Chain(c.objects, c.relations, (None, "on"))
+    with pytest.raises(ParseError, match="needs 2 types"):
+        Chain(c.objects, c.relations, ("on",))
 
 
 @pytest.mark.parametrize(("objects", "relations", "match"), [

@@ -87,7 +87,33 @@ def test_the_table_has_at_least_forty_phrasings():
 
 @pytest.mark.parametrize(("text", "objects", "relations"), PHRASINGS, ids=[p[0][:40] for p in PHRASINGS])
 def test_phrasings(text, objects, relations):
-    assert parse_rules(text) == Chain(tuple(objects), tuple(relations))
+    chain = parse_rules(text)
+    assert (chain.objects, chain.relations) == (tuple(objects), tuple(relations))
+
+
+@pytest.mark.parametrize(("text", "types"), [
+    ("the mug on the box", ["on"]),
+    ("the mug on top of the box", ["on"]),
+    ("the mug that is sitting on the box", ["on"]),
+    ("the cat under the table", ["under"]),
+    ("the rug beneath the bed", ["under"]),
+    ("the rug below the bed", ["under"]),
+    ("the shelf above the desk", ["above"]),
+    ("the cup next to the plate", ["beside"]),
+    ("the cup beside the plate", ["beside"]),
+    ("the chair near the window", [None]),
+    ("the lamp by the sofa", [None]),
+    ("the spoon in the cup", ["inside"]),
+    ("the flowers inside the vase", ["inside"]),
+    ("the wheel of the bicycle", [None]),
+    ("the table with a vase on it", ["under"]),
+    ("the handle of the mug on the box next to the bicycle", ["beside", "on", None]),
+    ("the pitcher's handle beside the rolling pin", ["beside", None]),
+])
+def test_directed_types(text, types):
+    chain = parse_rules(text)
+    assert list(chain.types) == types
+    assert chain.paper() == Chain(chain.objects, chain.relations) and chain.paper().types == (None,) * len(types)
 
 
 @pytest.mark.parametrize(("text", "match"), [
@@ -125,7 +151,7 @@ def test_singularise(plural, singular):
 
 def test_rules_is_the_default_parser():
     p = get_parser()
-    assert isinstance(p, RulesParser) and p.parse("the mug on the box") == Chain(("box", "mug"), ("adj",))
+    assert isinstance(p, RulesParser) and p.parse("the mug on the box") == Chain(("box", "mug"), ("adj",), ("on",))
 
 
 @settings(max_examples=400, deadline=None)
