@@ -48,6 +48,9 @@ def _print_table(result, ref: str) -> None:
     from rich.table import Table
 
     console = err_console()
+    if result.did_you_mean:
+        console.print("did you mean " + ", ".join(f"{escape(repr(v))} for {escape(repr(k))}"
+                                                  for k, v in result.did_you_mean.items()) + "?")
     what = f"chain {escape(str(result.chain))}" if result.mode == "chain" else f"{result.mode} retrieval"
     title = f"{what} on {ref} ({result.model_id})"
     if not result.results:
@@ -90,6 +93,10 @@ def register(app: typer.Typer) -> None:
             "--ratio", min=0.0, max=1.0, help="Flat: keep nodes with S >= ratio * S_max.")] = DEFAULT_RATIO,
         model: Annotated[str | None, typer.Option(
             "--model", help="Embedding model id, when the version has several.")] = None,
+        relations: Annotated[bool, typer.Option(
+            "--relations/--paper-relations",
+            help="Typed relations (on, under, beside, inside) follow the graph's rel edges; --paper-relations: "
+                 "the paper's CoR, hier and adj only.")] = True,
         json_out: JsonOpt = False,
     ) -> None:
         """Answer a query on a database version.
@@ -117,7 +124,8 @@ def register(app: typer.Typer) -> None:
             model_id = model or default_model(graph)
             index = database.index(found.id, model_id, graph=graph, quiet=json_out)
         result = query(graph, text, mode="flat" if flat else "auto", model_id=model_id, index=index,
-                       parser=the_parser, beam=beam, descend=descend, levels=chosen_levels, ratio=ratio, top=top)
+                       parser=the_parser, beam=beam, descend=descend, levels=chosen_levels, ratio=ratio, top=top,
+                       rel=relations)
         where = f"{found.scene}@{found.id}"
         if json_out:
             print_json({"version": {"ref": version, "id": found.id, "scene": found.scene}, **result.to_json()})

@@ -42,6 +42,26 @@ siblings), against the 0.95 distance quantile of all members used before: level-
 19, with 26 false pairs instead of 2), the graph has 1,378 adjacency edges instead of 1,982, and CoR
 mIoU is 0.641 -> 0.641 on seed 0 and 0.686 -> 0.732 on seed 1.
 
+**Directed relations** (beyond the paper's two edge kinds; `relation_edges`): each E_adj pair gets at
+most one typed ``rel`` edge, from the two nodes' bounding boxes in the frame of the scene's up
+direction (`up_direction`: the mean of the cameras' up vectors, or given; a box's extent along an
+axis is that of its eight corners, so a box tilted against the up direction is read a little
+larger). With h the heights along up, the footprints the boxes' projections on the ground plane
+and every threshold a share of the objects' own sizes (never a length of one scene):
+
+- ``a inside b``: at least ``REL_INSIDE`` (0.8) of a's box lies in b's, and a's box is smaller;
+- ``a on b``: the footprints overlap by at least ``REL_FOOTPRINT`` (0.5) of the smaller one, a's
+  centre is higher, and the gap between a's bottom and b's top is at most ``REL_CONTACT`` (0.25) of
+  the smaller height (either sign: a noisy bottom may sink a little into b);
+- ``a above b``: the same footprints, a's bottom higher than b's top by more than that;
+- ``a beside b`` (stored once, a < b): none of those, footprints overlapping by less than
+  ``REL_FOOTPRINT`` and heights by at least ``REL_BESIDE`` (0.5) of the smaller height (they stand
+  side by side). "near" is E_adj itself.
+
+The first rule that holds wins (inside, on, above, beside). ``up=None`` computes none (the paper's
+graph); the up vector and its source go into the graph attributes (``relations``). Measured in
+``docs/query.md``.
+
 Optional zero-shot labels: with a vocabulary, each embedded node gets the vocabulary entry of
 highest cosine with E_c as ``label`` and that cosine as ``score``.
 """
@@ -58,10 +78,14 @@ from lego.language.grounding import Grounding
 from lego.segment import SegmentTree, as_array, segment_body
 from lego_graph.model import NodeTable, SceneGraph
 
-__all__ = ["ADJACENCY_MODES", "node_geometry", "adjacency_pairs", "load_vocabulary",
-           "label_nodes", "build_graph"]
+__all__ = ["ADJACENCY_MODES", "REL_INSIDE", "REL_FOOTPRINT", "REL_CONTACT", "REL_BESIDE", "node_geometry",
+           "adjacency_pairs", "up_direction", "relation_edges", "load_vocabulary", "label_nodes", "build_graph"]
 
 ADJACENCY_MODES = ("all-levels", "same-level")
+REL_INSIDE = 0.8  # share of the smaller box inside the larger one
+REL_FOOTPRINT = 0.5  # share of the smaller footprint covered by the other for on / above
+REL_CONTACT = 0.25  # on: bottom-to-top gap, as a share of the smaller height
+REL_BESIDE = 0.5  # beside: shared height, as a share of the smaller height
 
 
 def node_geometry(means: np.ndarray, members: Sequence[np.ndarray], min_fragment: float = 0.05):
@@ -127,6 +151,71 @@ def adjacency_pairs(centroid: np.ndarray, radius: np.ndarray, level: np.ndarray,
     return pairs[~related]
 
 
+def up_direction(viewmats: np.ndarray) -> tuple[np.ndarray, float]:
+    """``(up [3] unit, agreement)``: the mean of the cameras' up vectors and its length (1 = all
+    cameras upright alike). viewmats ``[V, 4, 4]`` world-to-camera, OpenCV convention: a camera's up
+    is its -y axis, row 1 of the rotation negated."""
+    ups = -np.asarray(viewmats, np.float64)[:, 1, :3]  # [V, 3]
+    mean = ups.mean(0)
+    norm = float(np.linalg.norm(mean))
+    if not np.isfinite(norm) or norm < 1e-6:
+        raise ConfigError("the cameras' up vectors cancel out, so the scene has no up direction: give one (up=...)")
+    return mean / norm, norm
+
+
+def _frame_boxes(bmin: np.ndarray, bmax: np.ndarray, up: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(lo [n, 3], hi [n, 3])``: the boxes in a frame (x, y horizontal, z = up) from their corners."""
+    u = up / np.linalg.norm(up)
+    a = np.eye(3)[int(np.argmin(np.abs(u)))]
+    e1 = np.cross(u, a)
+    e1 /= np.linalg.norm(e1)
+    frame = np.stack([e1, np.cross(u, e1), u])  # [3, 3] rows
+    corners = np.stack([np.where(np.array([(k >> d) & 1 for d in range(3)], bool), bmax, bmin)
+                        for k in range(8)], 1)  # [n, 8, 3]
+    proj = corners @ frame.T
+    return proj.min(1), proj.max(1)
+
+
+def relation_edges(bmin: np.ndarray, bmax: np.ndarray, pairs: np.ndarray,
+                   up: np.ndarray) -> tuple[np.ndarray, list[str]]:
+    """Typed rel edges among the candidate `pairs` (module docstring): ``(rows [E, 2] (src, dst),
+    types [E])``. bmin, bmax ``[n, 3]`` the nodes' boxes; pairs ``[P, 2]`` rows (E_adj); up ``[3]``."""
+    pairs = np.asarray(pairs, np.int64).reshape(-1, 2)
+    if not len(pairs):
+        return np.zeros((0, 2), np.int64), []
+    lo, hi = _frame_boxes(np.asarray(bmin, np.float64), np.asarray(bmax, np.float64), np.asarray(up, np.float64))
+    size = np.maximum(hi - lo, 1e-12 * max(float(np.abs(hi).max()), 1.0))
+    a, b = pairs[:, 0], pairs[:, 1]
+    inter = np.clip(np.minimum(hi[a], hi[b]) - np.maximum(lo[a], lo[b]), 0, None)  # [P, 3]
+    area, height = size[:, 0] * size[:, 1], size[:, 2]
+    vol = area * height
+    footprint = inter[:, 0] * inter[:, 1] / np.minimum(area[a], area[b])
+    shared_height = inter[:, 2] / np.minimum(height[a], height[b])
+    contact = REL_CONTACT * np.minimum(height[a], height[b])
+    stacked = footprint >= REL_FOOTPRINT
+    centre = (lo[:, 2] + hi[:, 2]) / 2
+    out_rows: list[np.ndarray] = []
+    types: list[str] = []
+    taken = np.zeros(len(pairs), bool)
+
+    def emit(mask: np.ndarray, src: np.ndarray, dst: np.ndarray, name: str) -> None:
+        mask = mask & ~taken
+        taken[mask] = True
+        out_rows.append(np.stack([src[mask], dst[mask]], 1))
+        types.extend([name] * int(mask.sum()))
+
+    shared = inter.prod(1)
+    for x, y in ((a, b), (b, a)):
+        emit((shared / vol[x] >= REL_INSIDE) & (vol[x] < vol[y]), x, y, "inside")
+    for x, y in ((a, b), (b, a)):
+        gap = lo[x, 2] - hi[y, 2]
+        emit(stacked & (centre[x] > centre[y]) & (np.abs(gap) <= contact), x, y, "on")
+    for x, y in ((a, b), (b, a)):
+        emit(stacked & (lo[x, 2] - hi[y, 2] > contact), x, y, "above")
+    emit(~stacked & (shared_height >= REL_BESIDE), np.minimum(a, b), np.maximum(a, b), "beside")
+    return np.concatenate(out_rows).astype(np.int64), types
+
+
 def load_vocabulary(vocabulary: str | Path | Sequence[str]) -> list[str]:
     """Labels from a list, or from a text file with one label a line ('#' comments, blanks skipped).
     Duplicates are dropped, order kept."""
@@ -167,12 +256,14 @@ def build_graph(tree: SegmentTree, means: np.ndarray, grounding: Grounding | Non
                 view_names: Sequence[str] | None = None, min_fragment: float = 0.05,
                 adjacency: str = "all-levels", sphere_margin: float = 0.2,
                 vocabulary: str | Path | Sequence[str] | None = None, encoder=None, prompt: str = "{}",
-                attrs: dict[str, Any] | None = None) -> SceneGraph:
+                attrs: dict[str, Any] | None = None, up: Sequence[float] | None = None,
+                up_source: str = "given") -> SceneGraph:
     """The scene graph of `tree` (Sec 3.3, Supp A.3). See the module docstring for the rules.
 
     means: ``[N, 3]`` Gaussian centres (``Gaussians.means``); grounding: embeddings and optimal views
     (nodes it did not embed have no embedding); view_names: image name per view, for `ViewRef.name`;
-    vocabulary + encoder: zero-shot labels (the encoder must be the grounding's model).
+    vocabulary + encoder: zero-shot labels (the encoder must be the grounding's model); up: the
+    scene's up direction ``[3]`` for the rel edges (None: none), `up_source` how it was found.
     """
     if not 0 <= sphere_margin <= 1:
         raise ConfigError(f"sphere_margin must be in 0..1 (a share of the radius), got {sphere_margin}")
@@ -186,7 +277,15 @@ def build_graph(tree: SegmentTree, means: np.ndarray, grounding: Grounding | Non
     parent = np.array([-1 if x.parent == 0 else x.parent for x in nodes], np.int64)
     centroid, radius, bmin, bmax = node_geometry(means, [x.gaussians for x in nodes], min_fragment)
     parent_row = np.where(parent >= 0, parent - 1, -1)  # tree ids are rows + 1 here (root left out)
-    adj = ids[adjacency_pairs(centroid, radius * (1 + sphere_margin), level, parent_row, adjacency)]
+    adj_rows = adjacency_pairs(centroid, radius * (1 + sphere_margin), level, parent_row, adjacency)
+    adj = ids[adj_rows]
+    rel = None
+    if up is not None:
+        up = np.asarray(up, np.float64).reshape(-1)
+        if up.shape != (3,) or not np.isfinite(up).all() or np.linalg.norm(up) == 0:
+            raise ConfigError(f"the up direction must be 3 finite numbers, not all zero, got {up.tolist()}")
+        rel_rows, rel_types = relation_edges(bmin, bmax, adj_rows, up)
+        rel = (ids[rel_rows], rel_types)
 
     if grounding is not None and len(grounding.node_ids) and not (
             (grounding.node_ids >= 1) & (grounding.node_ids <= n)).all():
@@ -227,4 +326,6 @@ def build_graph(tree: SegmentTree, means: np.ndarray, grounding: Grounding | Non
     )
     graph_attrs = {"min_fragment": min_fragment, "adjacency": adjacency, "sphere_margin": sphere_margin,
                    **(attrs or {})}
-    return SceneGraph.from_table(table, adj, attrs=graph_attrs)
+    if rel is not None:
+        graph_attrs["relations"] = {"up": [round(float(x), 6) for x in up / np.linalg.norm(up)], "up_source": up_source}
+    return SceneGraph.from_table(table, adj, attrs=graph_attrs, rel=rel)

@@ -60,6 +60,8 @@ class BuildOptions:
     adjacency: str = "all-levels"
     sphere_margin: float = 0.2  # E_adj when the spheres, radii grown by this share, intersect (deviation)
     vocabulary: list[str] | None = None  # zero-shot labels for the nodes
+    relations: bool = True  # typed rel edges (on / above / beside / inside) beyond the paper (lego.graph)
+    up: tuple[float, float, float] | None = None  # the scene's up for them; None: the cameras' mean up
 
     def with_train_seed(self, seed: int) -> "BuildOptions":
         """These options with `seed` for feature training and for the tree's samples (``--train-seed``:
@@ -311,17 +313,21 @@ def build_scene(
         from lego.language.grounding import Grounding
         from lego_graph.export import to_json, write_atomic
 
+        from lego.graph import up_direction
+
+        up = options.up if options.up is not None or not options.relations else up_direction(cams.viewmats)[0]
         g = build_graph(tree(), gaussians.means, Grounding.load(folder.parent / "grounding" / "grounding.npz"),
                         view_names=list(cams.names), min_fragment=options.min_fragment,
                         sphere_margin=options.sphere_margin, adjacency=options.adjacency, vocabulary=options.vocabulary,
-                        encoder=encoder if options.vocabulary else None)
+                        encoder=encoder if options.vocabulary else None, up=up if options.relations else None,
+                        up_source="given" if options.up is not None else "cameras")
         write_atomic(folder / "graph.json", to_json(g, with_embeddings=True, with_members=True))
         return ["graph.json"]
 
     _progress(quiet, "graph")
     s_graph = run.run("graph", {"min_fragment": options.min_fragment, "adjacency": options.adjacency,
                                 "sphere_margin": options.sphere_margin,
-                                "vocabulary": options.vocabulary},
+                                "vocabulary": options.vocabulary, "relations": options.relations, "up": options.up},
                       {"grounding": s_ground.digest, "tree": s_tree.digest}, graph_stage)
     graph = load_run(run.root)
 

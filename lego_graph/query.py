@@ -71,9 +71,11 @@ also ``SceneGraph.query(q, **options)``.
 
 from __future__ import annotations
 
+import difflib
+import re
 import weakref
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Literal
 
 import numpy as np
@@ -83,6 +85,7 @@ from lego_graph.errors import DimensionMismatch, LegoGraphError, NodeNotFound, P
 from lego_graph.index import NodeIndex, normalise_rows
 from lego_graph.model import SceneGraph
 from lego_graph.parsers.base import RELATION_TYPES, RELATIONS, Chain, QueryParser, get_parser
+from lego_graph.parsers.rules import known_words, singularise
 
 __all__ = [
     "DEFAULT_BEAM",
@@ -100,6 +103,7 @@ __all__ = [
     "beam_search",
     "parse",
     "calibrate",
+    "did_you_mean",
     "query",
 ]
 
@@ -148,6 +152,7 @@ class Hit:
     label: str | None
     score: float
     path: tuple[Step, ...]
+    where: Mapping[str, Any] = field(default_factory=dict)  # centroid, extent (bbox), best view: `_where`
 
     @property
     def match(self) -> bool | None:
@@ -155,10 +160,15 @@ class Hit:
         m = [s.match for s in self.path]
         return None if None in m else all(m)
 
+    @property
+    def path_text(self) -> str:
+        """The path in words, e.g. ``box #3 -> mug #10 -> handle #46`` (a node's label, else its object)."""
+        return " -> ".join(f"{s.label or s.object or 'node'} #{s.node_id}" for s in self.path)
+
     def to_json(self) -> dict[str, Any]:
         return {"node": self.node_id, "level": self.level, "label": self.label, "score": round(self.score, 6),
                 "path_sum": round(sum(s.score for s in self.path), 6), "match": self.match,
-                "path": [s.to_json() for s in self.path]}
+                "path_text": self.path_text, **dict(self.where), "path": [s.to_json() for s in self.path]}
 
 
 @dataclass(frozen=True)
@@ -173,6 +183,7 @@ class QueryResult:
     params: Mapping[str, Any] = field(default_factory=dict)
     no_match: bool = False  # calibrated: nothing returned matches (see the module docstring)
     no_match_reason: str | None = None
+    did_you_mean: Mapping[str, str] = field(default_factory=dict)  # unknown query word -> a known one
 
     @property
     def best(self) -> Hit | None:
@@ -190,6 +201,7 @@ class QueryResult:
             "params": dict(self.params),
             "no_match": self.no_match,
             "no_match_reason": self.no_match_reason,
+            "did_you_mean": dict(self.did_you_mean),
             "results": [h.to_json() for h in self.results],
         }
 
@@ -299,10 +311,24 @@ def _resolve_levels(spec: int | Sequence[int] | None, index: NodeIndex, default:
     return out
 
 
+def _where(graph: SceneGraph, node_id: int) -> dict[str, Any]:
+    """Where a node is, for people and agents: ``centroid [3]``, ``extent`` (its box: min, max), and
+    ``best_view`` (its best optimal view: index, image name, S(c, v); None when it has none)."""
+    r = int(graph.rows([node_id])[0])
+    t = graph.table
+    k = int(t.view_offsets[r])
+    view = ({"view": int(t.view_ids[k]), "name": t.view_names[k], "score": round(float(t.view_scores[k]), 6)}
+            if t.view_offsets[r + 1] > k else None)
+    return {"centroid": [round(float(x), 6) for x in t.centroid[r]],
+            "extent": {"min": [round(float(x), 6) for x in t.bbox_min[r]],
+                       "max": [round(float(x), 6) for x in t.bbox_max[r]]},
+            "best_view": view}
+
+
 def _hit_list(graph: SceneGraph, ids: np.ndarray, scores: np.ndarray, obj: str | None) -> tuple[Hit, ...]:
     levels, labels = _node_info(graph, ids)
     return tuple(
-        Hit(int(i), int(l), lab, float(s), (Step(int(i), int(l), lab, obj, float(s)),))
+        Hit(int(i), int(l), lab, float(s), (Step(int(i), int(l), lab, obj, float(s)),), _where(graph, int(i)))
         for i, l, lab, s in zip(ids, levels, labels, scores)
     )
 
@@ -486,7 +512,7 @@ def beam_search(
             for k in range(T)
         )
         last = steps[-1]
-        hits.append(Hit(last.node_id, last.level, last.label, float(total[p]) / T, steps))
+        hits.append(Hit(last.node_id, last.level, last.label, float(total[p]) / T, steps, _where(graph, last.node_id)))
     return QueryResult("chain", tuple(hits), text, chain, model_id, params)
 
 
@@ -516,7 +542,8 @@ def calibrate(result: QueryResult, index: NodeIndex, vectors: np.ndarray, canoni
     step_bg = iter(background[index._positions(step_ids)].tolist())
     hits = tuple(
         Hit(h.node_id, h.level, h.label, h.score,
-            tuple(Step(s.node_id, s.level, s.label, s.object, s.score, s.score - next(step_bg)) for s in h.path))
+            tuple(Step(s.node_id, s.level, s.label, s.object, s.score, s.score - next(step_bg)) for s in h.path),
+            h.where)
         for h in result.results
     )
     names = list(result.chain.objects) if result.chain is not None else [result.query or "the query"] * len(q)
@@ -534,6 +561,36 @@ def calibrate(result: QueryResult, index: NodeIndex, vectors: np.ndarray, canoni
     params = {**result.params, "calibrated": True}
     return QueryResult(result.mode, hits, result.query, result.chain, result.model_id, params,
                        reason is not None, reason)
+
+
+# -- did you mean ----------------------------------------------------------------------------------
+_vocabularies: "weakref.WeakKeyDictionary[SceneGraph, tuple[frozenset[str], list[str]]]" = weakref.WeakKeyDictionary()
+_WORDS = re.compile(r"[^\W\d_]+(?:['-][^\W\d_]+)*")
+
+
+def _vocabulary(graph: SceneGraph) -> tuple[frozenset[str], list[str]]:
+    """``(known words, the graph's label words sorted)``: the words of the nodes' labels (the
+    vocabulary they were labelled from) and those the rules parser gives a role."""
+    found = _vocabularies.get(graph)
+    if found is None:
+        labels = sorted({singularise(w) for lab in graph.table.label if lab for w in _WORDS.findall(lab.casefold())})
+        found = _vocabularies[graph] = (frozenset(labels) | known_words(), labels)
+    return found
+
+
+def did_you_mean(graph: SceneGraph, objects: Sequence[str]) -> dict[str, str]:
+    """``{word: suggestion}`` for the words of the chain `objects` that neither the graph's labels
+    nor the parser know and that are close to a label word (difflib ratio >= 0.8, one swapped or
+    mistyped letter in a word of five or more: "hanlde" -> "handle"). Empty for a graph without labels."""
+    known, labels = _vocabulary(graph)
+    out: dict[str, str] = {}
+    for w in _WORDS.findall(" ".join(objects).casefold()):
+        if len(w) < 4 or w in known or singularise(w) in known or w in out:
+            continue
+        close = difflib.get_close_matches(w, labels, n=1, cutoff=0.8)
+        if close:
+            out[w] = close[0]
+    return out
 
 
 # -- the entry point -------------------------------------------------------------------------------
@@ -623,7 +680,9 @@ def query(
                 res = _with_chain(single(vecs[0], text if text is not None else c.objects[0]), c)
             else:
                 res = multi(vecs, c, text)
-        return calibrate(res, index, vecs, _canonical(enc))
+        res = calibrate(res, index, vecs, _canonical(enc))
+        words = did_you_mean(graph, [text] if mode == "flat" and text is not None else list(c.objects))
+        return replace(res, did_you_mean=words) if words else res
 
     vecs = _vectors(q, index.dim, "the query vectors")
     if vecs.shape[0] == 1 and chain is None and mode != "chain":

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from lego.errors import ConfigError
-from lego.graph import adjacency_pairs, build_graph, label_nodes, load_vocabulary, node_geometry
+from lego.graph import (adjacency_pairs, build_graph, label_nodes, load_vocabulary, node_geometry, relation_edges,
+                        up_direction)
 from lego.language.grounding import Grounding, ViewChoice, ViewScores
 from lego.segment import SegmentNode, SegmentTree, segment_body
 
@@ -179,3 +180,59 @@ def test_labels_with_tiny_clip_match_the_query_side(tmp_path, monkeypatch):
         assert g.node(node_id).label == vocab[int(sims.argmax())]
         assert g.node(node_id).score == pytest.approx(float(sims.max()), abs=1e-5)
     np.testing.assert_allclose(g.node(3).embeddings[enc.model_id], crops_emb[1])
+
+
+# -- directed relations --------------------------------------------------------------------------------
+def _boxes(*boxes):
+    return np.array([b[0] for b in boxes], float), np.array([b[1] for b in boxes], float)
+
+
+def test_relations_from_boxes_in_the_up_frame():
+    """A table (0), a box on it (1), a mug on the box (2), a mug beside the box (3), a lamp hanging
+    high above the table (4) and a pen inside the box (5); z is up."""
+    bmin, bmax = _boxes(((0, 0, 0), (10, 10, 4)), ((1, 1, 4), (4, 4, 7)), ((2, 2, 7.1), (3, 3, 8)),
+                        ((5, 1, 4), (6, 2, 5.5)), ((4, 4, 9), (6, 6, 10)), ((2, 2, 5), (2.2, 2.2, 6.5)))
+    pairs = np.array([[0, 1], [1, 2], [1, 3], [0, 4], [1, 5], [0, 3]])
+    rows, types = relation_edges(bmin, bmax, pairs, np.array([0, 0, 1.0]))
+    got = {(int(a), int(b)): t for (a, b), t in zip(rows, types)}
+    assert got == {(1, 0): "on", (2, 1): "on", (1, 3): "beside", (4, 0): "above", (5, 1): "inside", (3, 0): "on"}
+    # scale-free: the same scene 100 times larger, and turned so that the up direction is x
+    big = relation_edges(100 * bmin, 100 * bmax, pairs, np.array([0, 0, 1.0]))
+    assert dict(zip(map(tuple, big[0].tolist()), big[1])) == got
+    turn = np.array([[0, 0, 1], [0, 1, 0], [-1, 0, 0]], float)  # z -> x
+    tb = np.stack([bmin @ turn.T, bmax @ turn.T])
+    tmin, tmax = tb.min(0), tb.max(0)
+    turned = relation_edges(tmin, tmax, pairs, turn @ np.array([0, 0, 1.0]))
+    assert dict(zip(map(tuple, turned[0].tolist()), turned[1])) == got
+    # upside down, "on" becomes "under" read the other way: the table is on the box
+    flipped = dict(zip(map(tuple, relation_edges(bmin, bmax, pairs, np.array([0, 0, -1.0]))[0].tolist()),
+                       relation_edges(bmin, bmax, pairs, np.array([0, 0, -1.0]))[1]))
+    assert flipped[(0, 1)] == "on" and flipped[(1, 2)] == "on"
+    assert relation_edges(bmin, bmax, np.zeros((0, 2), np.int64), np.array([0, 0, 1.0]))[1] == []
+
+
+def test_up_direction_is_the_mean_camera_up():
+    def cam(up_world):  # an OpenCV camera whose -y axis is up_world
+        y = -np.asarray(up_world, float)
+        x = np.cross(y, [0.3, 0.5, 0.8])
+        x /= np.linalg.norm(x)
+        z = np.cross(x, y)
+        m = np.eye(4)
+        m[:3, :3] = np.stack([x, y, z])
+        return m
+
+    up, agreement = up_direction(np.stack([cam([0, 0, 1]), cam([0, 0.2, 0.98])]))
+    assert up[2] > 0.99 and 0.99 < agreement <= 1
+    with pytest.raises(ConfigError, match="cancel out"):
+        up_direction(np.stack([cam([0, 0, 1]), cam([0, 0, -1])]))
+
+
+def test_build_graph_stores_rel_edges_and_the_up_it_used():
+    tree, means = _tree_and_means()
+    means2 = means.copy()
+    means2[2] = [0.5, 0, 0]  # nodes 1 and 2 adjacent (see above), side by side along x
+    g = build_graph(tree, means2, _grounding(), min_fragment=0.0, up=(0, 0, 2))
+    assert g.attrs["relations"] == {"up": [0.0, 0.0, 1.0], "up_source": "given"}
+    assert build_graph(tree, means2, _grounding(), min_fragment=0.0).relations()[1] == ()
+    with pytest.raises(ConfigError, match="up direction"):
+        build_graph(tree, means2, _grounding(), up=(0, 0, 0))

@@ -56,7 +56,7 @@ import unicodedata
 from lego_graph.errors import ParseError
 from lego_graph.parsers.base import Chain
 
-__all__ = ["RulesParser", "HIER_PHRASES", "ADJ_PHRASES", "TYPED_PHRASES", "singularise", "parse_rules"]
+__all__ = ["RulesParser", "HIER_PHRASES", "ADJ_PHRASES", "TYPED_PHRASES", "singularise", "parse_rules", "known_words"]
 
 HIER_PHRASES: tuple[str, ...] = (
     "of", "from", "part of", "a part of", "belonging to", "that belongs to", "which belongs to",
@@ -138,6 +138,12 @@ _IRREGULAR = {
 }
 _CONTRACTIONS = re.compile(r"\b(where|what|which|who|it|that|there|here)'s\b")
 _WORD = re.compile(r"'s|[^\W_]+(?:['-][^\W_]+)*")
+
+
+def known_words() -> frozenset[str]:
+    """Every word the rules give a role (relations, request and meta words, determiners, fillers)."""
+    phrases = [*HIER_PHRASES, *ADJ_PHRASES, *(" ".join(x) for x in _REQUESTS + _TRAILERS)]
+    return frozenset(w for p in phrases for w in p.split()) | _DETERMINERS | _FILLERS | _PRONOUNS
 
 
 def singularise(word: str) -> str:

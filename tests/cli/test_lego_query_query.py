@@ -58,6 +58,8 @@ def test_a_calibrated_no_match_exits_with_status_1(db):
     code, out, err = run("query", db, "the saddle of the pitcher")
     assert code == 1 and out == "" and "no match: nothing in this scene matches 'saddle'" in err
     assert "Exit status: 0 done; 1" in run("--help")[1] and "2 bad input" in run("query", "--help")[1]
+    code, _, err = run("query", db, "hanlde")
+    assert "did you mean 'handle' for 'hanlde'?" in err
 
 
 def test_a_single_phrase_runs_flat_and_the_options_apply(db):

@@ -326,12 +326,26 @@ def test_query_uses_the_recorded_model_and_checks_the_encoder():
 def test_results_serialise_to_json():
     r = query(kitchen(), "the handle of the pitcher beside the rolling pin")
     data = json.loads(json.dumps(r.to_json()))
-    assert set(data) == {"query", "mode", "chain", "model", "params", "no_match", "no_match_reason", "results"}
+    assert set(data) == {"query", "mode", "chain", "model", "params", "no_match", "no_match_reason", "did_you_mean",
+                         "results"}
     assert data["chain"] == {"objects": ["rolling pin", "pitcher", "handle"], "relations": ["adj", "hier"],
                              "types": ["beside", None]}
     best = data["results"][0]
     assert (best["node"], best["level"], best["label"]) == (11, 2, "handle")
     assert [(s["node"], s["object"]) for s in best["path"]] == [(1, "rolling pin"), (2, "pitcher"), (11, "handle")]
+    assert best["path_text"] == "rolling pin #1 -> pitcher #2 -> handle #11"
+    assert best["centroid"] == [0, 0, 0] and best["extent"] == {"min": [0, 0, 0], "max": [0, 0, 0]}
+    assert best["best_view"] is None
+
+
+def test_answers_say_where_they_are():
+    nodes = [Node(id=1, level=1, centroid=(1, 2, 3), bbox_min=(0, 1, 2), bbox_max=(2, 3, 4),
+                  best_views=((4, 0.5, "v4.png"), (2, 0.25, "v2.png")), embeddings={"m": QA}),
+             Node(id=2, level=1, embeddings={"m": QB})]
+    r = query(SceneGraph(nodes), QA)
+    data = r.to_json()["results"][0]
+    assert data["centroid"] == [1, 2, 3] and data["extent"] == {"min": [0, 1, 2], "max": [2, 3, 4]}
+    assert data["best_view"] == {"view": 4, "name": "v4.png", "score": 0.5} and data["path_text"] == "node #1"
 
 
 def test_parse_wraps_third_party_failures():
@@ -492,3 +506,12 @@ def test_inside_steps_through_rel_edges_and_the_hierarchy():
     g = SceneGraph.from_table(g.table, g.adjacency(), rel=(np.array([[3, 1]]), ["inside"]))
     r = beam_search(g, np.stack([QA, QB]), ["hier"], types=["inside"], beam=4)
     assert sorted(h.node_id for h in r.results if h.path[0].node_id == 1) == [2, 3] and r.best.node_id == 3
+
+
+def test_did_you_mean_suggests_label_words_for_unknown_ones():
+    r = query(kitchen(), "the hanlde of the pitchr")
+    assert r.did_you_mean == {"hanlde": "handle", "pitchr": "pitcher"} and r.to_json()["did_you_mean"] == r.did_you_mean
+    assert query(kitchen(), "the handles of the pitcher").did_you_mean == {}  # known, plural or not
+    assert query(kitchen(), "asdf qwerty").did_you_mean == {}  # nothing close
+    unlabelled = SceneGraph([Node(id=1, level=1, embeddings={MODEL: np.ones(DIM, np.float32)})])
+    assert query(unlabelled, "hanlde").did_you_mean == {}
