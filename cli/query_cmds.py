@@ -19,7 +19,7 @@ from typing import Annotated
 
 import typer
 
-from lego_cli._common import JsonOpt, default_command, err_console, print_json
+from lego_cli._common import JsonOpt, check_png_path, default_command, err_console, fail, print_json
 
 __all__ = ["register", "parse_levels"]
 
@@ -68,6 +68,18 @@ def _print_table(result, ref: str) -> None:
     console.print(table)
 
 
+def _render_sources(version) -> tuple[str, str]:
+    """``(scene_dir, run_dir)`` of a version for `lego.viz.render_answer`; exit code 2 (before any
+    work) when the version names none that is reachable here."""
+    run_dir, scene_dir = version.params.get("run_dir"), version.params.get("scene_dir")
+    missing = [f"{what} {p!r}" for what, p in (("run directory", run_dir), ("scene", scene_dir))
+               if not p or not Path(p).is_dir()]
+    if missing:
+        fail(f"--render needs the build's files, and version {version.id} names no reachable "
+             f"{' or '.join(missing)}: render on the machine that built it (or rebuild with lego build)")
+    return scene_dir, run_dir
+
+
 def register(app: typer.Typer) -> None:
     from lego_graph.query import DEFAULT_BEAM, DEFAULT_RATIO
 
@@ -97,6 +109,10 @@ def register(app: typer.Typer) -> None:
             "--relations/--paper-relations",
             help="Typed relations (on, under, beside, inside) follow the graph's rel edges; --paper-relations: "
                  "the paper's CoR, hier and adj only.")] = True,
+        render: Annotated[Path | None, typer.Option(
+            "--render", help="Save a PNG of the answer nodes (red) and the query's context nodes (blue) in the view "
+                             "that shows them together, with a legend (needs the [train] extra and the build's run "
+                             "directory and scene).")] = None,
         json_out: JsonOpt = False,
     ) -> None:
         """Answer a query on a database version.
@@ -116,16 +132,23 @@ def register(app: typer.Typer) -> None:
 
         if not text.strip():
             raise ParseError("the query is empty: name an object, e.g. 'the handle of the pitcher'")
+        if render is not None:
+            check_png_path(render, "--render")
         chosen_levels = parse_levels(levels)
         the_parser = None if flat else get_parser(parser)
         with store.open(db) as database:
             found = database.resolve(version)
+            sources = _render_sources(found) if render is not None else None
             graph = database.checkout(found.id)
             model_id = model or default_model(graph)
             index = database.index(found.id, model_id, graph=graph, quiet=json_out)
         result = query(graph, text, mode="flat" if flat else "auto", model_id=model_id, index=index,
                        parser=the_parser, beam=beam, descend=descend, levels=chosen_levels, ratio=ratio, top=top,
                        rel=relations)
+        if sources is not None:
+            from lego.viz import render_answer  # the trainer's packages (the app reports them missing, exit 2)
+
+            err_console().print(f"wrote {render_answer(render, graph, result, *sources)}", markup=False, highlight=False)
         where = f"{found.scene}@{found.id}"
         if json_out:
             print_json({"version": {"ref": version, "id": found.id, "scene": found.scene}, **result.to_json()})

@@ -4,7 +4,8 @@ Synthesise the default synthetic scene (`lego.synthetic`, tabletop preset), buil
 with the full pipeline (`lego.pipeline`), commit it to ``OUT/scene.db``, answer example queries —
 single phrases with the flat protocol of Supp B and compound instructions with Chain-of-Retrieval —
 and say for each whether the answer is the ground-truth node. Pictures: per-level segment renders
-(``segments.png``) and each query's answer highlighted in its best view (``query_<i>.png``).
+(``segments.png``) and each query's answer nodes and context highlighted in the view that shows
+them together, with a legend (``query_<i>.png``, `lego.viz.save_answer_picture`).
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["DEMO_ITERATIONS", "DemoResult", "run_demo", "highlight_node"]
+__all__ = ["DEMO_ITERATIONS", "DemoResult", "run_demo"]
 
 # Single phrases whose label several parts share (flat retrieval must pick among them) and one
 # unique object; compound queries come from the ground truth (lego.eval.queries).
@@ -41,39 +42,6 @@ class DemoResult:
     def to_json(self) -> dict[str, Any]:
         return {"out": str(self.out), "db": str(self.db), "seconds": self.seconds, "answers": self.answers,
                 "pictures": self.pictures}
-
-
-def highlight_node(image: np.ndarray, contrib, members: np.ndarray, colour=(1.0, 0.2, 0.1)) -> np.ndarray:
-    """``[H, W, 3]``: `image` with the pixels whose heaviest contributor is one of `members` tinted."""
-    ids = contrib.ids[..., 0].numpy()
-    inside = np.isin(ids, members) & (ids >= 0)
-    out = image.copy()
-    out[inside] = 0.45 * out[inside] + 0.55 * np.asarray(colour, np.float32)
-    edge = inside ^ _erode(inside)
-    out[edge] = colour
-    return out
-
-
-def _save_captioned(path: Path, image: np.ndarray, caption: str, min_size: int = 384) -> None:
-    """Save `image` (float 0..1) enlarged with nearest neighbour to at least `min_size` px, caption on top."""
-    from PIL import Image, ImageDraw
-
-    scale = max(1, -(-min_size // min(image.shape[:2])))
-    im = Image.fromarray((np.clip(image, 0, 1) * 255).astype(np.uint8)).resize(
-        (image.shape[1] * scale, image.shape[0] * scale), Image.Resampling.NEAREST)
-    canvas = Image.new("RGB", (im.width, im.height + 18), "white")
-    canvas.paste(im, (0, 18))
-    ImageDraw.Draw(canvas).text((4, 3), caption, fill="black")
-    canvas.save(path)
-
-
-def _erode(mask: np.ndarray) -> np.ndarray:
-    m = mask.copy()
-    m[1:] &= mask[:-1]
-    m[:-1] &= mask[1:]
-    m[:, 1:] &= mask[:, :-1]
-    m[:, :-1] &= mask[:, 1:]
-    return m
 
 
 def _ground_truth_match(truth, members: np.ndarray, universe: np.ndarray) -> tuple[int, float]:
@@ -121,7 +89,7 @@ def run_demo(out: str | Path = "demo-out", *, preset: str = "tabletop", seed: in
     from lego.scene.loaders import load_scene
     from lego.segment import SegmentTree
     from lego.synthetic import load_ground_truth, synthesize
-    from lego.viz import save_segment_renders
+    from lego.viz import front_ids, save_answer_picture, save_segment_renders
     from lego_graph import query as q
     from lego_graph.encoders import resolve_text_encoder
 
@@ -156,6 +124,7 @@ def run_demo(out: str | Path = "demo-out", *, preset: str = "tabletop", seed: in
     result = DemoResult(out, db, seconds)
     compound = [g for g in generate_queries(truth) if len(g.objects) == 3][:n_compound]
     targets = {g.text: g.target for g in compound}
+    fronts = None  # per view: the front-most Gaussian of each pixel, for the answer pictures
     for i, text in enumerate([*_FLAT_PHRASES, *targets]):
         res = q.query(graph, text, encoder=encoder, model_id=model)
         answer: dict[str, Any] = {"query": text, "mode": res.mode, "nodes": None, "ok": False}
@@ -177,15 +146,11 @@ def run_demo(out: str | Path = "demo-out", *, preset: str = "tabletop", seed: in
             answer["ok"] = matches[0][0] == target and matches[0][1] >= 0.5
         else:  # a phrase: every returned node must be an instance of it
             answer["ok"] = all(n >= 0 and truth.nodes[n].label == text and iou >= 0.5 for n, iou in matches)
-        if best.best_views:
-            v = best.best_views[0].view
-            contrib = Contributions.load(out / "run" / "contributions" / f"{stems[v]}.npz")
-            members = np.concatenate([graph.node(h.node_id).members for h in hits])
-            pic = out / f"query_{i}.png"
-            _save_captioned(pic, highlight_node(record.image(v), contrib, members),
-                            f"{text!r} -> node {', '.join(map(str, answer['nodes']))} (view {stems[v]})")
-            answer["picture"] = str(pic)
-            result.pictures.append(str(pic))
+        if fronts is None:
+            fronts = front_ids(out / "run", stems)
+        pic = save_answer_picture(out / f"query_{i}.png", graph, res, record.image, fronts, stems)
+        answer["picture"] = str(pic)
+        result.pictures.append(str(pic))
 
     tree = SegmentTree.load(out / "run" / "tree" / "tree.npz")
     views = list(range(0, len(stems), max(1, len(stems) // 4)))[:4]

@@ -333,7 +333,8 @@ def build_scene(
 
     version, reused = None, False
     if db is not None:
-        version, reused = _commit(db, scene or scene_dir.name, graph, message, options, s_graph.digest, run.root)
+        version, reused = _commit(db, scene or scene_dir.name, graph, message, options, s_graph.digest, run.root,
+                                  scene_dir)
     return BuildResult(run.root, graph, version, reused, list(run.records))
 
 
@@ -391,11 +392,13 @@ def _check_db(db: Path) -> None:
     store_mod.open(db).close()
 
 
-def _commit(db, scene: str, graph, message: str, options: BuildOptions, digest: str, run_dir: Path):
+def _commit(db, scene: str, graph, message: str, options: BuildOptions, digest: str, run_dir: Path,
+            scene_dir: Path):
     from lego_graph import store as store_mod
     from lego_graph.errors import RefNotFound
 
-    params = {"build": asdict(options), "run_digest": digest, "run_dir": str(run_dir)}
+    params = {"build": asdict(options), "run_digest": digest, "run_dir": str(Path(run_dir).resolve()),
+              "scene_dir": str(Path(scene_dir).resolve())}
     with store_mod.open(db, create=True) as st:
         try:
             latest = st.resolve(f"{scene}@latest")

@@ -161,3 +161,11 @@ def test_a_graph_imported_without_embeddings_says_why_it_cannot_be_queried(tmp_p
     code, out, err = run(db, TEXT)
     assert code == 2 and "Traceback" not in err and "Warning" not in err
     assert "nothing to retrieve from" in err and "--with-embeddings" in err
+
+
+def test_render_without_the_builds_files_is_an_error_before_any_work(db, tmp_path):
+    out = tmp_path / "answer.png"
+    code, stdout, err = run("query", db, TEXT, "--render", out)
+    assert code == 2 and "--render needs the build's files" in err and not out.exists() and stdout == ""
+    code, _, err = run("query", db, TEXT, "--render", tmp_path / "answer.jpg")
+    assert code == 2 and "give a path ending in .png" in err
