@@ -3,7 +3,9 @@
 The commands only parse options, call `lego_graph.query` / `lego_graph.parsers` and format: JSON on
 stdout with ``--json``, a table on stderr otherwise. Every refusal (unknown parser, missing database,
 unknown version, encoder unavailable, dimension mismatch, empty query) is a `LegoGraphError`, which
-the app prints as ``Error: ...`` with exit code 2.
+the app prints as ``Error: ...`` with exit code 2. A query answered with a calibrated no-match
+(`lego_graph.query`: nothing in the scene matches) prints its reason and exits with code 1, so a
+script can tell "nothing matches" (1) from an answer (0) and from bad input (2).
 
 The shorthand: when the first argument of `lego-query` is not a command name but an existing file,
 it is read as ``query FILE ...`` (`lego_cli._common.default_command`). A name that is neither a
@@ -17,7 +19,7 @@ from typing import Annotated
 
 import typer
 
-from lego_cli._common import JsonOpt, default_command, err_console, print_json
+from lego_cli._common import JsonOpt, check_png_path, default_command, err_console, fail, print_json
 
 __all__ = ["register", "parse_levels"]
 
@@ -46,12 +48,17 @@ def _print_table(result, ref: str) -> None:
     from rich.table import Table
 
     console = err_console()
+    if result.did_you_mean:
+        console.print("did you mean " + ", ".join(f"{escape(repr(v))} for {escape(repr(k))}"
+                                                  for k, v in result.did_you_mean.items()) + "?")
     what = f"chain {escape(str(result.chain))}" if result.mode == "chain" else f"{result.mode} retrieval"
     title = f"{what} on {ref} ({result.model_id})"
     if not result.results:
         console.print(f"{title}: no node matches" + (" (no path follows the chain's relations)"
                                                       if result.mode == "chain" else ""))
         return
+    if result.no_match:
+        console.print(f"no match: {escape(result.no_match_reason or '')}; the closest nodes follow")
     table = Table(title=title)
     for col in ("rank", "node", "level", "label", "score") + (("path",) if result.mode == "chain" else ()):
         table.add_column(col, justify="right" if col in ("rank", "node", "level", "score") else "left")
@@ -59,6 +66,18 @@ def _print_table(result, ref: str) -> None:
         row = [str(rank), str(hit.node_id), str(hit.level), escape(hit.label or ""), f"{hit.score:.3f}"]
         table.add_row(*row, *((_format_path(hit),) if result.mode == "chain" else ()))
     console.print(table)
+
+
+def _render_sources(version) -> tuple[str, str]:
+    """``(scene_dir, run_dir)`` of a version for `lego.viz.render_answer`; exit code 2 (before any
+    work) when the version names none that is reachable here."""
+    run_dir, scene_dir = version.params.get("run_dir"), version.params.get("scene_dir")
+    missing = [f"{what} {p!r}" for what, p in (("run directory", run_dir), ("scene", scene_dir))
+               if not p or not Path(p).is_dir()]
+    if missing:
+        fail(f"--render needs the build's files, and version {version.id} names no reachable "
+             f"{' or '.join(missing)}: render on the machine that built it (or rebuild with lego build)")
+    return scene_dir, run_dir
 
 
 def register(app: typer.Typer) -> None:
@@ -88,6 +107,14 @@ def register(app: typer.Typer) -> None:
             "--ratio", min=0.0, max=1.0, help="Flat: keep nodes with S >= ratio * S_max.")] = defaults.ratio,
         model: Annotated[str | None, typer.Option(
             "--model", help="Embedding model id, when the version has several.")] = None,
+        relations: Annotated[bool, typer.Option(
+            "--relations/--paper-relations",
+            help="Typed relations (on, under, beside, inside) follow the graph's rel edges; --paper-relations: "
+                 "the paper's CoR, hier and adj only.")] = True,
+        render: Annotated[Path | None, typer.Option(
+            "--render", help="Save a PNG of the answer nodes (red) and the query's context nodes (blue) in the view "
+                             "that shows them together, with a legend (needs the [train] extra and the build's run "
+                             "directory and scene).")] = None,
         json_out: JsonOpt = False,
     ) -> None:
         """Answer a query on a database version.
@@ -95,6 +122,10 @@ def register(app: typer.Typer) -> None:
         A compound query ("the mug on the box next to the bicycle") is parsed into a chain and answered
         by relation-constrained beam search (Chain-of-Retrieval, Supp A.3); a single phrase ("pirate
         hat") by flat retrieval (Supp B). Shorthand: `lego-query DB "text"`.
+
+        Exit status: 0 answered; 1 answered, but nothing in the scene matches (no node is closer to the
+        query than to the generic phrases "object", "things", "stuff", "texture"; the reason is
+        printed, and is `no_match_reason` in --json); 2 bad input.
         """
         from lego_graph import store
         from lego_graph.errors import ParseError
@@ -103,20 +134,30 @@ def register(app: typer.Typer) -> None:
 
         if not text.strip():
             raise ParseError("the query is empty: name an object, e.g. 'the handle of the pitcher'")
+        if render is not None:
+            check_png_path(render, "--render")
         chosen_levels = parse_levels(levels)
         the_parser = None if flat else get_parser(parser)
         with store.open(db, readonly=True) as database:
             found = database.resolve(version)
+            sources = _render_sources(found) if render is not None else None
             graph = database.checkout(found.id)
             model_id = model or default_model(graph)
             index = database.index(found.id, model_id, graph=graph, quiet=json_out)
         result = query(graph, text, mode="flat" if flat else "auto", model_id=model_id, index=index,
-                       parser=the_parser, beam=beam, descend=descend, levels=chosen_levels, ratio=ratio, top=top)
+                       parser=the_parser, beam=beam, descend=descend, levels=chosen_levels, ratio=ratio, top=top,
+                       rel=relations)
+        if sources is not None:
+            from lego.viz import render_answer  # the trainer's packages (the app reports them missing, exit 2)
+
+            err_console().print(f"wrote {render_answer(render, graph, result, *sources)}", markup=False, highlight=False)
         where = f"{found.scene}@{found.id}"
         if json_out:
             print_json({"version": {"ref": version, "id": found.id, "scene": found.scene}, **result.to_json()})
         else:
             _print_table(result, where)
+        if result.no_match:
+            raise typer.Exit(1)
 
     @app.command("parse")
     def parse_cmd(

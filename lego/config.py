@@ -274,8 +274,13 @@ class GraphConfig:
     min_fragment: float = 0.05  # the graph's spheres enclose the segment's body (lego.graph)
     adjacency: str = "all-levels"  # E_adj between nodes of any levels | "same-level" only
     sphere_margin: float = 0.2  # E_adj when the spheres, radii grown by this share, intersect (deviation)
+    relations: bool = True  # typed rel edges (on / above / beside / inside) from the boxes (deviation)
+    up: tuple[float, float, float] | None = None  # the scene's up for them; None: the cameras' mean up
 
     def validate(self) -> None:
+        if self.up is not None and (len(self.up) != 3 or not all(math.isfinite(float(x)) for x in self.up)
+                                    or not any(float(x) for x in self.up)):
+            raise ConfigError(f"graph.up must be 3 finite numbers, not all zero, got {self.up}")
         if not 0 <= self.min_fragment < 1:
             raise ConfigError(f"min_fragment must be in [0, 1), got {self.min_fragment}")
         if self.adjacency not in ADJACENCY_MODES:
@@ -555,6 +560,16 @@ DEVIATIONS: tuple[Deviation, ...] = (
               "to a person, must still touch.",
               "tabletop seeds 0-3 CoR mIoU 0.620 / 0.764 / 0.400 / 0.468 -> 0.685 / 0.782 / 0.549 / 0.534",
               "lego/graph.py, a margin"),
+    Deviation("graph", "relations", False,
+              "'On', 'under' and 'beside' are directions along the scene's up, so an undirected adjacency cannot "
+              "tell 'the mug on the box' from 'the box under the mug'.",
+              "a crafted stack of 2 mugs (tests/lego_graph/test_query.py): 'the mug on the box' answers the mug on "
+              "the box, the paper's CoR the better-looking mug beside it; not yet measured on the dev split",
+              "lego/graph.py, directed relations"),
+    Deviation("query", "rel", False,
+              "A typed relation word in a chain steps only through the rel edges of its type.",
+              "the same crafted stack of 2 mugs; the paper's CoR follows every adj edge",
+              "docs/query.md, directed relations"),
 )
 
 

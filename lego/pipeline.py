@@ -276,18 +276,24 @@ def build_scene(
         from lego.language.grounding import Grounding
         from lego_graph.export import to_json, write_atomic
 
+        from lego.graph import up_direction
+
+        up = graph_config.up if graph_config.up is not None or not graph_config.relations else up_direction(cams.viewmats)[0]
         g = build_graph(tree(), gaussians.means, Grounding.load(folder.parent / "grounding" / "grounding.npz"),
                         view_names=list(cams.names), min_fragment=graph_config.min_fragment,
                         sphere_margin=graph_config.sphere_margin, adjacency=graph_config.adjacency,
                         vocabulary=options.vocabulary, body=options.tree,
-                        encoder=encoder if options.vocabulary else None)
+                        encoder=encoder if options.vocabulary else None,
+                        up=up if graph_config.relations else None,
+                        up_source="given" if graph_config.up is not None else "cameras")
         write_atomic(folder / "graph.json", to_json(g, with_embeddings=True, with_members=True))
         return ["graph.json"]
 
     _progress(quiet, "graph")
     s_graph = run.run("graph", {"min_fragment": graph_config.min_fragment, "adjacency": graph_config.adjacency,
                                 "sphere_margin": graph_config.sphere_margin,
-                                "vocabulary": options.vocabulary},
+                                "vocabulary": options.vocabulary, "relations": graph_config.relations,
+                                "up": graph_config.up},
                       {"grounding": s_ground.digest, "tree": s_tree.digest}, graph_stage)
     graph = load_run(run.root)
 
@@ -357,7 +363,7 @@ def _commit(db, scene: str, graph, message: str, options: BuildOptions, digest: 
     from lego_graph import store as store_mod
     from lego_graph.errors import RefNotFound
 
-    params = {"build": asdict(options), "run_digest": digest, "run_dir": str(run_dir),
+    params = {"build": asdict(options), "run_digest": digest, "run_dir": str(Path(run_dir).resolve()),
               "scene_dir": str(Path(scene_dir).resolve())}
     with store_mod.open(db, create=True) as st:
         try:

@@ -37,6 +37,32 @@ The functions take a `SceneGraph` (in memory or checked out of a store) and, opt
   3) CoR mIoU is 0.685 / 0.782 / 0.549 / 0.534 with D = 1, 0.685 / 0.785 / 0.588 / 0.530 with
   D = 2 and 0.652 / 0.785 / 0.588 / 0.530 with D = 3: too small and uneven a gain to leave the paper.
 
+Directed relations (beyond the paper): a chain relation typed ``on`` / ``above`` / ``under`` /
+``beside`` / ``inside`` (`lego_graph.parsers.RELATION_TYPES`, from the rules parser) steps through
+the graph's ``rel`` edges of that type (`REL_STEPS`: "the mug on the box" -> the nodes with an ``on``
+edge into the box; "under" reads the on/above edges backwards; ``inside`` adds the hier step, the
+paper's reading of "the flowers in the pot") when the graph has rel edges; a graph without them
+(built before them, or imported) falls back to the relation's kind, adj or hier. ``rel=False`` is
+the paper's CoR on any graph. ``params["relations"]`` says which ran ("rel" or "paper").
+
+Scores share one scale: a flat hit's score is its cosine, a chain hit's the mean of its step
+cosines, S(path) / T (every kept path has T steps, so ranking by the mean is the paper's ranking by
+the sum; the sum is ``path_sum`` in the JSON).
+
+**No match** (the paper is silent: its queries always name something present). A node *matches* a
+query object o when it is closer to o than to each of the canonical phrases ``CANONICAL_PHRASES``
+("object", "things", "stuff", "texture"): ``cos(E_v, E_o) > max_c cos(E_v, E_c)``, i.e. LERF's
+relevancy ``min_c exp(E_v.E_o) / (exp(E_v.E_o) + exp(E_v.E_c)) > 0.5`` (Kerr et al. 2023, the same
+four phrases). It is a property of the text encoder's own space, fitted to no scene: a node that
+answers "laptop" no better than it answers "stuff" does not show a laptop. A flat result is a no-match
+when none of its hits matches; a chain result when no returned path matches at every step. Each step
+carries its ``margin`` (``cos(E_v, E_o) - max_c cos(E_v, E_c)``), each hit ``match``. The
+``no_match_reason`` names the first chain object that no node of the scene matches ("nothing in this
+scene matches 'laptop'"), or says that matching nodes exist but no path through them follows the
+relations. The canonical phrases are embedded with the query's encoder; a query given as bare vectors
+without an encoder is not calibrated (``no_match`` False, ``params["calibrated"]`` False).
+Measured in ``docs/query.md``.
+
 Results are `QueryResult` objects holding `Hit`s with their `Step` paths; ``to_json()`` gives the
 machine form printed by ``lego-query --json``. `query` is the entry point taking text (parsed into a
 chain; one object -> flat, several -> beam search), a `Chain`, or precomputed query vectors; it is
@@ -45,9 +71,11 @@ also ``SceneGraph.query(q, **options)``.
 
 from __future__ import annotations
 
+import difflib
+import re
 import weakref
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Literal
 
 import numpy as np
@@ -56,10 +84,13 @@ from lego_graph.encoders import TextEncoder, encode_texts, resolve_text_encoder
 from lego_graph.errors import DimensionMismatch, LegoGraphError, NodeNotFound, ParseError, QueryError
 from lego_graph.index import NodeIndex, normalise_rows
 from lego_graph.model import SceneGraph
-from lego_graph.parsers.base import RELATIONS, Chain, QueryParser, get_parser
+from lego_graph.parsers.base import RELATION_TYPES, RELATIONS, Chain, QueryParser, get_parser
+from lego_graph.parsers.rules import known_words, singularise
 from lego_graph.settings import QuerySettings
 
 __all__ = [
+    "CANONICAL_PHRASES",
+    "REL_STEPS",
     "Step",
     "Hit",
     "QueryResult",
@@ -69,9 +100,19 @@ __all__ = [
     "top_k",
     "beam_search",
     "parse",
+    "calibrate",
+    "did_you_mean",
     "query",
 ]
 
+REL_STEPS: dict[str, tuple[tuple[str, ...], str]] = {  # chain type -> (rel edge types, side of the found nodes)
+    "on": (("on",), "src"),  # "the mug on the box": the nodes on the box
+    "above": (("on", "above"), "src"),
+    "under": (("on", "above"), "dst"),  # "the box under the mug": the nodes the mug is on or above
+    "beside": (("beside",), "any"),
+    "inside": (("inside",), "src"),  # and the hier step
+}
+CANONICAL_PHRASES: tuple[str, ...] = ("object", "things", "stuff", "texture")  # LERF's: see the docstring
 Mode = Literal["flat", "top-k", "chain"]
 
 
@@ -84,26 +125,45 @@ class Step:
     label: str | None
     object: str | None  # the chain object o_t (flat / top-k: the query text), None for bare vectors
     score: float  # cos(E_v, E_o)
+    margin: float | None = None  # cos(E_v, E_o) - max_c cos(E_v, E_c) over CANONICAL_PHRASES; None: not calibrated
+
+    @property
+    def match(self) -> bool | None:
+        return None if self.margin is None else self.margin > 0
 
     def to_json(self) -> dict[str, Any]:
         return {"node": self.node_id, "level": self.level, "label": self.label, "object": self.object,
-                "score": round(self.score, 6)}
+                "score": round(self.score, 6), "margin": None if self.margin is None else round(self.margin, 6),
+                "match": self.match}
 
 
 @dataclass(frozen=True)
 class Hit:
-    """A returned node: its score (flat: the cosine; chain: S(path), the sum of the step cosines) and
-    the path that led to it (flat: the node alone)."""
+    """A returned node: its score (flat: the cosine; chain: S(path) / T, the mean of the step cosines)
+    and the path that led to it (flat: the node alone)."""
 
     node_id: int
     level: int
     label: str | None
     score: float
     path: tuple[Step, ...]
+    where: Mapping[str, Any] = field(default_factory=dict)  # centroid, extent (bbox), best view: `_where`
+
+    @property
+    def match(self) -> bool | None:
+        """Every step's node matches its object (None: not calibrated)."""
+        m = [s.match for s in self.path]
+        return None if None in m else all(m)
+
+    @property
+    def path_text(self) -> str:
+        """The path in words, e.g. ``box #3 -> mug #10 -> handle #46`` (a node's label, else its object)."""
+        return " -> ".join(f"{s.label or s.object or 'node'} #{s.node_id}" for s in self.path)
 
     def to_json(self) -> dict[str, Any]:
         return {"node": self.node_id, "level": self.level, "label": self.label, "score": round(self.score, 6),
-                "path": [s.to_json() for s in self.path]}
+                "path_sum": round(sum(s.score for s in self.path), 6), "match": self.match,
+                "path_text": self.path_text, **dict(self.where), "path": [s.to_json() for s in self.path]}
 
 
 @dataclass(frozen=True)
@@ -116,6 +176,9 @@ class QueryResult:
     chain: Chain | None = None
     model_id: str | None = None
     params: Mapping[str, Any] = field(default_factory=dict)
+    no_match: bool = False  # calibrated: nothing returned matches (see the module docstring)
+    no_match_reason: str | None = None
+    did_you_mean: Mapping[str, str] = field(default_factory=dict)  # unknown query word -> a known one
 
     @property
     def best(self) -> Hit | None:
@@ -131,6 +194,9 @@ class QueryResult:
             "chain": self.chain.to_json() if self.chain is not None else None,
             "model": self.model_id,
             "params": dict(self.params),
+            "no_match": self.no_match,
+            "no_match_reason": self.no_match_reason,
+            "did_you_mean": dict(self.did_you_mean),
             "results": [h.to_json() for h in self.results],
         }
 
@@ -240,10 +306,24 @@ def _resolve_levels(spec: int | Sequence[int] | None, index: NodeIndex, default:
     return out
 
 
+def _where(graph: SceneGraph, node_id: int) -> dict[str, Any]:
+    """Where a node is, for people and agents: ``centroid [3]``, ``extent`` (its box: min, max), and
+    ``best_view`` (its best optimal view: index, image name, S(c, v); None when it has none)."""
+    r = int(graph.rows([node_id])[0])
+    t = graph.table
+    k = int(t.view_offsets[r])
+    view = ({"view": int(t.view_ids[k]), "name": t.view_names[k], "score": round(float(t.view_scores[k]), 6)}
+            if t.view_offsets[r + 1] > k else None)
+    return {"centroid": [round(float(x), 6) for x in t.centroid[r]],
+            "extent": {"min": [round(float(x), 6) for x in t.bbox_min[r]],
+                       "max": [round(float(x), 6) for x in t.bbox_max[r]]},
+            "best_view": view}
+
+
 def _hit_list(graph: SceneGraph, ids: np.ndarray, scores: np.ndarray, obj: str | None) -> tuple[Hit, ...]:
     levels, labels = _node_info(graph, ids)
     return tuple(
-        Hit(int(i), int(l), lab, float(s), (Step(int(i), int(l), lab, obj, float(s)),))
+        Hit(int(i), int(l), lab, float(s), (Step(int(i), int(l), lab, obj, float(s)),), _where(graph, int(i)))
         for i, l, lab, s in zip(ids, levels, labels, scores)
     )
 
@@ -324,12 +404,24 @@ def _hier_candidates(graph: SceneGraph, node: int, descend: int) -> list[int]:
     return up + graph.descendants(node, descend)
 
 
-def _gather(graph: SceneGraph, last: np.ndarray, kind: str, descend: int) -> tuple[np.ndarray, np.ndarray]:
-    """``(beam rows [c], candidate node ids [c])``: the `kind` neighbourhood of each path's last node."""
+def _step_candidates(graph: SceneGraph, v: int, kind: str, rel_type: str | None, descend: int) -> Sequence[int]:
+    """The nodes one step of relation `kind` (typed `rel_type`: through the rel edges) leads to from `v`."""
+    if rel_type is None:
+        return graph.neighbours(v, "adj") if kind == "adj" else _hier_candidates(graph, v, descend)
+    types, side = REL_STEPS[rel_type]
+    found = graph.related(v, types, side)
+    if rel_type == "inside":  # a part inside its whole is a hier step (the paper's "flowers in the pot")
+        found = tuple(dict.fromkeys((*found, *_hier_candidates(graph, v, descend))))
+    return found
+
+
+def _gather(graph: SceneGraph, last: np.ndarray, kind: str, rel_type: str | None,
+            descend: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(beam rows [c], candidate node ids [c])``: the step's neighbourhood of each path's last node."""
     rows: list[np.ndarray] = []
     nodes: list[np.ndarray] = []
     for b, v in enumerate(last.tolist()):
-        nb = graph.neighbours(v, "adj") if kind == "adj" else _hier_candidates(graph, v, descend)
+        nb = _step_candidates(graph, v, kind, rel_type, descend)
         if len(nb):
             nodes.append(np.asarray(nb, np.int64))
             rows.append(np.full(len(nb), b, np.int64))
@@ -344,17 +436,21 @@ def beam_search(
     relations: Sequence[str],  # [T - 1] in {hier, adj}
     *,
     objects: Sequence[str] | None = None,  # [T] names of the chain objects, for the output
+    types: Sequence[str | None] | None = None,  # [T - 1] directed types (RELATION_TYPES) or None
     index: NodeIndex | None = None,
     model_id: str | None = None,
     beam: int = QuerySettings.beam,
     descend: int = QuerySettings.descend,
     levels: int | Sequence[int] | None = None,
     text: str | None = None,
+    rel: bool = True,
 ) -> QueryResult:
     """Relation-constrained beam search (Supp A.3) with beam width `beam`.
 
     `levels` restricts the entry nodes (step 1) only; None (the paper) enters at every level.
-    Returns up to `beam` paths, best first (ties: earlier kept path, then smaller node id).
+    A typed relation follows the graph's rel edges of its type when `rel` is True and the graph has
+    rel edges; otherwise (``rel=False``: the paper's CoR) its kind. Returns up to `beam` paths, best
+    first (ties: earlier kept path, then smaller node id).
     """
     index, model_id = _prepare(graph, index, model_id)
     if isinstance(beam, bool) or not isinstance(beam, (int, np.integer)) or beam < 1:
@@ -368,10 +464,17 @@ def beam_search(
         raise QueryError(f"{T} query vectors need {T - 1} relations from {list(RELATIONS)}, got {list(relations)}")
     if objects is not None and len(objects) != T:
         raise QueryError(f"{T} query vectors but {len(objects)} object names")
-    chain = Chain(tuple(objects), relations) if objects is not None else None
+    types = tuple(types) if types else (None,) * (T - 1)
+    if len(types) != T - 1 or any(ty is not None and RELATION_TYPES.get(ty) != r for r, ty in zip(relations, types)):
+        raise QueryError(f"the types {list(types)} do not fit the relations {list(relations)}: each is None or one of "
+                         + ", ".join(f"{k} ({v})" for k, v in RELATION_TYPES.items()))
+    chain = Chain(tuple(objects), relations, types) if objects is not None else None
+    use_rel = bool(rel) and len(graph.relations()[1]) > 0
+    step_types = types if use_rel else (None,) * (T - 1)
     lookup = _lookup(index)
     start_levels = _resolve_levels(levels, index, None)
-    params = {"beam": int(beam), "descend": int(descend), "levels": start_levels}
+    params = {"beam": int(beam), "descend": int(descend), "levels": start_levels,
+              "relations": "rel" if use_rel and any(step_types) else "paper"}
 
     ids, scores = index.search(q[0], min(int(beam), max(len(index), 1)), levels=start_levels)
     ids, scores = ids[0][ids[0] >= 0], scores[0][ids[0] >= 0]
@@ -382,7 +485,7 @@ def beam_search(
     for t in range(1, T):
         if not len(paths):
             break
-        b, cand = _gather(graph, paths[:, -1], relations[t - 1], int(descend))
+        b, cand = _gather(graph, paths[:, -1], relations[t - 1], step_types[t - 1], int(descend))
         keep = lookup.contains(cand) & ~(paths[b] == cand[:, None]).any(axis=1)  # embedded, not on the path
         b, cand = b[keep], cand[keep]
         s = index.scores(q[t], cand).astype(np.float64) if len(cand) else np.zeros(0)  # one mat-vec
@@ -404,8 +507,85 @@ def beam_search(
             for k in range(T)
         )
         last = steps[-1]
-        hits.append(Hit(last.node_id, last.level, last.label, float(total[p]), steps))
+        hits.append(Hit(last.node_id, last.level, last.label, float(total[p]) / T, steps, _where(graph, last.node_id)))
     return QueryResult("chain", tuple(hits), text, chain, model_id, params)
+
+
+# -- calibration: does anything in the scene match? ------------------------------------------------
+_backgrounds: "weakref.WeakKeyDictionary[NodeIndex, dict[bytes, np.ndarray]]" = weakref.WeakKeyDictionary()
+
+
+def _background(index: NodeIndex, canonical: np.ndarray) -> np.ndarray:
+    """``[n]``: max_c cos(E_v, E_c) of each index row over the canonical phrase vectors (cached)."""
+    per_index = _backgrounds.setdefault(index, {})
+    key = canonical.tobytes()
+    if key not in per_index:
+        per_index[key] = (index.vectors @ canonical.T).max(axis=1) if len(index) else np.zeros(0, np.float32)
+    return per_index[key]
+
+
+def calibrate(result: QueryResult, index: NodeIndex, vectors: np.ndarray, canonical: np.ndarray) -> QueryResult:
+    """`result` with each step's margin over the canonical phrases and ``no_match`` set (module docstring).
+
+    vectors: ``[T, d]`` the query objects' embeddings (T = 1 for flat / top-k); canonical: ``[C, d]``
+    the embeddings of `CANONICAL_PHRASES` in the same space.
+    """
+    q = _vectors(vectors, index.dim, "the query vectors")
+    c = _vectors(canonical, index.dim, "the canonical phrase vectors")
+    background = _background(index, c)
+    step_ids = np.array([s.node_id for h in result.results for s in h.path], np.int64)
+    step_bg = iter(background[index._positions(step_ids)].tolist())
+    hits = tuple(
+        Hit(h.node_id, h.level, h.label, h.score,
+            tuple(Step(s.node_id, s.level, s.label, s.object, s.score, s.score - next(step_bg)) for s in h.path),
+            h.where)
+        for h in result.results
+    )
+    names = list(result.chain.objects) if result.chain is not None else [result.query or "the query"] * len(q)
+    reason = None
+    if not any(h.match for h in hits):
+        present = ((index.vectors @ q.T) - background[:, None] > 0).any(axis=0) if len(index) else np.zeros(len(q), bool)
+        missing = [names[t] for t in range(len(q)) if not present[t]]
+        if missing:
+            reason = f"nothing in this scene matches {missing[0]!r}"
+        elif result.mode == "chain":
+            reason = (f"every object has matching nodes, but no path through them follows the chain "
+                      f"{result.chain if result.chain is not None else ''}".rstrip())
+        else:
+            reason = f"no node of the searched levels matches {names[0]!r}"
+    params = {**result.params, "calibrated": True}
+    return QueryResult(result.mode, hits, result.query, result.chain, result.model_id, params,
+                       reason is not None, reason)
+
+
+# -- did you mean ----------------------------------------------------------------------------------
+_vocabularies: "weakref.WeakKeyDictionary[SceneGraph, tuple[frozenset[str], list[str]]]" = weakref.WeakKeyDictionary()
+_WORDS = re.compile(r"[^\W\d_]+(?:['-][^\W\d_]+)*")
+
+
+def _vocabulary(graph: SceneGraph) -> tuple[frozenset[str], list[str]]:
+    """``(known words, the graph's label words sorted)``: the words of the nodes' labels (the
+    vocabulary they were labelled from) and those the rules parser gives a role."""
+    found = _vocabularies.get(graph)
+    if found is None:
+        labels = sorted({singularise(w) for lab in graph.table.label if lab for w in _WORDS.findall(lab.casefold())})
+        found = _vocabularies[graph] = (frozenset(labels) | known_words(), labels)
+    return found
+
+
+def did_you_mean(graph: SceneGraph, objects: Sequence[str]) -> dict[str, str]:
+    """``{word: suggestion}`` for the words of the chain `objects` that neither the graph's labels
+    nor the parser know and that are close to a label word (difflib ratio >= 0.8, one swapped or
+    mistyped letter in a word of five or more: "hanlde" -> "handle"). Empty for a graph without labels."""
+    known, labels = _vocabulary(graph)
+    out: dict[str, str] = {}
+    for w in _WORDS.findall(" ".join(objects).casefold()):
+        if len(w) < 4 or w in known or singularise(w) in known or w in out:
+            continue
+        close = difflib.get_close_matches(w, labels, n=1, cutoff=0.8)
+        if close:
+            out[w] = close[0]
+    return out
 
 
 # -- the entry point -------------------------------------------------------------------------------
@@ -442,6 +622,7 @@ def query(
     levels: int | Sequence[int] | None = None,
     ratio: float = QuerySettings.ratio,
     top: int | None = None,
+    rel: bool = True,
 ) -> QueryResult:
     """Answer a query: text, a `Chain`, or precomputed query vectors.
 
@@ -454,6 +635,8 @@ def query(
       `top` paths returned. `levels`: flat -> the levels searched (default the top three); chain ->
       the levels of the entry nodes (default all). Text is embedded with `encoder`, or the encoder
       registered for `model_id` (the version's model; checked against its dimension).
+    - `rel`: typed relations ("on", "under", "beside", "inside") follow the graph's rel edges when it
+      has them; False gives the paper's Chain-of-Retrieval (hier and adj only).
     """
     index, model_id = _prepare(graph, index, model_id)
     if not len(index):
@@ -470,8 +653,8 @@ def query(
         return flat(graph, vec, index=index, model_id=model_id, levels=levels, ratio=ratio, text=text)
 
     def multi(vecs: np.ndarray, c: Chain, text: str | None) -> QueryResult:
-        res = beam_search(graph, vecs, c.relations, objects=c.objects, index=index, model_id=model_id,
-                          beam=beam, descend=descend, levels=levels, text=text)
+        res = beam_search(graph, vecs, c.relations, objects=c.objects, types=c.types, index=index, model_id=model_id,
+                          beam=beam, descend=descend, levels=levels, text=text, rel=rel)
         if top is not None:
             res = QueryResult(res.mode, res.results[: int(top)], res.query, res.chain, res.model_id,
                               {**res.params, "top": int(top)})
@@ -483,25 +666,49 @@ def query(
             raise ParseError("the query is empty: name an object, e.g. 'the handle of the pitcher'")
         enc = _encoder(encoder, model_id, index)
         if mode == "flat" and text is not None:
-            return single(encode_texts(enc, [" ".join(text.split())])[0], text)
-        c = q if isinstance(q, Chain) else parse(q, parser, **dict(parser_options or {}))
-        vecs = encode_texts(enc, list(c.objects))
-        if len(c) == 1 and mode != "chain":
-            return _with_chain(single(vecs[0], text if text is not None else c.objects[0]), c)
-        return multi(vecs, c, text)
+            vecs = encode_texts(enc, [" ".join(text.split())])
+            res = single(vecs[0], text)
+        else:
+            c = q if isinstance(q, Chain) else parse(q, parser, **dict(parser_options or {}))
+            vecs = encode_texts(enc, list(c.objects))
+            if len(c) == 1 and mode != "chain":
+                res = _with_chain(single(vecs[0], text if text is not None else c.objects[0]), c)
+            else:
+                res = multi(vecs, c, text)
+        res = calibrate(res, index, vecs, _canonical(enc))
+        words = did_you_mean(graph, [text] if mode == "flat" and text is not None else list(c.objects))
+        return replace(res, did_you_mean=words) if words else res
 
     vecs = _vectors(q, index.dim, "the query vectors")
     if vecs.shape[0] == 1 and chain is None and mode != "chain":
-        return single(vecs[0], None)
-    if chain is None:
+        res = single(vecs[0], None)
+    elif chain is None:
         raise QueryError(f"{vecs.shape[0]} query vectors need chain=Chain(objects, relations) for the relations")
-    if len(chain) != vecs.shape[0]:
+    elif len(chain) != vecs.shape[0]:
         raise QueryError(f"{vecs.shape[0]} query vectors but the chain has {len(chain)} objects")
-    if len(chain) == 1 and mode == "auto":
-        return _with_chain(single(vecs[0], chain.objects[0]), chain)
-    if mode == "flat":
+    elif len(chain) == 1 and mode == "auto":
+        res = _with_chain(single(vecs[0], chain.objects[0]), chain)
+    elif mode == "flat":
         raise QueryError("mode='flat' with a chain of vectors: pass one query vector instead")
-    return multi(vecs, chain, None)
+    else:
+        res = multi(vecs, chain, None)
+    if encoder is None:  # bare vectors: no encoder to embed the canonical phrases with
+        return QueryResult(res.mode, res.results, res.query, res.chain, res.model_id, {**res.params, "calibrated": False})
+    return calibrate(res, index, vecs, _canonical(_encoder(encoder, model_id, index)))
+
+
+_canonicals: "weakref.WeakKeyDictionary[Any, np.ndarray]" = weakref.WeakKeyDictionary()
+
+
+def _canonical(enc: TextEncoder) -> np.ndarray:
+    """``[C, d]``: `CANONICAL_PHRASES` embedded by `enc` (cached per encoder object)."""
+    try:
+        found = _canonicals.get(enc)
+    except TypeError:  # an encoder that cannot be weakly referenced is not cached
+        return encode_texts(enc, list(CANONICAL_PHRASES))
+    if found is None:
+        found = _canonicals[enc] = encode_texts(enc, list(CANONICAL_PHRASES))
+    return found
 
 
 def _with_chain(res: QueryResult, c: Chain) -> QueryResult:

@@ -20,6 +20,7 @@ class QuerySettings:
     descend: int = 1  # hops a hier step may go straight down or up (1: the paper's one hop)
     flat_levels: int = 3  # flat retrieval searches the top this many levels (Supp B: three)
     ratio: float = 0.9  # flat retrieval keeps the nodes of the best level with S >= ratio * S_max (Supp B)
+    rel: bool = True  # a typed relation steps through the rel edges of its type (deviation; False: the paper's CoR)
 
     def validate(self) -> None:
         for name in ("beam", "descend", "flat_levels"):
@@ -32,4 +33,4 @@ class QuerySettings:
     def options(self) -> dict:
         """These settings as keyword arguments of `lego_graph.query.query` (``flat_levels`` goes to
         ``levels=`` of a flat query only: for a chain, ``levels`` restricts its entry nodes)."""
-        return {"beam": self.beam, "descend": self.descend, "ratio": self.ratio}
+        return {"beam": self.beam, "descend": self.descend, "ratio": self.ratio, "rel": self.rel}

@@ -108,10 +108,13 @@ def test_lego_query_answers_flat_and_compound_queries(built):
     flat = json.loads(flat.stdout)
     assert flat["mode"] == "flat" and flat["results"]
     chain = CliRunner().invoke(query_app, [str(db), "the handle of the mug on the table", "--json"])
-    assert chain.exit_code == 0, chain.output
+    chain_exit = chain.exit_code
     chain = json.loads(chain.stdout)
     assert chain["mode"] == "chain" and chain["chain"]["objects"] == ["table", "mug", "handle"]
-    if chain["results"]:  # a path exists: it follows the parsed relations
+    assert chain_exit == (1 if chain["no_match"] else 0), chain  # no match: exit 1 and says why
+    if chain["no_match"]:
+        assert chain["no_match_reason"]
+    else:  # a path exists: it follows the parsed relations
         path = chain["results"][0]["path"]
         assert [s["object"] for s in path] == ["table", "mug", "handle"]
 
@@ -124,7 +127,7 @@ def test_eval_scene_scores_every_stage(built):
     report = json.loads(r.stdout)
     assert report["graph"] == {"db": str(db), "scene": "scene", "version": 1}  # which graph was scored
     assert report["settings"] == {"build": {"preset": "default", "overrides": []}, "query": {
-        "beam": 8, "descend": 1, "flat_levels": 3, "ratio": 0.9}, "preset": "default", "overrides": []}
+        "beam": 8, "descend": 1, "flat_levels": 3, "ratio": 0.9, "rel": True}, "preset": "default", "overrides": []}
     assert 0 <= report["levels"]["lego"]["view_consistency"] <= 1
     assert report["segments"]["levels"][0]["level"] == 1
     assert set(report["levels"]) == {"lego", "granularity", "scale"}  # the level stage beside both baselines

@@ -418,7 +418,7 @@ def evaluate_queries(graph, truth, queries: list[GeneratedQuery], *, parser: str
         if chain is not None:
             parsed = (tuple(chain.objects), tuple(chain.relations))
             cor = q.query(graph, chain, mode="chain", encoder=encoder, model_id=model, beam=query.beam,
-                          descend=query.descend)
+                          descend=query.descend, rel=query.rel)
             if cor.best is not None and not cor.no_match:
                 cor_node = cor.best.node_id
                 cor_members = graph.node(cor_node).members

@@ -41,11 +41,25 @@ def test_a_compound_query_runs_the_chain(db):
     assert code == 0, err
     data = json.loads(out)
     assert data["mode"] == "chain" and data["version"] == {"ref": "latest", "id": 1, "scene": "kitchen"}
-    assert data["chain"] == {"objects": ["rolling pin", "pitcher", "handle"], "relations": ["adj", "hier"]}
+    assert data["chain"] == {"objects": ["rolling pin", "pitcher", "handle"], "relations": ["adj", "hier"],
+                             "types": ["beside", None]}
     best = data["results"][0]
     assert best["node"] == 11 and best["label"] == "handle" and best["level"] == 2
     assert [(s["node"], s["object"]) for s in best["path"]] == [(1, "rolling pin"), (2, "pitcher"), (11, "handle")]
-    assert best["score"] == pytest.approx(sum(s["score"] for s in best["path"]), abs=1e-5)
+    assert best["score"] == pytest.approx(sum(s["score"] for s in best["path"]) / 3, abs=1e-5)  # the mean
+    assert data["no_match"] is False and best["match"] is True
+
+
+def test_a_calibrated_no_match_exits_with_status_1(db):
+    code, out, err = run("query", db, "bicycle", "--json")  # no kitchen node is closer to it than to "stuff"
+    data = json.loads(out)
+    assert code == 1 and data["no_match"] is True
+    assert data["no_match_reason"] == "nothing in this scene matches 'bicycle'" and data["results"]
+    code, out, err = run("query", db, "the saddle of the pitcher")
+    assert code == 1 and out == "" and "no match: nothing in this scene matches 'saddle'" in err
+    assert "Exit status: 0 done; 1" in run("--help")[1] and "2 bad input" in run("query", "--help")[1]
+    code, _, err = run("query", db, "hanlde")
+    assert "did you mean 'handle' for 'hanlde'?" in err
 
 
 def test_a_single_phrase_runs_flat_and_the_options_apply(db):
@@ -73,7 +87,7 @@ def test_the_shorthand_is_the_query_command(db):
 def test_the_human_table_goes_to_stderr(db):
     code, out, err = run("query", db, TEXT)
     assert code == 0 and out == ""
-    assert "rolling pin -adj-> pitcher -hier-> handle" in err and "handle -> #11" in err
+    assert "rolling pin -beside-> pitcher -hier-> handle" in err and "handle -> #11" in err
 
 
 @pytest.mark.parametrize(("args", "message"), [
@@ -100,9 +114,9 @@ def test_an_unavailable_encoder_is_an_error(db):
 
 def test_parse_prints_the_chain():
     code, out, err = run("parse", TEXT)
-    assert code == 0 and err.strip() == "rolling pin -adj-> pitcher -hier-> handle"
+    assert code == 0 and err.strip() == "rolling pin -beside-> pitcher -hier-> handle"
     code, out, _ = run("parse", "the dried flowers in the flowerpot", "--json")
-    assert json.loads(out) == {"objects": ["flowerpot", "dried flower"], "relations": ["hier"]}
+    assert json.loads(out) == {"objects": ["flowerpot", "dried flower"], "relations": ["hier"], "types": ["inside"]}
     code, _, err = run("parse", "find the")
     assert code == 2 and err.startswith("Error: the query 'find the' names no object")
     code, _, err = run("parse", "mug", "--parser", "nope")
@@ -147,3 +161,11 @@ def test_a_graph_imported_without_embeddings_says_why_it_cannot_be_queried(tmp_p
     code, out, err = run(db, TEXT)
     assert code == 2 and "Traceback" not in err and "Warning" not in err
     assert "nothing to retrieve from" in err and "--with-embeddings" in err
+
+
+def test_render_without_the_builds_files_is_an_error_before_any_work(db, tmp_path):
+    out = tmp_path / "answer.png"
+    code, stdout, err = run("query", db, TEXT, "--render", out)
+    assert code == 2 and "--render needs the build's files" in err and not out.exists() and stdout == ""
+    code, _, err = run("query", db, TEXT, "--render", tmp_path / "answer.jpg")
+    assert code == 2 and "give a path ending in .png" in err
