@@ -50,6 +50,10 @@ def build(
     typer.echo(f"stages: {stages}", err=True)
     stats = result.graph.stats()
     typer.echo(f"graph: {stats['n_nodes']} nodes at levels {stats['levels']}, edges {stats['n_edges']}", err=True)
+    if "coverage" in stats:
+        cov = stats["coverage"]
+        typer.echo(f"coverage: {cov['gaussians']:.1%} of the Gaussians in a level-1 segment"
+                   + (f" ({cov['opacity']:.1%} of the opacity)" if "opacity" in cov else ""), err=True)
     if result.version is not None:
         how = "unchanged, reusing" if result.reused_version else "committed"
         typer.echo(f"{how} version {result.version.id} of scene {result.version.scene!r} in {db}", err=True)

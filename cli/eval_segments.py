@@ -108,7 +108,8 @@ def register(app: typer.Typer) -> None:
                           f"{s['miou3d_clustered']:.3f}", f"{s['miou2d']:.3f}", str(s["gt_nodes"]), str(s["clusters"]))
         console.print(table)
         console.print(f"tree depth {full['tree_depth']} (ground truth {full['gt_depth']}), {full['n_nodes']} nodes, "
-                      f"{full['clustered']:.1%} of the Gaussians clustered")
+                      f"{full['clustered']:.1%} of the Gaussians clustered, "
+                      f"{report['rows']['full']['coverage']['gaussians']:.1%} in a segment")
         rows = Table(title="ablation (mean over levels)")
         for name in ("row", "3D mIoU", "prec.", "clustered", "2D mIoU", "depth", "features s", "tree s"):
             rows.add_column(name, justify="right", no_wrap=True)

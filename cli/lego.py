@@ -28,6 +28,7 @@ from lego_cli import scene_cmds; scene_cmds.register(app)  # noqa: E402, E702
 from lego_cli import mask_cmds; mask_cmds.register(app)  # noqa: E402, E702
 from lego_cli import export_cmds; export_cmds.register(app)  # noqa: E402, E702
 from lego_cli import view_cmds; view_cmds.register(app)  # noqa: E402, E702
+from lego_cli import export_ply_cmds; export_ply_cmds.register(app)  # noqa: E402, E702
 
 
 def main() -> None:

@@ -31,7 +31,13 @@ model id) from `lego.language.grounding`. Edges:
   adjacent to the table, but "next to" pairs stand as far apart (gaps 0.06-0.18 against 0.13-0.17
   over seeds 0-5), so it loses them too: CoR 0.685 -> 0.662 on seed 0.
 
-Geometry (the paper says "bounding spheres" and nothing more): the sphere encloses the segment's
+Memberships: every node holds all its Gaussians, those the tree clustered (confidence 1) and those
+`lego.segment.assign_rest` placed after it, each with its confidence (``member_confidence``); the
+graph's ``n_gaussians`` attribute is the field's size and ``coverage`` the share of the Gaussians in a
+level-1 node (``gaussians``), opacity-weighted (``opacity``).
+
+Geometry (the paper says "bounding spheres" and nothing more): computed from the clustered members
+only (what some view shows), the sphere encloses the segment's
 *body* (`lego.segment.segment_body`: its member Gaussians minus the small spatially separate
 fragments, those holding less than ``min_fragment``, default 0.05, of the members); centroid = mean
 of the body's means, radius = the largest distance of a body member to it (the enclosing sphere),
@@ -164,14 +170,15 @@ def label_nodes(embeddings: np.ndarray, vocabulary: Sequence[str], encoder, prom
 
 
 def build_graph(tree: SegmentTree, means: np.ndarray, grounding: Grounding | None = None, *,
-                view_names: Sequence[str] | None = None, min_fragment: float = 0.05,
+                opacities: np.ndarray | None = None, view_names: Sequence[str] | None = None, min_fragment: float = 0.05,
                 adjacency: str = "all-levels", sphere_margin: float = 0.2,
                 vocabulary: str | Path | Sequence[str] | None = None, encoder=None, prompt: str = "{}",
                 attrs: dict[str, Any] | None = None) -> SceneGraph:
     """The scene graph of `tree` (Sec 3.3, Supp A.3). See the module docstring for the rules.
 
     means: ``[N, 3]`` Gaussian centres (``Gaussians.means``); grounding: embeddings and optimal views
-    (nodes it did not embed have no embedding); view_names: image name per view, for `ViewRef.name`;
+    (nodes it did not embed have no embedding); opacities: ``[N]``, for the opacity-weighted coverage
+    in the graph's ``coverage`` attribute; view_names: image name per view, for `ViewRef.name`;
     vocabulary + encoder: zero-shot labels (the encoder must be the grounding's model).
     """
     if not 0 <= sphere_margin <= 1:
@@ -184,7 +191,9 @@ def build_graph(tree: SegmentTree, means: np.ndarray, grounding: Grounding | Non
     ids = np.array([x.id for x in nodes], np.int64)
     level = np.array([x.level for x in nodes], np.int64)
     parent = np.array([-1 if x.parent == 0 else x.parent for x in nodes], np.int64)
-    centroid, radius, bmin, bmax = node_geometry(means, [x.gaussians for x in nodes], min_fragment)
+    clustered = tree.clustered
+    centroid, radius, bmin, bmax = node_geometry(means, [x.gaussians[clustered[x.gaussians]] for x in nodes],
+                                                 min_fragment)
     parent_row = np.where(parent >= 0, parent - 1, -1)  # tree ids are rows + 1 here (root left out)
     adj = ids[adjacency_pairs(centroid, radius * (1 + sphere_margin), level, parent_row, adjacency)]
 
@@ -218,6 +227,7 @@ def build_graph(tree: SegmentTree, means: np.ndarray, grounding: Grounding | Non
         n_gaussians=np.array([len(m) for m in members], np.int64),
         member_offsets=np.concatenate([[0], np.cumsum([len(m) for m in members])]).astype(np.int64),
         members=np.concatenate(members) if n else np.zeros(0, np.uint32),
+        member_confidence=np.concatenate([x.confidence for x in nodes]).astype(np.float32) if n else None,
         embeddings=embeddings,
         view_offsets=np.concatenate([[0], np.cumsum([len(cs) for cs in choices])]).astype(np.int64),
         view_ids=np.array([c.view for c in flat], np.int64),
@@ -225,6 +235,8 @@ def build_graph(tree: SegmentTree, means: np.ndarray, grounding: Grounding | Non
         view_names=[view_names[c.view] if view_names is not None else "" for c in flat],
         label=labels, caption=[None] * n, score=scores, attrs=node_attrs,
     )
+    if opacities is not None:
+        opacities = as_array(opacities, np.float64).reshape(-1)
     graph_attrs = {"min_fragment": min_fragment, "adjacency": adjacency, "sphere_margin": sphere_margin,
-                   **(attrs or {})}
+                   "n_gaussians": tree.n_gaussians, "coverage": tree.coverage(opacities), **(attrs or {})}
     return SceneGraph.from_table(table, adj, attrs=graph_attrs)

@@ -312,7 +312,7 @@ def build_scene(
         from lego_graph.export import to_json, write_atomic
 
         g = build_graph(tree(), gaussians.means, Grounding.load(folder.parent / "grounding" / "grounding.npz"),
-                        view_names=list(cams.names), min_fragment=options.min_fragment,
+                        opacities=gaussians.opacities, view_names=list(cams.names), min_fragment=options.min_fragment,
                         sphere_margin=options.sphere_margin, adjacency=options.adjacency, vocabulary=options.vocabulary,
                         encoder=encoder if options.vocabulary else None)
         write_atomic(folder / "graph.json", to_json(g, with_embeddings=True, with_members=True))
@@ -328,7 +328,7 @@ def build_scene(
     version, reused = None, False
     if db is not None:
         version, reused = _commit(db, scene or scene_dir.name, graph, message, options, s_graph.digest, run.root,
-                                  scene_dir)
+                                  scene_dir, ply_path)
     return BuildResult(run.root, graph, version, reused, list(run.records))
 
 
@@ -387,12 +387,14 @@ def _check_db(db: Path) -> None:
 
 
 def _commit(db, scene: str, graph, message: str, options: BuildOptions, digest: str, run_dir: Path,
-            scene_dir: Path):
+            scene_dir: Path, ply_path: Path | None):
     from lego_graph import store as store_mod
     from lego_graph.errors import RefNotFound
 
     params = {"build": asdict(options), "run_digest": digest, "run_dir": str(run_dir),
               "scene_dir": str(Path(scene_dir).resolve())}
+    if ply_path is not None:  # the field the members index (`lego export-ply` reads it)
+        params["gaussians"] = str(Path(ply_path).resolve())
     with store_mod.open(db, create=True) as st:
         try:
             latest = st.resolve(f"{scene}@latest")

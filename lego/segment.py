@@ -12,7 +12,8 @@ until level L. Where the paper is silent:
 - **Features are L2-normalised** per level before clustering: Euclidean distance on the unit
   sphere is monotone in cosine, the similarity the contrastive loss shapes.
 - **Who enters clustering**: the Gaussians in `include` (by default all; the pipeline passes
-  `segmentable_gaussians`). The others stay in the root only: their features were never trained.
+  `segmentable_gaussians`). The others are assigned after the tree (below): their features were
+  learnt from few or no pixels of their own.
 - **Noise joins its nearest cluster** (highest cosine to its normalised mean), so every level is a
   partition of the clustered Gaussians, as the graph stage and the metrics want. HDBSCAN often
   labels boundary Gaussians, whose features blend two entities, as noise.
@@ -77,6 +78,21 @@ until level L. Where the paper is silent:
   mIoU 0.862 -> 0.864, no run lower; default scene level 4 0.823 -> 0.831).
 - **Large parents**: HDBSCAN runs on a random sample of ``max_points`` Gaussians and the rest join
   the nearest cluster mean, so a million Gaussians finish in minutes.
+- *Deviation* — **every Gaussian gets a segment** (``assign_rest``, with ``means``). The tree
+  clusters only the Gaussians some view shows (`segmentable_gaussians`); the others (low opacity,
+  hidden inside an object, behind its surface) would stay in the root, a third of a typical field, so
+  extracting "the mug" would miss its inside. After the tree, each of them descends it (`assign_rest`):
+  at every split node it joins the child that most of its `NEIGHBOURS` nearest clustered members in
+  3D belong to, each neighbour's vote weighted by how much its identity feature f_s (s the level the
+  split was found on) agrees with the Gaussian's, and it stays where its branch ends. The rule is
+  scale-free (neighbour counts, cosines and distances relative to the node's own spacing, no
+  threshold) and leans on space first, because the features of exactly these Gaussians were learnt
+  from few or no pixels of their own; the features break ties between touching entities. Its
+  *confidence* in [0, 1] is the product over its steps of the vote margin (the winning share less the
+  next) times ``min(1, spacing / distance to the nearest clustered member)``; clustered members have
+  confidence 1. Clustering and the graph's geometry (spheres, adjacency) use the clustered members
+  only; memberships, exports and the metrics over all Gaussians hold every one.
+  ``assign_rest=False`` is the paper's tree.
 
 The figures behind these choices (from ``bench/bench_tree.py``, ``lego eval segments`` and
 ``lego demo`` + ``lego eval scene``), the commands that produced them, and the variants measured
@@ -99,11 +115,12 @@ if TYPE_CHECKING:
     from lego.render.contributions import Contributions
 
 __all__ = ["SegmentNode", "SegmentTree", "TreeConfig", "build_tree", "segmentable_gaussians", "segment_body",
-           "as_array", "LINK_FACTOR", "SMALL_PART_LINK", "NEIGHBOURS", "TREE_FILE"]
+           "as_array", "assign_rest", "LINK_FACTOR", "SMALL_PART_LINK", "NEIGHBOURS", "TREE_FILE"]
 
 TREE_FILE = "segment_tree.npz"  # name of the tree in a run directory (with segment_tree.json beside it)
 
-_FORMAT = "lego-segment-tree/1"
+_FORMAT = "lego-segment-tree/2"  # /2 adds per-member confidences and the clustered mask
+_FORMATS = ("lego-segment-tree/1", _FORMAT)  # /1 trees read with every member at confidence 1
 
 
 @dataclass
@@ -112,14 +129,31 @@ class SegmentNode:
     level: int  # 0 = root, 1..L
     parent: int | None  # None only for the root
     gaussians: np.ndarray  # [n] int64, sorted unique Gaussian ids
+    confidence: np.ndarray | None = None  # [n] float32 in [0, 1] per Gaussian (`assign_rest`); None = all 1
+
+    def __post_init__(self) -> None:
+        if self.confidence is None:
+            self.confidence = np.ones(len(self.gaussians), np.float32)
+        if len(self.confidence) != len(self.gaussians):
+            raise RunDirError(f"SegmentTree node {self.id} has {len(self.gaussians)} Gaussians but "
+                              f"{len(self.confidence)} confidences")
 
 
 @dataclass
 class SegmentTree:
     nodes: list[SegmentNode]  # nodes[0] is the root
     n_gaussians: int
+    clustered: np.ndarray | None = None  # [N] bool, the Gaussians HDBSCAN saw; None = those of a level-1 node
 
     def __post_init__(self) -> None:
+        if self.clustered is None:
+            self.clustered = np.zeros(self.n_gaussians, bool)
+            for node in self.nodes:
+                if node.level == 1:
+                    self.clustered[node.gaussians] = True
+        self.clustered = np.asarray(self.clustered, bool)
+        if self.clustered.shape != (self.n_gaussians,):
+            raise RunDirError(f"SegmentTree.clustered must be [{self.n_gaussians}] bool, got shape {self.clustered.shape}")
         if not self.nodes or self.nodes[0].parent is not None or self.nodes[0].level != 0:
             raise RunDirError("a SegmentTree starts with its root: nodes[0] with level 0 and no parent")
         for i, node in enumerate(self.nodes):
@@ -156,12 +190,37 @@ class SegmentTree:
                 out[node.gaussians] = node.id
         return out
 
+    def confidences(self, level: int) -> np.ndarray:
+        """``[N]`` float32: for each Gaussian, the confidence of its membership in its `labels` node."""
+        out = np.ones(self.n_gaussians, dtype=np.float32)
+        for node in sorted(self.nodes, key=lambda n: n.level):
+            if node.level <= level:
+                out[node.gaussians] = node.confidence
+        return out
+
+    def coverage(self, opacities: np.ndarray | None = None) -> dict[str, float]:
+        """The share of the Gaussians in a level-1 segment: ``{"gaussians": share}``, with
+        ``"opacity"``: the opacity-weighted share, when `opacities` ``[N]`` are given."""
+        inside = np.zeros(self.n_gaussians, bool)
+        for node in self.at_level(1):
+            inside[node.gaussians] = True
+        out = {"gaussians": float(inside.mean()) if self.n_gaussians else 0.0}
+        if opacities is not None:
+            w = np.asarray(opacities, np.float64).reshape(-1)
+            if w.shape != (self.n_gaussians,):
+                raise ConfigError(f"opacities must be [{self.n_gaussians}], got shape {w.shape}")
+            out["opacity"] = float(w[inside].sum() / w.sum()) if w.sum() > 0 else out["gaussians"]
+        return out
+
     def save(self, path: str | Path) -> None:
-        """``path`` is a ``.npz`` (Gaussian ids) with a ``.json`` beside it (structure)."""
+        """``path`` is a ``.npz`` (Gaussian ids, confidences, the clustered mask) with a ``.json``
+        beside it (structure)."""
         path = Path(path)
         ids = np.concatenate([n.gaussians for n in self.nodes]) if self.nodes else np.zeros(0, np.int64)
+        conf = np.concatenate([n.confidence for n in self.nodes]) if self.nodes else np.zeros(0, np.float32)
         offsets = np.cumsum([0] + [len(n.gaussians) for n in self.nodes])
-        np.savez_compressed(path, ids=ids.astype(np.int64), offsets=offsets.astype(np.int64))
+        np.savez_compressed(path, ids=ids.astype(np.int64), offsets=offsets.astype(np.int64),
+                            confidence=conf.astype(np.float32), clustered=self.clustered)
         meta = {"format": _FORMAT, "n_gaussians": self.n_gaussians,
                 "nodes": [{"id": n.id, "level": n.level, "parent": n.parent} for n in self.nodes]}
         path.with_suffix(".json").write_text(json.dumps(meta, indent=1))
@@ -171,17 +230,20 @@ class SegmentTree:
         path = Path(path)
         try:
             meta = json.loads(path.with_suffix(".json").read_text())
-            if meta.get("format") != _FORMAT:
+            if meta.get("format") not in _FORMATS:
                 raise RunDirError(f"{path} is not a segment tree (expected format {_FORMAT})")
             with np.load(path, allow_pickle=False) as z:
                 ids, offsets = z["ids"], z["offsets"]
+                conf = z["confidence"] if "confidence" in z.files else np.ones(len(ids), np.float32)
+                clustered = z["clustered"] if "clustered" in z.files else None
             nodes = [
-                SegmentNode(int(m["id"]), int(m["level"]), m["parent"], ids[offsets[i]:offsets[i + 1]])
+                SegmentNode(int(m["id"]), int(m["level"]), m["parent"], ids[offsets[i]:offsets[i + 1]],
+                            conf[offsets[i]:offsets[i + 1]])
                 for i, m in enumerate(meta["nodes"])
             ]
         except (OSError, ValueError, KeyError, TypeError) as exc:
             raise RunDirError(f"cannot read segment tree {path}: {exc}") from None
-        return cls(nodes, int(meta["n_gaussians"]))
+        return cls(nodes, int(meta["n_gaussians"]), clustered)
 
 
 @dataclass
@@ -204,6 +266,7 @@ class TreeConfig:
     deeper_share: float = 0.05  # with means: a next-level piece's fragment under this share of its cluster moves (0 = off)
     deeper_cosine: float = 0.9  # ... pieces link spatial neighbours whose next-level features have this cosine
     carried_mixing: float = 0.4  # with means: a late split's clusters mixing in space at least this much merge (0 = off)
+    assign_rest: bool = True  # with means: every Gaussian left out of clustering is assigned down the tree (False: the paper's, left in the root)
     seed: int = 0
 
     def validate(self) -> None:
@@ -511,6 +574,7 @@ def build_tree(
 
     rng = np.random.default_rng(config.seed)
     nodes = [SegmentNode(0, 0, None, np.arange(N, dtype=np.int64))]
+    split_on: dict[int, int] = {}  # node -> the feature level its split was found on
     frontier = [(0, np.flatnonzero(include).astype(np.int64))]  # (node to split, its clustered Gaussians)
     progress = Progress(TextColumn("tree level {task.fields[level]}"), BarColumn(), MofNCompleteColumn(),
                         console=Console(stderr=True), disable=quiet)
@@ -538,6 +602,7 @@ def build_tree(
                 if labels is not None and means is not None and config.stray_fragment > 0:
                     labels = _rejoin_strays(labels, means[members], config.stray_fragment, x, config.stray_typical)
                 if labels is not None:
+                    split_on[node] = level
                     child_level = nodes[node].level + 1
                     if node and config.carry_lift is not None:
                         child_level = max(child_level, level - config.carry_lift)
@@ -549,7 +614,9 @@ def build_tree(
                     following.append((node, members))  # tried again on f_{level+1}
                 progress.advance(task)
             frontier = following
-    return SegmentTree(_breadth_first(nodes), N)
+    if config.assign_rest and means is not None and not include.all():
+        nodes = assign_rest(nodes, split_on, features, means, ~include)
+    return SegmentTree(_breadth_first(nodes), N, include)
 
 
 def _breadth_first(nodes: list[SegmentNode]) -> list[SegmentNode]:
@@ -558,4 +625,65 @@ def _breadth_first(nodes: list[SegmentNode]) -> list[SegmentNode]:
     order = sorted(range(len(nodes)), key=lambda i: (nodes[i].level, i))
     new_id = {old: new for new, old in enumerate(order)}
     return [SegmentNode(new_id[i], nodes[i].level, None if nodes[i].parent is None else new_id[nodes[i].parent],
-                        nodes[i].gaussians) for i in order]
+                        nodes[i].gaussians, nodes[i].confidence) for i in order]
+
+
+def assign_rest(nodes: list[SegmentNode], split_on: dict[int, int], features: np.ndarray, means: np.ndarray,
+                rest: np.ndarray) -> list[SegmentNode]:
+    """`nodes` (parents before children) with every Gaussian of ``rest [N] bool`` (those left out of
+    clustering) assigned down the tree, each with a confidence (module docstring, "every Gaussian").
+
+    split_on: node index -> the feature level (1-based) its children were split on; features
+    ``[N, L, d]``; means ``[N, 3]``. A node's clustered members are those it holds on entry.
+
+    At each split node, a Gaussian of the rest votes among the children with its `NEIGHBOURS`
+    nearest clustered members of the node in 3D, each neighbour's vote weighted by the cosine (floored
+    at 0) of its f_s with the Gaussian's, s the level the split was found on (equal weights when no
+    neighbour agrees). It joins the child of the largest vote share; the step's confidence is the margin
+    of that share over the next one, times ``min(1, d_typ / d)``, d its distance to the nearest
+    clustered member and d_typ the node's median nearest-neighbour spacing (so a Gaussian far from
+    every clustered one is placed, but with low confidence). Its confidence at a node is the product of
+    its steps' from the root. It then descends from that child in the same way, and stays in the
+    deepest node it reaches.
+    """
+    from scipy.spatial import cKDTree
+
+    children: dict[int, list[int]] = {}
+    for node in nodes[1:]:
+        children.setdefault(node.parent, []).append(node.id)
+    pending = {0: (np.flatnonzero(rest).astype(np.int64), np.ones(int(rest.sum()), np.float32))}
+    out = list(nodes)
+    for node in nodes:
+        ids, conf = pending.pop(node.id, (np.zeros(0, np.int64), np.zeros(0, np.float32)))
+        if node.id and ids.size:
+            order = np.argsort(np.concatenate([node.gaussians, ids]), kind="stable")
+            out[node.id] = SegmentNode(node.id, node.level, node.parent,
+                                       np.concatenate([node.gaussians, ids])[order],
+                                       np.concatenate([node.confidence, conf])[order])
+        kids = children.get(node.id, [])
+        if not ids.size or not kids:
+            continue
+        member = np.concatenate([nodes[c].gaussians for c in kids])  # the node's clustered Gaussians
+        label = np.repeat(np.arange(len(kids)), [len(nodes[c].gaussians) for c in kids])
+        space = cKDTree(means[member])
+        k = min(NEIGHBOURS, len(member))
+        dist, nb = space.query(means[ids], k=k)
+        dist, nb = dist.reshape(len(ids), k), nb.reshape(len(ids), k)
+        level = split_on[node.id] - 1
+        f_rest = _normalised(features[ids, level])
+        f_near = _normalised(features[member[nb.reshape(-1)], level]).reshape(len(ids), k, -1)
+        weight = np.maximum(np.einsum("rd,rkd->rk", f_rest, f_near), 0.0)
+        weight[weight.sum(1) == 0] = 1.0
+        votes = np.zeros((len(ids), len(kids)))
+        np.add.at(votes, (np.repeat(np.arange(len(ids)), k), label[nb].reshape(-1)), weight.reshape(-1))
+        votes /= votes.sum(1, keepdims=True)
+        best = np.argmax(votes, axis=1)
+        ranked = np.sort(votes, axis=1)
+        margin = ranked[:, -1] - (ranked[:, -2] if len(kids) > 1 else 0.0)
+        spacing = float(np.median(space.query(means[member], k=2)[0][:, 1])) if len(member) > 1 else 0.0
+        near = np.minimum(1.0, spacing / np.maximum(dist[:, 0], 1e-12)) if spacing > 0 else np.ones(len(ids))
+        step = (margin * near).astype(np.float32)
+        for c, kid in enumerate(kids):
+            pick = best == c
+            pending[kid] = (ids[pick], conf[pick] * step[pick])
+    return out

@@ -15,8 +15,13 @@ The ``lego-graph`` format, version 1 (JSON Schema: ``lego_graph/schema/graph-v1.
                 "best_views": [{"view": 3, "score": 0.12, "name": "frame_003.png"}],
                 "attrs": {...},                                       # only when not empty
                 "embeddings": {"clip": "<base64 float32 LE>"},        # only with embeddings
-                "members": "<base64 uint32 LE, sorted>"}, ...],       # only with members
+                "members": "<base64 uint32 LE, sorted>",              # only with members
+                "member_confidence": "<base64 float32 LE>"}, ...],    # beside members, when one is < 1
      "edges": {"hier": [[parent, child], ...], "adj": [[a, b], ...]}} # [a, b, {attrs}] when it has some
+
+``member_confidence`` holds, in the order of ``members``, each membership's confidence in [0, 1]
+(`lego.segment.assign_rest`: 1 for the Gaussians the tree clustered); a node without it has every
+member at 1, as in files written before it existed.
 
 The file is canonical: keys in the order above (free ``attrs``/``params`` objects with sorted keys),
 nodes by id, edges sorted, floats written as the shortest repr of their float64 value, compact
@@ -60,8 +65,8 @@ FORMAT = "lego-graph"
 FORMAT_VERSION = 1
 EXPORT_FORMATS = ("json", "node-link", "graphml")
 GRAPHML_NOTE = ("lists and objects (children, best_views, attrs, edge attrs) are JSON strings; centroid and bbox "
-                "are flattened to _x/_y/_z; embeddings (embedding:<model>) and members are base64 of little-endian "
-                "float32 / uint32; absent values are omitted; characters XML cannot hold are replaced by U+FFFD")
+                "are flattened to _x/_y/_z; embeddings (embedding:<model>), members and member_confidence are base64 "
+                "of little-endian float32 / uint32 / float32; absent values are omitted; characters XML cannot hold are replaced by U+FFFD")
 _XML_INVALID = re.compile("[\x00-\x08\x0b\x0c\x0e-\x1f\ufffe\uffff\ud800-\udfff]")
 
 
@@ -171,6 +176,9 @@ def node_records(graph: SceneGraph, ids=None, *, with_embeddings: bool = False,
             node["embeddings"] = emb
         if with_members and m_off[r + 1] > m_off[r]:
             node["members"] = _b64(t.members[m_off[r]:m_off[r + 1]], "<u4")
+            conf = t.member_confidence[m_off[r]:m_off[r + 1]]
+            if (conf < 1).any():
+                node["member_confidence"] = _b64(conf, "<f4")
         records.append(node)
     return records
 
@@ -298,10 +306,15 @@ def _graph(doc: dict) -> SceneGraph:
                                   f"gives {dims[model]} dimensions")
             embeddings[model] = vec
         members = _decode(raw["members"], "<u4", f"{where}: members") if "members" in raw else np.zeros(0, np.uint32)
+        confidence = None
+        if "member_confidence" in raw:
+            confidence = _decode(raw["member_confidence"], "<f4", f"{where}: member_confidence")
+            if len(confidence) != len(members):
+                raise FormatError(f"{where}: member_confidence has {len(confidence)} values for {len(members)} members")
         nodes.append(Node(
             id=raw["id"], level=raw["level"], parent=raw["parent"], centroid=raw["centroid"], radius=raw["radius"],
             bbox_min=raw["bbox"]["min"], bbox_max=raw["bbox"]["max"], n_gaussians=raw["n_gaussians"],
-            members=members, embeddings=embeddings,
+            members=members, member_confidence=confidence, embeddings=embeddings,
             best_views=tuple((v["view"], v["score"], v["name"]) for v in raw["best_views"]),
             label=raw.get("label"), caption=raw.get("caption"), score=raw.get("score"), attrs=raw.get("attrs", {}),
             children=tuple(raw["children"]),
@@ -337,7 +350,7 @@ def _networkx(graph: SceneGraph, with_embeddings: bool, with_members: bool):
         if not with_embeddings:
             del data["embeddings"]
         if not with_members:
-            del data["members"]
+            del data["members"], data["member_confidence"]
     return g
 
 
@@ -380,6 +393,8 @@ def to_graphml(graph: SceneGraph, *, with_embeddings: bool = False, with_members
                     data[f"embedding:{model}"] = _b64(t.embeddings[model][1][rows[node.id]], "<f4")
         if with_members and len(node.members):
             data["members"] = _b64(node.members, "<u4")
+            if (node.member_confidence < 1).any():
+                data["member_confidence"] = _b64(node.member_confidence, "<f4")
         g.add_node(node.id, **data)
     for e in graph.edges:
         g.add_edge(e.src, e.dst, kind=e.kind, attrs=json.dumps(_canonical(dict(e.attrs))))

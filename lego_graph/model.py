@@ -77,6 +77,7 @@ class Node:
     bbox_max: np.ndarray = field(default_factory=lambda: np.zeros(3))  # [3]
     n_gaussians: int = 0
     members: np.ndarray = field(default_factory=lambda: np.zeros(0, np.uint32))  # [n] sorted unique uint32
+    member_confidence: np.ndarray | None = None  # [n] float32 in [0, 1] per member; None = all 1
     embeddings: Mapping[str, np.ndarray] = field(default_factory=dict)  # model id -> [d] float32
     best_views: tuple[ViewRef, ...] = ()
     label: str | None = None
@@ -125,6 +126,11 @@ class Node:
         if members.size > 1 and not (np.diff(members.astype(np.int64)) > 0).all():
             raise GraphValidationError(f"{where}: members must be sorted unique Gaussian ids")
         set_(self, "members", members)
+        conf = np.ones(members.size, np.float32) if self.member_confidence is None else self.member_confidence
+        conf = _frozen(conf, np.float32, (members.size,), f"{where}: member_confidence")
+        if not ((conf >= 0) & (conf <= 1)).all():  # (NaN too)
+            raise GraphValidationError(f"{where}: member_confidence must be in [0, 1]")
+        set_(self, "member_confidence", conf)
         if members.size and self.n_gaussians == 0:
             set_(self, "n_gaussians", int(members.size))
         set_(self, "n_gaussians", int(self.n_gaussians))
@@ -216,6 +222,7 @@ class NodeTable:
     caption: list[str | None]  # [n]
     score: np.ndarray  # [n] float64, NaN = none
     attrs: list[dict]  # [n]
+    member_confidence: np.ndarray | None = None  # [total] float32 in [0, 1], beside members; None = all 1
 
     def __len__(self) -> int:
         return len(self.ids)
@@ -257,6 +264,8 @@ class NodeTable:
             n_gaussians=np.fromiter((x.n_gaussians for x in nodes), np.int64, n),
             member_offsets=np.concatenate([[0], np.cumsum([x.members.size for x in nodes])]).astype(np.int64),
             members=np.concatenate([x.members for x in nodes]).astype(np.uint32) if n else np.zeros(0, np.uint32),
+            member_confidence=(np.concatenate([x.member_confidence for x in nodes]).astype(np.float32) if n
+                               else np.zeros(0, np.float32)),
             embeddings=embeddings,
             view_offsets=np.concatenate([[0], np.cumsum([len(x.best_views) for x in nodes])]).astype(np.int64),
             view_ids=np.array([v.view for v in views], np.int64),
@@ -286,6 +295,15 @@ def _check_columns(t: NodeTable) -> None:
                                  ("best views", t.view_offsets, len(t.view_ids))):
         if n and (offsets[0] != 0 or offsets[-1] != total or (np.diff(offsets) < 0).any()):
             raise GraphValidationError(f"node table {name} offsets do not partition the {total} entries")
+    if t.member_confidence is None:
+        t.member_confidence = np.ones(len(t.members), np.float32)
+    if np.shape(t.member_confidence) != (len(t.members),):
+        raise GraphValidationError(f"node table column member_confidence has shape {list(np.shape(t.member_confidence))}, "
+                                   f"expected [{len(t.members)}] (one per member)")
+    conf = np.asarray(t.member_confidence)
+    if not ((conf >= 0) & (conf <= 1)).all():  # (NaN too)
+        r = int(np.searchsorted(t.member_offsets, np.argmax(~((conf >= 0) & (conf <= 1))), side="right") - 1)
+        raise GraphValidationError(f"node {int(t.ids[r])}: member_confidence must be in [0, 1]")
     if not (len(t.view_ids) == len(t.view_scores) == len(t.view_names)):
         raise GraphValidationError("node table best-view columns (ids, scores, names) differ in length")
     bad = np.flatnonzero(~np.isfinite(t.radius) | (t.radius < 0) | ~np.isfinite(t.centroid).all(1)
@@ -608,6 +626,7 @@ class SceneGraph:
             ("bbox_max", _frozen(t.bbox_max[r], np.float64, (3,), "")),
             ("n_gaussians", int(t.n_gaussians[r])),
             ("members", _frozen(t.members[mo[r]:mo[r + 1]], np.uint32, None, "")),
+            ("member_confidence", _frozen(t.member_confidence[mo[r]:mo[r + 1]], np.float32, None, "")),
             ("embeddings", MappingProxyType({k: _frozen(v, np.float32, None, "") for k, v in emb.items()})),
             ("best_views", tuple(ViewRef(int(t.view_ids[k]), float(t.view_scores[k]), t.view_names[k])
                                  for k in range(vo[r], vo[r + 1]))),
@@ -698,6 +717,8 @@ class SceneGraph:
             bbox_min=t.bbox_min[rows], bbox_max=t.bbox_max[rows], n_gaussians=t.n_gaussians[rows],
             member_offsets=np.concatenate([[0], np.cumsum([len(m) for m in sub_members])]).astype(np.int64),
             members=np.concatenate(sub_members) if sub_members else np.zeros(0, np.uint32),
+            member_confidence=(np.concatenate([t.member_confidence[t.member_offsets[r]:t.member_offsets[r + 1]]
+                                               for r in rows]) if len(rows) else None),
             embeddings=emb,
             view_offsets=np.concatenate([[0], np.cumsum([len(v) for v in sub_views])]).astype(np.int64),
             view_ids=t.view_ids[vsel], view_scores=t.view_scores[vsel], view_names=[t.view_names[k] for k in vsel],
@@ -717,6 +738,7 @@ class SceneGraph:
             "levels": {str(level): int(len(rows)) for level, rows in sorted(self._level_rows.items())},
             "depth": max(self._level_rows) if self._level_rows else 0,
             "embedding_dims": dict(self._dims),
+            **({"coverage": dict(self._attrs["coverage"])} if isinstance(self._attrs.get("coverage"), Mapping) else {}),
         }
 
     def query(self, q: Any, **options: Any) -> Any:
@@ -738,8 +760,8 @@ class SceneGraph:
             g.add_node(
                 n.id, level=n.level, parent=n.parent, centroid=n.centroid.tolist(), radius=n.radius,
                 bbox_min=n.bbox_min.tolist(), bbox_max=n.bbox_max.tolist(), n_gaussians=n.n_gaussians,
-                members=n.members.tolist(), embeddings={k: v.tolist() for k, v in n.embeddings.items()},
-                best_views=[[v.view, v.score, v.name] for v in n.best_views], label=n.label,
+                members=n.members.tolist(), member_confidence=n.member_confidence.tolist(),
+                embeddings={k: v.tolist() for k, v in n.embeddings.items()}, best_views=[[v.view, v.score, v.name] for v in n.best_views], label=n.label,
                 caption=n.caption, score=n.score, attrs=dict(n.attrs),
             )
         for e in self.edges:
@@ -760,7 +782,7 @@ class SceneGraph:
                 centroid=data.get("centroid", (0, 0, 0)), radius=data.get("radius", 0.0),
                 bbox_min=data.get("bbox_min", (0, 0, 0)), bbox_max=data.get("bbox_max", (0, 0, 0)),
                 n_gaussians=data.get("n_gaussians", 0), members=data.get("members", ()),
-                embeddings=data.get("embeddings", {}),
+                member_confidence=data.get("member_confidence"), embeddings=data.get("embeddings", {}),
                 best_views=tuple(ViewRef(int(v), float(s), str(nm)) for v, s, nm in data.get("best_views", ())),
                 label=data.get("label"), caption=data.get("caption"), score=data.get("score"),
                 attrs=data.get("attrs", {}),

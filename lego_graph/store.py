@@ -13,8 +13,10 @@ Layout (schema version `SCHEMA_VERSION`, kept in ``PRAGMA user_version`` and the
   back), ``tags(scene, name, version, created)``.
 - Per-version arrays, one row per chunk (at most `CHUNK_BYTES`) of one column of the version's
   `NodeTable`: ``nodes`` (ids, level, parent, centroid, radius, bbox_min, bbox_max, n_gaussians,
-  score as little-endian binary; label, caption, attrs as JSON arrays), ``members`` (offsets and
-  the uint32 Gaussian ids), ``best_views`` (offsets, view, score, name), ``edges`` (per kind: the
+  score as little-endian binary; label, caption, attrs as JSON arrays), ``members`` (offsets,
+  the uint32 Gaussian ids and, when any is below 1, the float32 ``confidence`` of each membership:
+  a row that versions written before it simply lack, read as every member at 1, so the schema
+  version did not change), ``best_views`` (offsets, view, score, name), ``edges`` (per kind: the
   ``adj`` pairs and edge attributes; ``hier`` edges are the parents, so only their attributes are
   stored), ``embeddings`` (per model: node ids and float32 vectors) and ``indexes`` (per model: a
   `NodeIndex` blob with its SHA-256).
@@ -593,6 +595,8 @@ class Store:
                 self._put("nodes", vid, {}, name, text[name])
             self._put("members", vid, {}, "offsets", np.asarray(t.member_offsets, np.int64))
             self._put("members", vid, {}, "ids", np.asarray(t.members, np.uint32))
+            if (np.asarray(t.member_confidence) < 1).any():
+                self._put("members", vid, {}, "confidence", np.asarray(t.member_confidence, np.float32))
             self._put("best_views", vid, {}, "offsets", np.asarray(t.view_offsets, np.int64))
             self._put("best_views", vid, {}, "view", np.asarray(t.view_ids, np.int64))
             self._put("best_views", vid, {}, "score", np.asarray(t.view_scores, np.float64))
@@ -724,6 +728,7 @@ class Store:
             ids=nodes["ids"], level=nodes["level"], parent=nodes["parent"], centroid=nodes["centroid"],
             radius=nodes["radius"], bbox_min=nodes["bbox_min"], bbox_max=nodes["bbox_max"],
             n_gaussians=nodes["n_gaussians"], member_offsets=members["offsets"], members=members["ids"],
+            member_confidence=members.get("confidence"),
             embeddings=embeddings, view_offsets=views["offsets"], view_ids=views["view"],
             view_scores=views["score"], view_names=views["name"], label=nodes["label"], caption=nodes["caption"],
             score=nodes["score"], attrs=nodes["attrs"],

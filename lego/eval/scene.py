@@ -94,10 +94,7 @@ def evaluate_scene(scene_dir: str | Path, *, db: str | Path | None = None, ref: 
     }
     tree = SegmentTree.load(run / "tree" / "tree.npz")
     contributions = [Contributions.load(run / "contributions" / f"{s}.npz") for s in stems]
-    include = np.zeros(tree.n_gaussians, bool)  # the clustered Gaussians: each level partitions them
-    for node in tree.at_level(1):
-        include[node.gaussians] = True
-    segments = score_tree(tree, truth, include, contributions)
+    segments = score_tree(tree, truth, tree.clustered, contributions)
 
     answers = evaluate_queries(graph, truth, queries, beam=beam)
     return {
@@ -105,5 +102,6 @@ def evaluate_scene(scene_dir: str | Path, *, db: str | Path | None = None, ref: 
         "graph": source,
         "levels": {k: v.__dict__ for k, v in level_scores.items()},
         "segments": segments.to_json(),
+        "coverage": tree.coverage(record.gaussians.opacities.numpy()),
         "queries": answers.to_json(),
     }

@@ -310,7 +310,8 @@ def evaluate_segments(scene_dir: str | Path, *, feature_config=None, tree_config
         row_dir = Path(run_dir) / name if run_dir is not None else None
         run = run_segmentation(inputs, dataclasses.replace(base, **changes), tree_config, run_dir=row_dir, quiet=quiet)
         metrics = score_tree(run.tree, inputs.truth, run.include, inputs.contributions, views)
-        entry = {"metrics": metrics.to_json(), "seconds": run.seconds, "last_losses": run.state.last}
+        entry = {"metrics": metrics.to_json(), "coverage": run.tree.coverage(inputs.record.gaussians.opacities.numpy()),
+                 "seconds": run.seconds, "last_losses": run.state.last}
         if row_dir is not None:
             shown = _spread(views or list(range(len(inputs.contributions))), 4)
             entry["renders"] = str(save_segment_renders(

@@ -36,7 +36,7 @@ from lego.errors import PlyError
 from lego.scene.gaussians import Gaussians
 from lego.scene.record import PointCloud
 
-__all__ = ["read_ply", "write_ply", "read_points_ply", "ply_vertex_properties", "is_gaussian_ply", "REQUIRED_PROPERTIES"]
+__all__ = ["read_ply", "write_ply", "ply_subset", "read_points_ply", "ply_vertex_properties", "is_gaussian_ply", "REQUIRED_PROPERTIES"]
 
 REQUIRED_PROPERTIES = (
     "x", "y", "z", "f_dc_0", "f_dc_1", "f_dc_2", "opacity",
@@ -309,6 +309,22 @@ def _field_properties(g: Gaussians) -> dict[str, tuple[list[str], np.ndarray]]:
         "scales": (["scale_0", "scale_1", "scale_2"], scales),
         "quats": (["rot_0", "rot_1", "rot_2", "rot_3"], g.quats.detach().cpu().double().numpy()),
     }
+
+
+def ply_subset(gaussians: Gaussians, idx: torch.Tensor) -> Gaussians:
+    """`Gaussians.subset` that keeps the stored values of a `read_ply` field: the fields (and extras)
+    not changed since it was read are written back by `write_ply` exactly as the file held them."""
+    out = gaussians.subset(idx)
+    src: _Source | None = getattr(gaussians, "_ply_source", None)
+    if src is None:
+        return out
+    rows = idx.cpu().numpy()
+    fields = {f: getattr(out, f) for f in ("means", "quats", "scales", "opacities", "sh")}
+    fields.update({f"extras.{k}": v for k, v in out.extras.items()})
+    kept = {f: (v, v._version) for f, v in fields.items()
+            if _unchanged(src, f, getattr(gaussians, f) if "." not in f else gaussians.extras[f[7:]])}
+    out._ply_source = _Source(tensors=kept, raw={k: v[rows] for k, v in src.raw.items()}, order=src.order)
+    return out
 
 
 def write_ply(path: str | Path, gaussians: Gaussians) -> None:
