@@ -53,7 +53,7 @@ def assert_same_graph(a: SceneGraph, b: SceneGraph) -> None:
     """Every column, edge, attribute and embedding of `a` and `b` is equal (NaN scores included)."""
     ta, tb = a.table, b.table
     for name in ("ids", "level", "parent", "centroid", "radius", "bbox_min", "bbox_max", "n_gaussians",
-                 "member_offsets", "members", "view_offsets", "view_ids", "view_scores", "score"):
+                 "member_offsets", "members", "member_confidence", "view_offsets", "view_ids", "view_scores", "score"):
         x, y = np.asarray(getattr(ta, name)), np.asarray(getattr(tb, name))
         assert x.shape == y.shape and np.array_equal(x, y, equal_nan=x.dtype.kind == "f"), name
     for name in ("view_names", "label", "caption", "attrs"):
@@ -76,7 +76,7 @@ def graph_digest(g: SceneGraph) -> str:
     t = g.table
     h = hashlib.sha256()
     for name in ("ids", "level", "parent", "centroid", "radius", "bbox_min", "bbox_max", "n_gaussians",
-                 "member_offsets", "members", "view_offsets", "view_ids", "view_scores", "score"):
+                 "member_offsets", "members", "member_confidence", "view_offsets", "view_ids", "view_scores", "score"):
         h.update(np.ascontiguousarray(getattr(t, name)).tobytes())
     for model, (ids, mat) in sorted(t.embeddings.items()):
         h.update(model.encode() + np.ascontiguousarray(ids).tobytes() + np.ascontiguousarray(mat).tobytes())

@@ -117,6 +117,24 @@ def test_build_graph_nodes_edges_views_and_embeddings():
     assert {(e.src, e.dst) for e in g2.edges_of("adj")} == {(1, 2)}
 
 
+def test_memberships_hold_every_gaussian_with_its_confidence_and_geometry_the_clustered():
+    """Gaussian 4 (far out at x=20) was not clustered and was placed in node 2 with confidence 0.3: it
+    is a member, the sphere ignores it, and the coverage counts it."""
+    tree = SegmentTree([SegmentNode(0, 0, None, np.arange(6)), SegmentNode(1, 1, 0, np.array([0, 1])),
+                        SegmentNode(2, 1, 0, np.array([2, 3, 4]), np.array([1, 1, 0.3], np.float32)),
+                        SegmentNode(3, 2, 1, np.array([0]))], n_gaussians=6,
+                       clustered=np.array([1, 1, 1, 1, 0, 0], bool))
+    means = np.array([[-1, 0, 0], [1, 0, 0], [2.5, 0, 0], [3.5, 0, 0], [20, 0, 0], [40, 0, 0]], float)
+    g = build_graph(tree, means, _grounding(), opacities=np.array([1, 1, 1, 1, 0.5, 0.5]), min_fragment=0.0)
+    n2 = g.node(2)
+    np.testing.assert_array_equal(n2.members, [2, 3, 4])
+    np.testing.assert_allclose(n2.member_confidence, [1, 1, 0.3])
+    np.testing.assert_allclose(n2.centroid, [3, 0, 0])
+    assert n2.radius == pytest.approx(0.5)
+    assert g.attrs["n_gaussians"] == 6
+    assert g.stats()["coverage"] == pytest.approx({"gaussians": 5 / 6, "opacity": 4.5 / 5})
+
+
 def test_sphere_margin_grows_the_adjacency_test_not_the_spheres():
     tree, means = _tree_and_means()
     # nodes 1 (x=0, r=1) and 2 (x=3, r=0.5) miss by 1.5: radii grown by 90% still miss, by 100% they touch
