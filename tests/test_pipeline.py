@@ -37,6 +37,7 @@ def test_build_commits_a_version_with_every_stage(built):
     assert not any(s["skipped"] for s in out["stages"])
     assert out["graph"]["n_nodes"] > 4 and out["graph"]["n_edges"]["hier"] > 0
     assert out["version"]["models"] == {"synthetic-minilm": 384}
+    assert out["graph"]["coverage"]["gaussians"] == 1.0 and out["graph"]["coverage"]["opacity"] == 1.0
     for stage in ("levels", "features", "tree"):
         manifest = json.loads((run / stage / "manifest.json").read_text())
         assert manifest["stage"] == stage and manifest["outputs"]
@@ -103,8 +104,23 @@ def test_eval_scene_scores_every_stage(built):
     assert report["graph"] == {"db": str(db), "scene": "scene", "version": 1}  # which graph was scored
     assert 0 <= report["levels"]["lego"]["view_consistency"] <= 1
     assert report["segments"]["levels"][0]["level"] == 1
+    assert report["coverage"]["gaussians"] == 1.0 and report["segments"]["clustered"] < 1.0
     summary = report["queries"]["summary"]
     assert summary["queries"] > 0 and 0 <= summary["cor"]["mIoU"] <= 1 and summary["parsed_as_generated"] == 1.0
+
+
+def test_export_ply_labels_every_splat_of_the_built_field(built, tmp_path):
+    import numpy as np
+
+    from lego.scene.ply import read_ply
+
+    scene, db, _, _ = built
+    r = CliRunner().invoke(lego_app, ["export-ply", str(db), "scene@latest", "--out", str(tmp_path / "l.ply"), "--json"])
+    assert r.exit_code == 0, r.output
+    field, labelled = read_ply(scene / "gaussians.ply"), read_ply(tmp_path / "l.ply")
+    assert len(labelled) == len(field) and json.loads(r.stdout)["coverage"]["gaussians"] == 1.0
+    assert (labelled.extras["lego_segment_1"] >= 1).all()  # every splat is in a level-1 segment
+    np.testing.assert_array_equal(labelled.means.numpy(), field.means.numpy())
 
 
 def test_build_refuses_a_scene_without_gaussians(tmp_path):
