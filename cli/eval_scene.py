@@ -44,7 +44,9 @@ def scene(
         t.add_row(name, f"{m['view_consistency']:.3f}", f"{m['level_agreement']:.3f}", str(m["n_masks"]))
     console.print(t)
     seg = report["segments"]
-    t = Table(title=f"Segments (Sec 3.2): tree depth {seg['tree_depth']} / ground truth {seg['gt_depth']}")
+    cov = report["coverage"]
+    t = Table(title=f"Segments (Sec 3.2): tree depth {seg['tree_depth']} / ground truth {seg['gt_depth']}, "
+                    f"coverage {cov['gaussians']:.1%} of the Gaussians ({cov['opacity']:.1%} of the opacity)")
     for col in ("level", "3D mIoU", "2D mIoU", "clusters", "GT nodes"):
         t.add_column(col)
     for s in seg["levels"]:
