@@ -34,7 +34,8 @@ PROPERTY_PREFIX = "lego_"
 
 def level_labels(graph, n_gaussians: int) -> tuple[list[int], np.ndarray, np.ndarray]:
     """``(levels, ids [L, N] int64, confidence [L, N] float32)``: per level of `graph`, each Gaussian's
-    node at that level or the deepest above it (-1 and confidence 0 where no node holds it)."""
+    node at that level or the deepest above it (-1 and confidence 0 where no node holds it). Members
+    beyond `n_gaussians` are left out (`check_field` refuses such a field first)."""
     t = graph.table
     levels = graph.levels
     ids = np.full((len(levels), n_gaussians), -1, np.int64)
@@ -42,10 +43,11 @@ def level_labels(graph, n_gaussians: int) -> tuple[list[int], np.ndarray, np.nda
     for row in np.argsort(t.level, kind="stable"):
         lo, hi = t.member_offsets[row], t.member_offsets[row + 1]
         members = np.asarray(t.members[lo:hi], np.int64)
+        inside = members < n_gaussians
         for j, level in enumerate(levels):
             if t.level[row] <= level:
-                ids[j, members] = t.ids[row]
-                conf[j, members] = t.member_confidence[lo:hi]
+                ids[j, members[inside]] = t.ids[row]
+                conf[j, members[inside]] = t.member_confidence[lo:hi][inside]
     return levels, ids, conf
 
 

@@ -128,15 +128,10 @@ def rotmat_to_wxyz(R: np.ndarray) -> np.ndarray:
 
 def level_labels(graph, n: int) -> dict[int, np.ndarray]:
     """Level -> ``[n]`` int64 node id of each Gaussian at that level (see the module docstring)."""
-    labels: dict[int, np.ndarray] = {}
-    current = np.full(n, -1, np.int64)
-    for level in graph.levels:
-        current = current.copy()
-        for node in graph.at_level(level):
-            m = node.members.astype(np.int64)
-            current[m[m < n]] = node.id
-        labels[level] = current
-    return labels
+    from lego.labelled_ply import level_labels as per_level
+
+    levels, ids, _ = per_level(graph, n)
+    return {level: ids[j] for j, level in enumerate(levels)}
 
 
 def _field_arrays(gaussians) -> tuple[np.ndarray, ...]:
