@@ -55,8 +55,10 @@ def scene(
         t.add_row(name, f"{m['view_consistency']:.3f}", f"{m['level_agreement']:.3f}", str(m["n_masks"]))
     console.print(t)
     seg = report["segments"]
+    cov = report["coverage"]
     t = Table(title=f"Segments (Sec 3.2): tree depth {seg['tree_depth']} / ground truth {seg['gt_depth']}, "
-                    f"{seg['clustered']:.1%} of the Gaussians clustered",
+                    f"coverage {cov['gaussians']:.1%} of the Gaussians ({cov['opacity']:.1%} of the opacity), "
+                    f"{seg['clustered']:.1%} clustered",
               caption="3D mIoU, precision and recall (IoU >= 0.5) over every Gaussian; clustered: the 3D mIoU "
                       "over the clustered Gaussians only")
     for col in ("level", "3D mIoU", "precision", "recall", "clustered", "2D mIoU", "clusters", "GT nodes"):

@@ -207,7 +207,8 @@ class TreeConfig:
     carried_mixing: float = 0.4  # with means: a late split's clusters mixing at least this much in space merge (deviation)
     mixing_min_size: int = 30  # ... clusters this large are checked for mixing (smaller ones touch mostly at a border)
     link_factor: float = 2.0  # body connectivity: members closer than this times the median NN spacing link
-    neighbours: int = 8  # bodies, pieces of the next level, mixing: a member may link to this many nearest
+    neighbours: int = 8  # bodies, pieces of the next level, mixing, assign_rest: a member may link to this many nearest
+    assign_rest: bool = True  # with means: every Gaussian left out of clustering is assigned down the tree (deviation)
     seed: int = 0  # seed of the samples of large parents
 
     def validate(self) -> None:
@@ -547,6 +548,12 @@ DEVIATIONS: tuple[Deviation, ...] = (
               "Parts occupy space: clusters of a late split spread through one another are one part.",
               "eight runs: mean 3D mIoU 0.862 -> 0.864, no run lower; default scene level 4 0.823 -> 0.831",
               "docs/segment.md, A late split must not interleave"),
+    Deviation("tree", "assign_rest", False,
+              "A Gaussian no view shows still belongs to the object around it, so extracting an object must "
+              "return its inside too.",
+              "coverage of the Gaussians from the clustered share to 1.0 (tests/test_pipeline.py); its 3D mIoU "
+              "effect is not yet measured on the dev split",
+              "lego/segment.py, every Gaussian gets a segment"),
     Deviation("grounding", "complete_views_first", False,
               "A view that cuts the segment at the border shows a part of it, so it names the part.",
               "tabletop seed 0: the plush bear named 'plush bear' instead of 'head'; CoR accuracy 0.554 -> 0.576",

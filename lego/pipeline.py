@@ -280,7 +280,8 @@ def build_scene(
 
         up = graph_config.up if graph_config.up is not None or not graph_config.relations else up_direction(cams.viewmats)[0]
         g = build_graph(tree(), gaussians.means, Grounding.load(folder.parent / "grounding" / "grounding.npz"),
-                        view_names=list(cams.names), min_fragment=graph_config.min_fragment,
+                        opacities=gaussians.opacities, view_names=list(cams.names),
+                        min_fragment=graph_config.min_fragment,
                         sphere_margin=graph_config.sphere_margin, adjacency=graph_config.adjacency,
                         vocabulary=options.vocabulary, body=options.tree,
                         encoder=encoder if options.vocabulary else None,
@@ -300,7 +301,7 @@ def build_scene(
     version, reused = None, False
     if db is not None:
         version, reused = _commit(db, scene or scene_dir.name, graph, message, options, s_graph.digest, run.root,
-                                  scene_dir)
+                                  scene_dir, ply_path)
     return BuildResult(run.root, graph, version, reused, list(run.records))
 
 
@@ -359,12 +360,14 @@ def _check_db(db: Path) -> None:
 
 
 def _commit(db, scene: str, graph, message: str, options: BuildOptions, digest: str, run_dir: Path,
-            scene_dir: Path):
+            scene_dir: Path, ply_path: Path | None):
     from lego_graph import store as store_mod
     from lego_graph.errors import RefNotFound
 
     params = {"build": asdict(options), "run_digest": digest, "run_dir": str(Path(run_dir).resolve()),
               "scene_dir": str(Path(scene_dir).resolve())}
+    if ply_path is not None:  # the field the members index (`lego export-ply` reads it)
+        params["gaussians"] = str(Path(ply_path).resolve())
     with store_mod.open(db, create=True) as st:
         try:
             latest = st.resolve(f"{scene}@latest")

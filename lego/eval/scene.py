@@ -117,10 +117,7 @@ def evaluate_scene(scene_dir: str | Path, *, db: str | Path | None = None, ref: 
     }
     tree = SegmentTree.load(run / "tree" / "tree.npz")
     contributions = [Contributions.load(run / "contributions" / f"{s}.npz") for s in stems]
-    include = np.zeros(tree.n_gaussians, bool)  # the clustered Gaussians: each level partitions them
-    for node in tree.at_level(1):
-        include[node.gaussians] = True
-    segments = score_tree(tree, truth, include, contributions)
+    segments = score_tree(tree, truth, tree.clustered, contributions)
 
     query = query or QuerySettings()
     answers = evaluate_queries(graph, truth, queries, query=query)
@@ -130,5 +127,6 @@ def evaluate_scene(scene_dir: str | Path, *, db: str | Path | None = None, ref: 
         "settings": {"build": _build_record(run), "query": asdict(query)},
         "levels": {k: v.__dict__ for k, v in level_scores.items()},
         "segments": segments.to_json(),
+        "coverage": tree.coverage(record.gaussians.opacities.numpy()),
         "queries": answers.to_json(),
     }
