@@ -147,7 +147,7 @@ def test_the_viewer_in_a_browser(tiny_db, browser):
         box.send_keys(text)
         _until(lambda: viewer.query_box.value == text, what="the query text")
         browser.find_element(By.XPATH, "//button[normalize-space()='Find']").click()
-        _until(lambda: viewer.state.highlighted, what="the answer")
+        _until(lambda: viewer.state.highlighted and viewer.state.selected is not None, what="the answer")
         assert viewer.state.highlighted[0] == expected and viewer.state.selected == expected
         assert f"#{expected}" in viewer.state.answer
         _settle(browser, viewer)
