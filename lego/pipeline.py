@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from lego.errors import ConfigError, SceneError
+from lego.errors import ConfigError, PlyError, SceneError
 from lego.features import FeatureConfig
 from lego.levels import LevelParams
 from lego.rundir import RunDir, StageRecord, digest_files, digest_params
@@ -123,14 +123,22 @@ _LEVELS_FORMAT = 2  # the levels stage also writes mutual.npz (the mutual groups
 
 
 def _gaussians(record, options: BuildOptions):
+    """The field to segment and its path, refused when it holds no Gaussian."""
     from lego.scene.ply import read_ply
 
     if options.gaussians is not None:
-        return read_ply(options.gaussians), Path(options.gaussians)
-    if record.gaussians is not None:
-        return record.gaussians, record.gaussians_path
-    if record.gaussians_path is not None:
-        return read_ply(record.gaussians_path), record.gaussians_path
+        found = read_ply(options.gaussians), Path(options.gaussians)
+    elif record.gaussians is not None:
+        found = record.gaussians, record.gaussians_path
+    elif record.gaussians_path is not None:
+        found = read_ply(record.gaussians_path), record.gaussians_path
+    else:
+        found = None
+    if found is not None:
+        if len(found[0]) == 0:
+            raise PlyError(f"the Gaussian field {found[1] or record.root} holds no Gaussians: give a trained field "
+                           f"(--gaussians PLY, or `lego fit {record.root} --out field.ply`)")
+        return found
     raise SceneError(
         f"{record.root} has no Gaussian field: put gaussians.ply (or point_cloud/iteration_*/point_cloud.ply) "
         f"in the scene directory, or pass --gaussians PLY (train one from the photos with `lego fit {record.root} "
@@ -162,7 +170,7 @@ def build_scene(
         if not 0 <= getattr(options, name) <= 1:
             raise ConfigError(f"{name} must be in 0..1, got {getattr(options, name)}")
     from lego.language.registry import resolve_encoder
-    from lego.masks.sources import parse_mask_source
+    from lego.masks.sources import check_mask_source, parse_mask_source
 
     parse_mask_source(options.masks)  # every option and the database are checked before the first stage
     if db is not None:
@@ -172,6 +180,7 @@ def build_scene(
     render = f"{scene_dir} --gaussians {options.gaussians}" if options.gaussians else str(scene_dir)
     encoder = resolve_encoder(options.encoder, scene_dir=scene_dir)
     _warn_if_unqueryable(encoder.model_id)
+    check_mask_source(record, options.masks)  # every mask file or the SAM model folder, before any stage writes
     run = RunDir(run_dir if run_dir is not None else scene_dir / "lego-run")
     stems = _stems(record)
     cams = record.cameras

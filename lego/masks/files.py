@@ -35,7 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from lego.errors import MaskError
-from lego.masks.maskset import MaskSet
+from lego.masks.maskset import MaskSet, check_mask_size
 
 __all__ = [
     "MASK_FORMATS",
@@ -75,7 +75,10 @@ def rle_string_to_counts(s: str) -> list[int]:
     """
     counts: list[int] = []
     p = 0
-    data = s.encode("ascii") if isinstance(s, str) else bytes(s)
+    try:
+        data = s.encode("ascii") if isinstance(s, str) else bytes(s)
+    except UnicodeEncodeError as exc:
+        raise MaskError(f"compressed RLE string has a non-ASCII character at {exc.start}") from None
     while p < len(data):
         x, k, more = 0, 0, True
         while more:
@@ -96,30 +99,29 @@ def rle_string_to_counts(s: str) -> list[int]:
     return counts
 
 
-def decode_coco_rle(rle: dict) -> np.ndarray:
-    """COCO RLE dict (``counts`` a list or a compressed string) -> bool ``[H, W]``."""
+def decode_coco_rle(rle: dict, image_size: tuple[int, int] | None = None) -> np.ndarray:
+    """COCO RLE dict (``counts`` a list or a compressed string) -> bool ``[H, W]``; a size implausible for
+    `image_size` ``(H, W)`` is refused before decoding."""
     if not isinstance(rle, dict) or "counts" not in rle or "size" not in rle:
         raise MaskError(f"malformed RLE mask; expected {{'size': [H, W], 'counts': ...}}, got {type(rle).__name__}")
     counts = rle["counts"]
     if isinstance(counts, (str, bytes)):
         counts = rle_string_to_counts(counts)
-    return MaskSet.decode_rle({"size": rle["size"], "counts": counts})
+    return MaskSet.decode_rle({"size": rle["size"], "counts": counts}, image_size)
 
 
 # -- per-format readers ----------------------------------------------------------------------------
 
-def read_maskset_npz(path: str | Path) -> MaskSet:
-    """Our own MaskSet file (`MaskSet.save`)."""
-    try:
-        return MaskSet.load(path)
-    except zipfile.BadZipFile as exc:
-        raise MaskError(f"cannot read mask file {path}: {exc}") from None
+def read_maskset_npz(path: str | Path, image_size: tuple[int, int] | None = None) -> MaskSet:
+    """Our own MaskSet file (`MaskSet.save`), its stored shape checked against the
+    image's size (`check_mask_size`)."""
+    return MaskSet.load(path, image_size)
 
 
-def _segmentation(seg, where: str) -> np.ndarray:
+def _segmentation(seg, where: str, image_size: tuple[int, int] | None) -> np.ndarray:
     if isinstance(seg, dict):
         try:
-            return decode_coco_rle(seg)
+            return decode_coco_rle(seg, image_size)
         except MaskError as exc:
             raise MaskError(f"{where}: {exc}") from None
     if isinstance(seg, list):
@@ -127,7 +129,7 @@ def _segmentation(seg, where: str) -> np.ndarray:
             arr = np.asarray(seg)
         except ValueError:
             arr = None
-        if arr is not None and arr.ndim == 2 and arr.size and np.isin(arr, (0, 1)).all():
+        if arr is not None and arr.ndim == 2 and arr.size and arr.dtype != object and np.isin(arr, (0, 1)).all():
             return arr.astype(bool)
         raise MaskError(f"{where}: a list segmentation must be a binary mask [H][W] of 0/1 "
                         f"(polygon segmentations are not supported)")
@@ -165,18 +167,24 @@ def _keep_stable(ms: MaskSet, stability: list[float], min_stability_score: float
     return ms.select(np.asarray(stability) >= min_stability_score)
 
 
-def read_sam_json(path: str | Path, *, min_stability_score: float = 0.0) -> MaskSet:
+def read_sam_json(path: str | Path, *, min_stability_score: float = 0.0,
+                  image_size: tuple[int, int] | None = None) -> MaskSet:
     """SAM automatic-mask-generator JSON: records with `segmentation`, `predicted_iou`, `stability_score`."""
     path = Path(path)
     try:
         raw = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+    except (OSError, UnicodeDecodeError, ValueError, RecursionError) as exc:  # ValueError: JSON, huge ints
         raise MaskError(f"cannot read SAM mask JSON {path}: {exc}") from None
     size = None
     if isinstance(raw, dict) and isinstance(raw.get("annotations"), list):
         image = raw.get("image") if isinstance(raw.get("image"), dict) else {}
         if "height" in image and "width" in image:
-            size = (int(image["height"]), int(image["width"]))
+            try:
+                size = (int(image["height"]), int(image["width"]))
+            except (TypeError, ValueError, OverflowError):
+                raise MaskError(f"{path}: image height and width must be integers, got "
+                                f"{image['height']!r} and {image['width']!r}") from None
+            check_mask_size(*size, image_size, str(path))
         raw = raw["annotations"]
     if not isinstance(raw, list):
         raise MaskError(f"{path}: expected a list of SAM mask records (or {{'annotations': [...]}}), "
@@ -186,14 +194,15 @@ def read_sam_json(path: str | Path, *, min_stability_score: float = 0.0) -> Mask
         where = f"{path}, record {i}"
         if not isinstance(rec, dict) or "segmentation" not in rec:
             raise MaskError(f"{where}: a SAM mask record is an object with a 'segmentation' field")
-        masks.append(_segmentation(rec["segmentation"], where))
+        masks.append(_segmentation(rec["segmentation"], where, image_size))
         scores.append(_score(rec, "predicted_iou", where))
         stability.append(_score(rec, "stability_score", where))
     ms = _stack(path, masks, [-1] * len(masks), scores, size)
     return _keep_stable(ms, stability, min_stability_score)
 
 
-def read_sam_png_folder(folder: str | Path, *, min_stability_score: float = 0.0) -> MaskSet:
+def read_sam_png_folder(folder: str | Path, *, min_stability_score: float = 0.0,
+                        image_size: tuple[int, int] | None = None) -> MaskSet:
     """SAM's `scripts/amg.py` PNG output: `metadata.csv` (id, area, ..., predicted_iou, stability_score)
     and one `<id>.png` (0 / 255) per mask."""
     from PIL import Image, UnidentifiedImageError
@@ -214,10 +223,11 @@ def read_sam_png_folder(folder: str | Path, *, min_stability_score: float = 0.0)
         png = folder / f"{ident}.png"
         try:
             with Image.open(png) as im:
+                check_mask_size(im.height, im.width, image_size, str(png))
                 masks.append(np.asarray(im.convert("L")) > 127)
         except FileNotFoundError:
             raise MaskError(f"{png} is listed in {meta} but missing") from None
-        except (UnidentifiedImageError, OSError) as exc:
+        except (UnidentifiedImageError, OSError, ValueError, Image.DecompressionBombError) as exc:
             raise MaskError(f"cannot read mask image {png}: {exc}") from None
         scores.append(_score(row, "predicted_iou", where))
         stability.append(_score(row, "stability_score", where))
@@ -225,19 +235,48 @@ def read_sam_png_folder(folder: str | Path, *, min_stability_score: float = 0.0)
     return _keep_stable(ms, stability, min_stability_score)
 
 
-def read_langsplat_npy(path: str | Path, levels: tuple[str, ...] = ("s", "m", "l")) -> MaskSet:
+def _npy_header(path: Path, what: str) -> tuple[tuple[int, ...], np.dtype]:
+    """(shape, dtype) of a ``.npy`` file from its header, checked against the file's size before any array
+    of that shape is allocated."""
+    try:
+        with open(path, "rb") as fh:
+            if fh.read(6) != b"\x93NUMPY":
+                kind = "a .npz archive" if path.read_bytes()[:2] == b"PK" else "not a .npy array"
+                raise MaskError(f"{path} is {kind}: a {what} is one .npy array (numpy.save)")
+            fh.seek(0)
+            fmt = np.lib.format
+            version = fmt.read_magic(fh)
+            header = fmt.read_array_header_1_0 if version == (1, 0) else fmt.read_array_header_2_0
+            shape, _, dtype = header(fh)
+            start = fh.tell()
+    except MaskError:
+        raise
+    except (OSError, ValueError, SyntaxError, TypeError) as exc:
+        raise MaskError(f"cannot read {what} {path}: {exc}") from None
+    size = path.stat().st_size - start
+    need = int(np.prod(shape, dtype=object)) * dtype.itemsize
+    if dtype.hasobject or need != size:
+        raise MaskError(f"{path}: its header claims a {dtype} array of shape {list(shape)} ({need:,} bytes), the file "
+                        f"holds {size:,} bytes of data: it is damaged")
+    return shape, dtype
+
+
+def read_langsplat_npy(path: str | Path, levels: tuple[str, ...] = ("s", "m", "l"),
+                       image_size: tuple[int, int] | None = None) -> MaskSet:
     """LangSplat `<stem>_s.npy` segmentation maps ``[4, H, W]`` (rows default, s, m, l; -1 = no mask)."""
     path = Path(path)
     bad = [lv for lv in levels if lv not in LANGSPLAT_LEVELS]
     if bad:
         raise MaskError(f"unknown LangSplat level(s) {bad}; choose from {list(LANGSPLAT_LEVELS)}")
+    shape, _ = _npy_header(path, "LangSplat segmentation map")
+    if len(shape) != 3 or shape[0] != 4:
+        raise MaskError(f"{path}: a LangSplat map is [4, H, W] (default, s, m, l), got shape {shape}")
+    check_mask_size(shape[1], shape[2], image_size, str(path))
     try:
         maps = np.load(path, allow_pickle=False)
     except (OSError, ValueError) as exc:
         raise MaskError(f"cannot read LangSplat segmentation map {path}: {exc}") from None
-    if maps.ndim != 3 or maps.shape[0] != 4:
-        raise MaskError(f"{path}: a LangSplat map is [4, H, W] (default, s, m, l), got shape {maps.shape}")
-    if not np.issubdtype(maps.dtype, np.number) or not np.isfinite(maps).all() \
+    if not np.issubdtype(maps.dtype, np.number) or np.iscomplexobj(maps) or not np.isfinite(maps).all() \
             or (maps != np.round(maps)).any() or (maps < -1).any():
         raise MaskError(f"{path}: a LangSplat map holds mask indices (integers >= -1)")
     maps = maps.astype(np.int64)
@@ -263,11 +302,19 @@ def read_saga_pt(path: str | Path) -> MaskSet:
     path = Path(path)
     try:
         obj = torch.load(path, map_location="cpu", weights_only=True)
-    except (OSError, RuntimeError, ValueError, EOFError, pickle.UnpicklingError) as exc:
-        raise MaskError(f"cannot read SAGA mask tensor {path} (only plain tensors are accepted): {exc}") from None
+    except (OSError, RuntimeError, ValueError, EOFError, pickle.UnpicklingError, KeyError, TypeError,
+            AttributeError, IndexError, UnicodeDecodeError, MemoryError, OverflowError, zipfile.BadZipFile) as exc:
+        # torch's own advice (rerun with weights_only=False, i.e. run the file's code) is never passed on
+        text = str(exc)
+        reason = "it holds more than plain tensors" if "weights" in text.lower() else text.split("\n")[0]
+        raise MaskError(f"cannot read SAGA mask tensor {path}: {reason}; only a file of one plain tensor "
+                        "(torch.save(masks)) is read, nothing in it is run") from None
     if not isinstance(obj, torch.Tensor) or obj.ndim != 3:
         what = f"a tensor of shape {tuple(obj.shape)}" if isinstance(obj, torch.Tensor) else type(obj).__name__
         raise MaskError(f"{path}: SAGA masks are one tensor [M, H, W], got {what}")
+    if obj.is_complex():
+        raise MaskError(f"{path}: SAGA masks are a float or bool tensor of 0/1, got {obj.dtype}")
+    check_mask_size(int(obj.shape[1]), int(obj.shape[2]), None, str(path))
     arr = obj.detach().to(torch.float32).numpy()
     if not np.isin(arr, (0.0, 1.0)).all():
         raise MaskError(f"{path}: SAGA masks must hold only 0 and 1")
@@ -299,13 +346,15 @@ def find_view_file(folder: Path, stem: str) -> tuple[str, Path] | None:
 
 
 def read_view_masks(fmt: str, path: Path, *, langsplat_levels: tuple[str, ...] = ("s", "m", "l"),
-                    min_stability_score: float = 0.0) -> MaskSet:
-    """Read one view's masks in format `fmt` (a key of `MASK_FORMATS`); errors always name the file."""
+                    min_stability_score: float = 0.0, image_size: tuple[int, int] | None = None) -> MaskSet:
+    """Read one view's masks in format `fmt` (a key of `MASK_FORMATS`); errors always name the file.
+    `image_size` ``(H, W)``: the view's full image size, which bounds the masks' size before they
+    are read (`check_mask_size`; SAGA's fixed 200x200 is exempt)."""
     readers = {
-        "npz": lambda: read_maskset_npz(path),
-        "sam-json": lambda: read_sam_json(path, min_stability_score=min_stability_score),
-        "sam-png": lambda: read_sam_png_folder(path, min_stability_score=min_stability_score),
-        "langsplat": lambda: read_langsplat_npy(path, langsplat_levels),
+        "npz": lambda: read_maskset_npz(path, image_size),
+        "sam-json": lambda: read_sam_json(path, min_stability_score=min_stability_score, image_size=image_size),
+        "sam-png": lambda: read_sam_png_folder(path, min_stability_score=min_stability_score, image_size=image_size),
+        "langsplat": lambda: read_langsplat_npy(path, langsplat_levels, image_size),
         "saga": lambda: read_saga_pt(path),
     }
     if fmt not in readers:

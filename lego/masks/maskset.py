@@ -15,6 +15,8 @@ generator JSON does.
 
 from __future__ import annotations
 
+import zipfile
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -22,10 +24,25 @@ import numpy as np
 
 from lego.errors import MaskError
 
-__all__ = ["MaskSet", "GRANULARITY_NAMES"]
+__all__ = ["MaskSet", "GRANULARITY_NAMES", "MAX_PIXELS", "check_mask_size"]
 
 GRANULARITY_NAMES = {0: "whole", 1: "part", 2: "subpart", -1: "unknown"}
 _FORMAT = "lego-maskset/1"
+MAX_PIXELS = 1 << 28  # the largest H * W a mask file may claim when no image size bounds it (16k x 16k)
+
+
+def check_mask_size(height: int, width: int, image_size: tuple[int, int] | None, what: str) -> None:
+    """`MaskError` unless a mask of ``height x width`` is plausible for an image of `image_size` ``(H, W)``
+    (no side over 4 times the image's longer side; the aspect ratio is checked later, by the caller) and
+    holds at most `MAX_PIXELS`; checked before anything of that size is allocated."""
+    if height < 1 or width < 1:
+        raise MaskError(f"{what} claims a mask size of {width}x{height} (WxH): sides must be at least 1 pixel")
+    if image_size is not None and max(height, width) > 4 * max(image_size):
+        raise MaskError(f"{what} claims masks of {width}x{height} (WxH), over 4 times the image's "
+                        f"{image_size[1]}x{image_size[0]}: the file is damaged or belongs to another image")
+    if height * width > MAX_PIXELS:
+        raise MaskError(f"{what} claims masks of {width}x{height} (WxH), over {MAX_PIXELS:,} pixels: the file is "
+                        "damaged")
 
 
 @dataclass
@@ -79,16 +96,32 @@ class MaskSet:
         )
 
     @classmethod
-    def load(cls, path: str | Path) -> "MaskSet":
+    def load(cls, path: str | Path, image_size: tuple[int, int] | None = None) -> "MaskSet":
+        """Read a `save`d file. The stored shape is checked against the size of the stored bits and
+        against `image_size` ``(H, W)`` (the image the masks belong to) before anything is unpacked."""
         try:
             with np.load(path, allow_pickle=False) as z:
-                if "format" not in z or str(z["format"]) != _FORMAT:
+                if not isinstance(z, np.lib.npyio.NpzFile) or "format" not in z or str(z["format"]) != _FORMAT:
                     raise MaskError(f"{path} is not a lego MaskSet file (expected format {_FORMAT})")
-                M, H, W = (int(x) for x in z["shape"])
-                bits = np.unpackbits(z["bits"], count=M * H * W).astype(bool)
-                return cls(bits.reshape(M, H, W), z["granularity"], z["scores"])
-        except (OSError, ValueError, KeyError) as exc:
-            raise MaskError(f"cannot read mask file {path}: {exc}") from None
+                shape = np.asarray(z["shape"])
+                if shape.shape != (3,) or not np.issubdtype(shape.dtype, np.integer) or (shape < 0).any():
+                    raise MaskError(f"{path}: the stored shape must be three integers >= 0 [M, H, W], got {shape}")
+                M, H, W = (int(x) for x in shape)
+                check_mask_size(H, W, image_size, str(path))
+                packed = z.zip.getinfo("bits.npy").file_size  # the uncompressed size, known before reading
+                if -(-M * H * W // 8) > packed:
+                    raise MaskError(f"{path}: the stored shape [{M}, {H}, {W}] needs {-(-M * H * W // 8):,} bytes "
+                                    f"of mask bits, the file holds {packed:,}: it is damaged")
+                bits = np.asarray(z["bits"])
+                if bits.dtype != np.uint8 or bits.ndim != 1 or bits.size != -(-M * H * W // 8):
+                    raise MaskError(f"{path}: the mask bits do not match the stored shape [{M}, {H}, {W}]")
+                masks = np.unpackbits(bits, count=M * H * W).astype(bool)
+                return cls(masks.reshape(M, H, W), z["granularity"], z["scores"])
+        except MaskError:
+            raise
+        except (OSError, ValueError, KeyError, TypeError, EOFError, NotImplementedError, zipfile.BadZipFile,
+                zlib.error) as exc:  # a damaged archive or deflate stream, an unknown compression method
+            raise MaskError(f"cannot read mask file {path}: {type(exc).__name__}: {exc}") from None
 
     # -- COCO RLE (uncompressed counts, column-major) ----------------------------------------------
     def to_rle(self) -> list[dict]:
@@ -103,14 +136,15 @@ class MaskSet:
         return out
 
     @staticmethod
-    def decode_rle(rle: dict) -> np.ndarray:
-        """One COCO uncompressed RLE dict -> bool ``[H, W]``."""
+    def decode_rle(rle: dict, image_size: tuple[int, int] | None = None) -> np.ndarray:
+        """One COCO uncompressed RLE dict -> bool ``[H, W]`` (its size checked by `check_mask_size`)."""
         try:
             H, W = (int(x) for x in rle["size"])
+            check_mask_size(H, W, image_size, "an RLE mask")
             counts = np.asarray(rle["counts"], dtype=np.int64)
-        except (KeyError, TypeError, ValueError) as exc:
+        except (KeyError, TypeError, ValueError, OverflowError) as exc:
             raise MaskError(f"malformed RLE mask ({exc}); expected {{'size': [H, W], 'counts': [...]}}") from None
-        if counts.sum() != H * W or (counts < 0).any():
+        if counts.ndim != 1 or (counts < 0).any() or counts.sum() != H * W:
             raise MaskError(f"RLE counts sum to {int(counts.sum())}, expected H*W = {H * W}")
         values = np.zeros(counts.size, dtype=bool)
         values[1::2] = True

@@ -65,6 +65,7 @@ __all__ = [
     "SamOnnxConfig",
     "SamAmgSettings",
     "SamOnnxMaskGenerator",
+    "check_model_dir",
     "MULTIMASK_GRANULARITY",
     "CONFIG_FORMAT",
     "preprocess_shape",
@@ -322,10 +323,7 @@ class SamOnnxMaskGenerator:
 
     def __init__(self, model_dir: str | Path, settings: SamAmgSettings | None = None, *, device: str = "cpu"):
         self.model_dir = Path(model_dir)
-        if not self.model_dir.is_dir():
-            raise ModelError(f"SAM model directory {self.model_dir} does not exist; create it with "
-                             f"`lego export-sam --checkpoint sam_vit_h.pth --model-type vit_h --out DIR`")
-        self.config = SamOnnxConfig.load(self.model_dir)
+        self.config = check_model_dir(self.model_dir)
         self.settings = settings if settings is not None else SamAmgSettings()
         if not isinstance(self.settings, SamAmgSettings):
             raise ConfigError(f"settings must be SamAmgSettings, got {type(self.settings).__name__}")
@@ -521,12 +519,28 @@ def _providers(device: str) -> list[str]:
     raise ConfigError(f"device must be 'cpu' or 'cuda', got {device!r}")
 
 
+def check_model_dir(model_dir: Path) -> SamOnnxConfig:
+    """The config of a SAM model directory whose files are all there, readable and non-empty (what can
+    be checked before any work; onnxruntime checks the models' inputs and outputs when it loads them)."""
+    if not model_dir.is_dir():
+        raise ModelError(f"SAM model directory {model_dir} does not exist; create it with "
+                         f"`lego export-sam --checkpoint sam_vit_h.pth --model-type vit_h --out DIR`")
+    config = SamOnnxConfig.load(model_dir)
+    for name in ("encoder.onnx", "decoder.onnx"):
+        path = model_dir / name
+        if not path.is_file():
+            raise ModelError(f"{path} is missing; a SAM model directory holds encoder.onnx, decoder.onnx and "
+                             f"config.json (write one with `lego export-sam`)")
+        if path.stat().st_size == 0:
+            raise ModelError(f"{path} is empty; export the model again with `lego export-sam`")
+        with open(path, "rb") as fh:  # unreadable -> OSError, which names the file
+            fh.read(1)
+    return config
+
+
 def _session(path: Path, providers: list[str]):
     import onnxruntime as ort
 
-    if not path.is_file():
-        raise ModelError(f"{path} is missing; a SAM model directory holds encoder.onnx, decoder.onnx and "
-                         f"config.json (write one with `lego export-sam`)")
     try:
         return ort.InferenceSession(str(path), providers=providers)
     except Exception as exc:  # onnxruntime raises its own untyped errors for unreadable models

@@ -44,7 +44,7 @@ from lego.masks.sam_onnx import SamAmgSettings
 if TYPE_CHECKING:
     from lego.scene.record import SceneRecord
 
-__all__ = ["MaskSource", "parse_mask_source", "masks_for_scene", "masks_folder", "resize_nearest",
+__all__ = ["MaskSource", "parse_mask_source", "masks_for_scene", "check_mask_source", "masks_folder", "resize_nearest",
            "save_scene_masks", "SOURCE_HELP"]
 
 SOURCE_HELP = "files | files:DIR | synthetic | sam-onnx:DIR | classical"
@@ -123,15 +123,10 @@ def masks_for_scene(record: SceneRecord, source: str | MaskSource, *, quiet: boo
     `settings`: `SamAmgSettings` for sam-onnx, `ClassicalSettings` for classical (defaults when None).
     `device`: "cpu" or "cuda" for sam-onnx. `cache_dir`: where computed sources keep their output.
     """
-    src = parse_mask_source(source)
-    if len(record) == 0:
-        raise MaskError(f"scene {record.root} has no views to make masks for")
+    src = _checked_source(record, source)
     if src.kind in ("files", "synthetic"):
         if settings is not None:
             raise ConfigError(f"mask source {src} reads files and takes no settings")
-        if src.kind == "synthetic" and not (Path(record.root) / "gt.json").is_file():
-            raise ConfigError(f"mask source 'synthetic' is only for scenes of the synthetic world (with gt.json); "
-                              f"{record.root} has none: use --masks files, sam-onnx:DIR or classical")
         return _read_folder(record, src, quiet)
     if src.kind == "sam-onnx":
         from lego.masks.sam_onnx import SamOnnxMaskGenerator
@@ -149,6 +144,28 @@ def masks_for_scene(record: SceneRecord, source: str | MaskSource, *, quiet: boo
 
     return _compute(record, src, lambda image: classical_masks(image, s), asdict(s),
                     {"scikit-image": version("scikit-image")}, cache_dir, quiet)
+
+
+def _checked_source(record: SceneRecord, source: str | MaskSource) -> MaskSource:
+    src = parse_mask_source(source)
+    if len(record) == 0:
+        raise MaskError(f"scene {record.root} has no views to make masks for")
+    if src.kind == "synthetic" and not (Path(record.root) / "gt.json").is_file():
+        raise ConfigError(f"mask source 'synthetic' is only for scenes of the synthetic world (with gt.json); "
+                          f"{record.root} has none: use --masks files, sam-onnx:DIR or classical")
+    return src
+
+
+def check_mask_source(record: SceneRecord, source: str | MaskSource) -> None:
+    """Check what `masks_for_scene` will need before any work starts: every view's mask file read and
+    fitted to its view (the format and the offending file named), or the SAM model directory's files."""
+    src = _checked_source(record, source)
+    if src.kind in ("files", "synthetic"):
+        _read_folder(record, src, quiet=True)
+    elif src.kind == "sam-onnx":
+        from lego.masks.sam_onnx import check_model_dir
+
+        check_model_dir(src.path)
 
 
 def save_scene_masks(record: SceneRecord, masksets: list[MaskSet], out_dir: str | Path,
@@ -197,7 +214,12 @@ def _read_folder(record: SceneRecord, src: MaskSource, quiet: bool) -> list[Mask
     out = []
     for v in _progress(range(len(record)), f"reading masks ({src})", quiet):
         fmt, path = entries[v]
-        ms = read_view_masks(fmt, path)
+        W, H = record.cameras.size(v)
+        ds = max(1, int(record.downscale))  # masks may be made at the full image size
+        try:
+            ms = read_view_masks(fmt, path, image_size=(H * ds, W * ds))
+        except MaskError as exc:
+            raise MaskError(f"masks of view '{stems[v]}' ({fmt} format): {exc}") from None
         out.append(_fit_to_view(ms, record, v, path, any_aspect=fmt == "saga"))
     return out
 
