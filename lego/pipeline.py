@@ -177,10 +177,10 @@ def build_scene(
         _check_db(Path(db))
     record = load_scene(scene_dir, downscale=options.downscale)
     gaussians, ply_path = _gaussians(record, options)
+    check_mask_source(record, options.masks)  # every mask file or the SAM model folder, before any stage writes
     render = f"{scene_dir} --gaussians {options.gaussians}" if options.gaussians else str(scene_dir)
     encoder = resolve_encoder(options.encoder, scene_dir=scene_dir)
-    _warn_if_unqueryable(encoder.model_id)
-    check_mask_source(record, options.masks)  # every mask file or the SAM model folder, before any stage writes
+    _warn_if_unqueryable(encoder.model_id)  # after every check, so a refusal's Error line comes first
     run = RunDir(run_dir if run_dir is not None else scene_dir / "lego-run")
     stems = _stems(record)
     cams = record.cameras

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import csv
 import json
+import warnings
 import zipfile
 from pathlib import Path
 
@@ -301,7 +302,9 @@ def read_saga_pt(path: str | Path) -> MaskSet:
 
     path = Path(path)
     try:
-        obj = torch.load(path, map_location="cpu", weights_only=True)
+        with warnings.catch_warnings():  # torch's notes on pickle protocols are no concern of a plain tensor
+            warnings.simplefilter("ignore")
+            obj = torch.load(path, map_location="cpu", weights_only=True)
     except (OSError, RuntimeError, ValueError, EOFError, pickle.UnpicklingError, KeyError, TypeError,
             AttributeError, IndexError, UnicodeDecodeError, MemoryError, OverflowError, zipfile.BadZipFile) as exc:
         # torch's own advice (rerun with weights_only=False, i.e. run the file's code) is never passed on

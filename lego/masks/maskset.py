@@ -121,7 +121,7 @@ class MaskSet:
             raise
         except (OSError, ValueError, KeyError, TypeError, EOFError, NotImplementedError, zipfile.BadZipFile,
                 zlib.error) as exc:  # a damaged archive or deflate stream, an unknown compression method
-            raise MaskError(f"cannot read mask file {path}: {type(exc).__name__}: {exc}") from None
+            raise MaskError(f"cannot read mask file {path}: {exc or type(exc).__name__}") from None
 
     # -- COCO RLE (uncompressed counts, column-major) ----------------------------------------------
     def to_rle(self) -> list[dict]:

@@ -290,15 +290,18 @@ def _store(cache: Path, stem: str, entry: dict, ms: MaskSet) -> None:
 
 
 def _progress(items: range, description: str, quiet: bool):
-    """Iterate `items` with a rich progress bar on stderr (nothing when quiet)."""
-    if quiet:
+    """Iterate `items` with a rich progress bar on stderr (nothing when quiet, or when stderr is no terminal:
+    a bar there would only leave blank lines, before an error's line among others)."""
+    from rich.console import Console
+
+    console = Console(stderr=True)
+    if quiet or not console.is_terminal:
         yield from items
         return
-    from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
     with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
-                  console=Console(stderr=True), transient=True) as bar:
+                  console=console, transient=True) as bar:
         task = bar.add_task(description, total=len(items))
         for item in items:
             yield item

@@ -80,6 +80,11 @@ class Cameras:
             raise SceneError(f"downscale factor must be >= 1, got {factor}")
         if factor == 1:
             return self
+        if len(self) and (self.widths < factor).any() | (self.heights < factor).any():
+            v = int(torch.argmin(torch.minimum(self.widths, self.heights)))
+            raise SceneError(f"downscale {factor} leaves no pixel of view '{self.names[v]}' "
+                             f"({self.widths[v]}x{self.heights[v]}): choose a factor of at most "
+                             f"{int(torch.minimum(self.widths, self.heights).min())}")
         w = self.widths // factor
         h = self.heights // factor
         Ks = self.Ks.clone()

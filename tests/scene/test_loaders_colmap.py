@@ -2,75 +2,16 @@
 
 from __future__ import annotations
 
-import struct
-
 import numpy as np
 import pytest
-import torch
-from PIL import Image
+from input_files import COLMAP_MODELS as MODELS
+from input_files import COLORS, POINTS
+from input_files import colmap_poses as _poses
+from input_files import write_colmap_model as _write_model
 
 from lego.errors import SceneError
-from lego.scene.cameras import look_at
 from lego.scene.loaders import load_scene
 from lego.scene.undistort import UndistortedSceneRecord
-
-# model -> (COLMAP model id, params for a 64x48 image)
-MODELS = {
-    "SIMPLE_PINHOLE": (0, [50.0, 32.0, 24.0]),
-    "PINHOLE": (1, [50.0, 52.0, 31.5, 24.5]),
-    "SIMPLE_RADIAL": (2, [50.0, 32.0, 24.0, 0.05]),
-    "RADIAL": (3, [50.0, 32.0, 24.0, 0.05, -0.01]),
-    "OPENCV": (4, [50.0, 52.0, 31.5, 24.5, 0.05, -0.01, 0.001, -0.002]),
-}
-EYES = [(2.0, -3.0, 1.0), (-2.5, -2.0, 1.5), (0.5, 3.0, 2.0)]
-POINTS = np.array([[0.1, 0.2, 0.3], [-0.5, 0.0, 0.2], [0.3, -0.4, -0.1]])
-COLORS = np.array([[255, 0, 0], [0, 128, 255], [10, 20, 30]])
-
-
-def _rotmat_to_qvec(R: np.ndarray) -> np.ndarray:
-    w = np.sqrt(max(1e-12, 1 + R[0, 0] + R[1, 1] + R[2, 2])) / 2
-    return np.array([w, (R[2, 1] - R[1, 2]) / (4 * w), (R[0, 2] - R[2, 0]) / (4 * w), (R[1, 0] - R[0, 1]) / (4 * w)])
-
-
-def _poses():
-    vms = [look_at(torch.tensor(e), torch.zeros(3)).double().numpy() for e in EYES]
-    return vms, [(_rotmat_to_qvec(v[:3, :3]), v[:3, 3]) for v in vms]
-
-
-def _write_model(root, model: str, binary: bool):
-    sparse = root / "sparse" / "0"
-    sparse.mkdir(parents=True)
-    (root / "images").mkdir()
-    model_id, params = MODELS[model]
-    _, poses = _poses()
-    names = [f"img_{i}.png" for i in range(len(EYES))]
-    for n in names:
-        Image.fromarray(np.full((48, 64, 3), 100, np.uint8)).save(root / "images" / n)
-    if binary:
-        with open(sparse / "cameras.bin", "wb") as f:
-            f.write(struct.pack("<Q", 1) + struct.pack("<iiQQ", 1, model_id, 64, 48) + struct.pack(f"<{len(params)}d", *params))
-        with open(sparse / "images.bin", "wb") as f:
-            f.write(struct.pack("<Q", len(names)))
-            for i, ((q, t), n) in enumerate(zip(poses, names)):
-                f.write(struct.pack("<i7di", i + 1, *q, *t, 1) + n.encode() + b"\0")
-                f.write(struct.pack("<Q", 2) + struct.pack("<ddq", 10.0, 12.0, 1) + struct.pack("<ddq", 3.0, 4.0, -1))
-        with open(sparse / "points3D.bin", "wb") as f:
-            f.write(struct.pack("<Q", len(POINTS)))
-            for i, (p, c) in enumerate(zip(POINTS, COLORS)):
-                f.write(struct.pack("<Q3d3Bd", i + 1, *p, *[int(v) for v in c], 0.5) + struct.pack("<Q", 2)
-                        + struct.pack("<ii", 1, 0) + struct.pack("<ii", 2, 0))
-    else:
-        (sparse / "cameras.txt").write_text(
-            "# Camera list with one line of data per camera:\n" f"1 {model} 64 48 " + " ".join(map(repr, params)) + "\n")
-        lines = ["# Image list with two lines of data per image:"]
-        for i, ((q, t), n) in enumerate(zip(poses, names)):
-            lines.append(f"{i + 1} " + " ".join(repr(float(v)) for v in [*q, *t]) + f" 1 {n}")
-            lines.append("10.0 12.0 1 3.0 4.0 -1" if i else "")
-        (sparse / "images.txt").write_text("\n".join(lines) + "\n")
-        (sparse / "points3D.txt").write_text("# 3D point list\n" + "".join(
-            f"{i + 1} {float(p[0])!r} {float(p[1])!r} {float(p[2])!r} {c[0]} {c[1]} {c[2]} 0.5 1 0 2 0\n"
-            for i, (p, c) in enumerate(zip(POINTS, COLORS))))
-    return names
 
 
 @pytest.mark.parametrize("binary", [False, True], ids=["text", "binary"])
