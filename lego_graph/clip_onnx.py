@@ -17,8 +17,9 @@ HTML unescape, whitespace collapsed, lower case; BPE without special tokens; the
 ``[sot] + tokens[:context_length - 2] + [eot]`` (truncation keeps the end token), padded with ``pad_id``.
 
 Model ids. An encoder's ``model_id`` is ``clip-onnx:<name>`` with ``name`` from config.json, never a
-path, so a database built on one machine can be queried on another. `resolve_model_dir` turns the
-part after ``clip-onnx:`` back into a directory: an existing directory path is used as is; a bare
+path, so a database built on one machine can be queried on another; a query resolves a model id
+from a database by name only (`text_encoder`), never as a path. `resolve_model_dir` turns a
+user's ``clip-onnx:DIR`` option into a directory: an existing directory path is used as is; a bare
 name is looked up as ``<root>/<name>`` in each root of ``$LEGO_MODELS`` (``os.pathsep``-separated),
 then in ``~/.cache/lego/models``; a directory found by name must have that name in its config.
 Export models to ``$LEGO_MODELS/<name>`` (or ``~/.cache/lego/models/<name>``) to make them findable.
@@ -328,5 +329,13 @@ class ClipTextEncoder:
 
 
 def text_encoder(arg: str | None) -> ClipTextEncoder:
-    """Entry point of ``lego_graph.encoders``: ``clip-onnx:<arg>`` -> a `ClipTextEncoder`."""
+    """Entry point of ``lego_graph.encoders``: ``clip-onnx:<name>`` -> a `ClipTextEncoder`.
+
+    The model id comes from a database (a graph anyone may have written), so it resolves only by name
+    under the model roots, never as a path: a graph cannot make a query open a folder of its choosing."""
+    if arg is not None and str(arg).strip() and not _NAME.match(str(arg).strip()):
+        raise EncoderUnavailable(
+            f"embedding model id 'clip-onnx:{str(arg)[:200]}' is not a model name: a model id from a graph "
+            "resolves only by name under $LEGO_MODELS (never as a path); export the model there as "
+            "`lego export-clip --out $LEGO_MODELS/<name>` and name the version's model by it")
     return ClipTextEncoder(arg)

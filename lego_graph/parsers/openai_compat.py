@@ -11,12 +11,17 @@ against `CHAIN_SCHEMA` with jsonschema and then by `Chain` itself (relation coun
 
 Configuration: keyword options, else the environment: ``LEGO_LLM_BASE_URL`` (default
 ``https://api.openai.com/v1``), ``LEGO_LLM_MODEL`` (default ``gpt-4o-mini``), ``LEGO_LLM_API_KEY``
-(optional: local servers need none; sent as ``Authorization: Bearer``, never logged).
+(optional: local servers need none; sent as ``Authorization: Bearer``, never shown: every message
+has the key and any ``user:password@`` of the URL replaced by ``***``, the server's error body
+included), ``LEGO_LLM_TIMEOUT`` (seconds, default 15). A plain ``http://`` URL to a host other
+than the loopback warns: the queries and the key would travel unencrypted.
 
-Failure policy: each attempt has a timeout (`timeout`, seconds); connection errors, timeouts, HTTP 429
-and 5xx are retried up to `retries` times with exponential backoff (``backoff * 2**k`` seconds);
-other HTTP errors and invalid replies are not retried (at temperature 0 a server answers the same
-way again). On any failure the parser warns (`LLMParserWarning` through `warnings`, and a log
+Failure policy: one deadline (`timeout` seconds) covers the whole parse, every attempt, wait and
+byte of the reply included (a server that drips its answer is cut off when it passes; the request
+runs in a daemon thread that the caller stops waiting for); connection errors, timeouts, HTTP 429
+and 5xx are retried up to `retries` times within it, with exponential backoff (``backoff * 2**k``
+seconds); other HTTP errors and invalid replies are not retried (at temperature 0 a server answers
+the same way again). On any failure the parser warns (`LLMParserWarning` through `warnings`, and a log
 record on ``lego_graph.parsers.openai``) and returns the `rules` parse instead, which may itself
 raise `ParseError`. Successful parses are cached in-process by (base URL, model, text); fallbacks are
 not cached, so a server that comes back is used again.
@@ -25,6 +30,7 @@ not cached, so a server that comes back is used again.
 from __future__ import annotations
 
 import http.client
+import ipaddress
 import json
 import logging
 import os
@@ -33,6 +39,7 @@ import socket
 import threading
 import time
 import urllib.error
+import urllib.parse
 import urllib.request
 import warnings
 from collections import OrderedDict
@@ -50,6 +57,7 @@ log = logging.getLogger("lego_graph.parsers.openai")
 
 DEFAULT_BASE_URL = "https://api.openai.com/v1"
 DEFAULT_MODEL = "gpt-4o-mini"
+DEFAULT_TIMEOUT = 15.0  # seconds for a whole parse (LEGO_LLM_TIMEOUT)
 MAX_REPLY_BYTES = 1 << 20
 CACHE_SIZE = 1024
 
@@ -89,6 +97,16 @@ Examples:
 
 class LLMParserWarning(UserWarning):
     """The LLM parser failed (network, server, invalid reply) and the rules parser was used instead."""
+
+
+def _loopback(host: str) -> bool:
+    """`host` is this machine (localhost, 127.0.0.0/8, ::1)."""
+    if host.lower() in ("localhost", "localhost.localdomain") or host.lower().endswith(".localhost"):
+        return True
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        return False
 
 
 class _Failure(Exception):
@@ -147,7 +165,7 @@ class OpenAIParser:
         model: str | None = None,
         api_key: str | None = None,
         *,
-        timeout: float = 10.0,  # seconds per attempt
+        timeout: float | None = None,  # seconds for the whole parse (default LEGO_LLM_TIMEOUT, else 15)
         retries: int = 2,  # extra attempts after the first, for transient failures
         backoff: float = 0.5,  # seconds before the first retry, doubled each time
         temperature: float = 0.0,
@@ -156,17 +174,36 @@ class OpenAIParser:
         self.model = model or os.environ.get("LEGO_LLM_MODEL") or DEFAULT_MODEL
         self._api_key = api_key if api_key is not None else os.environ.get("LEGO_LLM_API_KEY")
         if not re.match(r"^https?://", self.base_url):
-            raise ParserUnavailable(f"the LLM base URL must start with http:// or https://, got {self.base_url!r}")
-        if isinstance(timeout, bool) or not isinstance(timeout, (int, float)) or not timeout > 0:
+            raise ParserUnavailable(f"the LLM base URL must start with http:// or https://, got "
+                                    f"{self._redact(self.base_url)[:200]!r}")
+        if timeout is None:
+            text = os.environ.get("LEGO_LLM_TIMEOUT", "").strip()
+            try:
+                timeout = float(text) if text else DEFAULT_TIMEOUT
+            except ValueError:
+                raise ParserUnavailable(f"LEGO_LLM_TIMEOUT must be a number of seconds > 0, got {text[:50]!r}") from None
+        if isinstance(timeout, bool) or not isinstance(timeout, (int, float)) or not 0 < timeout < float("inf"):
             raise ParserUnavailable(f"timeout must be a number of seconds > 0, got {timeout!r}")
         if isinstance(backoff, bool) or not isinstance(backoff, (int, float)) or not backoff >= 0:
             raise ParserUnavailable(f"backoff must be a number of seconds >= 0, got {backoff!r}")
         if isinstance(retries, bool) or not isinstance(retries, int) or retries < 0:
             raise ParserUnavailable(f"retries must be an int >= 0, got {retries!r}")
         self.timeout, self.retries, self.backoff, self.temperature = float(timeout), retries, float(backoff), temperature
+        host = urllib.parse.urlsplit(self.base_url).hostname or ""
+        if self.base_url.startswith("http://") and not _loopback(host):
+            warnings.warn(f"the LLM base URL {self._redact(self.base_url)} is plain http to {host}: queries"
+                          + (" and the API key" if self._api_key else "") + " travel unencrypted; use https://",
+                          LLMParserWarning, stacklevel=2)
 
     def __repr__(self) -> str:
-        return f"OpenAIParser(base_url={self.base_url!r}, model={self.model!r})"
+        return f"OpenAIParser(base_url={self._redact(self.base_url)!r}, model={self.model!r})"
+
+    def _redact(self, text: str) -> str:
+        """`text` without the API key or a ``user:password@`` of a URL (for every message shown)."""
+        text = re.sub(r"(?<=://)[^/@\s]*@", "***@", str(text))
+        if self._api_key and len(self._api_key) >= 4:
+            text = text.replace(self._api_key, "***")
+        return text
 
     def parse(self, text: str) -> Chain:
         if not isinstance(text, str):
@@ -183,7 +220,7 @@ class OpenAIParser:
         except _Failure as exc:
             message = (f"LLM query parser {self.model!r} at {self.base_url} failed ({exc}); "
                        f"using the rules parser for {text[:80]!r}")
-            warnings.warn(message, LLMParserWarning, stacklevel=2)
+            warnings.warn(self._redact(message), LLMParserWarning, stacklevel=2)
             return parse_rules(text)
         with _cache_lock:
             _cache[key] = chain
@@ -206,31 +243,68 @@ class OpenAIParser:
         )
 
     def _ask(self, text: str) -> Chain:
+        deadline = time.monotonic() + self.timeout
         attempt = 0
         while True:
             try:
-                return self._attempt(text)
+                return self._attempt_until(text, deadline)
             except _Failure as exc:
-                if not exc.retry or attempt >= self.retries:
+                wait = self.backoff * 2**attempt
+                if not exc.retry or attempt >= self.retries or time.monotonic() + wait >= deadline:
                     raise _Failure(f"{exc} (after {attempt + 1} attempt{'s' * (attempt > 0)})", False) from None
-                log.info("LLM parser attempt %d failed (%s); retrying", attempt + 1, exc)
-                time.sleep(self.backoff * 2**attempt)
+                log.info("LLM parser attempt %d failed (%s); retrying", attempt + 1, self._redact(str(exc)))
+                time.sleep(wait)
                 attempt += 1
 
-    def _attempt(self, text: str) -> Chain:
+    def _attempt_until(self, text: str, deadline: float) -> Chain:
+        """One attempt, given up when `deadline` (``time.monotonic()``) passes, whatever the server does."""
+        outcome: dict[str, Any] = {}
+
+        def work() -> None:
+            try:
+                outcome["chain"] = self._attempt(text, deadline)
+            except _Failure as exc:
+                outcome["failure"] = exc
+            except Exception as exc:  # anything else from the network stack is a failed attempt too
+                outcome["failure"] = _Failure(f"{type(exc).__name__}: {exc}", True)
+
+        worker = threading.Thread(target=work, name="lego-llm-request", daemon=True)
+        worker.start()
+        worker.join(max(0.0, deadline - time.monotonic()))
+        if worker.is_alive() or not outcome:
+            raise _Failure(f"no complete answer within {self.timeout:g} s", False)
+        if "failure" in outcome:
+            raise outcome["failure"]
+        return outcome["chain"]
+
+    def _attempt(self, text: str, deadline: float) -> Chain:
+        def left() -> float:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                raise _Failure(f"no complete answer within {self.timeout:g} s", False)
+            return remaining
+
         try:
-            with urllib.request.urlopen(self._request(text), timeout=self.timeout) as resp:
-                body = resp.read(MAX_REPLY_BYTES + 1)
+            with urllib.request.urlopen(self._request(text), timeout=left()) as resp:
+                chunks, size = [], 0
+                while size <= MAX_REPLY_BYTES:  # chunk by chunk, so a dripping server meets the deadline
+                    left()
+                    chunk = resp.read1(65536)
+                    if not chunk:
+                        break
+                    chunks.append(chunk)
+                    size += len(chunk)
+                body = b"".join(chunks)
         except urllib.error.HTTPError as exc:
             detail = exc.read(300).decode("utf-8", "replace").strip()
             retry = exc.code == 429 or exc.code >= 500
-            raise _Failure(f"HTTP {exc.code} {exc.reason}: {detail[:200]!r}", retry) from None
+            raise _Failure(f"HTTP {exc.code} {exc.reason}: {self._redact(detail)[:200]!r}", retry) from None
         except (socket.timeout, TimeoutError):
-            raise _Failure(f"no answer within {self.timeout:g} s", True) from None
+            raise _Failure(f"no complete answer within {self.timeout:g} s", True) from None
         except urllib.error.URLError as exc:
             reason = exc.reason
             timed_out = isinstance(reason, (socket.timeout, TimeoutError))
-            raise _Failure(f"no answer within {self.timeout:g} s" if timed_out else f"cannot connect: {reason}",
+            raise _Failure(f"no complete answer within {self.timeout:g} s" if timed_out else f"cannot connect: {reason}",
                            True) from None
         except (OSError, ValueError, http.client.HTTPException) as exc:  # reset, bad URL, bad status line
             raise _Failure(f"{type(exc).__name__}: {exc}", True) from None

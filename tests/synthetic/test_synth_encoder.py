@@ -52,6 +52,20 @@ def test_minilm_runs_offline_from_the_package(text):
         text.encode("mug")
 
 
+def test_the_text_cache_is_a_bounded_lru(text, monkeypatch):
+    monkeypatch.setattr(enc, "TEXT_CACHE_SIZE", 8)
+    monkeypatch.setattr(enc, "_embeddings", type(enc._embeddings)())
+    first = text.encode(["query 0"])
+    for k in range(1, 30):
+        text.encode([f"query {k}"])
+        text.encode(["query 0"])  # used again and again: stays while the others are evicted
+        assert len(enc._embeddings) <= 8
+    assert (text.model_path, "query 0") in enc._embeddings and (text.model_path, "query 1") not in enc._embeddings
+    many = text.encode([f"batch {k}" for k in range(20)])  # a batch larger than the cache is still answered whole
+    assert many.shape == (20, 384) and len(enc._embeddings) == 8
+    assert np.allclose(text.encode(["query 0"]), first)
+
+
 def test_entry_point_resolves_the_query_encoder(text, tmp_path, monkeypatch):
     from lego_graph.encoders import resolve_text_encoder
 

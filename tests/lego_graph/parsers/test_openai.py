@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import threading
 import time
+import warnings
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
 import pytest
@@ -59,6 +60,20 @@ class Handler(BaseHTTPRequestHandler):
             status, reply = 401, b'{"error": "bad key"}'
         elif route == "flaky" and n == 1:
             status, reply = 503, b"try again"
+        elif route == "echo":  # an error body that carries the credentials back
+            status, reply = 401, json.dumps({"error": f"bad key {self.headers['Authorization']}"}).encode()
+        elif route == "drip":  # a byte every 0.4 s of a long reply: each read is quick, the whole is not
+            self.send_response(200)
+            self.send_header("Content-Length", "10000")
+            self.end_headers()
+            try:
+                for _ in range(100):
+                    self.wfile.write(b" ")
+                    self.wfile.flush()
+                    time.sleep(0.4)
+            except (BrokenPipeError, ConnectionResetError):
+                pass
+            return
         try:
             self.send_response(status)
             self.send_header("Content-Type", "application/json")
@@ -135,12 +150,12 @@ def test_invalid_replies_warn_and_fall_back_to_rules_without_retrying(server, ur
     assert len(server.requests) == 1
 
 
-def test_a_slow_server_times_out_is_retried_then_falls_back(server, url):
+def test_a_slow_server_meets_the_one_deadline_then_falls_back(server, url):
     t0 = time.perf_counter()
-    with pytest.warns(LLMParserWarning, match=r"no answer within 0.3 s \(after 2 attempts\)"):
+    with pytest.warns(LLMParserWarning, match=r"no complete answer within 0.3 s \(after 1 attempt\)"):
         chain = fast(url("slow")).parse(TEXT)
     assert chain == parse_rules(TEXT)
-    assert len(server.requests) == 2 and time.perf_counter() - t0 < 0.95  # 2 x 0.3 s, not the server's 1 s
+    assert len(server.requests) == 1 and time.perf_counter() - t0 < 0.6  # one 0.3 s deadline, not the server's 1 s
 
 
 def test_a_500_is_retried_then_falls_back(server, url):
@@ -235,3 +250,48 @@ def test_fuzz_raw_bytes_give_a_chain_or_a_parse_error(body):
 def test_fuzz_model_content_gives_a_chain_or_a_parse_error(content):
     check_reply(completion(json.dumps(content)))
     check_reply(json.dumps({"choices": [{"message": {"content": content}}]}).encode())
+
+
+def test_one_deadline_covers_a_server_that_drips_its_reply(server, url, monkeypatch):
+    monkeypatch.setenv("LEGO_LLM_TIMEOUT", "1.5")
+    p = OpenAIParser(url("drip"), "test-model", backoff=0.0)
+    assert p.timeout == 1.5
+    t0 = time.perf_counter()
+    with pytest.warns(LLMParserWarning, match=r"no complete answer within 1.5 s \(after 1 attempt\)"):
+        assert p.parse(TEXT) == parse_rules(TEXT)
+    assert time.perf_counter() - t0 < 2.5 and len(server.requests) == 1  # not 100 x 0.4 s per attempt
+    monkeypatch.setenv("LEGO_LLM_TIMEOUT", "soon")
+    with pytest.raises(ParserUnavailable, match="LEGO_LLM_TIMEOUT must be a number"):
+        OpenAIParser(url("valid"), "m")
+    monkeypatch.delenv("LEGO_LLM_TIMEOUT")
+    assert OpenAIParser(url("valid"), "m").timeout == 15.0
+
+
+def test_the_key_and_url_credentials_are_never_shown(server, url):
+    with pytest.warns(LLMParserWarning) as caught:
+        OpenAIParser(url("echo"), "test-model", "sk-secret-123", timeout=1.0, retries=0).parse(TEXT)
+    (message,) = [str(w.message) for w in caught]
+    assert "HTTP 401" in message and "bad key Bearer ***" in message and "sk-secret-123" not in message
+    port = server.server_address[1]
+    p = fast(f"http://alice:hunter2@127.0.0.1:{port}/echo/v1", retries=0)
+    assert "hunter2" not in repr(p)
+    with pytest.warns(LLMParserWarning) as caught:
+        p.parse("the mug on the box")
+    assert caught and all("hunter2" not in str(w.message) and "***@127.0.0.1" in str(w.message) for w in caught)
+    with pytest.raises(ParserUnavailable) as refused:
+        OpenAIParser("ftp://bob:swordfish@example.org/v1", "m")
+    assert "swordfish" not in str(refused.value)
+
+
+@pytest.mark.parametrize("base_url, warns", [
+    ("http://llm.example.org/v1", True), ("http://10.1.2.3:8000/v1", True), ("https://llm.example.org/v1", False),
+    ("http://127.0.0.1:8000/v1", False), ("http://localhost:11434/v1", False), ("http://[::1]:8000/v1", False),
+])
+def test_plain_http_to_another_host_warns(base_url, warns):
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        OpenAIParser(base_url, "m", "sk-x")
+    shown = [str(w.message) for w in caught if issubclass(w.category, LLMParserWarning)]
+    assert bool(shown) == warns
+    if warns:
+        assert "travel unencrypted" in shown[0] and "the API key" in shown[0] and "sk-x" not in shown[0]
