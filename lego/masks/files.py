@@ -252,8 +252,8 @@ def _npy_header(path: Path, what: str) -> tuple[tuple[int, ...], np.dtype]:
             start = fh.tell()
     except MaskError:
         raise
-    except (OSError, ValueError, SyntaxError, TypeError) as exc:
-        raise MaskError(f"cannot read {what} {path}: {exc}") from None
+    except Exception as exc:  # numpy's header parser (a safe literal_eval) fails in many ways on junk
+        raise MaskError(f"cannot read {what} {path}: its .npy header is damaged ({type(exc).__name__})") from None
     size = path.stat().st_size - start
     need = int(np.prod(shape, dtype=object)) * dtype.itemsize
     if dtype.hasobject or need != size:

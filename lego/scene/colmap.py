@@ -77,6 +77,20 @@ class _Reader:
         self.pos += struct.calcsize("<" + fmt)
         return out
 
+    def count(self, record_bytes: int, what: str) -> int:
+        """A record count, refused when that many records of at least `record_bytes` cannot fit in the
+        rest of the file (so a damaged count never sizes an allocation)."""
+        (n,) = self.read("Q")
+        if n * record_bytes > len(self.buf) - self.pos:
+            raise SceneError(f"{self.path} claims {n:,} {what}, more than its {len(self.buf):,} bytes can hold: "
+                             "it is damaged or truncated")
+        return n
+
+    def skip(self, n_bytes: int, what: str) -> None:
+        if n_bytes > len(self.buf) - self.pos:
+            raise SceneError(f"{self.path} is truncated ({what})")
+        self.pos += n_bytes
+
     def name(self) -> str:
         end = self.buf.find(b"\0", self.pos)
         if end < 0:
@@ -92,12 +106,14 @@ def _camera(cam_id: int, model: str, w: int, h: int, params, where: str) -> Colm
     params = np.asarray(params, dtype=np.float64)
     if len(params) != _N_PARAMS[model]:
         raise SceneError(f"{where}: camera {cam_id} ({model}) has {len(params)} parameters, expected {_N_PARAMS[model]}")
+    if not np.isfinite(params).all():
+        raise SceneError(f"{where}: camera {cam_id} ({model}) has parameters that are not finite: {params.tolist()}")
     return ColmapCamera(cam_id, model, int(w), int(h), params)
 
 
 def _read_cameras_bin(path: Path) -> dict[int, ColmapCamera]:
     r = _Reader(path)
-    (n,) = r.read("Q")
+    n = r.count(24, "cameras")
     out = {}
     for _ in range(n):
         cam_id, model_id, w, h = r.read("iiQQ")
@@ -110,32 +126,28 @@ def _read_cameras_bin(path: Path) -> dict[int, ColmapCamera]:
 
 def _read_images_bin(path: Path) -> list[ColmapImage]:
     r = _Reader(path)
-    (n,) = r.read("Q")
+    n = r.count(73, "images")
     out = []
     for _ in range(n):
         image_id, qw, qx, qy, qz, tx, ty, tz, cam_id = r.read("i7di")
         name = r.name()
         (n_points,) = r.read("Q")
-        r.pos += 24 * n_points  # x, y (double) and point3D id (int64) per observation, unused
-        if r.pos > len(r.buf):
-            raise SceneError(f"{path} is truncated (observations of image {image_id})")
+        r.skip(24 * n_points, f"observations of image {image_id}")  # x, y (double), point3D id (int64): unused
         out.append(ColmapImage(image_id, np.array([qw, qx, qy, qz]), np.array([tx, ty, tz]), cam_id, name))
     return out
 
 
 def _read_points_bin(path: Path) -> PointCloud:
     r = _Reader(path)
-    (n,) = r.read("Q")
-    xyz = np.empty((n, 3), dtype=np.float32)
+    n = r.count(51, "points")
+    xyz = np.empty((n, 3), dtype=np.float64)
     rgb = np.empty((n, 3), dtype=np.float32)
     for i in range(n):
         _, x, y, z, red, green, blue, _err, track = r.read("Q3d3BdQ")
         xyz[i] = (x, y, z)
         rgb[i] = (red / 255.0, green / 255.0, blue / 255.0)
-        r.pos += 8 * track  # (image id, point2D index) int32 pairs, unused
-    if r.pos > len(r.buf):
-        raise SceneError(f"{path} is truncated (tracks of the last point)")
-    return PointCloud(xyz=xyz, rgb=rgb)
+        r.skip(8 * track, f"track of point {i}")  # (image id, point2D index) int32 pairs, unused
+    return PointCloud(xyz=_points_float32(xyz, path), rgb=rgb)
 
 
 def _text_rows(path: Path) -> list[tuple[int, list[str]]]:
@@ -191,8 +203,17 @@ def _read_points_txt(path: Path) -> PointCloud:
         p, c = _parse_text(path, lineno, lambda: ([float(v) for v in w[1:4]], [int(v) / 255.0 for v in w[4:7]]))
         xyz.append(p)
         rgb.append(c)
-    return PointCloud(xyz=np.asarray(xyz, dtype=np.float32).reshape(-1, 3),
+    return PointCloud(xyz=_points_float32(np.asarray(xyz, dtype=np.float64).reshape(-1, 3), path),
                       rgb=np.asarray(rgb, dtype=np.float32).reshape(-1, 3))
+
+
+def _points_float32(xyz: np.ndarray, path: Path) -> np.ndarray:
+    """float64 ``[P, 3]`` point coordinates as float32, refused when one is not finite there."""
+    bad = ~(np.abs(xyz) < np.finfo(np.float32).max).all(axis=1)  # NaN fails the comparison too
+    if bad.any():
+        raise SceneError(f"{path}: point {int(np.flatnonzero(bad)[0])} has coordinates {xyz[bad][0].tolist()}, "
+                         "not finite 32-bit numbers")
+    return xyz.astype(np.float32)
 
 
 def read_colmap_model(model_dir: Path) -> tuple[dict[int, ColmapCamera], list[ColmapImage], PointCloud | None]:

@@ -101,21 +101,31 @@ def _probe(frame: FrameSpec) -> tuple[Path, tuple[int, int]] | None:
 def _K(frame: FrameSpec, actual: tuple[int, int], where: str) -> tuple[np.ndarray, bool]:
     """Intrinsics for the real image size, and whether they had to be rescaled."""
     w, h = frame.size or actual
+    if not (w >= 1 and h >= 1):
+        raise SceneError(f"{where}: the image size must be at least 1x1 pixels, got {w}x{h}")
     intr = frame.intrinsics
+
+    def focal(side: int, angle: float) -> float:
+        half = math.tan(0.5 * angle)
+        return 0.5 * side / half if half > 0 else math.nan
+
     fx, fy = intr.get("fl_x"), intr.get("fl_y")
     if fx is None and "camera_angle_x" in intr:
-        fx = 0.5 * w / math.tan(0.5 * intr["camera_angle_x"])
+        fx = focal(w, intr["camera_angle_x"])
     if fy is None and "camera_angle_y" in intr:
-        fy = 0.5 * h / math.tan(0.5 * intr["camera_angle_y"])
+        fy = focal(h, intr["camera_angle_y"])
     fx = fx if fx is not None else fy
     fy = fy if fy is not None else fx
-    if not (fx > 0 and fy > 0):
+    if not (fx > 0 and fy > 0 and math.isfinite(fx) and math.isfinite(fy)):
         raise SceneError(f"{where}: focal lengths must be positive, got fx={fx}, fy={fy}")
     K = np.array([[fx, 0.0, intr.get("cx", w / 2)], [0.0, fy, intr.get("cy", h / 2)], [0.0, 0.0, 1.0]])
     rescaled = (w, h) != tuple(actual)
     if rescaled:
         K[0] *= actual[0] / w
         K[1] *= actual[1] / h
+    if not (np.isfinite(K).all() and K[0, 0] > 0 and K[1, 1] > 0):
+        raise SceneError(f"{where}: the intrinsics (fx={K[0, 0]:g}, fy={K[1, 1]:g}, cx={K[0, 2]:g}, cy={K[1, 2]:g} "
+                         f"for {actual[0]}x{actual[1]} pixels) are not finite positive focal lengths and a finite centre")
     return K, rescaled
 
 

@@ -74,9 +74,12 @@ def test_name_must_match_the_config(tiny_clip_dir, monkeypatch, tmp_path):
         resolve_model_dir("other-name")
 
 
-def test_entry_point_is_registered(tiny_clip_dir):
+def test_entry_point_is_registered_and_resolves_names_only(tiny_clip_dir, monkeypatch):
     (ep,) = [e for e in entry_points(group="lego_graph.encoders") if e.name == "clip-onnx"]
-    assert ep.load()(str(tiny_clip_dir)).model_id == "clip-onnx:tiny-clip"
+    monkeypatch.setenv("LEGO_MODELS", str(tiny_clip_dir.parent))
+    assert ep.load()("tiny-clip").model_id == "clip-onnx:tiny-clip"
+    with pytest.raises(EncoderUnavailable, match="resolves only by name"):  # a model id from data is no path
+        ep.load()(str(tiny_clip_dir))
 
 
 @pytest.mark.parametrize("missing", ["text.onnx", "tokenizer.json", "config.json"])
