@@ -11,11 +11,15 @@ from lego_cli._common import JsonOpt, QuietOpt, print_json
 
 
 def build(
-    scene_dir: Annotated[Path, typer.Argument(help="Scene directory (transforms.json / COLMAP / lego synth output).")],
+    scene_dir: Annotated[Optional[Path], typer.Argument(
+        help="Scene directory (transforms.json / COLMAP / lego synth output); leave it out (or give a PLY) to "
+             "build a bare Gaussian PLY from views rendered from it (--gaussians, --out-scene).")] = None,
     db: Annotated[Optional[Path], typer.Option("--db", help="Database to commit the graph to (created if absent).")] = None,
     scene: Annotated[Optional[str], typer.Option("--scene", help="Scene name in the database (default: folder name).")] = None,
     masks: Annotated[str, typer.Option("--masks", help="files | files:DIR | synthetic | sam-onnx:DIR | classical.")] = "files",
-    encoder: Annotated[str, typer.Option("--encoder", help="clip-onnx:DIR | synthetic.")] = "synthetic",
+    encoder: Annotated[str, typer.Option("--encoder", help="clip-onnx:DIR | synthetic | none (structure only, no "
+                                         "embeddings) | NAME[:ARG] (a plugin: entry-point group lego_graph.encoders).")
+                       ] = "synthetic",
     run_dir: Annotated[Optional[Path], typer.Option("--run-dir", help="Stage outputs and manifests (default SCENE_DIR/lego-run).")] = None,
     gaussians: Annotated[Optional[Path], typer.Option("--gaussians", help="Gaussian PLY to use instead of the scene's own.")] = None,
     downscale: Annotated[int, typer.Option("--downscale", help="Integer image downscale factor.")] = 1,
@@ -23,6 +27,12 @@ def build(
     train_seed: Annotated[int, typer.Option("--train-seed", help="Seed of feature training and of the tree's samples.")] = 0,
     vocabulary: Annotated[Optional[Path], typer.Option("--vocabulary", help="Text file, one label per line: zero-shot node labels.")] = None,
     message: Annotated[str, typer.Option("--message", "-m", help="Version message.")] = "",
+    out_scene: Annotated[Optional[Path], typer.Option(
+        "--out-scene", help="Bare PLY: the scene folder its rendered views go to (default ./<PLY name>-scene).")] = None,
+    cameras: Annotated[Optional[str], typer.Option(
+        "--cameras", help="Bare PLY: auto (detect) | orbit | inside | a transforms.json.")] = None,
+    views: Annotated[Optional[int], typer.Option("--views", help="Bare PLY: views of an orbit/inside rig (24).")] = None,
+    size: Annotated[Optional[str], typer.Option("--size", help="Bare PLY: WIDTHxHEIGHT of the views (640x480).")] = None,
     json_out: JsonOpt = False,
     quiet: QuietOpt = False,
 ) -> None:
@@ -32,6 +42,11 @@ def build(
     from lego.errors import ConfigError
     from lego.pipeline import BuildOptions, build_scene
 
+    if scene_dir is None or (scene_dir.suffix.lower() == ".ply" and scene_dir.is_file()):
+        scene_dir, gaussians = bare_field_scene(scene_dir, gaussians, out_scene, cameras, views, size, quiet)
+    elif any(v is not None for v in (out_scene, cameras, views, size)):
+        raise ConfigError("--out-scene, --cameras, --views and --size are for a bare PLY (no scene folder): "
+                          f"{scene_dir} has its own cameras and images")
     options = BuildOptions(masks=masks, encoder=encoder, downscale=downscale,
                            gaussians=str(gaussians) if gaussians else None).with_train_seed(train_seed)
     if iterations is not None:
@@ -54,6 +69,28 @@ def build(
         how = "unchanged, reusing" if result.reused_version else "committed"
         typer.echo(f"{how} version {result.version.id} of scene {result.version.scene!r} in {db}", err=True)
     typer.echo(f"run directory: {result.run_dir}", err=True)
+
+
+def bare_field_scene(ply: Path | None, gaussians: Path | None, out_scene: Path | None, cameras: str | None,
+                     views: int | None, size: str | None, quiet: bool) -> tuple[Path, Path]:
+    """(scene folder, field) for a build of a bare PLY: its rig's views rendered into `out_scene`."""
+    from lego.errors import ConfigError
+    from lego.render.field_scene import write_field_scene
+    from lego_cli.scene_cmds import parse_size
+
+    if ply is not None and gaussians is not None:
+        raise ConfigError(f"give the field once: {ply} as the argument or --gaussians {gaussians}")
+    field = ply if ply is not None else gaussians
+    if field is None:
+        raise ConfigError("give a scene folder, or a bare Gaussian PLY with --gaussians FIELD.ply")
+    if not field.is_file():
+        raise ConfigError(f"--gaussians {field}: no such file")
+    out = out_scene if out_scene is not None else Path(f"{field.stem}-scene")
+    made = write_field_scene(field, out, cameras=cameras or "auto", n_views=24 if views is None else views,
+                             size=parse_size(size or "640x480"), quiet=quiet)
+    how = "reusing the views in" if made.reused else "rendered its views into"
+    typer.echo(f"cameras: {made.cameras}; {how} {made.root}", err=True)
+    return made.root, field
 
 
 def register(app: typer.Typer) -> None:

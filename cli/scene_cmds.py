@@ -9,7 +9,7 @@ import typer
 
 from lego_cli._common import JsonOpt, QuietOpt, check_png_path, err_console, print_json
 
-__all__ = ["register", "parse_color"]
+__all__ = ["register", "parse_color", "parse_size", "parse_point"]
 
 _NAMED = {"black": (0.0, 0.0, 0.0), "white": (1.0, 1.0, 1.0), "grey": (0.5, 0.5, 0.5), "gray": (0.5, 0.5, 0.5)}
 
@@ -34,7 +34,7 @@ def parse_color(text: str | None) -> tuple[float, float, float] | None:
 _MAX_SIZE = 8192  # px a side of a bare PLY's render (a CPU render of 8192^2 takes minutes)
 
 
-def _parse_size(text: str) -> tuple[int, int]:
+def parse_size(text: str) -> tuple[int, int]:
     from lego.errors import ConfigError
 
     w, sep, h = text.lower().partition("x")
@@ -43,6 +43,23 @@ def _parse_size(text: str) -> tuple[int, int]:
     if max(int(w), int(h)) > _MAX_SIZE:
         raise ConfigError(f"--size {text!r}: at most {_MAX_SIZE} pixels a side")
     return int(w), int(h)
+
+
+def parse_point(text: str | None, option: str) -> tuple[float, float, float] | None:
+    """``X,Y,Z`` -> a point (None stays None)."""
+    import math
+
+    from lego.errors import ConfigError
+
+    if text is None:
+        return None
+    try:
+        xyz = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        xyz = ()
+    if len(xyz) != 3 or not all(math.isfinite(c) for c in xyz):
+        raise ConfigError(f"{option} {text!r}: expected X,Y,Z (three numbers in the field's units)")
+    return xyz
 
 
 def _print_summary(s: dict) -> None:
@@ -73,15 +90,20 @@ def register(app: typer.Typer) -> None:
     @app.command("render")
     def render_cmd(
         scene: Annotated[Path, typer.Argument(help="A scene directory / transforms.json / COLMAP model, or a bare "
-                                                   "Gaussian PLY (rendered with an automatic framing camera).")],
+                                                   "Gaussian PLY (seen from a camera rig made from the field).")],
         out: Annotated[Path, typer.Option("--out", "-o", help="The PNG to write.")],
-        view: Annotated[int, typer.Option("--view", "-v", help="Index of the view to render (scenes only).")] = 0,
+        view: Annotated[int, typer.Option("--view", "-v", help="Index of the view to render (of the rig for a PLY).")] = 0,
         depth: Annotated[bool, typer.Option("--depth", help="Write expected depth as a colour map instead of RGB.")] = False,
         gaussians: Annotated[Optional[Path], typer.Option(
             "--gaussians", help="Render this Gaussian PLY instead of the scene's own.")] = None,
         downscale: Annotated[int, typer.Option("--downscale", help="Divide the image size by this integer.")] = 1,
         compare: Annotated[bool, typer.Option("--compare", help="Put the view's photo left of the render.")] = False,
         size: Annotated[str, typer.Option("--size", help="WIDTHxHEIGHT for a bare PLY.")] = "640x480",
+        cameras: Annotated[str, typer.Option(
+            "--cameras", help="Bare PLY: auto (detect) | orbit | inside | a transforms.json.")] = "auto",
+        views: Annotated[int, typer.Option("--views", help="Bare PLY: views of an orbit/inside rig.")] = 24,
+        look_at: Annotated[Optional[str], typer.Option("--look-at", help="Bare PLY: X,Y,Z the camera looks at.")] = None,
+        eye: Annotated[Optional[str], typer.Option("--from", help="Bare PLY: X,Y,Z the camera stands at.")] = None,
         background: Annotated[Optional[str], typer.Option(
             "--background", help="black, white, grey or R,G,B in 0..1 (default: the scene's; black for a PLY).")] = None,
         json_out: JsonOpt = False,
@@ -97,13 +119,17 @@ def register(app: typer.Typer) -> None:
         if downscale < 1:
             raise ConfigError(f"--downscale must be an integer >= 1, got {downscale}")
         preview = render_preview(scene, view=view, gaussians=gaussians, downscale=downscale, depth=depth,
-                                 size=_parse_size(size), background=parse_color(background), compare=compare)
+                                 size=parse_size(size), background=parse_color(background), compare=compare,
+                                 cameras=cameras, n_views=views, eye=parse_point(eye, "--from"),
+                                 target=parse_point(look_at, "--look-at"))
         out.parent.mkdir(parents=True, exist_ok=True)
         Image.fromarray(preview.image).save(out)
         info = {"out": str(out), **preview.info}
         if json_out:
             print_json(info)
         elif not quiet:
+            if "cameras" in info:
+                err_console().print(f"cameras: {info['cameras']}", highlight=False)
             err_console().print(f"wrote {out} ({info['width']}x{info['height']}, {info['gaussians']} Gaussians, "
                                 f"{info['mode']}, {100 * info['coverage']:.1f}% of pixels covered)")
 

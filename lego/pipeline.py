@@ -44,7 +44,7 @@ class BuildOptions:
     """Every setting of a build (saved with the version's parameters)."""
 
     masks: str = "files"  # files | files:DIR | synthetic | sam-onnx:DIR | classical
-    encoder: str = "synthetic"  # synthetic | clip-onnx:DIR
+    encoder: str = "synthetic"  # synthetic | clip-onnx:DIR | none | NAME[:ARG] (lego.language.registry)
     gaussians: str | None = None  # a PLY to use instead of the scene's own field
     downscale: int = 1
     top_k: int = 16  # contributors kept per pixel
@@ -161,7 +161,7 @@ def build_scene(
     for name in ("min_crop_iou", "sphere_margin"):
         if not 0 <= getattr(options, name) <= 1:
             raise ConfigError(f"{name} must be in 0..1, got {getattr(options, name)}")
-    from lego.language.registry import resolve_encoder
+    from lego.language.registry import NO_ENCODER, resolve_encoder
     from lego.masks.sources import parse_mask_source
 
     parse_mask_source(options.masks)  # every option and the database are checked before the first stage
@@ -171,7 +171,10 @@ def build_scene(
     gaussians, ply_path = _gaussians(record, options)
     render = f"{scene_dir} --gaussians {options.gaussians}" if options.gaussians else str(scene_dir)
     encoder = resolve_encoder(options.encoder, scene_dir=scene_dir)
-    _warn_if_unqueryable(encoder.model_id)
+    if encoder is None and options.vocabulary:
+        raise ConfigError("--vocabulary labels nodes by their embeddings: it needs an encoder, not --encoder none")
+    if encoder is not None:
+        _warn_if_unqueryable(encoder.model_id)
     run = RunDir(run_dir if run_dir is not None else scene_dir / "lego-run")
     stems = _stems(record)
     cams = record.cameras
@@ -298,12 +301,13 @@ def build_scene(
         g.save(folder / "grounding.npz")
         return ["grounding.npz"]
 
-    _progress(quiet, "grounding")
-    s_ground = run.run(
-        "grounding", {"encoder": encoder.model_id, "tau": options.tau, "background": options.crop_background,
-                      "complete_first": options.complete_views_first, "min_iou": options.min_crop_iou},
-        {"tree": s_tree.digest, "masks": s_masks.digest, "images": images}, grounding_stage,
-    )
+    if encoder is not None:
+        _progress(quiet, "grounding")
+        s_ground = run.run(
+            "grounding", {"encoder": encoder.model_id, "tau": options.tau, "background": options.crop_background,
+                          "complete_first": options.complete_views_first, "min_iou": options.min_crop_iou},
+            {"tree": s_tree.digest, "masks": s_masks.digest, "images": images}, grounding_stage,
+        )
 
     # 7. graph -------------------------------------------------------------------------------------
     def graph_stage(folder: Path) -> list[str]:
@@ -311,10 +315,12 @@ def build_scene(
         from lego.language.grounding import Grounding
         from lego_graph.export import to_json, write_atomic
 
-        g = build_graph(tree(), gaussians.means, Grounding.load(folder.parent / "grounding" / "grounding.npz"),
+        grounding = Grounding.load(folder.parent / "grounding" / "grounding.npz") if encoder is not None else None
+        g = build_graph(tree(), gaussians.means, grounding,
                         view_names=list(cams.names), min_fragment=options.min_fragment,
                         sphere_margin=options.sphere_margin, adjacency=options.adjacency, vocabulary=options.vocabulary,
-                        encoder=encoder if options.vocabulary else None)
+                        encoder=encoder if options.vocabulary else None,
+                        attrs=None if encoder is not None else {"encoder": NO_ENCODER})
         write_atomic(folder / "graph.json", to_json(g, with_embeddings=True, with_members=True))
         return ["graph.json"]
 
@@ -322,7 +328,8 @@ def build_scene(
     s_graph = run.run("graph", {"min_fragment": options.min_fragment, "adjacency": options.adjacency,
                                 "sphere_margin": options.sphere_margin,
                                 "vocabulary": options.vocabulary},
-                      {"grounding": s_ground.digest, "tree": s_tree.digest}, graph_stage)
+                      {"grounding": s_ground.digest if encoder is not None else NO_ENCODER, "tree": s_tree.digest},
+                      graph_stage)
     graph = load_run(run.root)
 
     version, reused = None, False
@@ -359,11 +366,14 @@ def _warn_if_unqueryable(model_id: str) -> None:
     """lego-query loads a query's text encoder from the model id the graph records (a CLIP model by
     its name, under $LEGO_MODELS): warn at build time when that id does not resolve here."""
     from lego_graph.clip_onnx import resolve_model_dir
-    from lego_graph.encoders import split_model_id
+    from lego_graph.encoders import encoder_factory, split_model_id
     from lego_graph.errors import EncoderUnavailable
 
     name, arg = split_model_id(model_id)
     if name != "clip-onnx":
+        if encoder_factory(name) is None:
+            warnings.warn(f"the graph records its embeddings as {model_id!r}, but no encoder named {name!r} is "
+                          "registered for lego-query to embed queries with (lego_graph.encoders)", stacklevel=2)
         return
     try:
         resolve_model_dir(arg)

@@ -8,7 +8,10 @@ A CLIP model directory holds four files, written by ``lego export-clip`` (or by 
   transformer is causal, so padding never changes the pooled row).
 - ``image.onnx``: input ``pixel_values`` float32 ``[n, 3, S, S]`` (normalised), output ``image_embeds``
   float32 ``[n, embed_dim]`` (used by the trainer, `lego.language.clip_onnx`).
-- ``tokenizer.json``: the byte-level BPE of CLIP (``</w>`` end-of-word suffix) as an HF tokenizer.
+- ``tokenizer.json``: the byte-level BPE of CLIP (``</w>`` end-of-word suffix) as an HF tokenizer;
+  open_clip's layout (``<start_of_text>``/``<end_of_text>``) or Hugging Face's (``<|startoftext|>``/
+  ``<|endoftext|>``, e.g. ``openai/clip-vit-base-patch32``): when the file lacks config.json's token
+  names, its own special start and end tokens are used (the ids are what matter, not the spelling).
 - ``config.json``: ``{"format": "lego-clip-onnx/1", "name", "embed_dim", "image_size", "mean",
   "std", "context_length", "sot_token", "eot_token", "pad_id"}`` (plus free ``source`` metadata).
 
@@ -259,13 +262,24 @@ class ClipTokenizer:
             raise ModelError(f"cannot read tokenizer {path}: {exc}") from None
         self._tok.no_padding()
         self._tok.no_truncation()
-        ids = [self._tok.token_to_id(t) for t in (config.sot_token, config.eot_token)]
-        for token, i in zip((config.sot_token, config.eot_token), ids):
-            if i is None:
-                raise ModelError(f"tokenizer {path} has no token {token!r} (config.json's sot/eot token)")
-        self.sot_id, self.eot_id = ids
+        self.sot_id, self.eot_id = (self._special_id(path, config.sot_token, "startoftext"),
+                                    self._special_id(path, config.eot_token, "endoftext"))
         self.pad_id = config.pad_id
         self.context_length = config.context_length
+
+    def _special_id(self, path: Path, named: str, kind: str) -> int:
+        """The id of config.json's `named` token, or else of the tokenizer file's own special token of
+        that `kind` (``startoftext`` / ``endoftext``, letters only: open_clip's ``<start_of_text>`` and
+        Hugging Face's ``<|startoftext|>`` are both that kind)."""
+        i = self._tok.token_to_id(named)
+        if i is not None:
+            return i
+        specials = [t.content for t in self._tok.get_added_tokens_decoder().values() if t.special]
+        found = [t for t in specials if re.sub(r"[^a-z]", "", t.lower()) == kind]
+        if len(found) != 1:
+            raise ModelError(f"tokenizer {path} has no token {named!r} (config.json's sot/eot token) and "
+                             f"{'several' if found else 'no'} special {kind} token (its special tokens: {specials})")
+        return self._tok.token_to_id(found[0])
 
     @staticmethod
     def clean(text: str) -> str:

@@ -12,6 +12,11 @@ e.g. a Windows path). `resolve_text_encoder` looks ``name`` up in
 2. the entry-point group ``lego_graph.encoders`` (``importlib.metadata``), whose entry names are
    ``name`` and whose objects are factories ``factory(arg: str | None) -> TextEncoder``.
 
+A plugin may be an image-and-text encoder for the trainer as well (``lego build --encoder
+NAME[:ARG]``, `lego.language.registry`): the same factory then returns an object with ``model_id``,
+``dim``, ``encode_crops`` and ``encode_texts``; at query time such an object without ``encode`` is
+used through its ``encode_texts``, so one entry point serves both the build and the queries.
+
 Resolved encoders are cached per model id for the life of the process (loading an ONNX model or a
 sentence model takes seconds; a query takes milliseconds); registering a name again drops the cached
 encoders of that name. No torch is imported here; a factory may import what it needs when called.
@@ -39,6 +44,7 @@ __all__ = [
     "unregister_text_encoder",
     "resolve_text_encoder",
     "known_text_encoders",
+    "encoder_factory",
     "split_model_id",
     "encode_texts",
 ]
@@ -111,12 +117,28 @@ def known_text_encoders() -> list[str]:
         return sorted(set(_registry) | set(_entry_points()))
 
 
-def _factory(name: str, model_id: str) -> Factory:
+def encoder_factory(name: str) -> Factory | None:
+    """The factory of encoder `name` (a runtime registration, else an entry point), None when unknown;
+    `EncoderUnavailable` when its entry point cannot be loaded."""
     with _lock:
         if name in _registry:
             return _registry[name]
     ep = _entry_points().get(name)
     if ep is None:
+        return None
+    try:
+        return ep.load()
+    except Exception as exc:  # an entry point's module may need an optional install
+        raise EncoderUnavailable(
+            f"the encoder {name!r} cannot be loaded: entry point {ep.value!r} failed with "
+            f"{type(exc).__name__}: {exc}. Install what it needs (e.g. the trainer extras: "
+            f"pip install 'lego-toolkit[train]')"
+        ) from exc
+
+
+def _factory(name: str, model_id: str) -> Factory:
+    factory = encoder_factory(name)
+    if factory is None:
         known = ", ".join(known_text_encoders()) or "none"
         raise EncoderUnavailable(
             f"no text encoder is known for embedding model {model_id!r} (encoder name {name!r}); known "
@@ -124,14 +146,17 @@ def _factory(name: str, model_id: str) -> Factory:
             f"{ENTRY_POINT_GROUP!r} named {name!r}), call lego_graph.encoders.register_text_encoder("
             f"{name!r}, factory), or pass precomputed query vectors"
         )
-    try:
-        return ep.load()
-    except Exception as exc:  # an entry point's module may need an optional install
-        raise EncoderUnavailable(
-            f"the text encoder {name!r} for embedding model {model_id!r} cannot be loaded: entry point "
-            f"{ep.value!r} failed with {type(exc).__name__}: {exc}. Install what it needs (e.g. the "
-            f"trainer extras: pip install 'lego-toolkit[train]')"
-        ) from exc
+    return factory
+
+
+class _TextSide:
+    """The text side of an image-and-text encoder: ``encode`` is its ``encode_texts``."""
+
+    def __init__(self, encoder) -> None:
+        self.model_id, self.dim, self._encoder = encoder.model_id, encoder.dim, encoder
+
+    def encode(self, texts: Sequence[str]) -> np.ndarray:  # [n, dim]
+        return self._encoder.encode_texts(texts)
 
 
 def resolve_text_encoder(model_id: str, *, dim: int | None = None) -> TextEncoder:
@@ -155,6 +180,9 @@ def resolve_text_encoder(model_id: str, *, dim: int | None = None) -> TextEncode
                 f"the text encoder {name!r} failed to load embedding model {key!r}: "
                 f"{type(exc).__name__}: {exc}"
             ) from exc
+        if (not hasattr(encoder, "encode") and callable(getattr(encoder, "encode_texts", None))
+                and hasattr(encoder, "model_id") and hasattr(encoder, "dim")):
+            encoder = _TextSide(encoder)
         _check_encoder(encoder, key)
         with _lock:
             encoder = _cache.setdefault(key, encoder)

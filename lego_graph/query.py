@@ -175,6 +175,11 @@ def default_model(graph: SceneGraph) -> str:
     if len(models) == 1:
         return models[0]
     if not models:
+        if graph.attrs.get("encoder") == "none":
+            raise QueryError("the graph was built with --encoder none (its structure only): it has no node "
+                             "embeddings, so it cannot be queried by text or vector; build it again with an "
+                             "encoder (--encoder clip-onnx:DIR or a plugin NAME[:ARG]), which reuses every "
+                             "stage before the grounding")
         raise QueryError("the graph has no node embeddings, so it cannot be queried by text or vector")
     raise QueryError(f"the graph has embeddings of several models {models}: choose one (model_id=... / --model)")
 

@@ -1,9 +1,17 @@
-"""Encoder specs of the trainer (``lego build --encoder SPEC``) -> an `Encoder`.
+"""Encoder specs of the trainer (``lego build --encoder SPEC``) -> an `Encoder`, or None.
 
 - ``clip-onnx:DIR``: real CLIP on onnxruntime (`lego.language.clip_onnx.ClipEncoder`); DIR is a
   model directory or a model name found under ``$LEGO_MODELS`` (see `lego_graph.clip_onnx`).
 - ``synthetic``: the synthetic world's simulated vision-language encoder, which needs the scene
   directory it describes (``SyntheticEncoder.from_scene(scene_dir)``); for synthetic scenes only.
+- ``none``: no language model; the build makes the structure (levels, features, tree, graph) and
+  commits a graph without embeddings (`resolve_encoder` returns None).
+- ``NAME[:ARG]``, any other name: a plugin, the factory ``factory(ARG or None)`` registered under NAME
+  in `lego_graph.encoders` (the entry-point group ``lego_graph.encoders``, or
+  ``lego_graph.encoders.register_text_encoder(NAME, factory)`` at run time). It must return an
+  image-and-text encoder (``model_id``, ``dim``, ``encode_crops``, ``encode_texts``, see
+  `lego.language.encoders.Encoder`); the same factory then embeds the queries of the graphs it built
+  (its ``model_id`` should be ``NAME`` or ``NAME:ARG``).
 
 An `Encoder` object passes through unchanged, so the pipeline can take either.
 """
@@ -13,23 +21,27 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Sequence
 
-from lego.errors import ConfigError
+from lego.errors import ConfigError, ModelError
 from lego.language.encoders import Encoder
 
-__all__ = ["ENCODER_SPECS", "resolve_encoder"]
+__all__ = ["ENCODER_SPECS", "NO_ENCODER", "resolve_encoder"]
 
-ENCODER_SPECS = ("clip-onnx:DIR", "synthetic")
+NO_ENCODER = "none"
+ENCODER_SPECS = ("clip-onnx:DIR", "synthetic", NO_ENCODER, "NAME[:ARG] (a plugin)")
+_IMAGE_TEXT = ("model_id", "dim", "encode_crops", "encode_texts")
 
 
 def resolve_encoder(spec: str | Encoder, *, scene_dir: str | Path | None = None,
-                    providers: Sequence[str] | None = None) -> Encoder:
-    """The encoder named by `spec` (see the module docstring). providers: onnxruntime execution
-    providers for ``clip-onnx`` (default CUDA when available, else CPU)."""
+                    providers: Sequence[str] | None = None) -> Encoder | None:
+    """The encoder named by `spec` (see the module docstring), None for ``none``. providers:
+    onnxruntime execution providers for ``clip-onnx`` (default CUDA when available, else CPU)."""
     if not isinstance(spec, str):
         if isinstance(spec, Encoder):
             return spec
         raise ConfigError(f"an encoder must be a spec string ({' | '.join(ENCODER_SPECS)}) or an Encoder, got {spec!r}")
     name, sep, arg = spec.strip().partition(":")
+    if name == NO_ENCODER and not sep:
+        return None
     if name == "clip-onnx":
         if not arg.strip():
             raise ConfigError("clip-onnx needs a model directory or name: --encoder clip-onnx:DIR")
@@ -42,4 +54,31 @@ def resolve_encoder(spec: str | Encoder, *, scene_dir: str | Path | None = None,
         from lego.synthetic.encoder import SyntheticEncoder
 
         return SyntheticEncoder.from_scene(scene_dir)
-    raise ConfigError(f"unknown encoder {spec!r}; choose one of: {', '.join(ENCODER_SPECS)}")
+    return _plugin(spec, name, arg.strip() if sep else None)
+
+
+def _plugin(spec: str, name: str, arg: str | None) -> Encoder:
+    from lego_graph.encoders import ENTRY_POINT_GROUP, encoder_factory, known_text_encoders
+    from lego_graph.errors import LegoGraphError
+
+    try:
+        factory = encoder_factory(name) if name else None
+    except LegoGraphError as exc:
+        raise ModelError(str(exc)) from None
+    if factory is None:
+        plugins = [n for n in known_text_encoders() if n not in ("clip-onnx", "synthetic-minilm")]
+        raise ConfigError(f"unknown encoder {spec!r}; choose one of: {', '.join(ENCODER_SPECS)}, where NAME is an "
+                          f"entry point of the group {ENTRY_POINT_GROUP!r} (installed here: "
+                          f"{', '.join(plugins) or 'none'})")
+    try:
+        encoder = factory(arg)
+    except (ConfigError, ModelError):
+        raise
+    except Exception as exc:  # a third party's factory: report what it raised, as the query side does
+        raise ModelError(f"the encoder plugin {name!r} failed to load {spec!r}: {type(exc).__name__}: {exc}") from None
+    missing = [a for a in _IMAGE_TEXT if not hasattr(encoder, a)]
+    if missing:
+        raise ConfigError(f"the encoder plugin {name!r} gave a {type(encoder).__name__} without "
+                          f"{', '.join(missing)}: a build needs an image-and-text encoder (a text-only encoder "
+                          "embeds queries, not the crops of segments)")
+    return encoder

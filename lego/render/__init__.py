@@ -8,10 +8,10 @@ pictures of `lego render`.
 
 from lego.render.contributions import Contributions, gather_features
 from lego.render.rasterize import BACKENDS, RenderOutput, rasterize, render_contributions, resolve_backend
-from lego.render.preview import Preview, framing_camera, render_preview
+from lego.render.preview import Preview, render_preview
 from lego.render.sh import eval_sh, sh_colors
 
 __all__ = [
     "Contributions", "gather_features", "RenderOutput", "rasterize", "render_contributions",
-    "resolve_backend", "BACKENDS", "eval_sh", "sh_colors", "Preview", "framing_camera", "render_preview",
+    "resolve_backend", "BACKENDS", "eval_sh", "sh_colors", "Preview", "render_preview",
 ]

@@ -3,17 +3,13 @@
 `render_preview` renders view ``v`` of a loaded scene with its Gaussians (or a PLY given instead),
 as RGB or as coloured depth, optionally beside the view's photo.
 
-`framing_camera` places a camera for a PLY that comes without cameras. Assumptions (a heuristic, the
-paper has no such step): the scene's "up" is the direction of least spread of the Gaussian centres
-(the ground plane of most captures spans the two others); its sign is chosen so that up points
-along -y when that axis dominates (COLMAP/INRIA captures, y down) and along +z or +x otherwise. The
-camera looks at the median centre from 25 degrees above the plane, across the direction of largest
-spread, far enough for the 75th-percentile radius to fit the field of view.
+A bare PLY comes without cameras: its view is one of the camera rig `lego.scene.rig` makes from the
+field (an orbit around it or inside-out from its centre, detected unless ``cameras`` says which, or
+the cameras of a transforms.json), optionally moved to ``eye`` and/or turned to ``target``.
 """
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -22,39 +18,9 @@ import torch
 from torch import Tensor
 
 from lego.errors import ConfigError, SceneError
-from lego.scene.cameras import look_at
 from lego.scene.gaussians import Gaussians
 
-__all__ = ["framing_camera", "colorize_depth", "to_uint8", "Preview", "render_preview"]
-
-
-def framing_camera(gaussians: Gaussians, width: int, height: int, fov_x_deg: float = 60.0,
-                   elevation_deg: float = 25.0) -> tuple[Tensor, Tensor]:
-    """(viewmat ``[4, 4]``, K ``[3, 3]``) of a camera that frames `gaussians` (see the module docstring)."""
-    if len(gaussians) == 0:
-        raise ConfigError("cannot frame an empty Gaussian field")
-    means = gaussians.means.detach().double().cpu()
-    center = means.median(dim=0).values
-    offsets = means - center
-    radius = float(torch.quantile(offsets.norm(dim=-1), 0.75)) if len(means) > 1 else 1.0
-    radius = max(radius, 1e-3)
-    if len(means) >= 3:
-        _, _, V = torch.linalg.svd(offsets - offsets.mean(0), full_matrices=False)
-        major, up = V[0], V[2]
-    else:
-        major, up = torch.tensor([1.0, 0, 0], dtype=torch.float64), torch.tensor([0, 0, 1.0], dtype=torch.float64)
-    axis = int(up.abs().argmax())
-    if (axis == 1 and up[1] > 0) or (axis != 1 and up[axis] < 0):
-        up = -up
-    side = torch.linalg.cross(up, major)
-    side = side / side.norm()
-    el = math.radians(elevation_deg)
-    fx = 0.5 * width / math.tan(math.radians(fov_x_deg) / 2)
-    half_fov = math.atan(0.5 * min(width, height) / fx)
-    dist = 1.1 * radius / math.sin(half_fov)
-    eye = center + dist * (math.cos(el) * side + math.sin(el) * up)
-    K = torch.tensor([[fx, 0.0, width / 2], [0.0, fx, height / 2], [0.0, 0.0, 1.0]])
-    return look_at(eye, center, up), K
+__all__ = ["colorize_depth", "to_uint8", "Preview", "render_preview"]
 
 
 def colorize_depth(depth: np.ndarray, alpha: np.ndarray, cmap: str = "turbo") -> np.ndarray:
@@ -93,10 +59,16 @@ def render_preview(
     background: tuple[float, float, float] | None = None,
     compare: bool = False,
     backend: str = "auto",
+    cameras: str = "auto",
+    n_views: int = 24,
+    eye: tuple[float, float, float] | None = None,
+    target: tuple[float, float, float] | None = None,
 ) -> Preview:
-    """Render view `view` of the scene at `source`, or frame a bare Gaussian PLY (see the module docstring).
+    """Render view `view` of the scene at `source`, or of a bare Gaussian PLY's camera rig (see the
+    module docstring).
 
-    ``gaussians`` replaces the scene's own field; ``size`` (w, h) applies to a bare PLY only;
+    ``gaussians`` replaces the scene's own field; ``size`` (w, h), ``cameras`` (auto | orbit | inside
+    | a transforms.json), ``n_views``, ``eye`` and ``target`` apply to a bare PLY only;
     ``background`` defaults to the scene's (black for a bare PLY); ``compare`` puts the view's photo
     on the left.
     """
@@ -107,16 +79,26 @@ def render_preview(
     source = Path(source)
     photo = None
     if source.suffix == ".ply" and source.is_file():
-        if view != 0 or compare:
-            raise ConfigError(f"{source} is a bare PLY without cameras: --view and --compare do not apply")
+        from lego.scene.rig import aim, field_frame, rig_cameras
+
+        if compare:
+            raise ConfigError(f"{source} is a bare PLY without photos: --compare does not apply")
         g = read_ply(gaussians or source)
-        width, height = size
-        if width < 1 or height < 1:
-            raise ConfigError(f"image size must be positive, got {width}x{height}")
-        viewmat, K = framing_camera(g, width, height)
+        rig, how = rig_cameras(g, cameras, n_views=n_views, size=size)
+        if not 0 <= view < len(rig):
+            raise ConfigError(f"view {view} is out of range: the camera rig has {len(rig)} views (0..{len(rig) - 1})")
+        viewmat, K = rig.viewmats[view], rig.Ks[view]
+        width, height = rig.size(view)
+        if eye is not None or target is not None:
+            frame = field_frame(g)
+            viewmat = aim(viewmat, frame.up, eye=None if eye is None else torch.tensor(eye),
+                          target=None if target is None else torch.tensor(target), center=frame.center)
         bg = background if background is not None else (0.0, 0.0, 0.0)
-        info = {"source": str(source), "camera": "automatic framing", "gaussians_path": str(gaussians or source)}
+        info = {"source": str(source), "view": view, "cameras": how, "gaussians_path": str(gaussians or source)}
     else:
+        if cameras != "auto" or eye is not None or target is not None:
+            raise ConfigError(f"{source} is a scene with its own cameras: --cameras, --from and --look-at apply to a "
+                              "bare PLY")
         record = load_scene(source, downscale=downscale, background=background)
         if gaussians is not None:
             g, g_path = read_ply(gaussians), Path(gaussians)

@@ -17,7 +17,7 @@ from torch import Tensor
 
 from lego.errors import SceneError
 
-__all__ = ["Cameras", "opengl_c2w_to_viewmat", "look_at"]
+__all__ = ["Cameras", "opengl_c2w_to_viewmat", "viewmat_to_opengl_c2w", "look_at"]
 
 # Flips y and z: OpenGL camera axes (x right, y up, z backward) -> OpenCV (x right, y down, z forward).
 _GL_TO_CV = torch.diag(torch.tensor([1.0, -1.0, -1.0, 1.0], dtype=torch.float64))
@@ -100,6 +100,12 @@ def opengl_c2w_to_viewmat(c2w: Tensor) -> Tensor:
         bottom[..., 0, 3] = 1.0
         c2w = torch.cat([c2w, bottom], dim=-2)
     return torch.linalg.inv(c2w @ _GL_TO_CV).float()
+
+
+def viewmat_to_opengl_c2w(viewmat: Tensor) -> Tensor:
+    """OpenCV world-to-camera ``[..., 4, 4]`` -> OpenGL/Blender camera-to-world ``[..., 4, 4]`` float64
+    (the inverse of `opengl_c2w_to_viewmat`, what a transforms.json stores)."""
+    return torch.linalg.inv(viewmat.to(torch.float64)) @ _GL_TO_CV
 
 
 def look_at(eye: Tensor, target: Tensor, up: Tensor | None = None) -> Tensor:

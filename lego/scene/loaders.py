@@ -45,7 +45,7 @@ from lego.scene.record import SceneRecord
 from lego.scene.transforms import parse_transforms
 from lego.scene.undistort import UndistortedSceneRecord
 
-__all__ = ["load_scene", "detect_format", "find_gaussians"]
+__all__ = ["load_scene", "detect_format", "find_gaussians", "frame_intrinsics"]
 
 _LIST_LIMIT = 10  # names shown in a message before "... and N more"
 
@@ -98,7 +98,7 @@ def _probe(frame: FrameSpec) -> tuple[Path, tuple[int, int]] | None:
     return None
 
 
-def _K(frame: FrameSpec, actual: tuple[int, int], where: str) -> tuple[np.ndarray, bool]:
+def frame_intrinsics(frame: FrameSpec, actual: tuple[int, int], where: str) -> tuple[np.ndarray, bool]:
     """Intrinsics for the real image size, and whether they had to be rescaled."""
     w, h = frame.size or actual
     intr = frame.intrinsics
@@ -181,7 +181,7 @@ def load_scene(path: str | Path, *, downscale: int = 1, strict: bool = False,
 
     Ks, rescaled = [], []
     for frame, _, size in kept:
-        K, was_rescaled = _K(frame, size, f"{parsed.source} ({frame.label})")
+        K, was_rescaled = frame_intrinsics(frame, size, f"{parsed.source} ({frame.label})")
         Ks.append(K)
         if was_rescaled:
             rescaled.append(frame.label)

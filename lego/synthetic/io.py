@@ -35,10 +35,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from lego.errors import ConfigError, SceneError
 from lego.masks.maskset import MaskSet
+from lego.scene.cameras import viewmat_to_opengl_c2w
 from lego.synthetic.groundtruth import GroundTruth
 from lego.synthetic.render import ViewRender
 from lego.synthetic.world import World
@@ -51,12 +51,11 @@ _MAP_METHOD = "top-k nested vote over rasterizer contributions (lego.synthetic.r
 def transforms_json(world: World) -> dict:
     """The instant-ngp / nerfstudio ``transforms.json`` of a world (OpenGL camera-to-world poses)."""
     cams = world.cameras
-    gl = torch.diag(torch.tensor([1.0, -1.0, -1.0, 1.0], dtype=torch.float64))
     K = cams.Ks[0].double()
     w, h = cams.size(0)
     frames = []
     for v, name in enumerate(cams.names):
-        c2w = torch.linalg.inv(cams.viewmats[v].double()) @ gl
+        c2w = viewmat_to_opengl_c2w(cams.viewmats[v])
         frames.append({
             "file_path": f"images/{name}.png",
             "depth_file_path": f"depth/{name}.npy",

@@ -123,3 +123,47 @@ def test_query_side_resolves_the_recorded_model_id(tiny_clip_dir, monkeypatch, e
     monkeypatch.setenv("LEGO_MODELS", str(tiny_clip_dir.parent))
     query = resolve_text_encoder(enc.model_id, dim=16)
     np.testing.assert_allclose(encode_texts(query, TEXTS), enc.encode(TEXTS), atol=1e-6)
+
+
+def _hugging_face_layout(tiny_clip_dir, tmp_path, *, drop_config_names: bool):
+    """The tiny model with its tokenizer.json in Hugging Face's CLIP layout (openai/clip-vit-base-patch32):
+    special tokens ``<|startoftext|>``/``<|endoftext|>`` (same ids), a Split pattern that names them, a
+    RobertaProcessing post-processor and ``<|endoftext|>`` as the unknown token."""
+    out = tmp_path / "hf-clip"
+    shutil.copytree(tiny_clip_dir, out)
+    names = {"<start_of_text>": "<|startoftext|>", "<end_of_text>": "<|endoftext|>"}
+    tok = json.loads((out / "tokenizer.json").read_text())
+    tok["model"]["vocab"] = {names.get(k, k): v for k, v in tok["model"]["vocab"].items()}
+    tok["model"]["unk_token"] = "<|endoftext|>"
+    for added in tok["added_tokens"]:
+        added["content"] = names[added["content"]]
+    split = tok["pre_tokenizer"]["pretokenizers"][0]
+    split["pattern"]["Regex"] = r"<\|startoftext\|>|<\|endoftext\|>|" + split["pattern"]["Regex"]
+    ids = {t["content"]: t["id"] for t in tok["added_tokens"]}
+    tok["post_processor"] = {"type": "RobertaProcessing", "sep": ["<|endoftext|>", ids["<|endoftext|>"]],
+                             "cls": ["<|startoftext|>", ids["<|startoftext|>"]], "trim_offsets": False,
+                             "add_prefix_space": False}
+    (out / "tokenizer.json").write_text(json.dumps(tok))
+    if drop_config_names:
+        config = json.loads((out / "config.json").read_text())
+        del config["sot_token"], config["eot_token"]
+        (out / "config.json").write_text(json.dumps(config))
+    return out
+
+
+@pytest.mark.parametrize("drop_config_names", [False, True])
+def test_a_hugging_face_tokenizer_gives_the_same_ids_and_embeddings(enc, tiny_clip_dir, tmp_path, drop_config_names):
+    hf = ClipTextEncoder(_hugging_face_layout(tiny_clip_dir, tmp_path, drop_config_names=drop_config_names))
+    texts = ["the handle of the pitcher beside the rolling pin", "a photo of a mug", "Wheel!"]
+    assert (hf.tokenizer(texts) == enc.tokenizer(texts)).all()
+    assert hf.tokenizer(["a mug"])[0].tolist() == reference_token_ids(tiny_clip_dir, "a mug")
+    assert np.allclose(hf.encode(texts), enc.encode(texts), atol=1e-6)
+
+
+def test_a_tokenizer_without_start_and_end_tokens_is_named(tiny_clip_dir, tmp_path):
+    out = _hugging_face_layout(tiny_clip_dir, tmp_path, drop_config_names=True)
+    tok = json.loads((out / "tokenizer.json").read_text())
+    tok["added_tokens"] = [t for t in tok["added_tokens"] if t["content"] != "<|startoftext|>"]
+    (out / "tokenizer.json").write_text(json.dumps(tok))
+    with pytest.raises(ModelError, match=r"no special startoftext token .*'<\|endoftext\|>'"):
+        ClipTextEncoder(out)

@@ -84,7 +84,7 @@ def test_render_refuses_scene_without_gaussians_and_bad_input(tmp_path):
         assert r.exit_code == 2 and message in r.output, r.output
 
 
-def test_render_a_bare_ply_with_the_framing_camera(tmp_path):
+def test_render_a_bare_ply_from_its_camera_rig(tmp_path):
     write_ply(tmp_path / "g.ply", _field())
     out = tmp_path / "ply.png"
     r = runner.invoke(app, ["render", str(tmp_path / "g.ply"), "--out", str(out), "--size", "80x60"])
@@ -94,8 +94,10 @@ def test_render_a_bare_ply_with_the_framing_camera(tmp_path):
     red = (img[..., 0] > 100) & (img[..., 2] < 60)
     blue = (img[..., 2] > 100) & (img[..., 0] < 60)
     assert red.sum() > 20 and blue.sum() > 20  # both balls are in the picture
-    r = runner.invoke(app, ["render", str(tmp_path / "g.ply"), "--view", "2", "--out", str(out)])
-    assert r.exit_code == 2 and "without cameras" in r.output
+    r = runner.invoke(app, ["render", str(tmp_path / "g.ply"), "--view", "24", "--out", str(out)])
+    assert r.exit_code == 2 and "the camera rig has 24 views" in r.output
+    r = runner.invoke(app, ["render", str(tmp_path / "g.ply"), "--compare", "--out", str(out)])
+    assert r.exit_code == 2 and "without photos" in r.output
     r = runner.invoke(app, ["render", str(tmp_path / "g.ply"), "--out", str(tmp_path / "big.png"), "--size", "9000x10"])
     assert r.exit_code == 2 and "at most 8192 pixels a side" in r.output and not (tmp_path / "big.png").exists()
 
