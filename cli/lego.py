@@ -24,6 +24,7 @@ from lego_cli import demo_cmds; demo_cmds.register(app)  # noqa: E402, E702
 from lego_cli import eval_levels; eval_levels.register(eval_app)  # noqa: E402, E702
 from lego_cli import eval_segments; eval_segments.register(eval_app)  # noqa: E402, E702
 from lego_cli import eval_scene; eval_scene.register(eval_app)  # noqa: E402, E702
+from lego_cli import eval_lerf; eval_lerf.register(eval_app)  # noqa: E402, E702
 from lego_cli import scene_cmds; scene_cmds.register(app)  # noqa: E402, E702
 from lego_cli import mask_cmds; mask_cmds.register(app)  # noqa: E402, E702
 from lego_cli import export_cmds; export_cmds.register(app)  # noqa: E402, E702

@@ -15,7 +15,7 @@ import numpy as np
 
 from lego.errors import SceneError
 
-__all__ = ["evaluate_scene"]
+__all__ = ["evaluate_scene", "checkout_build"]
 
 
 def _check_graph(graph, means: np.ndarray, scene_dir: Path, what: str, fix: str) -> None:
@@ -32,6 +32,24 @@ def _check_graph(graph, means: np.ndarray, scene_dir: Path, what: str, fix: str)
         raise SceneError(f"{what} was built from other Gaussians than {scene_dir}: its nodes hold {ids.size} "
                          f"Gaussians with ids up to {ids[-1]}, the ground truth has {len(means)}, and the nodes' "
                          f"boxes do not fit those Gaussians here; {fix}")
+
+
+def checkout_build(db: str | Path, ref: str | None, scene_dir: Path):
+    """(graph, source) of version `ref` in `db`; without `ref`, the latest version of the scene named
+    after `scene_dir`'s folder, else of the database's only scene. source: db, scene and version id."""
+    from lego_graph import store
+    from lego_graph.errors import DatabaseNotFound
+
+    if not Path(db).exists():
+        raise DatabaseNotFound(f"database {db} does not exist")
+    with store.open(db, readonly=True) as st:
+        if ref is None:
+            scenes = st.scenes()
+            name = scenes[0] if len(scenes) == 1 and Path(scene_dir).name not in scenes else Path(scene_dir).name
+            ref = f"{name}@latest"
+        version = st.resolve(ref)
+        graph = st.checkout(version.id)
+    return graph, {"db": str(db), "scene": version.scene, "version": version.id}
 
 
 def evaluate_scene(scene_dir: str | Path, *, db: str | Path | None = None, ref: str | None = None,
@@ -65,17 +83,8 @@ def evaluate_scene(scene_dir: str | Path, *, db: str | Path | None = None, ref: 
         raise SceneError(f"{scene_dir} has no Gaussian field (gaussians.ply): the graph cannot be checked against it")
     queries = generate_queries(truth, limit=n_queries)  # first: a bad limit or ref fails before the scoring
     if db is not None:
-        from lego_graph import store
-
-        with store.open(db, readonly=True) as st:
-            if ref is None:  # the scene named after the folder, else the database's only scene
-                scenes = st.scenes()
-                name = scenes[0] if len(scenes) == 1 and scene_dir.name not in scenes else scene_dir.name
-                ref = f"{name}@latest"
-            version = st.resolve(ref)
-            graph = st.checkout(version.id)
-        source = {"db": str(db), "scene": version.scene, "version": version.id}
-        what = f"version {version.id} of scene {version.scene!r} in {db}"
+        graph, source = checkout_build(db, ref, scene_dir)
+        what = f"version {source['version']} of scene {source['scene']!r} in {db}"
         fix = "pass the --db / --ref of this scene's build"
     else:
         graph = load_run(run)
