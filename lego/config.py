@@ -298,7 +298,7 @@ class BuildOptions:
     """Every setting of a build (saved with the version's parameters and in ``<run>/settings.json``)."""
 
     masks: str = "files"  # files | files:DIR | synthetic | sam-onnx:DIR | classical
-    encoder: str = "synthetic"  # synthetic | clip-onnx:DIR
+    encoder: str = "synthetic"  # synthetic | clip-onnx:DIR | none | NAME[:ARG] (lego.language.registry)
     gaussians: str | None = None  # a PLY to use instead of the scene's own field
     downscale: int = 1  # integer image downscale factor
     top_k: int = 16  # contributors kept per pixel

@@ -31,7 +31,7 @@ import numpy as np
 import torch
 
 from lego.config import BuildOptions
-from lego.errors import PlyError, SceneError
+from lego.errors import ConfigError, PlyError, SceneError
 from lego.rundir import RunDir, StageRecord, digest_files, digest_params
 
 __all__ = ["BuildResult", "build_scene", "load_run"]
@@ -132,7 +132,7 @@ def build_scene(
     options = options or BuildOptions()
     scene_dir = Path(scene_dir)
     options.validate()
-    from lego.language.registry import resolve_encoder
+    from lego.language.registry import NO_ENCODER, resolve_encoder
     from lego.masks.sources import check_mask_source, parse_mask_source
 
     parse_mask_source(options.masks)  # every option and the database are checked before the first stage
@@ -143,7 +143,10 @@ def build_scene(
     check_mask_source(record, options.masks)  # every mask file or the SAM model folder, before any stage writes
     render = f"{scene_dir} --gaussians {options.gaussians}" if options.gaussians else str(scene_dir)
     encoder = resolve_encoder(options.encoder, scene_dir=scene_dir)
-    _warn_if_unqueryable(encoder.model_id)  # after every check, so a refusal's Error line comes first
+    if encoder is None and options.vocabulary:
+        raise ConfigError("--vocabulary labels nodes by their embeddings: it needs an encoder, not --encoder none")
+    if encoder is not None:
+        _warn_if_unqueryable(encoder.model_id)  # after every check, so a refusal's Error line comes first
     run = RunDir(run_dir if run_dir is not None else scene_dir / "lego-run")
     (run.root / "settings.json").write_text(json.dumps(asdict(options), indent=1))  # the resolved settings, preset and overrides
     stems = _stems(record)
@@ -272,12 +275,13 @@ def build_scene(
         g.save(folder / "grounding.npz")
         return ["grounding.npz"]
 
-    _progress(quiet, "grounding")
-    s_ground = run.run(
-        "grounding", {"encoder": encoder.model_id, "tau": grounding.tau, "background": grounding.crop_background,
-                      "complete_first": grounding.complete_views_first, "min_iou": grounding.min_crop_iou},
-        {"tree": s_tree.digest, "masks": s_masks.digest, "images": images}, grounding_stage,
-    )
+    if encoder is not None:
+        _progress(quiet, "grounding")
+        s_ground = run.run(
+            "grounding", {"encoder": encoder.model_id, "tau": grounding.tau, "background": grounding.crop_background,
+                          "complete_first": grounding.complete_views_first, "min_iou": grounding.min_crop_iou},
+            {"tree": s_tree.digest, "masks": s_masks.digest, "images": images}, grounding_stage,
+        )
 
     # 7. graph -------------------------------------------------------------------------------------
     def graph_stage(folder: Path) -> list[str]:
@@ -288,12 +292,14 @@ def build_scene(
         from lego.graph import up_direction
 
         up = graph_config.up if graph_config.up is not None or not graph_config.relations else up_direction(cams.viewmats)[0]
-        g = build_graph(tree(), gaussians.means, Grounding.load(folder.parent / "grounding" / "grounding.npz"),
+        embedded = Grounding.load(folder.parent / "grounding" / "grounding.npz") if encoder is not None else None
+        g = build_graph(tree(), gaussians.means, embedded,
                         opacities=gaussians.opacities, view_names=list(cams.names),
                         min_fragment=graph_config.min_fragment,
                         sphere_margin=graph_config.sphere_margin, adjacency=graph_config.adjacency,
                         vocabulary=options.vocabulary, body=options.tree,
                         encoder=encoder if options.vocabulary else None,
+                        attrs=None if encoder is not None else {"encoder": NO_ENCODER},
                         up=up if graph_config.relations else None,
                         up_source="given" if graph_config.up is not None else "cameras")
         write_atomic(folder / "graph.json", to_json(g, with_embeddings=True, with_members=True))
@@ -304,7 +310,8 @@ def build_scene(
                                 "sphere_margin": graph_config.sphere_margin,
                                 "vocabulary": options.vocabulary, "relations": graph_config.relations,
                                 "up": graph_config.up},
-                      {"grounding": s_ground.digest, "tree": s_tree.digest}, graph_stage)
+                      {"grounding": s_ground.digest if encoder is not None else NO_ENCODER, "tree": s_tree.digest},
+                      graph_stage)
     graph = load_run(run.root)
 
     version, reused = None, False
@@ -342,11 +349,14 @@ def _warn_if_unqueryable(model_id: str) -> None:
     """lego-query loads a query's text encoder from the model id the graph records (a CLIP model by
     its name, under $LEGO_MODELS): warn at build time when that id does not resolve here."""
     from lego_graph.clip_onnx import resolve_model_dir
-    from lego_graph.encoders import split_model_id
+    from lego_graph.encoders import encoder_factory, split_model_id
     from lego_graph.errors import EncoderUnavailable
 
     name, arg = split_model_id(model_id)
     if name != "clip-onnx":
+        if encoder_factory(name) is None:
+            warnings.warn(f"the graph records its embeddings as {model_id!r}, but no encoder named {name!r} is "
+                          "registered for lego-query to embed queries with (lego_graph.encoders)", stacklevel=2)
         return
     try:
         resolve_model_dir(arg)
