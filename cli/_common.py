@@ -3,13 +3,16 @@
 The CLIs only parse arguments, call the Python API and format results (the sqlite-utils model).
 Every user-facing failure is a `LegoError` or `LegoGraphError` (or an `OSError` on a path);
 `ErrorHandlingGroup` turns it into ``Error: ...`` on stderr and exit code 2, once, here, and every
-warning into a ``Warning: ...`` line. Diagnostics go to stderr so stdout stays pipeable; ``--json``
-output goes to stdout. Import heavy modules (torch) inside command bodies so
+warning into a ``Warning: ...`` line. Results go to stdout (tables, or ``--json`` / ``--jsonl`` /
+``--csv`` where a command offers them), progress, warnings and diagnostics to stderr, so
+``lego-query ... > file`` keeps the result and ``2>/dev/null`` hides only the chatter. `set_verbosity`
+records the global ``--verbose`` / ``-q``. Import heavy modules (torch) inside command bodies so
 ``--help`` stays fast and ``lego-query`` never needs torch.
 """
 
 from __future__ import annotations
 
+import csv
 import json
 import os
 import sqlite3
@@ -24,17 +27,39 @@ from typer.core import TyperGroup
 from lego.errors import LegoError
 from lego_graph.errors import LegoGraphError
 
-__all__ = ["ErrorHandlingGroup", "new_app", "default_command", "fail", "one_line", "print_json", "check_png_path", "err_console",
-           "JsonOpt", "QuietOpt"]
+__all__ = ["ErrorHandlingGroup", "new_app", "default_command", "fail", "one_line", "print_json", "print_rows",
+           "check_png_path", "err_console", "out_console", "verbosity", "set_verbosity", "JsonOpt", "JsonlOpt", "CsvOpt",
+           "QuietOpt"]
 
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print machine-readable JSON on stdout.")]
+JsonlOpt = Annotated[bool, typer.Option("--jsonl", help="Print one JSON object per line (per row) on stdout.")]
+CsvOpt = Annotated[bool, typer.Option("--csv", help="Print CSV (a header, then one line per row) on stdout.")]
 QuietOpt = Annotated[bool, typer.Option("--quiet", "-q", help="No progress output.")]
+
+_verbosity = 0  # -1 quiet, 0 normal, 1 verbose: set by the tool's global options
+
+
+def verbosity() -> int:
+    return _verbosity
+
+
+def set_verbosity(level: int) -> None:
+    """-1: no progress and no warnings; 0: progress and warnings; 1: also diagnostics (timings)."""
+    global _verbosity
+    _verbosity = level
 
 
 def err_console():
     from rich.console import Console
 
-    return Console(stderr=True)
+    return Console(stderr=True, quiet=_verbosity < 0)
+
+
+def out_console():
+    """The console results are printed on (stdout)."""
+    from rich.console import Console
+
+    return Console()
 
 
 _MAX_ERROR = 600  # characters of one error line; longer ones keep their head and tail (what to do)
@@ -75,8 +100,10 @@ _TRAINER_MODULES = {"torch", "scipy", "hdbscan", "PIL", "matplotlib", "sentence_
 
 
 def _warning_line(message, category, filename, lineno, file=None, line=None) -> None:
-    """Show a warning as ``Warning: ...`` on stderr, as it comes (no source line: it is for users)."""
-    typer.echo(f"Warning: {message}", err=True)
+    """Show a warning as ``Warning: ...`` on stderr, as it comes (no source line: it is for users);
+    nothing with the global ``-q``."""
+    if _verbosity >= 0:
+        typer.echo(f"Warning: {message}", err=True)
 
 
 class ErrorHandlingGroup(TyperGroup):
@@ -114,7 +141,7 @@ class ErrorHandlingGroup(TyperGroup):
 
 def new_app(help: str) -> typer.Typer:
     return typer.Typer(
-        cls=ErrorHandlingGroup, help=help, no_args_is_help=True, add_completion=False,
+        cls=ErrorHandlingGroup, help=help, no_args_is_help=True, add_completion=True,
         pretty_exceptions_enable=False, rich_markup_mode=None,
     )
 
@@ -148,14 +175,30 @@ def check_png_path(path: Path, option: str) -> None:
         raise ConfigError(f"{option} {path} is a folder; give the path of the PNG to write")
 
 
+def _jsonable(o):
+    if hasattr(o, "tolist"):
+        return o.tolist()
+    if hasattr(o, "__fspath__"):
+        return str(o)
+    raise TypeError(f"cannot serialise {type(o).__name__}")
+
+
 def print_json(obj: Any) -> None:
     """Write `obj` as JSON on stdout (numpy scalars and arrays converted)."""
+    sys.stdout.write(json.dumps(obj, default=_jsonable, indent=2) + "\n")
 
-    def default(o):
-        if hasattr(o, "tolist"):
-            return o.tolist()
-        if hasattr(o, "__fspath__"):
-            return str(o)
-        raise TypeError(f"cannot serialise {type(o).__name__}")
 
-    sys.stdout.write(json.dumps(obj, default=default, indent=2) + "\n")
+def print_rows(rows: list[dict[str, Any]], *, jsonl: bool) -> None:
+    """Rows (dicts with the same keys) on stdout as JSON lines, or as CSV with a header; list and
+    dict values become JSON text in a CSV cell."""
+    if jsonl:
+        for row in rows:
+            sys.stdout.write(json.dumps(row, default=_jsonable) + "\n")
+        return
+    if not rows:
+        return
+    writer = csv.writer(sys.stdout, lineterminator="\n")
+    writer.writerow(list(rows[0]))
+    for row in rows:
+        writer.writerow(["" if v is None else json.dumps(v, default=_jsonable) if isinstance(v, (list, dict)) else v
+                         for v in row.values()])

@@ -1,7 +1,9 @@
 """`lego-query query DB TEXT` (and the shorthand `lego-query DB TEXT`) and `lego-query parse TEXT`.
 
-The commands only parse options, call `lego_graph.query` / `lego_graph.parsers` and format: JSON on
-stdout with ``--json``, a table on stderr otherwise. Every refusal (unknown parser, missing database,
+The commands only parse options, call `lego_graph.query` / `lego_graph.parsers` and format, on
+stdout: a table, or ``--json`` (the whole result), ``--jsonl`` (one answer a line) or ``--csv`` (one
+answer a row, the path as ``object #node > ...``). With the global ``--verbose``, where the time went
+(open, checkout, index, query) goes to stderr. Every refusal (unknown parser, missing database,
 unknown version, encoder unavailable, dimension mismatch, empty query) is a `LegoGraphError`, which
 the app prints as ``Error: ...`` with exit code 2.
 
@@ -17,7 +19,8 @@ from typing import Annotated
 
 import typer
 
-from lego_cli._common import JsonOpt, default_command, err_console, print_json
+from lego_cli._common import (CsvOpt, JsonlOpt, JsonOpt, default_command, err_console, out_console, print_json,
+                              print_rows, verbosity)
 
 __all__ = ["register", "parse_levels"]
 
@@ -45,7 +48,7 @@ def _print_table(result, ref: str) -> None:
     from rich.markup import escape
     from rich.table import Table
 
-    console = err_console()
+    console = out_console()
     what = f"chain {escape(str(result.chain))}" if result.mode == "chain" else f"{result.mode} retrieval"
     title = f"{what} on {ref} ({result.model_id})"
     if not result.results:
@@ -59,6 +62,18 @@ def _print_table(result, ref: str) -> None:
         row = [str(rank), str(hit.node_id), str(hit.level), escape(hit.label or ""), f"{hit.score:.3f}"]
         table.add_row(*row, *((_format_path(hit),) if result.mode == "chain" else ()))
     console.print(table)
+
+
+def _answer_rows(doc: dict, version, flat_path: bool) -> list[dict]:
+    """One row per answer of a query result's JSON: its rank, the version, then the answer's own
+    fields (the path as ``object #node > ...`` text when `flat_path`)."""
+    rows = []
+    for rank, hit in enumerate(doc["results"], 1):
+        row = {"rank": rank, "scene": version.scene, "version": version.id, **hit}
+        if flat_path:
+            row["path"] = " > ".join(f"{s.get('object') or '?'} #{s['node']}" for s in hit.get("path", []))
+        rows.append(row)
+    return rows
 
 
 def register(app: typer.Typer) -> None:
@@ -87,6 +102,8 @@ def register(app: typer.Typer) -> None:
         model: Annotated[str | None, typer.Option(
             "--model", help="Embedding model id, when the version has several.")] = None,
         json_out: JsonOpt = False,
+        jsonl_out: JsonlOpt = False,
+        csv_out: CsvOpt = False,
     ) -> None:
         """Answer a query on a database version.
 
@@ -94,11 +111,17 @@ def register(app: typer.Typer) -> None:
         by relation-constrained beam search (Chain-of-Retrieval, Supp A.3); a single phrase ("pirate
         hat") by flat retrieval (Supp B). Shorthand: `lego-query DB "text"`.
         """
+        import time
+
         from lego_graph import store
         from lego_graph.errors import ParseError
         from lego_graph.parsers import get_parser
         from lego_graph.query import default_model, query
 
+        if json_out + jsonl_out + csv_out > 1:
+            raise typer.BadParameter("choose one of --json, --jsonl and --csv")
+        machine = json_out or jsonl_out or csv_out
+        clock = [("start", time.perf_counter())]
         if not text.strip():
             raise ParseError("the query is empty: name an object, e.g. 'the handle of the pitcher'")
         chosen_levels = parse_levels(levels)
@@ -106,13 +129,21 @@ def register(app: typer.Typer) -> None:
         with store.open(db, readonly=True) as database:
             found = database.resolve(version)
             graph = database.checkout(found.id)
+            clock.append(("open and checkout", time.perf_counter()))
             model_id = model or default_model(graph)
-            index = database.index(found.id, model_id, graph=graph, quiet=json_out)
+            index = database.index(found.id, model_id, graph=graph, quiet=machine or verbosity() < 0)
+            clock.append(("index", time.perf_counter()))
         result = query(graph, text, mode="flat" if flat else "auto", model_id=model_id, index=index,
                        parser=the_parser, beam=beam, descend=descend, levels=chosen_levels, ratio=ratio, top=top)
+        clock.append(("text encoder and query", time.perf_counter()))
+        if verbosity() > 0:
+            err_console().print("; ".join(f"{what} {1000 * (t - clock[k][1]):.0f} ms" for k, (what, t) in
+                                          enumerate(clock[1:])), markup=False, highlight=False)
         where = f"{found.scene}@{found.id}"
         if json_out:
             print_json({"version": {"ref": version, "id": found.id, "scene": found.scene}, **result.to_json()})
+        elif jsonl_out or csv_out:
+            print_rows(_answer_rows(result.to_json(), found, flat_path=csv_out), jsonl=jsonl_out)
         else:
             _print_table(result, where)
 
@@ -130,6 +161,6 @@ def register(app: typer.Typer) -> None:
         if json_out:
             print_json(chain.to_json())
         else:
-            err_console().print(str(chain), markup=False, highlight=False)
+            out_console().print(str(chain), markup=False, highlight=False)
 
     default_command(app, "query", lambda arg: Path(arg).is_file())

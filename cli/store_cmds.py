@@ -1,7 +1,8 @@
 """`lego-query` database commands: versions, show, diff, tag, export, import, delete, vacuum, repair.
 
-They only parse options, call `lego_graph.store` / `lego_graph.export` and format: rich tables on
-stderr by default, JSON on stdout with ``--json``. Every refusal (missing database, not a database,
+They only parse options, call `lego_graph.store` / `lego_graph.export` and format, on stdout: rich
+tables and one-line outcomes by default, JSON with ``--json`` (``versions`` also ``--jsonl`` and
+``--csv``); warnings go to stderr. Every refusal (missing database, not a database,
 newer schema, unknown ref or tag, duplicate tag, bad JSON file, wrong embedding size) is a
 `LegoGraphError`, printed as ``Error: ...`` with exit code 2, and nothing is written: read commands
 open the database without creating it, `export` writes its file only when complete, `import`
@@ -13,12 +14,13 @@ read-only and write nothing; `repair` checks the file and stores the indexes the
 from __future__ import annotations
 
 import sys
+import warnings
 from pathlib import Path
 from typing import Annotated
 
 import typer
 
-from lego_cli._common import JsonOpt, QuietOpt, err_console, print_json
+from lego_cli._common import CsvOpt, JsonlOpt, JsonOpt, QuietOpt, out_console, print_json, print_rows
 
 __all__ = ["register"]
 
@@ -41,11 +43,11 @@ def _table(title: str, columns: list[str], rows: list[list], right: tuple[str, .
         table.add_column(col, justify="right" if col in right else "left")
     for row in rows:
         table.add_row(*(_escape("" if v is None else v) for v in row))
-    err_console().print(table)
+    out_console().print(table)
 
 
 def _say(text: str) -> None:
-    err_console().print(_escape(text))
+    out_console().print(_escape(text))
 
 
 def _ids(values, limit: int = _SHOWN) -> str:
@@ -66,14 +68,19 @@ def _version_columns() -> list[str]:
 def register(app: typer.Typer) -> None:
     @app.command("versions")
     def versions_cmd(db: DbArg, scene: Annotated[str | None, typer.Option(
-            "--scene", help="Only this scene's versions.")] = None, json_out: JsonOpt = False) -> None:
+            "--scene", help="Only this scene's versions.")] = None, json_out: JsonOpt = False,
+            jsonl_out: JsonlOpt = False, csv_out: CsvOpt = False) -> None:
         """List the versions in a database (of one scene), oldest first."""
         from lego_graph import store
 
+        if json_out + jsonl_out + csv_out > 1:
+            raise typer.BadParameter("choose one of --json, --jsonl and --csv")
         with store.open(db, readonly=True) as database:
             found = database.versions(scene)
         if json_out:
             print_json([v.to_dict() for v in found])
+        elif jsonl_out or csv_out:
+            print_rows([v.to_dict() for v in found], jsonl=jsonl_out)
         elif not found:
             _say(f"{db} has no versions yet")
         else:
@@ -241,7 +248,7 @@ def register(app: typer.Typer) -> None:
         else:
             _say(f"imported {file} as version {version.id} of {version.scene} ({len(doc.graph)} nodes) into {db}")
             if not any(len(doc.graph.embedding_matrix(m)[0]) for m in doc.graph.embedding_dims):
-                _say("it holds no node embeddings, so text queries need a file exported with --with-embeddings")
+                warnings.warn("it holds no node embeddings, so text queries need a file exported with --with-embeddings")
 
     @app.command("delete")
     def delete_cmd(db: DbArg, ref: RefArg, reparent: Annotated[bool, typer.Option(

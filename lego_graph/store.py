@@ -3,7 +3,7 @@
 A database holds scenes; each scene has immutable *versions* (a parent, message, build parameters,
 stats, the embedding models and their dimensions) and *tags* naming versions. A *ref* is a version
 id (``3``), a tag (``best``; must be unique across scenes), ``latest``, ``scene@latest`` or
-``scene@tag`` (``scene@3`` also works).
+``scene@tag`` (``scene@3`` also works); in a database of one scene, ``@latest`` and ``@tag`` name it.
 
 Layout (schema version `SCHEMA_VERSION`, kept in ``PRAGMA user_version`` and the ``meta`` table):
 
@@ -480,6 +480,13 @@ class Store:
             return int(row[0])
         if "@" in ref:
             scene, sel = ref.split("@", 1)
+            if not scene:  # "@latest", "@tag": the database's only scene
+                scenes = self.scenes()
+                if len(scenes) != 1:
+                    raise self._not_found(ref, f"'@{sel}' names no scene, which is allowed only in a database of "
+                                               f"one scene; this one has {len(scenes)}: say which, e.g. "
+                                               f"{(scenes or ['scene'])[0]}@{sel}")
+                scene = scenes[0]
             if not one("SELECT 1 FROM scenes WHERE name = ?", [scene]):
                 raise self._not_found(ref, f"there is no scene {scene!r}")
             if sel == "latest":

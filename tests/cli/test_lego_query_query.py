@@ -70,10 +70,40 @@ def test_the_shorthand_is_the_query_command(db):
     assert code == 2 and "no database at" in err
 
 
-def test_the_human_table_goes_to_stderr(db):
+def test_the_human_table_goes_to_stdout(db):
     code, out, err = run("query", db, TEXT)
-    assert code == 0 and out == ""
-    assert "rolling pin -adj-> pitcher -hier-> handle" in err and "handle -> #11" in err
+    assert code == 0 and err == ""
+    assert "rolling pin -adj-> pitcher -hier-> handle" in out and "handle -> #11" in out
+
+
+def test_answers_as_json_lines_and_csv(db):
+    import csv
+    import io
+
+    lines = run("query", db, TEXT, "--jsonl")[1].splitlines()
+    rows = [json.loads(line) for line in lines]
+    assert rows[0]["rank"] == 1 and rows[0]["node"] == 11 and rows[0]["scene"] == "kitchen"
+    assert [s["node"] for s in rows[0]["path"]] == [1, 2, 11]
+    table = list(csv.DictReader(io.StringIO(run("query", db, "handle", "--top", 3, "--csv")[1])))
+    assert [r["node"] for r in table] == ["13", "14", "11"] and table[0]["path"] == "handle #13"
+    chain = list(csv.DictReader(io.StringIO(run("query", db, TEXT, "--csv")[1])))
+    assert chain[0]["path"] == "rolling pin #1 > pitcher #2 > handle #11"
+    code, out, err = run("query", db, TEXT, "--csv", "--json")
+    assert code == 2 and "choose one of" in err and out == ""
+
+
+def test_verbose_times_go_to_stderr_and_quiet_silences_warnings(db, monkeypatch):
+    code, out, err = run("--verbose", "query", db, TEXT, "--json")
+    assert code == 0 and json.loads(out)["results"][0]["node"] == 11
+    assert "open and checkout" in err and "ms" in err
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    monkeypatch.setenv("LEGO_LLM_BASE_URL", f"http://127.0.0.1:{port}/v1")
+    code, out, err = run("-q", "parse", TEXT, "--parser", "openai", "--json")
+    assert code == 0 and err == "" and json.loads(out)["objects"] == ["rolling pin", "pitcher", "handle"]
 
 
 @pytest.mark.parametrize(("args", "message"), [
@@ -100,7 +130,7 @@ def test_an_unavailable_encoder_is_an_error(db):
 
 def test_parse_prints_the_chain():
     code, out, err = run("parse", TEXT)
-    assert code == 0 and err.strip() == "rolling pin -adj-> pitcher -hier-> handle"
+    assert code == 0 and out.strip() == "rolling pin -adj-> pitcher -hier-> handle"
     code, out, _ = run("parse", "the dried flowers in the flowerpot", "--json")
     assert json.loads(out) == {"objects": ["flowerpot", "dried flower"], "relations": ["hier"]}
     code, _, err = run("parse", "find the")
@@ -143,7 +173,7 @@ def test_a_graph_imported_without_embeddings_says_why_it_cannot_be_queried(tmp_p
     doc.write_text(to_json(kitchen(), scene="kitchen", message="no embeddings"))
     db = tmp_path / "imported.db"
     code, _, err = run("import", doc, "--db", db)
-    assert code == 0 and "holds no node embeddings" in err
+    assert code == 0 and "Warning: it holds no node embeddings" in err
     code, out, err = run(db, TEXT)
     assert code == 2 and "Traceback" not in err and "Warning" not in err
     assert "nothing to retrieve from" in err and "--with-embeddings" in err

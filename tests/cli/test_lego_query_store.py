@@ -47,8 +47,8 @@ def db(tmp_path, graph_file):
 
 def test_import_creates_the_database_and_reads_the_file_metadata(tmp_path, graph_file):
     path = tmp_path / "new.db"
-    code, _, err = run("import", graph_file, "--db", path)
-    assert code == 0 and "imported" in err and "version 1 of kitchen (6 nodes)" in err
+    code, out, _ = run("import", graph_file, "--db", path)
+    assert code == 0 and "imported" in out and "version 1 of kitchen (6 nodes)" in out
     code, out, _ = run("import", graph_file, "--db", path, "--scene", "garden", "-m", "renamed", "--json")
     v = json.loads(out)
     assert code == 0 and (v["id"], v["scene"], v["message"], v["params"], v["parent"]) == (2, "garden", "renamed", {"k": 1}, None)
@@ -60,18 +60,18 @@ def test_versions_and_show(db):
     code, out, _ = run("versions", db, "--json")
     assert code == 0 and [v["id"] for v in json.loads(out)] == [1, 2]
     assert [v["parent"] for v in json.loads(out)] == [None, 1]
-    code, _, err = run("versions", db, "--scene", "kitchen")
-    assert code == 0 and "from a file" in err and "smaller" in err
+    code, out, _ = run("versions", db, "--scene", "kitchen")
+    assert code == 0 and "from a file" in out and "smaller" in out
     code, out, _ = run("show", db, "kitchen@latest", "--json")
     assert code == 0 and json.loads(out)["stats"]["n_nodes"] == 4
-    code, _, err = run("show", db, "1")
-    assert code == 0 and "nodes per level" in err and "k" in err
+    code, out, _ = run("show", db, "1")
+    assert code == 0 and "nodes per level" in out and "k" in out
     code, out, _ = run("show", db, "1", "3", "--json")
     node = json.loads(out)["node"]
     assert (node["id"], node["label"], node["parent"], node["children"]) == (3, "leg", 0, [5])
     assert node["adj"] == [4] and node["ancestors"] == [0] and node["embedding_models"] == ["toy"]
-    code, _, err = run("show", db, "1", "0")
-    assert code == 0 and "table" in err and "a.png" in err
+    code, out, _ = run("show", db, "1", "0")
+    assert code == 0 and "table" in out and "a.png" in out
 
 
 def test_tag_diff_export(db, tmp_path):
@@ -80,11 +80,11 @@ def test_tag_diff_export(db, tmp_path):
     d = json.loads(out)
     assert code == 0 and (d["a"], d["b"], d["removed"], d["added"]) == (1, 2, [3, 5], [])
     assert d["edges_removed"]["adj"] == [[3, 4]]
-    code, _, err = run("diff", db, "1", "2", "--threshold", "0.9")
-    assert code == 0 and "removed (ids in 1): 3, 5" in err
+    code, out, _ = run("diff", db, "1", "2", "--threshold", "0.9")
+    assert code == 0 and "removed (ids in 1): 3, 5" in out
     out_file = tmp_path / "out.json"
-    code, _, err = run("export", db, "kitchen@baseline", "--out", out_file, "--with-embeddings", "--with-members")
-    assert code == 0 and "wrote kitchen@1" in err
+    code, out, _ = run("export", db, "kitchen@baseline", "--out", out_file, "--with-embeddings", "--with-members")
+    assert code == 0 and "wrote kitchen@1" in out
     assert out_file.read_text() == (tmp_path / "table.json").read_text()  # export -> import -> export
     for fmt, check in (("node-link", lambda t: json.loads(t)["nodes"]), ("graphml", lambda t: "<graphml" in t)):
         target = tmp_path / f"out.{fmt}"
@@ -281,3 +281,35 @@ def test_an_embedding_size_other_than_the_database_has(db, tmp_path):
     code, _, err = run("import", narrow, "--db", db)
     assert code == 2 and "embedding model 'toy' has 2 dimensions in this graph, but 4 in" in err
     assert files(tmp_path) == before
+
+
+def test_versions_as_json_lines_and_csv(db):
+    import csv
+    import io
+
+    lines = [json.loads(x) for x in run("versions", db, "--jsonl")[1].splitlines()]
+    assert [v["id"] for v in lines] == [1, 2] and lines[1]["message"] == "smaller"
+    rows = list(csv.DictReader(io.StringIO(run("versions", db, "--csv")[1])))
+    assert [r["id"] for r in rows] == ["1", "2"] and rows[0]["parent"] == "" and json.loads(rows[0]["params"]) == {"k": 1}
+
+
+def test_at_latest_names_the_only_scene(db, tmp_path):
+    code, out, _ = run("show", db, "@latest", "--json")
+    assert code == 0 and json.loads(out)["id"] == 2
+    with store.open(db) as database:
+        database.commit("garden", table_graph(), "another scene")
+    code, out, err = run("show", db, "@latest")
+    assert code == 2 and "names no scene" in err and "garden@latest" in err and out == ""
+
+
+def test_export_summary_to_stdout(db, tmp_path):
+    code, out, err = run("export", db, "--format", "summary", "--level", "1")
+    doc = json.loads(out)
+    assert code == 0 and doc["format"] == "lego-graph-summary" and doc["graph_version"] == 2
+    assert {r[1] for r in doc["nodes"]} == {1} and doc["labels"] == "given"
+    code, out, err = run("export", db, "--format", "summary", "--max-tokens", "60")
+    assert code == 0 and json.loads(out)["omitted"]["nodes"] > 0
+    code, out, err = run("export", db, "1", "--max-tokens", "100")
+    assert code == 2 and "apply only to --format summary" in err and out == ""
+    code, out, err = run("export", db, "1", "--format", "summary", "--with-embeddings")
+    assert code == 2 and "holds no embeddings" in err and out == ""
