@@ -11,9 +11,12 @@ The text encoder is the real MiniLM (``synthetic-minilm``) through its ONNX expo
    (or ``--db`` is used as it is).
 2. **Start-up**: ``lego-query serve DB --port P`` is spawned; seconds until ``/health`` answers (the
    server loads the latest version, its index and the text encoder before it binds).
-3. **Latency**: compound queries ("the handle of the mug on the box" and similar, parsed into
-   3-object chains, so three texts are encoded per query) through ``POST /query``, one client,
-   after 20 warm-up queries: p50 / p95 ms per query, text encoding included.
+3. **Latency**: compound queries through ``POST /query``, one client, after 20 warm-up queries,
+   p50 / p95 ms per query, text encoding included: (a) every query with three new object phrases
+   ("the red7 handle of the red7 mug on the red7 box": all three are encoded), (b) recurring ones
+   ("the handle of the mug on the cardboard box" and five more: the encoder's cache answers).
+   Start-up and the CLI are also given in CPU seconds (user + system), which a loaded machine
+   inflates far less than wall time.
 4. **Load**: ``--requests`` requests (query, node, neighbours, subgraph in turn) from ``--clients``
    concurrent clients (threads, one httpx client each): errors, and the server's resident memory
    (VmRSS) after each quarter of the requests.
@@ -37,6 +40,9 @@ from pathlib import Path
 
 import httpx
 
+ADJECTIVES = ["red", "old", "small", "big", "blue", "wooden", "green", "dark"]
+TRIPLES = [("handle", "mug", "box"), ("spout", "pitcher", "table"), ("wheel", "bicycle", "wall"),
+           ("petal", "flower", "flowerpot"), ("lid", "pot", "shelf")]
 QUERIES = ["the handle of the mug on the cardboard box", "the petal of the flower in the flowerpot",
            "the wheel of the bicycle next to the table", "the spout of the pitcher beside the rolling pin",
            "the lid of the pot on the table", "the saddle of the bicycle beside the box"]
@@ -53,6 +59,12 @@ def rss_mb(pid: int) -> float:
         if line.startswith("VmRSS:"):
             return int(line.split()[1]) / 1024
     return float("nan")
+
+
+def cpu_s(pid: int) -> float:
+    """User + system CPU seconds of a running process."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def make_db(folder: Path, nodes: int) -> Path:
@@ -99,23 +111,27 @@ def main() -> None:
                             break
                     except httpx.TransportError:
                         time.sleep(0.02)
-                startup = time.perf_counter() - t0
+                startup, startup_cpu = time.perf_counter() - t0, cpu_s(server.pid)
                 nodes = client.get("/describe").json()["graph"]["n_nodes"]
-                print(f"graph: {nodes} nodes; server start-up (spawn -> /health answers, warm): {startup:.2f} s")
+                print(f"graph: {nodes} nodes; server start-up (spawn -> /health answers, warm): {startup:.2f} s wall, "
+                      f"{startup_cpu:.2f} s CPU")
                 for i in range(20):
-                    client.post("/query", json={"text": QUERIES[i % len(QUERIES)]}).raise_for_status()
-                times = []
-                for i in range(args.latency_queries):
-                    text = f"{QUERIES[i % len(QUERIES)]} #{i}"  # a new text each time: the encoder runs
-                    t = time.perf_counter()
-                    r = client.post("/query", json={"text": text})
-                    times.append((time.perf_counter() - t) * 1000)
-                    r.raise_for_status()
-                    assert r.json()["mode"] == "chain", r.json()["mode"]
-                times.sort()
-                print(f"compound query through the server ({args.latency_queries} queries, 3-object chains, "
-                      f"text encoding included): p50 {statistics.median(times):.1f} ms, "
-                      f"p95 {times[int(0.95 * len(times)) - 1]:.1f} ms")
+                    client.post("/query", json={"text": f"the mug {i}"}).raise_for_status()
+                for label, make in (
+                        ("new object phrases (all three encoded)",
+                         lambda i: "the {0}{1} {2} of the {0}{1} {3} on the {0}{1} {4}".format(
+                             ADJECTIVES[i % len(ADJECTIVES)], i, *TRIPLES[i % len(TRIPLES)])),
+                        ("recurring object phrases (the encoder's cache)", lambda i: QUERIES[i % len(QUERIES)])):
+                    times = []
+                    for i in range(args.latency_queries):
+                        t = time.perf_counter()
+                        r = client.post("/query", json={"text": make(i)})
+                        times.append((time.perf_counter() - t) * 1000)
+                        r.raise_for_status()
+                        assert r.json()["mode"] == "chain", (make(i), r.json()["chain"])
+                    times.sort()
+                    print(f"compound query through the server, {label}: {args.latency_queries} queries of 3-object "
+                          f"chains, p50 {statistics.median(times):.1f} ms, p95 {times[int(0.95 * len(times)) - 1]:.1f} ms")
                 ids = [r[0] for r in client.get("/subgraph", params={"level": 2}).json()["nodes"]][:50]
 
             def request(i: int, c: httpx.Client) -> bool:
@@ -153,14 +169,17 @@ def main() -> None:
         finally:
             server.terminate()
             server.wait(10)
-        walls = []
+        walls, cpus = [], []
         for _ in range(3):
-            t = time.perf_counter()
+            t, before = time.perf_counter(), os.times()
             subprocess.run([lego_query, "query", str(db), QUERIES[0], "--json"], check=True, stdout=subprocess.DEVNULL,
                            stderr=subprocess.DEVNULL)
+            after = os.times()
             walls.append(time.perf_counter() - t)
+            cpus.append(after.children_user - before.children_user + after.children_system - before.children_system)
         print(f"CLI `lego-query query DB TEXT --json` in a fresh process (MiniLM ONNX): median "
-              f"{statistics.median(walls):.2f} s of {', '.join(f'{w:.2f}' for w in walls)}")
+              f"{statistics.median(walls):.2f} s wall ({', '.join(f'{w:.2f}' for w in walls)}), "
+              f"{statistics.median(cpus):.2f} s CPU")
     print(f"machine: {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}")
 
 

@@ -145,10 +145,13 @@ def node_records(graph: SceneGraph, ids=None, *, with_embeddings: bool = False,
     emb_rows: dict[str, dict[int, int]] = {}
     if with_embeddings:
         emb_rows = {m: {int(i): k for k, i in enumerate(eids)} for m, (eids, _) in sorted(t.embeddings.items())}
-    kids = t.parent >= 0
     child_lists: dict[int, list[int]] = {}
-    for p, c in zip(t.parent[kids].tolist(), t.ids[kids].tolist()):
-        child_lists.setdefault(p, []).append(c)
+    if len(rows) < len(t.ids):  # a few nodes: their own children, not a pass over every node
+        child_lists = {i: list(graph.node(i).children) for i in ids}
+    else:
+        kids = t.parent >= 0
+        for p, c in zip(t.parent[kids].tolist(), t.ids[kids].tolist()):
+            child_lists.setdefault(p, []).append(c)
     records = []
     for k, r in enumerate(rows.tolist()):
         node: dict[str, Any] = {

@@ -14,7 +14,8 @@ A model directory holds
 - ``tokenizer.json``: the model's own WordPiece tokenizer (lower-casing included);
 - ``config.json``: ``{"format": "lego-minilm-onnx/1", "name", "dim", "max_length", "source"}``.
 
-It is found by name (`MODEL_NAME`) under the roots of ``$LEGO_MODELS`` and ``~/.cache/lego/models``
+The embeddings of the last `CACHE_TEXTS` texts are kept (a chain's object phrases recur across
+queries). It is found by name (`MODEL_NAME`) under the roots of ``$LEGO_MODELS`` and ``~/.cache/lego/models``
 (`lego_graph.clip_onnx.model_roots`), or given as a directory.
 """
 
@@ -22,6 +23,8 @@ from __future__ import annotations
 
 import json
 import os
+import threading
+from collections import OrderedDict
 from pathlib import Path
 from typing import Sequence
 
@@ -37,6 +40,7 @@ MODEL_NAME = "all-MiniLM-L6-v2"
 MODEL_FILES = ("model.onnx", "tokenizer.json", "config.json")
 INPUTS = ("input_ids", "attention_mask", "token_type_ids")
 OUTPUT = "sentence_embedding"
+CACHE_TEXTS = 4096  # embeddings kept per encoder: agents ask about the same objects again and again
 
 
 def write_config(model_dir: Path, dim: int, max_length: int, source: dict) -> None:
@@ -87,6 +91,8 @@ class MiniLMOnnxEncoder:
             raise ModelError(f"cannot load the MiniLM model in {self.model_dir}: {exc}") from None
         self.tokenizer.enable_truncation(self.max_length)
         self.tokenizer.no_padding()
+        self._cache: OrderedDict[str, np.ndarray] = OrderedDict()  # the most recently used texts' embeddings
+        self._lock = threading.Lock()
         names = {i.name for i in self.session.get_inputs()}
         outputs = {o.name for o in self.session.get_outputs()}
         if names != set(INPUTS) or OUTPUT not in outputs:
@@ -99,7 +105,26 @@ class MiniLMOnnxEncoder:
         texts = list(texts)
         if not texts:
             return np.zeros((0, self.dim), np.float32)
-        encoded = self.tokenizer.encode_batch(texts)
+        with self._lock:
+            missing = list(dict.fromkeys(t for t in texts if t not in self._cache))
+        if missing:
+            vectors = self._run(missing)
+            with self._lock:
+                for text, vec in zip(missing, vectors):
+                    self._cache[text] = vec
+                while len(self._cache) > CACHE_TEXTS:
+                    self._cache.popitem(last=False)
+        with self._lock:
+            for t in texts:
+                if t in self._cache:
+                    self._cache.move_to_end(t)
+            rows = [self._cache.get(t) for t in texts]
+        if any(r is None for r in rows):  # evicted by another thread meanwhile: embed them again
+            return self._run(texts)
+        return np.stack(rows)
+
+    def _run(self, texts: list[str]) -> np.ndarray:  # [n, dim]
+        encoded = [self.tokenizer.encode(t) for t in texts]  # encode_batch's thread pool costs more than a few texts
         t = max(len(e.ids) for e in encoded)
         feeds = {name: np.zeros((len(texts), t), np.int64) for name in INPUTS}
         for k, e in enumerate(encoded):

@@ -23,13 +23,14 @@ from __future__ import annotations
 
 import json
 import math
+import weakref
 from collections import deque
 from typing import Any
 
 import numpy as np
 
 from lego_graph.errors import EncoderUnavailable, NodeNotFound, QueryError
-from lego_graph.labels import zero_shot_labels
+from lego_graph.labels import DEFAULT_VOCABULARY, zero_shot_labels
 from lego_graph.model import EDGE_KINDS, SceneGraph
 
 __all__ = ["FORMAT", "COLUMNS", "RULE", "summary", "estimate_tokens", "dumps"]
@@ -73,22 +74,28 @@ def _around(graph: SceneGraph, node: int, hops: int) -> set[int]:
     return seen
 
 
+_zero_shot: "weakref.WeakKeyDictionary[SceneGraph, dict[str, dict[int, str]]]" = weakref.WeakKeyDictionary()
+
+
 def _labels(graph: SceneGraph, model_id: str | None) -> tuple[str, dict[int, str], dict[str, Any]]:
+    """``(kind, labels by node id, note)``; zero-shot labels are computed once per graph and model."""
     t = graph.table
-    given = {int(i): lab for i, lab in zip(t.ids.tolist(), t.label) if lab is not None}
-    if given:
-        return "given", given, {}
+    if any(lab is not None for lab in t.label):
+        return "given", {int(i): lab for i, lab in zip(t.ids.tolist(), t.label) if lab is not None}, {}
     models = sorted(graph.embedding_dims)
     model = model_id if model_id is not None else (models[0] if len(models) == 1 else None)
     if model is None:
         return "none", {}, {"labels_note": "no labels and no single embedding model to label the nodes with"}
-    try:
-        found = zero_shot_labels(graph, model)
-    except EncoderUnavailable as exc:
-        return "none", {}, {"labels_note": f"no labels, and zero-shot labelling failed: {exc}"}
-    note = {"labels_note": f"zero-shot: the best of {len(found.vocabulary)} default words by cosine with the "
+    cached = _zero_shot.setdefault(graph, {})
+    if model not in cached:
+        try:
+            found = zero_shot_labels(graph, model)
+        except EncoderUnavailable as exc:
+            return "none", {}, {"labels_note": f"no labels, and zero-shot labelling failed: {exc}"}
+        cached[model] = {i: w for i, (w, _) in found.labels.items()}
+    note = {"labels_note": f"zero-shot: the best of {len(DEFAULT_VOCABULARY)} default words by cosine with the "
                            f"node embedding ({model}); guesses, not ground truth"}
-    return "zero-shot", {i: w for i, (w, _) in found.labels.items()}, note
+    return "zero-shot", cached[model], note
 
 
 def summary(graph: SceneGraph, *, scene: str | None = None, version: int | None = None,
@@ -109,20 +116,20 @@ def summary(graph: SceneGraph, *, scene: str | None = None, version: int | None 
     label_kind, labels, note = _labels(graph, model_id)
     extent = float(np.max(t.bbox_max.max(0) - t.bbox_min.min(0))) if len(t.ids) else 1.0
     decimals = max(0, 2 - math.floor(math.log10(extent))) if extent > 0 else 2
-    ids = t.ids.tolist()
-    centroid = np.round(t.centroid, decimals).tolist()
-    size = np.round(t.bbox_max - t.bbox_min, decimals).tolist()
-    parent = t.parent.tolist()
-    node_rows = [[ids[r], int(t.level[r]), None if parent[r] < 0 else parent[r], labels.get(ids[r]),
-                  centroid[r], size[r]] for r in rows.tolist()]
+    ids, levels, parent = t.ids[rows].tolist(), t.level[rows].tolist(), t.parent[rows].tolist()
+    centroid = np.round(t.centroid[rows], decimals).tolist()
+    size = np.round(t.bbox_max[rows] - t.bbox_min[rows], decimals).tolist()
+    node_rows = [[i, lv, None if p < 0 else p, labels.get(i), c, sz]
+                 for i, lv, p, c, sz in zip(ids, levels, parent, centroid, size)]
     relations = []  # (rank of the later-ranked end, [a, kind, b]) so a prefix of nodes keeps a prefix of relations
-    rank = {ids[r]: k for k, r in enumerate(rows.tolist())}
+    rank = {i: k for k, i in enumerate(ids)}
+    kept_ids = np.asarray(ids, np.int64)
     for kind in EDGE_KINDS:
         if kind == "hier":
             continue
-        for a, b in _pairs(graph, kind).tolist():
-            if a in rank and b in rank:
-                relations.append((max(rank[a], rank[b]), [a, kind, b]))
+        pairs = _pairs(graph, kind)
+        pairs = pairs[np.isin(pairs[:, 0], kept_ids) & np.isin(pairs[:, 1], kept_ids)]
+        relations += [(max(rank[a], rank[b]), [a, kind, b]) for a, b in pairs.tolist()]
     relations.sort(key=lambda r: (r[0], r[1][0], r[1][2]))
     selection = {k: v for k, v in (("around", around), ("hops", hops if around is not None else None),
                                    ("level", level), ("max_tokens", max_tokens)) if v is not None}

@@ -7,9 +7,9 @@ A ref of None means ``latest`` (with a database of one scene, that scene's newes
 Caching: the graph of a version, its FAISS indexes and the parsers are loaded once and kept (the
 `cache` most recently used versions); text encoders are cached by `lego_graph.encoders` for the
 process. Versions are immutable, so a cached graph never goes stale; refs are resolved against the
-database on every call, so a version committed while the server runs is seen at once. Each call
-opens its own short-lived read-only connection (nothing of the database is ever written), so requests
-in several threads never share one.
+database on every call (each read is its own transaction), so a version committed while the server
+runs is seen at once. Each thread has its own read-only connection (nothing of the database is ever
+written), opened on its first call, so requests in several threads never share one.
 """
 
 from __future__ import annotations
@@ -60,15 +60,18 @@ class GraphService:
         self._loaded: OrderedDict[int, _Loaded] = OrderedDict()
         self._lock = threading.Lock()
         self._parsers: dict[str, Any] = {}
-        with self._open():  # fail now on a missing or foreign file
-            pass
+        self._local = threading.local()
+        self._open()  # fail now on a missing or foreign file
 
     def _open(self) -> store.Store:
-        return store.open(self.db, readonly=True)
+        """This thread's read-only connection (opened once per thread: opening checks the schema)."""
+        database = getattr(self._local, "store", None)
+        if database is None:
+            database = self._local.store = store.open(self.db, readonly=True)
+        return database
 
     def _resolve(self, ref: str | int | None) -> Version:
-        with self._open() as database:
-            return database.resolve(_ref(ref))
+        return self._open().resolve(_ref(ref))
 
     def _load(self, ref: str | int | None) -> _Loaded:
         version = self._resolve(ref)
@@ -77,8 +80,7 @@ class GraphService:
             if loaded is not None:
                 self._loaded.move_to_end(version.id)
                 return loaded
-        with self._open() as database:
-            graph = database.checkout(version.id)
+        graph = self._open().checkout(version.id)
         with self._lock:
             loaded = self._loaded.setdefault(version.id, _Loaded(version, graph))
             self._loaded.move_to_end(version.id)
@@ -89,8 +91,7 @@ class GraphService:
     def _index(self, loaded: _Loaded, model_id: str) -> NodeIndex:
         with loaded.lock:
             if model_id not in loaded.indexes:
-                with self._open() as database:
-                    loaded.indexes[model_id] = database.index(loaded.version.id, model_id, graph=loaded.graph)
+                loaded.indexes[model_id] = self._open().index(loaded.version.id, model_id, graph=loaded.graph)
             return loaded.indexes[model_id]
 
     def _parser(self, name: str):
@@ -116,8 +117,7 @@ class GraphService:
 
     def scenes(self) -> list[dict[str, Any]]:
         """Each scene with its number of versions and its newest version id."""
-        with self._open() as database:
-            versions = database.versions()
+        versions = self._open().versions()
         out: dict[str, dict[str, Any]] = {}
         for v in versions:
             entry = out.setdefault(v.scene, {"scene": v.scene, "versions": 0, "latest": None})
@@ -127,8 +127,7 @@ class GraphService:
 
     def versions(self, scene: str | None = None) -> list[dict[str, Any]]:
         """Every version (of `scene`), oldest first."""
-        with self._open() as database:
-            return [v.to_dict() for v in database.versions(scene)]
+        return [v.to_dict() for v in self._open().versions(scene)]
 
     def describe(self, ref: str | int | None = None) -> dict[str, Any]:
         """A version's metadata and its graph's statistics (nodes per level, edges, models)."""

@@ -67,6 +67,8 @@ def test_encodes_as_the_masked_mean_of_its_tokens(tmp_path):
     for row, words in zip(out, (["the", "mug"], ["the", "handle", "of", "the", "pitcher"], ["teapot"])):
         assert np.allclose(row, expected(table, words), atol=1e-6)
     assert enc.encode([]).shape == (0, DIM)
+    again = enc.encode(["teapot", "The MUG", "The MUG"])  # from the cache, in the order asked
+    assert np.array_equal(again, out[[2, 0, 0]]) and len(enc._cache) == 3
     with pytest.raises(ModelError, match="sequence of strings"):
         enc.encode("mug")
 
