@@ -15,8 +15,8 @@ The text encoder is the real MiniLM (``synthetic-minilm``) through its ONNX expo
    p50 / p95 ms per query, text encoding included: (a) every query with three new object phrases
    ("the red7 handle of the red7 mug on the red7 box": all three are encoded), (b) recurring ones
    ("the handle of the mug on the cardboard box" and five more: the encoder's cache answers).
-   Start-up and the CLI are also given in CPU seconds (user + system), which a loaded machine
-   inflates far less than wall time.
+   Start-up, queries (the server's CPU time per query) and the CLI are also given in CPU seconds
+   (user + system), which a loaded machine inflates far less than wall time.
 4. **Load**: ``--requests`` requests (query, node, neighbours, subgraph in turn) from ``--clients``
    concurrent clients (threads, one httpx client each): errors, and the server's resident memory
    (VmRSS) after each quarter of the requests.
@@ -122,16 +122,18 @@ def main() -> None:
                          lambda i: "the {0}{1} {2} of the {0}{1} {3} on the {0}{1} {4}".format(
                              ADJECTIVES[i % len(ADJECTIVES)], i, *TRIPLES[i % len(TRIPLES)])),
                         ("recurring object phrases (the encoder's cache)", lambda i: QUERIES[i % len(QUERIES)])):
-                    times = []
+                    times, cpu0 = [], cpu_s(server.pid)
                     for i in range(args.latency_queries):
                         t = time.perf_counter()
                         r = client.post("/query", json={"text": make(i)})
                         times.append((time.perf_counter() - t) * 1000)
                         r.raise_for_status()
                         assert r.json()["mode"] == "chain", (make(i), r.json()["chain"])
+                    cpu = (cpu_s(server.pid) - cpu0) * 1000 / args.latency_queries
                     times.sort()
                     print(f"compound query through the server, {label}: {args.latency_queries} queries of 3-object "
-                          f"chains, p50 {statistics.median(times):.1f} ms, p95 {times[int(0.95 * len(times)) - 1]:.1f} ms")
+                          f"chains, p50 {statistics.median(times):.1f} ms, p95 {times[int(0.95 * len(times)) - 1]:.1f} ms "
+                          f"wall; server CPU {cpu:.1f} ms per query")
                 ids = [r[0] for r in client.get("/subgraph", params={"level": 2}).json()["nodes"]][:50]
 
             def request(i: int, c: httpx.Client) -> bool:
