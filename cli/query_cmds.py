@@ -1,7 +1,9 @@
 """`lego-query query DB TEXT` (and the shorthand `lego-query DB TEXT`) and `lego-query parse TEXT`.
 
-The commands only parse options, call `lego_graph.query` / `lego_graph.parsers` and format: JSON on
-stdout with ``--json``, a table on stderr otherwise. Every refusal (unknown parser, missing database,
+The commands only parse options, call `lego_graph.query` / `lego_graph.parsers` and format, on
+stdout: a table, or ``--json`` (the whole result), ``--jsonl`` (one answer a line) or ``--csv`` (one
+answer a row, the path as ``object #node > ...``). With the global ``--verbose``, where the time went
+(open, checkout, index, query) goes to stderr. Every refusal (unknown parser, missing database,
 unknown version, encoder unavailable, dimension mismatch, empty query) is a `LegoGraphError`, which
 the app prints as ``Error: ...`` with exit code 2. A query answered with a calibrated no-match
 (`lego_graph.query`: nothing in the scene matches) prints its reason and exits with code 1, so a
@@ -19,7 +21,8 @@ from typing import Annotated
 
 import typer
 
-from lego_cli._common import JsonOpt, check_png_path, default_command, err_console, fail, print_json
+from lego_cli._common import (CsvOpt, JsonlOpt, JsonOpt, check_png_path, default_command, err_console, fail,
+                              out_console, print_json, print_rows, verbosity)
 
 __all__ = ["register", "parse_levels"]
 
@@ -47,10 +50,10 @@ def _print_table(result, ref: str) -> None:
     from rich.markup import escape
     from rich.table import Table
 
-    console = err_console()
-    if result.did_you_mean:
-        console.print("did you mean " + ", ".join(f"{escape(repr(v))} for {escape(repr(k))}"
-                                                  for k, v in result.did_you_mean.items()) + "?")
+    console = out_console()
+    if result.did_you_mean:  # a hint, beside the result: stderr
+        err_console().print("did you mean " + ", ".join(f"{escape(repr(v))} for {escape(repr(k))}"
+                                                        for k, v in result.did_you_mean.items()) + "?")
     what = f"chain {escape(str(result.chain))}" if result.mode == "chain" else f"{result.mode} retrieval"
     title = f"{what} on {ref} ({result.model_id})"
     if not result.results:
@@ -78,6 +81,18 @@ def _render_sources(version) -> tuple[str, str]:
         fail(f"--render needs the build's files, and version {version.id} names no reachable "
              f"{' or '.join(missing)}: render on the machine that built it (or rebuild with lego build)")
     return scene_dir, run_dir
+
+
+def _answer_rows(doc: dict, version, flat_path: bool) -> list[dict]:
+    """One row per answer of a query result's JSON: its rank, the version, then the answer's own
+    fields (the path as ``object #node > ...`` text when `flat_path`)."""
+    rows = []
+    for rank, hit in enumerate(doc["results"], 1):
+        row = {"rank": rank, "scene": version.scene, "version": version.id, **hit}
+        if flat_path:
+            row["path"] = " > ".join(f"{s.get('object') or '?'} #{s['node']}" for s in hit.get("path", []))
+        rows.append(row)
+    return rows
 
 
 def register(app: typer.Typer) -> None:
@@ -116,6 +131,8 @@ def register(app: typer.Typer) -> None:
                              "that shows them together, with a legend (needs the [train] extra and the build's run "
                              "directory and scene).")] = None,
         json_out: JsonOpt = False,
+        jsonl_out: JsonlOpt = False,
+        csv_out: CsvOpt = False,
     ) -> None:
         """Answer a query on a database version.
 
@@ -127,11 +144,17 @@ def register(app: typer.Typer) -> None:
         query than to the generic phrases "object", "things", "stuff", "texture"; the reason is
         printed, and is `no_match_reason` in --json); 2 bad input.
         """
+        import time
+
         from lego_graph import store
         from lego_graph.errors import ParseError
         from lego_graph.parsers import get_parser
         from lego_graph.query import default_model, query
 
+        if json_out + jsonl_out + csv_out > 1:
+            raise typer.BadParameter("choose one of --json, --jsonl and --csv")
+        machine = json_out or jsonl_out or csv_out
+        clock = [("start", time.perf_counter())]
         if not text.strip():
             raise ParseError("the query is empty: name an object, e.g. 'the handle of the pitcher'")
         if render is not None:
@@ -142,11 +165,17 @@ def register(app: typer.Typer) -> None:
             found = database.resolve(version)
             sources = _render_sources(found) if render is not None else None
             graph = database.checkout(found.id)
+            clock.append(("open and checkout", time.perf_counter()))
             model_id = model or default_model(graph)
-            index = database.index(found.id, model_id, graph=graph, quiet=json_out)
+            index = database.index(found.id, model_id, graph=graph, quiet=machine or verbosity() < 0)
+            clock.append(("index", time.perf_counter()))
         result = query(graph, text, mode="flat" if flat else "auto", model_id=model_id, index=index,
                        parser=the_parser, beam=beam, descend=descend, levels=chosen_levels, ratio=ratio, top=top,
                        rel=relations)
+        clock.append(("text encoder and query", time.perf_counter()))
+        if verbosity() > 0:
+            err_console().print("; ".join(f"{what} {1000 * (t - clock[k][1]):.0f} ms" for k, (what, t) in
+                                          enumerate(clock[1:])), markup=False, highlight=False)
         if sources is not None:
             from lego.viz import render_answer  # the trainer's packages (the app reports them missing, exit 2)
 
@@ -154,6 +183,8 @@ def register(app: typer.Typer) -> None:
         where = f"{found.scene}@{found.id}"
         if json_out:
             print_json({"version": {"ref": version, "id": found.id, "scene": found.scene}, **result.to_json()})
+        elif jsonl_out or csv_out:
+            print_rows(_answer_rows(result.to_json(), found, flat_path=csv_out), jsonl=jsonl_out)
         else:
             _print_table(result, where)
         if result.no_match:
@@ -173,6 +204,6 @@ def register(app: typer.Typer) -> None:
         if json_out:
             print_json(chain.to_json())
         else:
-            err_console().print(str(chain), markup=False, highlight=False)
+            out_console().print(str(chain), markup=False, highlight=False)
 
     default_command(app, "query", lambda arg: Path(arg).is_file())
