@@ -57,8 +57,10 @@ def test_every_row_names_a_field_whose_paper_value_differs_and_is_valid():
         assert getattr(config._stage_object(defaults, row.stage), row.field) != row.paper, row
         assert row.principle.endswith(".") and row.principle.count(". ") == 0, row.principle  # one sentence
         assert row.figure and re.search(r"\d", row.figure), row  # a measured figure
-        where = row.doc.split(",")[0]
+        where, _, section = row.doc.partition(", ")
         assert (ROOT / where).exists(), row.doc
+        if where.startswith("docs/"):  # the row's own section of its stage's page
+            assert section in _deviation_headings(ROOT / where), row.doc
     paper().validate()
 
 
@@ -113,13 +115,28 @@ def _docstring_deviations() -> set[str]:
     return out
 
 
+# the docs page of each stage (docs/README.md lists them) -> the stages whose deviations it describes
+STAGE_PAGES = {"levels.md": ("levels",), "features.md": ("features",), "tree.md": ("tree",),
+               "graph.md": ("grounding", "graph"), "query.md": ("query",)}
+_HEADING = re.compile(r"^#+ (Deviation: .*?) \(`(\w+)`\)", re.M)
+
+
+def _deviation_headings(page: Path) -> dict[str, str]:
+    """``{"Deviation: title": field}`` of a page's "Deviation: title (`field`)" headings."""
+    return {m.group(1): m.group(2) for m in _HEADING.finditer(page.read_text())}
+
+
 def _docs_deviations() -> set[str]:
-    """Fields named in the docs pages' "Deviation: ... (`field=...`)" headings."""
+    """``stage.field`` of every "Deviation: ... (`field`)" heading of the stage pages."""
     out = set()
-    stage_of = {"levels.md": "levels", "features.md": "features", "indicator.md": "features", "segment.md": "tree"}
-    for page, stage in stage_of.items():
-        for m in re.finditer(r"^#+ Deviation: .*?\(`(\w+)", (ROOT / "docs" / page).read_text(), re.M):
-            out.add(f"{stage}.{m.group(1)}")
+    for page, stages in STAGE_PAGES.items():
+        text = (ROOT / "docs" / page).read_text()
+        assert len(_deviation_headings(ROOT / "docs" / page)) == len(re.findall(r"^#+ Deviation:", text, re.M)), \
+            f"docs/{page}: a Deviation heading without its (`field`)"
+        for name in _deviation_headings(ROOT / "docs" / page).values():
+            owners = [s for s in stages if name in config.settable_fields(s)]
+            assert owners, f"docs/{page}: no field {name!r} in {stages}"
+            out.update(f"{s}.{name}" for s in owners)
     return out
 
 
@@ -127,7 +144,7 @@ def test_every_deviation_switch_has_its_row():
     rows = {f"{row.stage}.{row.field}" for row in DEVIATIONS}
     assert _commented_deviations() == rows
     assert _docstring_deviations() <= rows, _docstring_deviations() - rows
-    assert _docs_deviations() <= rows, _docs_deviations() - rows
+    assert _docs_deviations() == rows, _docs_deviations() ^ rows  # each row described on its stage's page
     assert len(_docstring_deviations()) >= 15  # the scan finds the lists it is meant to read
 
 
