@@ -314,7 +314,7 @@ class BuildOptions:
 
     def with_train_seed(self, seed: int) -> "BuildOptions":
         """These options with `seed` for feature training and for the tree's samples (``--train-seed``:
-        one seed of one scene moves the per-level figures by a few points, docs/levels.md)."""
+        one seed of one scene moves the per-level figures by a few points)."""
         return replace(self, features=replace(self.features, seed=seed), tree=replace(self.tree, seed=seed))
 
     def validate(self) -> None:
@@ -720,7 +720,10 @@ def deviations_markdown() -> str:
         "Generated from `lego.config.DEVIATIONS` by `python -m lego.config --write docs/deviations.md`; do not",
         "edit by hand. Each row is a rule the defaults add to the paper's method. `--paper` (on `lego build`,",
         "`lego demo` and every `lego eval` command) sets every row's field to the paper's value; the",
-        "settings the paper leaves open keep their defaults. `--set STAGE.FIELD=VALUE` changes any one.",
+        "settings the paper leaves open keep their defaults. `--set STAGE.FIELD=VALUE` changes any one. A",
+        "figure that names no sensor profile was measured on the synthetic world at the mild profiles with",
+        "the clustered-only metrics (docs/metrics.md). `where`: the section of the stage's page that",
+        "describes the rule.",
         "",
         "| stage | field | paper | default | principle | figure | where |",
         "|---|---|---|---|---|---|---|",

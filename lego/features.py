@@ -18,7 +18,7 @@ computed in `lego.feature_losses`):
 - ``L_3d = |1 - ||f_k|| |`` on primitive features, ``L_2d = |1 - ||F_k^i|| |`` on rendered ones.
 
 Where the paper is silent (``bench/bench_features.py --sweep`` trains and scores each alternative
-on the synthetic world; the measurements are in ``docs/features.md``):
+on the synthetic world; ``docs/features.md`` explains them):
 
 - **Reductions.** L_contrast is summed over B with the normalised weights (so every level weighs 1,
   as Supp A.2 says); L_pos, unweighted in the paper, is averaged over B (uniform 1/|B|, negatives
@@ -59,7 +59,7 @@ on the synthetic world; the measurements are in ``docs/features.md``):
   repeats a coarser one's pairs there; where a finer structure exists that SAM did not cut out in
   that view, those pairs pull its parts together against the views that did (the default scene's
   petals are cut out in 3 of its 38 views). Eleven synthetic scenes: mean 3D mIoU 0.803 -> 0.828,
-  CoR mIoU 0.754 -> 0.747; the default scene's level 5 0.775 -> 0.891 (docs/features.md).
+  CoR mIoU 0.754 -> 0.747; the default scene's level 5 0.775 -> 0.891 (docs/deviations.md).
 
 Running state lives in an explicit `FeatureState` (features, Adam moments, step counts, iteration,
 random generator); `FeatureConfig` holds settings only (the gsplat strategy style). Checkpoints are

@@ -65,8 +65,8 @@ and every threshold a share of the objects' own sizes (never a length of one sce
   side by side). "near" is E_adj itself.
 
 The first rule that holds wins (inside, on, above, beside). ``up=None`` computes none (the paper's
-graph); the up vector and its source go into the graph attributes (``relations``). Measured in
-``docs/query.md``.
+graph); the up vector and its source go into the graph attributes (``relations``). Described in
+``docs/graph.md``; ``docs/query.md`` says how queries follow them.
 
 Optional zero-shot labels: with a vocabulary, each embedded node gets the vocabulary entry of
 highest cosine with E_c as ``label`` and that cosine as ``score``.

@@ -24,18 +24,17 @@ stage can grade a part at its whole's level, so a view can hold nested masks of 
 of them inherited, the parts never separate. At ``k = l*(i, k)`` every mask of that level stays
 active, as in the paper; below it:
 
-- ``"finest"`` (default since stop 33): the pixel keeps only the smallest of them (all of them on
+- ``"finest"`` (default): the pixel keeps only the smallest of them (all of them on
   a tie).
 - ``"stepwise"``: at ``k = l* + t`` the pixel drops the t largest of its level-l* masks (it keeps
   at least the smallest; equal areas in mask order), so nested masks of one level act as a
   hierarchy of their own, one step per level.
 
 Both keep the axioms above. ``"all"`` -> ``"finest"`` raised the mean 3D mIoU (levels 1-5) of
-tabletop seed 0 from 0.659 to 0.789; ``"stepwise"`` gained a little more, and was the default
-until the level stage stacked the masks of a view itself (`lego.levels`, ``view_stacking``). With
-the stacking, ``"finest"`` is better: on the default scene's three training seeds at 10,000
-iterations, 3D mIoU of levels 1-5 0.987 / 0.901 / 0.877 / 0.849 / 0.891 (stepwise) -> 0.988 /
-0.902 / 0.881 / 0.859 / 0.885 (docs/indicator.md).
+tabletop seed 0 from 0.659 to 0.789. Since the level stage stacks the masks of a view itself
+(`lego.levels`, ``view_stacking``), ``"finest"`` is also ahead of ``"stepwise"``: on the default
+scene's three training seeds at 10,000 iterations, 3D mIoU of levels 1-5 0.987 / 0.901 / 0.877 /
+0.849 / 0.891 (stepwise) -> 0.988 / 0.902 / 0.881 / 0.859 / 0.885 (docs/deviations.md).
 
 An option, off by default (``min_inherit_pixels``, set by ``FeatureConfig.min_inherit_pixels``; 0 is
 the paper's rule): **no contrastive positive through a small inherited mask**. A pair positive at a
@@ -74,7 +73,7 @@ Choices where the paper is silent:
 `supervise` builds a scene's supervision as a `lego.config.FeatureConfig` asks; by default the masks
 first lose the pixels their other views do not confirm (`lego.masks.consensus`, a deviation).
 
-The design notes and all measurements behind these choices are in ``docs/indicator.md``.
+``docs/features.md`` explains these choices with their figures and the commands that measure them.
 """
 
 from __future__ import annotations

@@ -58,14 +58,14 @@ Deviations (defaults; all off in the `paper` preset, rows of `lego.config.DEVIAT
   partner (`apart_from_containers`), so it cannot carry the nesting onto whole objects nor pull a
   part back through its container's group. It trades view consistency (0.971 -> 0.923 on the
   default scene) for levels nearer the true depths; over eleven scenes the compound-query mIoU
-  goes up (docs/levels.md).
+  goes up (docs/deviations.md).
 - **Nesting after the vote** (``nest_after_vote=True``): the vote can move a container deeper,
   so the nesting is applied once more to its output and no mask ends at or above a container's
   level. Before it, a flower mask graded 2 that its group voted to 3 left its blossom, nested
   below the 2, at the flower's own level. Over eleven scenes the compound-query mIoU goes 0.747
   -> 0.777 and the 3D mIoU 0.828 -> 0.832; view consistency falls again (0.923 -> 0.862 on the
   default scene).
-- **Stacking within a view** (``view_stacking=True``, ``stack_containment`` = 0.8; stop 33):
+- **Stacking within a view** (``view_stacking=True``, ``stack_containment`` = 0.8):
   masks of one level can nest in one view (from above a flower is mostly its blossom, so their
   masks are mutual and share a level; from the side a box, its walls and one wall are nearly the
   same pixels), and what they hold was then graded just below the stack, a level the stack's own
@@ -75,14 +75,13 @@ Deviations (defaults; all off in the `paper` preset, rows of `lego.config.DEVIAT
   region twice, is no stack; `view_holders`, `nest_levels`). On the default scene masks at their
   true depth 0.648 -> 0.750 (room 1 0.668 -> 0.748), and over three training seeds mean 3D mIoU
   0.890 -> 0.901 (level 4 0.831 -> 0.849); eight runs 0.8636 -> 0.8699, room 1 loses (0.835 ->
-  0.823, its level 5) (docs/levels.md).
+  0.823, its level 5) (docs/deviations.md).
 
 `lego.eval.levels` scores the stage against two baselines on the same masks: SAM's granularity tags
 (as LangSplat / THGS) and one set of scale thresholds for the whole scene (as GARField / SAGA).
 
-``docs/levels.md`` holds the figures behind every choice (synthetic world, ``bench/bench_levels.py
---sweep``, ``lego demo`` + ``lego eval scene``), the commands, and the variants measured and not
-kept (wider histogram regions, connected components, nesting orders, ICM / Potts, ...).
+``docs/levels.md`` explains each choice with its figure and the command that measures it
+(``lego eval levels``, ``bench/bench_levels.py --sweep``).
 """
 
 from __future__ import annotations

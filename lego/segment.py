@@ -25,13 +25,13 @@ until level L. Where the paper is silent:
   carry_lift)`` below a level-j node (``carry_lift`` = 1): a split found one level late is lifted
   to just below its node, one found further down keeps its depth less one, and the levels between
   report the node (a child may then be more than one level below its parent). The root's children
-  are always level 1. ``carry_lift=None`` puts every carried split just below its node (stop 30's
-  rule), which cut level-2 leaves such as a pitcher's body into pieces at level 3 (default scene,
+  are always level 1. ``carry_lift=None`` puts every carried split just below its node,
+  which cut level-2 leaves such as a pitcher's body into pieces at level 3 (default scene,
   three training seeds: level-3 3D mIoU 0.846 -> 0.854 with the lift).
 - **Minimum cluster size** is relative to the parent (``min_cluster_fraction`` = 0.02), with
   ``root_cluster_fraction`` = 0.005 for the root and a floor ``min_cluster_size``. An object's share
   of the scene falls as the scene grows (in the room 2 % is 832 Gaussians, more than a mug): 0.01
-  lifted room seed 0 CoR mIoU 0.320 -> 0.466, and 0.005 (stop 27) the rooms' level-1 3D mIoU by
+  lifted room seed 0 CoR mIoU 0.320 -> 0.466, and 0.005 the rooms' level-1 3D mIoU by
   11 points on average, the tabletops' figures about unchanged.
 - **HDBSCAN settings**: ``allow_single_cluster`` lets a node without parts stay whole instead of
   splitting into density fragments; ``cluster_selection_epsilon`` = 0.1 merges clusters closer
@@ -74,7 +74,7 @@ until level L. Where the paper is silent:
   the same sizes give (1: spread through one another; parts that only touch along a border stay
   near 0). Clusters of at least ``mixing_min_size`` (30) members that mix at least ``carried_mixing`` are
   one cluster; if one is left, the node has not split and is tried on the next level. A split on the
-  node's next level is never touched. ``carried_mixing=0`` is stop 31's tree (eight runs: mean 3D
+  node's next level is never touched. ``carried_mixing=0`` is the paper's rule (eight runs: mean 3D
   mIoU 0.862 -> 0.864, no run lower; default scene level 4 0.823 -> 0.831).
 - **Large parents**: HDBSCAN runs on a random sample of ``max_points`` Gaussians and the rest join
   the nearest cluster mean, so a million Gaussians finish in minutes.
@@ -94,9 +94,8 @@ until level L. Where the paper is silent:
   only; memberships, exports and the metrics over all Gaussians hold every one.
   ``assign_rest=False`` is the paper's tree.
 
-The figures behind these choices (from ``bench/bench_tree.py``, ``lego eval segments`` and
-``lego demo`` + ``lego eval scene``), the commands that produced them, and the variants measured
-and not kept are in ``docs/segment.md``.
+``docs/tree.md`` explains these choices with their figures and the commands that measure them
+(``lego eval segments``, ``bench/bench_tree.py``).
 """
 
 from __future__ import annotations

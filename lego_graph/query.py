@@ -61,7 +61,7 @@ carries its ``margin`` (``cos(E_v, E_o) - max_c cos(E_v, E_c)``), each hit ``mat
 scene matches 'laptop'"), or says that matching nodes exist but no path through them follows the
 relations. The canonical phrases are embedded with the query's encoder; a query given as bare vectors
 without an encoder is not calibrated (``no_match`` False, ``params["calibrated"]`` False).
-Measured in ``docs/query.md``.
+Described in ``docs/query.md``.
 
 Results are `QueryResult` objects holding `Hit`s with their `Step` paths; ``to_json()`` gives the
 machine form printed by ``lego-query --json``. `query` is the entry point taking text (parsed into a

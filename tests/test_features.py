@@ -453,7 +453,7 @@ def test_training_on_the_smallest_synthetic_scene(tmp_path):
     inputs = load_segment_inputs(tmp_path / "scene")
     run = run_segmentation(inputs, FeatureConfig(iterations=2000))
     metrics = score_tree(run.tree, inputs.truth, run.include, inputs.contributions)
-    # measured 0.894 (stop 30): table 0.91, pitcher 0.98, mug 0.94, and the flowerpot 0.74, whose
+    # measured 0.894: table 0.91, pitcher 0.98, mug 0.94, and the flowerpot 0.74, whose
     # bouquet splits from its pot at level 1 (the level stage grades 6 of the bouquet's 8 masks at 1);
     # an object merged into another or left in the root would score under 0.5
     assert metrics.levels[0].miou3d_clustered > 0.85

@@ -24,8 +24,8 @@ levels are assigned on the masks as SAM gave them; only the supervision
 Measured on the default scene (``lego demo``): leaked pixels (heaviest Gaussian on another
 ground-truth object than the mask's) have a median score of 0, correct pixels 1.0; at 0.25, 82 % of
 the leaked pixels and 0.7 % of the correct ones leave (1.8 % of all mask pixels). The touching
-objects' mean level-1 cosine fell from 0.352 to 0.025. The figures and the downstream tables are in
-``docs/indicator.md``.
+objects' mean level-1 cosine fell from 0.352 to 0.025. ``docs/features.md`` describes
+the rule with its figures.
 """
 
 from __future__ import annotations
