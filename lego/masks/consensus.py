@@ -16,7 +16,7 @@ masks should hold the same Gaussians. For a pixel p of mask m_i with heaviest Ga
 - those that *confirm* it hold g as the heaviest Gaussian of one of their own pixels.
 
 p leaves m_i when at least ``min_views`` partners can confirm it and fewer than ``min_support`` of
-them do. A pixel no partner can judge stays. A mask that would lose more than half its pixels stays
+them do. A pixel no partner can judge stays. A mask that would lose half its pixels or more stays
 whole: a disagreement that large is about the region, and that is the level stage's business. The
 levels are assigned on the masks as SAM gave them; only the supervision
 (`lego.indicator.ViewSupervision`) sees the confirmed masks.
