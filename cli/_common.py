@@ -102,7 +102,7 @@ def _usage_error(exc) -> None:
 
 
 # Imported by trainer commands and absent from a query-only install (`pip install lego-toolkit`).
-_TRAINER_MODULES = {"torch", "scipy", "hdbscan", "PIL", "matplotlib", "sentence_transformers", "skimage"}
+_TRAINER_MODULES = {"torch", "scipy", "hdbscan", "PIL", "matplotlib", "sentence_transformers", "skimage", "ray"}
 
 
 def _warning_line(message, category, filename, lineno, file=None, line=None) -> None:

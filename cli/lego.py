@@ -1,4 +1,4 @@
-"""`lego`: the trainer's command line (synth, render, inspect, fit, build, demo, eval, ...).
+"""`lego`: the trainer's command line (synth, render, inspect, fit, build, batch, demo, eval, ...).
 
 Each command group lives in its own module with a ``register(app)`` function; this file only joins
 them.
@@ -19,6 +19,7 @@ from lego_cli._eval import eval_app  # noqa: E402
 app.add_typer(eval_app, name="eval")
 from lego_cli import synth_cmds; synth_cmds.register(app)  # noqa: E402, E702
 from lego_cli import build_cmds; build_cmds.register(app)  # noqa: E402, E702
+from lego_cli import batch_cmds; batch_cmds.register(app)  # noqa: E402, E702
 from lego_cli import fit_cmds; fit_cmds.register(app)  # noqa: E402, E702
 from lego_cli import demo_cmds; demo_cmds.register(app)  # noqa: E402, E702
 from lego_cli import eval_levels; eval_levels.register(eval_app)  # noqa: E402, E702

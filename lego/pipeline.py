@@ -34,7 +34,7 @@ from lego.config import BuildOptions
 from lego.errors import ConfigError, PlyError, SceneError
 from lego.rundir import RunDir, StageRecord, digest_files, digest_params
 
-__all__ = ["BuildResult", "build_scene", "load_run"]
+__all__ = ["BuildResult", "build_scene", "commit_build", "load_run"]
 
 
 @dataclass
@@ -44,6 +44,8 @@ class BuildResult:
     version: Any | None  # lego_graph.store.Version, when committed to a database
     reused_version: bool
     stages: list[StageRecord]
+    digest: str = ""  # the run digest (the graph stage's): a version built from this run records it
+    gaussians: Path | None = None  # the PLY of the field the graph's members index
 
     def to_json(self) -> dict:
         return {
@@ -316,9 +318,9 @@ def build_scene(
 
     version, reused = None, False
     if db is not None:
-        version, reused = _commit(db, scene or scene_dir.name, graph, message, options, s_graph.digest, run.root,
-                                  scene_dir, ply_path)
-    return BuildResult(run.root, graph, version, reused, list(run.records))
+        version, reused = commit_build(db, scene or scene_dir.name, graph, message, options, s_graph.digest,
+                                       run.root, scene_dir, ply_path)
+    return BuildResult(run.root, graph, version, reused, list(run.records), s_graph.digest, ply_path)
 
 
 def load_run(run_dir: str | Path):
@@ -366,7 +368,7 @@ def _warn_if_unqueryable(model_id: str) -> None:
 
 
 def _check_db(db: Path) -> None:
-    """Refuse a database path `_commit` could not use, before any work: an existing file must be a
+    """Refuse a database path `commit_build` could not use, before any work: an existing file must be a
     lego_graph database, a new one needs its folder."""
     from lego_graph import store as store_mod
     from lego_graph.errors import DatabaseNotFound
@@ -378,8 +380,11 @@ def _check_db(db: Path) -> None:
     store_mod.open(db).close()
 
 
-def _commit(db, scene: str, graph, message: str, options: BuildOptions, digest: str, run_dir: Path,
-            scene_dir: Path, ply_path: Path | None):
+def commit_build(db, scene: str, graph, message: str, options: BuildOptions, digest: str, run_dir: Path,
+                 scene_dir: Path, ply_path: Path | None):
+    """Commit a build's graph as a new version of `scene`, or reuse the scene's latest version when it
+    was built from the same run `digest` (returned as ``(version, reused)``). The only writer of a
+    build to a database: `build_scene` and `lego.batch`'s driver call it."""
     from lego_graph import store as store_mod
     from lego_graph.errors import RefNotFound
 

@@ -24,27 +24,39 @@ from typing import Sequence
 from lego.errors import ConfigError, ModelError
 from lego.language.encoders import Encoder
 
-__all__ = ["ENCODER_SPECS", "NO_ENCODER", "resolve_encoder"]
+__all__ = ["ENCODER_SPECS", "NO_ENCODER", "check_encoder_spec", "resolve_encoder"]
 
 NO_ENCODER = "none"
 ENCODER_SPECS = ("clip-onnx:DIR", "synthetic", NO_ENCODER, "NAME[:ARG] (a plugin)")
 _IMAGE_TEXT = ("model_id", "dim", "encode_crops", "encode_texts")
 
 
+def check_encoder_spec(spec: str) -> None:
+    """`ConfigError` for a spec `resolve_encoder` refuses by its form alone (an unknown name, a missing
+    argument), found without loading any model: what a command checks before any work."""
+    if not isinstance(spec, str):
+        raise ConfigError(f"an encoder must be a spec string ({' | '.join(ENCODER_SPECS)}) or an Encoder, got {spec!r}")
+    name, sep, arg = spec.strip().partition(":")
+    if name in (NO_ENCODER, "synthetic") and not sep:
+        return
+    if name == "clip-onnx":
+        if not arg.strip():
+            raise ConfigError("clip-onnx needs a model directory or name: --encoder clip-onnx:DIR")
+        return
+    _plugin_factory(spec, name)
+
+
 def resolve_encoder(spec: str | Encoder, *, scene_dir: str | Path | None = None,
                     providers: Sequence[str] | None = None) -> Encoder | None:
     """The encoder named by `spec` (see the module docstring), None for ``none``. providers:
     onnxruntime execution providers for ``clip-onnx`` (default CUDA when available, else CPU)."""
-    if not isinstance(spec, str):
-        if isinstance(spec, Encoder):
-            return spec
-        raise ConfigError(f"an encoder must be a spec string ({' | '.join(ENCODER_SPECS)}) or an Encoder, got {spec!r}")
+    if isinstance(spec, Encoder):
+        return spec
+    check_encoder_spec(spec)
     name, sep, arg = spec.strip().partition(":")
     if name == NO_ENCODER and not sep:
         return None
     if name == "clip-onnx":
-        if not arg.strip():
-            raise ConfigError("clip-onnx needs a model directory or name: --encoder clip-onnx:DIR")
         from lego.language.clip_onnx import ClipEncoder
 
         return ClipEncoder(arg.strip(), providers=providers)
@@ -57,7 +69,8 @@ def resolve_encoder(spec: str | Encoder, *, scene_dir: str | Path | None = None,
     return _plugin(spec, name, arg.strip() if sep else None)
 
 
-def _plugin(spec: str, name: str, arg: str | None) -> Encoder:
+def _plugin_factory(spec: str, name: str):
+    """The factory registered for the plugin `name`; `ConfigError` listing the installed ones if none."""
     from lego_graph.encoders import ENTRY_POINT_GROUP, encoder_factory, known_text_encoders
     from lego_graph.errors import LegoGraphError
 
@@ -70,6 +83,11 @@ def _plugin(spec: str, name: str, arg: str | None) -> Encoder:
         raise ConfigError(f"unknown encoder {spec!r}; choose one of: {', '.join(ENCODER_SPECS)}, where NAME is an "
                           f"entry point of the group {ENTRY_POINT_GROUP!r} (installed here: "
                           f"{', '.join(plugins) or 'none'})")
+    return factory
+
+
+def _plugin(spec: str, name: str, arg: str | None) -> Encoder:
+    factory = _plugin_factory(spec, name)
     try:
         encoder = factory(arg)
     except (ConfigError, ModelError):
