@@ -1,4 +1,4 @@
-"""`lego-query query DB TEXT` (and the shorthand `lego-query DB TEXT`) and `lego-query parse TEXT`.
+"""`lego-query query DB TEXT [--all-scenes]` (and the shorthand `lego-query DB TEXT`) and `lego-query parse TEXT`.
 
 The commands only parse options, call `lego_graph.query` / `lego_graph.parsers` and format, on
 stdout: a table, or ``--json`` (the whole result), ``--jsonl`` (one answer a line) or ``--csv`` (one
@@ -83,16 +83,55 @@ def _render_sources(version) -> tuple[str, str]:
     return scene_dir, run_dir
 
 
-def _answer_rows(doc: dict, version, flat_path: bool) -> list[dict]:
-    """One row per answer of a query result's JSON: its rank, the version, then the answer's own
-    fields (the path as ``object #node > ...`` text when `flat_path`)."""
+def _answer_rows(doc: dict, scene: str, version: int, flat_path: bool) -> list[dict]:
+    """One row per answer of a query result's JSON: its rank, the scene and version, then the answer's
+    own fields (the path as ``object #node > ...`` text when `flat_path`)."""
     rows = []
     for rank, hit in enumerate(doc["results"], 1):
-        row = {"rank": rank, "scene": version.scene, "version": version.id, **hit}
+        row = {"rank": rank, "scene": scene, "version": version, **hit}
         if flat_path:
             row["path"] = " > ".join(f"{s.get('object') or '?'} #{s['node']}" for s in hit.get("path", []))
         rows.append(row)
     return rows
+
+
+def _print_scenes_table(ranked) -> None:
+    from rich.markup import escape
+    from rich.table import Table
+
+    table = Table(title=escape(f"{ranked.query!r} across {len(ranked.answers)} scenes ({ranked.model_id})"))
+    for col in ("rank", "scene", "version", "node", "level", "label", "score"):
+        table.add_column(col, justify="left" if col in ("scene", "label") else "right")
+    for rank, answer in enumerate(ranked.answers, 1):
+        best, r = answer.result.best, answer.result
+        if best is None or r.no_match:
+            cells = ["-", "-", escape(f"no match: {r.no_match_reason or 'no path follows the chain'}"), "-"]
+        else:
+            cells = [str(best.node_id), str(best.level), escape(best.label or ""), f"{best.score:.3f}"]
+        table.add_row(str(rank), escape(answer.scene), str(answer.version), *cells)
+    out_console().print(table)
+    for scene, why in ranked.skipped.items():
+        err_console().print(f"not searched: {escape(scene)} ({escape(why)})")
+
+
+def _all_scenes(db: Path, text: str, model: str | None, options: dict, json_out: bool, jsonl_out: bool,
+                csv_out: bool) -> None:
+    """``query --all-scenes``: every scene's latest version answers, the scenes best answer first."""
+    from lego_graph import store
+    from lego_graph.scenes import query_scenes
+
+    with store.open(db, readonly=True) as database:
+        ranked = query_scenes(database, text, model_id=model, **options)
+    if json_out:
+        print_json(ranked.to_json())
+    elif jsonl_out or csv_out:
+        print_rows([{"scene_rank": k, **row} for k, a in enumerate(ranked.answers, 1)
+                    for row in _answer_rows(a.result.to_json(), a.scene, a.version, flat_path=csv_out)],
+                   jsonl=jsonl_out)
+    else:
+        _print_scenes_table(ranked)
+    if not any(a.matched for a in ranked.answers):
+        raise typer.Exit(1)
 
 
 def register(app: typer.Typer) -> None:
@@ -130,6 +169,8 @@ def register(app: typer.Typer) -> None:
             "--render", help="Save a PNG of the answer nodes (red) and the query's context nodes (blue) in the view "
                              "that shows them together, with a legend (needs the [train] extra and the build's run "
                              "directory and scene).")] = None,
+        all_scenes: Annotated[bool, typer.Option(
+            "--all-scenes", help="Search the latest version of every scene; rank the scenes by their best answer.")] = False,
         json_out: JsonOpt = False,
         jsonl_out: JsonlOpt = False,
         csv_out: CsvOpt = False,
@@ -138,16 +179,17 @@ def register(app: typer.Typer) -> None:
 
         A compound query ("the mug on the box next to the bicycle") is parsed into a chain and answered
         by relation-constrained beam search (Chain-of-Retrieval, Supp A.3); a single phrase ("pirate
-        hat") by flat retrieval (Supp B). Shorthand: `lego-query DB "text"`.
+        hat") by flat retrieval (Supp B). With --all-scenes, every scene's latest version answers, each
+        answer names its scene, and the scenes come best answer first. Shorthand: `lego-query DB "text"`.
 
-        Exit status: 0 answered; 1 answered, but nothing in the scene matches (no node is closer to the
+        Exit status: 0 answered; 1 answered, but nothing in the scene (in any scene) matches (no node is closer to the
         query than to the generic phrases "object", "things", "stuff", "texture"; the reason is
         printed, and is `no_match_reason` in --json); 2 bad input.
         """
         import time
 
         from lego_graph import store
-        from lego_graph.errors import ParseError
+        from lego_graph.errors import ParseError, QueryError
         from lego_graph.parsers import get_parser
         from lego_graph.query import default_model, query
 
@@ -161,6 +203,12 @@ def register(app: typer.Typer) -> None:
             check_png_path(render, "--render")
         chosen_levels = parse_levels(levels)
         the_parser = None if flat else get_parser(parser)
+        if all_scenes:
+            if version != "latest" or render is not None:
+                raise QueryError("--all-scenes searches every scene's latest version: leave out --version and --render")
+            options = dict(mode="flat" if flat else "auto", parser=the_parser, beam=beam, descend=descend,
+                           levels=chosen_levels, ratio=ratio, top=top, rel=relations)
+            return _all_scenes(db, text, model, options, json_out, jsonl_out, csv_out)
         with store.open(db, readonly=True) as database:
             found = database.resolve(version)
             sources = _render_sources(found) if render is not None else None
@@ -184,7 +232,7 @@ def register(app: typer.Typer) -> None:
         if json_out:
             print_json({"version": {"ref": version, "id": found.id, "scene": found.scene}, **result.to_json()})
         elif jsonl_out or csv_out:
-            print_rows(_answer_rows(result.to_json(), found, flat_path=csv_out), jsonl=jsonl_out)
+            print_rows(_answer_rows(result.to_json(), found.scene, found.id, flat_path=csv_out), jsonl=jsonl_out)
         else:
             _print_table(result, where)
         if result.no_match:

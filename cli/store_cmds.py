@@ -1,4 +1,4 @@
-"""`lego-query` database commands: versions, show, diff, tag, export, import, delete, vacuum, repair.
+"""`lego-query` database commands: scenes, versions, show, diff, tag, export, import, delete, vacuum, repair.
 
 They only parse options, call `lego_graph.store` / `lego_graph.export` and format, on stdout: rich
 tables and one-line outcomes by default, JSON with ``--json`` (``versions`` also ``--jsonl`` and
@@ -66,6 +66,25 @@ def _version_columns() -> list[str]:
 
 
 def register(app: typer.Typer) -> None:
+    @app.command("scenes")
+    def scenes_cmd(db: DbArg, json_out: JsonOpt = False) -> None:
+        """List the scenes in a database with their versions and the size of their latest version."""
+        from lego_graph import store
+        from lego_graph.scenes import scene_summaries
+
+        with store.open(db, readonly=True) as database:
+            rows = scene_summaries(database)
+        if json_out:
+            print_json(rows)
+        elif not rows:
+            _say(f"{db} has no scenes yet")
+        else:
+            _table(f"scenes in {db}", ["scene", "versions", "latest", "nodes", "per level", "edges hier/adj", "models"],
+                   [[r["scene"], r["versions"], r["latest"], r["nodes"],
+                     ", ".join(f"{lv}: {n}" for lv, n in r["levels"].items()),
+                     f"{r['edges'].get('hier')}/{r['edges'].get('adj')}", ", ".join(r["models"])] for r in rows],
+                   right=("versions", "latest", "nodes", "edges hier/adj"))
+
     @app.command("versions")
     def versions_cmd(db: DbArg, scene: Annotated[str | None, typer.Option(
             "--scene", help="Only this scene's versions.")] = None, json_out: JsonOpt = False,

@@ -106,3 +106,13 @@ def kitchen() -> SceneGraph:
     nodes = [Node(id=i, level=l, parent=p, label=lab, embeddings={MODEL: v}) for i, l, p, lab, v in spec]
     edges = [Edge(1, 2, "adj"), Edge(3, 4, "adj"), Edge(11, 12, "adj")]
     return SceneGraph(nodes, edges)
+
+
+def garage(model: str = MODEL, dim: int = DIM) -> SceneGraph:
+    """A bicycle (its wheel and saddle at level 2) beside a cardboard box; node embeddings are the
+    word-table embeddings of their labels (with `model`'s id and `dim` dimensions)."""
+    enc = WordEncoder(dim, model)
+    spec = [(1, 1, None, "bicycle"), (2, 1, None, "cardboard box"), (3, 2, 1, "wheel"), (4, 2, 1, "saddle")]
+    nodes = [Node(id=i, level=lv, parent=p, label=lab, embeddings={model: enc.encode([lab])[0]})
+             for i, lv, p, lab in spec]
+    return SceneGraph(nodes, [Edge(1, 2, "adj"), Edge(3, 4, "adj")])

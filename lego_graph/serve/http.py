@@ -4,10 +4,11 @@ Routes (all JSON but ``/render``, an SVG; the OpenAPI schema is at ``/openapi.js
 ``/docs``):
 
     GET  /health                        {"status": "ok", "db": ...}
-    GET  /scenes                        scenes with their version counts
+    GET  /scenes                        scenes with their version counts and latest version's size
     GET  /versions?scene=               versions, oldest first
     GET  /describe?ref=                 a version's metadata and graph statistics
-    POST /query                         {"text": ..., options}: the query result
+    POST /query                         {"text": ..., options}: the query result; with
+                                        "all_scenes": true, every scene's answer, best scene first
     GET  /nodes/{id}?ref=               one node
     GET  /nodes/{id}/neighbours?ref=&kind=
     GET  /subgraph?ref=&around=&hops=&level=&max_tokens=   the compact summary
@@ -97,7 +98,7 @@ def create_app(service: GraphService, *, token: str | None = None, mcp_host: str
 
     @app.get("/scenes")
     def scenes() -> list[dict[str, Any]]:
-        """Each scene with its number of versions and its newest version id."""
+        """Each scene with its number of versions, its newest version id and that version's size."""
         return service.scenes()
 
     @app.get("/versions")
@@ -112,7 +113,8 @@ def create_app(service: GraphService, *, token: str | None = None, mcp_host: str
 
     @app.post("/query")
     def query(request: QueryRequest) -> dict[str, Any]:
-        """Answer a text query: a compound query runs Chain-of-Retrieval, a single phrase flat retrieval."""
+        """Answer a text query: a compound query runs Chain-of-Retrieval, a single phrase flat retrieval;
+        with all_scenes, on every scene's latest version, the scene with the best answer first."""
         options = request.model_dump()
         return service.query(options.pop("text"), options.pop("ref"), **options)
 

@@ -23,8 +23,8 @@ from pydantic import Field
 
 from lego_graph.errors import LegoGraphError
 
-from lego_graph.serve.params import (Around, Beam, Descend, Flat, Hops, Kind, Level, Levels, MaxTokens, Model, NodeId,
-                                     Ratio, Ref, Text, Top)
+from lego_graph.serve.params import (AllScenes, Around, Beam, Descend, Flat, Hops, Kind, Level, Levels, MaxTokens,
+                                     Model, NodeId, Ratio, Ref, Text, Top)
 from lego_graph.serve.service import GraphService
 from lego_graph.settings import QuerySettings
 
@@ -62,7 +62,8 @@ def create_mcp(service: GraphService) -> MCPServer:
 
     @tool
     def scenes() -> list[dict]:
-        """The scenes of the database, each with its number of versions and its newest version id."""
+        """The scenes of the database, each with its number of versions, its newest version id and
+        that version's size (nodes, nodes per level, edges, embedding models)."""
         return service.scenes()
 
     @tool
@@ -77,11 +78,13 @@ def create_mcp(service: GraphService) -> MCPServer:
 
     @tool
     def query(text: Text, ref: Ref = None, flat: Flat = False, beam: Beam = QuerySettings.beam, levels: Levels = None,
-              top: Top = None, descend: Descend = QuerySettings.descend, ratio: Ratio = QuerySettings.ratio, model: Model = None) -> dict:
+              top: Top = None, descend: Descend = QuerySettings.descend, ratio: Ratio = QuerySettings.ratio,
+              model: Model = None, all_scenes: AllScenes = False) -> dict:
         """Answer a text query on the scene graph. A compound query ('the handle of the mug on the box')
-        runs Chain-of-Retrieval and returns paths; a single phrase runs flat retrieval."""
+        runs Chain-of-Retrieval and returns paths; a single phrase runs flat retrieval. With all_scenes,
+        every scene answers and the answers come best scene first, each naming its scene."""
         return service.query(text, ref, flat=flat, beam=beam, levels=levels, top=top, descend=descend,
-                             ratio=ratio, model=model)
+                             ratio=ratio, model=model, all_scenes=all_scenes)
 
     @tool
     def node(node_id: NodeId, ref: Ref = None) -> dict:

@@ -13,7 +13,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from lego_graph.settings import QuerySettings
 
 __all__ = ["Ref", "NodeId", "Kind", "Hops", "Level", "MaxTokens", "Around", "Text", "Flat", "Parser", "Beam", "Levels",
-           "Top", "Descend", "Ratio", "Model", "QueryRequest"]
+           "Top", "Descend", "Ratio", "Model", "AllScenes", "QueryRequest"]
 
 Ref = Annotated[str | None, Field(
     description="A version: an id, a tag, latest, scene@latest or scene@tag (default: latest).")]
@@ -37,6 +37,8 @@ Top = Annotated[int | None, Field(ge=1, le=1000,
 Descend = Annotated[int, Field(ge=1, le=16, description="Hier steps reach D levels down or up.")]
 Ratio = Annotated[float, Field(gt=0, le=1, description="Flat: keep nodes with S >= ratio * S_max.")]
 Model = Annotated[str | None, Field(description="Embedding model id, when the version has several.")]
+AllScenes = Annotated[bool, Field(description="Search the latest version of every scene (no ref): answers per "
+                                              "scene, the scene with the best-scored answer first.")]
 
 
 class QueryRequest(BaseModel):
@@ -54,3 +56,4 @@ class QueryRequest(BaseModel):
     descend: Descend = QuerySettings.descend
     ratio: Ratio = QuerySettings.ratio
     model: Model = None
+    all_scenes: AllScenes = False

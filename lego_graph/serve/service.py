@@ -28,6 +28,7 @@ from lego_graph.index import NodeIndex
 from lego_graph.model import EDGE_KINDS, SceneGraph
 from lego_graph.parsers import get_parser
 from lego_graph.query import default_model, query
+from lego_graph.scenes import query_scenes, scene_summaries
 from lego_graph.serve.render import plan_svg
 from lego_graph.settings import QuerySettings
 from lego_graph.store import Version
@@ -117,14 +118,9 @@ class GraphService:
         return {"version": self._where(loaded.version), "nodes": len(loaded.graph), "models": models}
 
     def scenes(self) -> list[dict[str, Any]]:
-        """Each scene with its number of versions and its newest version id."""
-        versions = self._open().versions()
-        out: dict[str, dict[str, Any]] = {}
-        for v in versions:
-            entry = out.setdefault(v.scene, {"scene": v.scene, "versions": 0, "latest": None})
-            entry["versions"] += 1
-            entry["latest"] = v.id
-        return list(out.values())
+        """Each scene with its number of versions, its newest version and that version's size
+        (`lego_graph.scenes.scene_summaries`)."""
+        return scene_summaries(self._open())
 
     def versions(self, scene: str | None = None) -> list[dict[str, Any]]:
         """Every version (of `scene`), oldest first."""
@@ -137,15 +133,26 @@ class GraphService:
 
     def query(self, text: str, ref: str | int | None = None, *, flat: bool = False, parser: str = "rules",
               beam: int = QuerySettings.beam, levels: Sequence[int] | None = None, top: int | None = None,
-              descend: int = QuerySettings.descend, ratio: float = QuerySettings.ratio, model: str | None = None) -> dict[str, Any]:
+              descend: int = QuerySettings.descend, ratio: float = QuerySettings.ratio, model: str | None = None,
+              all_scenes: bool = False) -> dict[str, Any]:
         """Answer `text` on a version: what `lego_graph.query.query` returns (its ``to_json()``),
-        with the version it ran on."""
+        with the version it ran on. `all_scenes`: on every scene's latest version instead (no `ref`),
+        the scenes ranked by their best answer (`lego_graph.scenes.query_scenes`)."""
+        options = dict(mode="flat" if flat else "auto", parser=None if flat else self._parser(parser), beam=beam,
+                       descend=descend, levels=None if levels is None else list(levels), ratio=ratio, top=top)
+        if all_scenes:
+            if ref is not None and str(ref).strip():
+                raise QueryError("all_scenes searches every scene's latest version: leave out ref")
+
+            def load(version: Version, model_id: str):
+                loaded = self._load(version.id)
+                return loaded.graph, self._index(loaded, model_id)
+
+            return query_scenes(self._open(), text, model_id=model, load=load, **options).to_json()
         loaded = self._load(ref)
         model_id = model or default_model(loaded.graph)
         index = self._index(loaded, model_id)
-        result = query(loaded.graph, text, mode="flat" if flat else "auto", model_id=model_id, index=index,
-                       parser=None if flat else self._parser(parser), beam=beam, descend=descend,
-                       levels=None if levels is None else list(levels), ratio=ratio, top=top)
+        result = query(loaded.graph, text, model_id=model_id, index=index, **options)
         return {"version": self._where(loaded.version), **result.to_json()}
 
     def node(self, node_id: int, ref: str | int | None = None) -> dict[str, Any]:

@@ -7,11 +7,12 @@ from concurrent.futures import ThreadPoolExecutor
 
 import httpx
 import pytest
-from query_world import register_words, unregister_words
+from query_world import garage, kitchen, register_words, unregister_words
 from serve_world import TEXT, kitchen_db, running
 
 from lego_graph import store
 from lego_graph.query import query
+from lego_graph.scenes import query_scenes
 from lego_graph.serve.http import create_app
 from lego_graph.serve.service import GraphService
 
@@ -44,7 +45,10 @@ def test_the_schema_lists_every_operation(client):
 
 
 def test_scenes_versions_and_describe(client):
-    assert client.get("/scenes").json() == [{"scene": "kitchen", "versions": 1, "latest": 1}]
+    (row,) = client.get("/scenes").json()
+    assert {k: row[k] for k in ("scene", "versions", "latest", "nodes", "levels")} == {
+        "scene": "kitchen", "versions": 1, "latest": 1, "nodes": 8, "levels": {"1": 4, "2": 4}}
+    assert row["edges"] == {"hier": 4, "adj": 3} and row["models"] == {"words": 32}
     versions = client.get("/versions").json()
     assert [v["id"] for v in versions] == [1] and versions[0]["scene"] == "kitchen"
     described = client.get("/describe", params={"ref": "kitchen@latest"}).json()
@@ -131,3 +135,34 @@ def test_mcp_over_streamable_http(url):
     names, answer = anyio.run(main)
     assert {"query", "node", "neighbours", "subgraph", "render"} <= names
     assert answer["results"][0]["node"] == 11
+
+
+def test_all_scenes_ranks_every_scene_over_http_and_mcp(db, tmp_path):
+    import anyio
+    from mcp import ClientSession
+    from mcp.client.streamable_http import streamable_http_client
+
+    two = tmp_path / "two.db"
+    with store.open(two, create=True) as database:
+        database.commit("kitchen", kitchen(), "kitchen", {})
+        database.commit("garage", garage(), "garage", {})
+    with running(create_app(GraphService(two))) as base:
+        with httpx.Client(base_url=base, timeout=20) as c:
+            assert [r["scene"] for r in c.get("/scenes").json()] == ["garage", "kitchen"]
+            got = c.post("/query", json={"text": "the saddle of the bicycle", "all_scenes": True}).json()
+            refused = c.post("/query", json={"text": "bicycle", "all_scenes": True, "ref": "1"})
+
+        async def main():
+            async with streamable_http_client(f"{base}/mcp") as (read, write):
+                async with ClientSession(read, write) as session:
+                    await session.initialize()
+                    result = await session.call_tool("query", {"text": TEXT, "all_scenes": True})
+                    return json.loads(result.content[0].text)
+
+        over_mcp = anyio.run(main)
+    assert [a["scene"] for a in got["answers"]] == ["garage", "kitchen"] and got["answers"][0]["results"][0]["node"] == 4
+    with store.open(two, readonly=True) as database:
+        expected = query_scenes(database, "the saddle of the bicycle").to_json()
+    assert got == json.loads(json.dumps(expected))
+    assert refused.status_code == 400 and "leave out ref" in refused.json()["error"]["message"]
+    assert over_mcp["answers"][0]["scene"] == "kitchen" and over_mcp["answers"][0]["results"][0]["node"] == 11
