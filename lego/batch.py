@@ -162,6 +162,7 @@ def read_manifest(path: str | Path, defaults: list[str] | None = None) -> list[S
     common = parse_options(list(defaults or []), "--set", Path.cwd())
     if "scene" in common:
         raise ConfigError("--set scene=... would give every line the same name: set scene= on a manifest line")
+    _build_options(common, "--set")
     jobs: list[SceneJob] = []
     for lineno, raw in enumerate(text.splitlines(), 1):
         where = f"{path}, line {lineno}"
