@@ -1,18 +1,19 @@
 """Many scenes: a manifest of scene folders built in parallel on Ray, committed by one writer.
 
 A **manifest** is a text file, one scene a line: a folder (or a glob of folders) and optional
-per-scene options as ``KEY=VALUE`` words after it; ``#`` starts a comment, words are split as a shell
-splits them (quote a path with spaces). Keys (`MANIFEST_KEYS`): ``scene`` (its name in the database,
-default the folder's name; not with a glob), ``masks``, ``encoder``, ``gaussians``, ``downscale``,
-``iterations``, ``train-seed`` (the `lego build` options of the same names, with the same meaning)
-and ``run-dir`` (default ``FOLDER/lego-run``). Folders, globs, ``gaussians`` and ``run-dir`` are read
-from the manifest's own folder when relative; ``masks=files:DIR`` is read from the scene folder, as
-for `lego build`. Defaults for every line (``lego batch --set KEY=VALUE``) apply where a line does not
-set the key::
+per-scene options as ``KEY=VALUE`` words after it; ``#`` starts a comment, and words are split as a
+shell splits them (quote a path with spaces). Keys (`MANIFEST_KEYS`): ``scene`` (its name in the
+database, default the folder's name; not with a glob), ``run-dir`` (default ``FOLDER/lego-run``),
+``masks``, ``encoder``, ``gaussians``, ``downscale``, ``iterations`` and ``train-seed`` (the
+`lego build` options of the same names, with the same meaning), and any setting of a build stage as
+``STAGE.FIELD=VALUE`` (`lego.config`, as ``lego build --set``). Folders, globs, ``gaussians`` and
+``run-dir`` are read from the manifest's own folder when relative; ``masks=files:DIR`` is read from the
+scene folder, as for `lego build`. ``lego batch --paper`` and ``--set STAGE.FIELD=VALUE`` apply to
+every line; a line's own options win::
 
     # the kitchen and the lab, then every scan of the warehouse
     scans/kitchen   masks=files:sam_masks
-    scans/lab       iterations=3000 scene=lab-2026-12
+    scans/lab       iterations=3000 scene=lab-2026-12 levels.view_stacking=false
     warehouse/run-* masks=classical
 
 Every line is checked before any work: the keys and values, that each folder is a scene (its cameras
@@ -20,8 +21,8 @@ parse), that no two lines build the same scene name or share a run directory.
 
 **Execution.** Each scene is one Ray task (`ray.remote`, one CPU and ``gpus_per_scene`` GPUs) running
 `lego.pipeline.build_scene` without a database; the task returns the scene's graph as the
-``lego-graph`` JSON document its graph stage wrote (embeddings and memberships included), its run digest and which stages
-ran. The **driver** commits each graph as it arrives (`lego.pipeline.commit_build`), so the database
+``lego-graph`` JSON document its graph stage wrote (embeddings and memberships included), its run
+digest and which stages ran. The **driver** commits each graph as it arrives (`lego.pipeline.commit_build`), so the database
 has exactly one writer, as SQLite requires, and never leaves the driver's disk; on a cluster the
 workers need only the scene folders and run directories (shared storage, or the same paths on every
 node). A scene that fails is reported with its one-line error and stops no other scene.
@@ -39,13 +40,13 @@ from __future__ import annotations
 import glob
 import shlex
 import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
 from lego.errors import ConfigError, LegoError
 
-__all__ = ["MANIFEST_KEYS", "SceneJob", "SceneOutcome", "read_manifest", "parse_options", "build_one", "run_batch"]
+__all__ = ["MANIFEST_KEYS", "SceneJob", "SceneOutcome", "read_manifest", "build_one", "run_batch"]
 
 MANIFEST_KEYS = ("scene", "masks", "encoder", "gaussians", "downscale", "iterations", "train-seed", "run-dir")
 _PATH_KEYS = ("gaussians", "run-dir")  # read from the manifest's folder when relative
@@ -57,7 +58,7 @@ class SceneJob:
 
     folder: Path
     name: str
-    options: Any  # lego.pipeline.BuildOptions
+    options: Any  # lego.config.BuildOptions
     run_dir: Path
     line: int  # the manifest line it comes from
 
@@ -97,56 +98,67 @@ class SceneOutcome:
         return text
 
 
-def _int(options: dict[str, str], key: str, least: int, where: str) -> int:
-    try:
-        value = int(options[key])
-    except ValueError:
-        value = least - 1
-    if value < least:
-        raise ConfigError(f"{where}: {key} must be an integer >= {least}, got {options[key]!r}")
-    return value
+# manifest key -> the ``STAGE.FIELD`` settings it sets (`lego.config`), as the `lego build` option of the
+# same name does
+_SHORTHANDS = {"masks": ("build.masks",), "encoder": ("build.encoder",), "gaussians": ("build.gaussians",),
+               "downscale": ("build.downscale",), "iterations": ("features.iterations",),
+               "train-seed": ("features.seed", "tree.seed")}
 
 
-def parse_options(words: list[str], where: str, base: Path) -> dict[str, str]:
-    """``KEY=VALUE`` words -> a dict, every key among `MANIFEST_KEYS`; relative paths of
-    `_PATH_KEYS` are taken from `base`."""
-    out: dict[str, str] = {}
+def _settings_items(words: list[str], where: str, base: Path) -> tuple[dict[str, str], list[str]]:
+    """A line's option words -> (``scene`` and ``run-dir`` if given, the ``STAGE.FIELD=VALUE`` items
+    of the others, shorthands expanded); relative ``gaussians`` and ``run-dir`` paths are taken from
+    `base`."""
+    from lego.config import BUILD_STAGES, parse_override
+
+    own: dict[str, str] = {}
+    items: list[str] = []
+    seen: set[str] = set()
     for word in words:
         key, eq, value = word.partition("=")
-        if not eq or key not in MANIFEST_KEYS or not value.strip():
-            raise ConfigError(f"{where}: {word!r} is not KEY=VALUE with a key among {', '.join(MANIFEST_KEYS)}")
-        if key in out:
+        if not eq or not value.strip() or (key not in MANIFEST_KEYS and "." not in key):
+            raise ConfigError(f"{where}: {word!r} is not KEY=VALUE with a key among {', '.join(MANIFEST_KEYS)} "
+                              "or a setting STAGE.FIELD")
+        if key in seen:
             raise ConfigError(f"{where}: {key} is given twice")
-        out[key] = str(base / value) if key in _PATH_KEYS and not Path(value).is_absolute() else value
-    return out
+        seen.add(key)
+        if key in _PATH_KEYS and not Path(value).is_absolute():
+            value = str(base / value)
+        if key in ("scene", "run-dir"):
+            own[key] = value
+        elif key in _SHORTHANDS:
+            items += [f"{setting}={value}" for setting in _SHORTHANDS[key]]
+        else:
+            try:
+                parse_override(word, BUILD_STAGES)
+            except ConfigError as exc:
+                raise ConfigError(f"{where}: {exc}") from None
+            items.append(word)
+    return own, items
 
 
-def _build_options(o: dict[str, str], where: str):
-    """The `BuildOptions` of the words `o`, every value checked (a bad one is a `ConfigError`)."""
+def _build_options(paper: bool, items: list[str], where: str):
+    """The `BuildOptions` of `--paper` and the settings `items` (later ones win), every value checked
+    (a bad one is a `ConfigError` saying `where`)."""
+    from lego.config import BUILD_STAGES, resolve
     from lego.language.registry import parse_encoder_spec
     from lego.masks.sources import parse_mask_source
-    from lego.pipeline import BuildOptions
 
-    opts = BuildOptions(masks=o.get("masks", "files"), encoder=o.get("encoder", "synthetic"),
-                        gaussians=o.get("gaussians"),
-                        downscale=_int(o, "downscale", 1, where) if "downscale" in o else 1)
-    opts = opts.with_train_seed(_int(o, "train-seed", 0, where) if "train-seed" in o else 0)
-    if "iterations" in o:
-        opts = replace(opts, features=replace(opts.features, iterations=_int(o, "iterations", 1, where)))
     try:
+        opts = resolve(paper, items, BUILD_STAGES).build
         parse_mask_source(opts.masks)
         parse_encoder_spec(opts.encoder)
-        opts.features.validate()
     except LegoError as exc:
         raise ConfigError(f"{where}: {exc}") from None
     if opts.gaussians is not None and not Path(opts.gaussians).is_file():
-        raise ConfigError(f"{where}: gaussians={opts.gaussians} is not a file")
+        raise ConfigError(f"{where}: the Gaussian field {opts.gaussians} is not a file")
     return opts
 
 
-def read_manifest(path: str | Path, defaults: list[str] | None = None) -> list[SceneJob]:
-    """The scenes of a manifest (module docstring), every line checked before any work. `defaults`:
-    ``KEY=VALUE`` words applying to every line that does not set the key (not ``scene``)."""
+def read_manifest(path: str | Path, *, paper: bool = False, settings: list[str] | None = None) -> list[SceneJob]:
+    """The scenes of a manifest (module docstring), every line checked before any work. `paper` and
+    `settings` (``STAGE.FIELD=VALUE``, as `lego build --paper --set`) apply to every line; a line's
+    own options win over them."""
     from lego.scene.loaders import detect_format
     from lego_graph.errors import InvalidName
     from lego_graph.store import check_name
@@ -159,10 +171,8 @@ def read_manifest(path: str | Path, defaults: list[str] | None = None) -> list[S
     except OSError as exc:
         raise ConfigError(f"cannot read the manifest {path}: {exc.strerror or exc}") from None
     base = path.resolve().parent
-    common = parse_options(list(defaults or []), "--set", Path.cwd())
-    if "scene" in common:
-        raise ConfigError("--set scene=... would give every line the same name: set scene= on a manifest line")
-    _build_options(common, "--set")
+    common = list(settings or [])
+    _build_options(paper, common, "the command line")
     jobs: list[SceneJob] = []
     for lineno, raw in enumerate(text.splitlines(), 1):
         where = f"{path}, line {lineno}"
@@ -172,31 +182,31 @@ def read_manifest(path: str | Path, defaults: list[str] | None = None) -> list[S
             raise ConfigError(f"{where}: {exc}") from None
         if not words:
             continue
-        options = {**common, **parse_options(words[1:], where, base)}
+        own, items = _settings_items(words[1:], where, base)
         pattern = words[0] if Path(words[0]).is_absolute() else str(base / words[0])
         if glob.has_magic(words[0]):
             folders = sorted(Path(p) for p in glob.glob(pattern) if Path(p).is_dir())
             if not folders:
                 raise ConfigError(f"{where}: no folder matches {words[0]!r} (read from {base})")
-            if "scene" in options:
+            if "scene" in own:
                 raise ConfigError(f"{where}: scene= names one scene but {words[0]!r} is a glob ({len(folders)} "
                                   "folders match): write one line per scene to name them")
         else:
             folders = [Path(pattern)]
             if not folders[0].is_dir():
                 raise ConfigError(f"{where}: no scene folder at {words[0]!r} (read from {base})")
-        build = _build_options(options, where)
+        build = _build_options(paper, common + items, where)
         for folder in folders:
             try:
                 detect_format(folder)
             except LegoError as exc:
                 raise ConfigError(f"{where}: {exc}") from None
-            name = options.get("scene", folder.name)
+            name = own.get("scene", folder.name)
             try:
                 check_name(name, "the scene name")
             except InvalidName as exc:
-                raise ConfigError(f"{where}: {exc}" + ("" if "scene" in options else "; give it scene=NAME")) from None
-            run_dir = Path(options["run-dir"]) if "run-dir" in options else folder / "lego-run"
+                raise ConfigError(f"{where}: {exc}" + ("" if "scene" in own else "; give it scene=NAME")) from None
+            run_dir = Path(own["run-dir"]) if "run-dir" in own else folder / "lego-run"
             jobs.append(SceneJob(folder, name, build, run_dir, lineno))
     if not jobs:
         raise ConfigError(f"the manifest {path} names no scene: write one scene folder a line")
@@ -232,6 +242,7 @@ def build_one(folder: str, options, run_dir: str) -> dict[str, Any]:
     except Exception as exc:  # noqa: BLE001 - a bug in one scene's build is reported, the others go on
         return {"ok": False, "error": f"{type(exc).__name__}: {exc}", "seconds": time.perf_counter() - t0}
     return {"ok": True, "graph": graph, "digest": result.digest, "run_dir": str(result.run_dir),
+            "gaussians": str(result.gaussians) if result.gaussians is not None else None,
             "stages_run": [s.stage for s in result.stages if not s.skipped], "seconds": time.perf_counter() - t0}
 
 
@@ -243,7 +254,7 @@ def _commit(db: Path, job: SceneJob, out: dict[str, Any]) -> SceneOutcome:
     graph = from_json(out["graph"], source=f"the graph of {job.name}").graph
     message = f"lego batch ({job.options.masks}, {job.options.encoder})"
     version, reused = commit_build(db, job.name, graph, message, job.options, out["digest"], Path(out["run_dir"]),
-                                   job.folder)
+                                   job.folder, Path(out["gaussians"]) if out["gaussians"] else None)
     diff = None
     if not reused and version.parent is not None:
         with store.open(db, readonly=True) as st:
@@ -267,7 +278,8 @@ def _check_db(db: Path) -> None:
 def run_batch(jobs: list[SceneJob], db: str | Path, *, address: str | None = None, workers: int | None = None,
               gpus_per_scene: float = 0.0, progress: Callable[[str], None] | None = None) -> list[SceneOutcome]:
     """Build `jobs` on Ray, on a local cluster of `workers` CPUs (all of them when None) or on the
-    cluster at `address`, and commit each graph to `db` from this process as it arrives. Each task
+    cluster at `address` (or on the cluster this process already joined with ``ray.init``, which then
+    stays up), and commit each graph to `db` from this process as it arrives. Each task
     takes one CPU and `gpus_per_scene` GPUs. `progress` gets one line per finished scene. Returns one
     outcome per job, in manifest order."""
     import ray
@@ -279,9 +291,12 @@ def run_batch(jobs: list[SceneJob], db: str | Path, *, address: str | None = Non
         raise ConfigError("workers sizes a local cluster; a cluster at an address has its own CPUs")
     if gpus_per_scene < 0:
         raise ConfigError(f"gpus per scene must be >= 0, got {gpus_per_scene}")
+    started = not ray.is_initialized()
+    if not started and (address is not None or workers is not None):
+        raise ConfigError("this process already runs Ray (ray.init), whose cluster the scenes go to: leave out "
+                          "workers and address")
     _check_db(db)
     say = progress or (lambda _text: None)
-    started = not ray.is_initialized()
     if started:
         where: dict[str, Any] = {"address": address} if address else {"num_cpus": workers}
         if not address and not gpus_per_scene:

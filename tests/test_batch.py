@@ -1,7 +1,8 @@
 """`lego batch` end to end on a local Ray cluster of 2 CPUs: four tiny synthetic scenes and one whose
 masks folder holds a damaged file, then a rerun, then a changed masks folder; and every refusal of a
 bad manifest, before any work. Everything runs for real (Ray, the pipeline, SQLite, FAISS, MiniLM);
-only the scenes and the iteration count are small.
+only the scenes and the iteration count are small, and the simulated sensors are the mild ones (these
+tests are about the batch, not the sensors).
 
 The tiny preset always holds a table, a flowerpot, a pitcher and a mug, so one scene's ground truth
 calls its mug a bicycle: the synthetic image encoder then embeds that object as a bicycle, and a query
@@ -34,7 +35,7 @@ def world(tmp_path_factory):
 
     root = tmp_path_factory.mktemp("batch")
     for seed in SEEDS:
-        synthesize(root / "scans" / f"tiny-{seed}", "tiny", seed, quiet=True)
+        synthesize(root / "scans" / f"tiny-{seed}", "tiny", seed, sam_profile="mild", encoder_profile="mild", quiet=True)
     gt = root / "scans" / "tiny-3" / "gt.json"
     truth = json.loads(gt.read_text())
     for node in truth["nodes"]:
@@ -48,7 +49,7 @@ def world(tmp_path_factory):
                         "scans/tiny-*\n"
                         "broken   scene=damaged\n")
     db = root / "scenes.db"
-    first = lego("batch", manifest, "--db", db, "--workers", "2", "--set", "iterations=300", "--json")
+    first = lego("batch", manifest, "--db", db, "--workers", "2", "--set", "features.iterations=300", "--json")
     return root, manifest, db, first
 
 
@@ -87,12 +88,24 @@ def test_a_query_unique_to_one_scene_ranks_that_scene_first(world):
 
 
 def test_a_rerun_does_nothing_and_changed_masks_rerun_only_what_reads_them(world):
-    from lego.masks.maskset import MaskSet
-    from lego_graph import store
+    import ray
 
     root, manifest, db, (_, first, _) = world
     before = outcomes(first)
-    code, out, err = lego("batch", manifest, "--db", db, "--workers", "2", "--set", "iterations=300", "--json")
+    ray.init(num_cpus=2, num_gpus=0, include_dashboard=False, log_to_driver=False, configure_logging=False)
+    try:  # both runs on this one cluster (lego batch uses the cluster of a process that joined one)
+        rerun_then_change(root, manifest, db, before)
+    finally:
+        ray.shutdown()
+
+
+def rerun_then_change(root, manifest, db, before):
+    from lego.masks.maskset import MaskSet
+    from lego_graph import store
+
+    code, out, err = lego("batch", manifest, "--db", db, "--workers", "2")
+    assert code == 2 and "already runs Ray" in err and not out, err  # --workers would size no cluster
+    code, out, err = lego("batch", manifest, "--db", db, "--set", "features.iterations=300", "--json")
     assert code == 1, err
     again = outcomes(out)
     for seed in SEEDS:
@@ -105,7 +118,7 @@ def test_a_rerun_does_nothing_and_changed_masks_rerun_only_what_reads_them(world
         path = root / "scans" / "tiny-0" / "masks" / f"view_{view:04d}.npz"
         masks = MaskSet.load(path)
         masks.select(np.arange(len(masks)) != int(np.argmin(masks.areas))).save(path)
-    code, out, err = lego("batch", manifest, "--db", db, "--workers", "2", "--set", "iterations=300", "--json")
+    code, out, err = lego("batch", manifest, "--db", db, "--set", "features.iterations=300", "--json")
     assert code == 1, err
     changed = outcomes(out)
     s = changed["tiny-0"]
@@ -143,14 +156,16 @@ def site(tmp_path):
     ("[ab] scene=x\n", (), "scene= names one scene but '[ab]' is a glob"),
     ("a\nb scene=a\n", (), "lines 1 and 2 both build scene 'a'"),
     ("a run-dir=run\nb run-dir=run\n", (), "lines 1 and 2 share the run directory"),
-    ("a iterations=0\n", (), "iterations must be an integer >= 1"),
+    ("a iterations=0\n", (), "line 1: FeatureConfig.iterations must be >= 1"),
     ("a masks=paint\n", (), "unknown mask source 'paint'"),
     ("a encoder=clip\n", (), "unknown encoder 'clip'"),
-    ("a gaussians=none.ply\n", (), "gaussians="),
+    ("a gaussians=none.ply\n", (), "none.ply is not a file"),
     ("a scene=latest\n", (), "is not allowed"),
     ("# nothing\n\n", (), "names no scene"),
-    ("a\n", ("--set", "scene=x"), "--set scene=... would give every line the same name"),
-    ("a\n", ("--set", "downscale=x"), "--set: downscale must be an integer >= 1"),
+    ("a levels.nope=1\n", (), "line 1: --set 'levels.nope=1': levels has no field 'nope'"),
+    ("a downscale=x\n", (), "build.downscale takes an integer"),
+    ("a\n", ("--set", "scene=x"), "expected STAGE.FIELD=VALUE"),
+    ("a\n", ("--set", "query.beam=2"), "unknown stage 'query' here"),
     ("a\n", ("--workers", "0"), "workers must be >= 1"),
     ("a\n", ("--workers", "2", "--address", "auto"), "a cluster at an address has its own CPUs"),
     ("a\n", ("--gpus-per-scene", "-1"), "gpus per scene must be >= 0"),
