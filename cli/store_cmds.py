@@ -79,11 +79,11 @@ def register(app: typer.Typer) -> None:
         elif not rows:
             _say(f"{db} has no scenes yet")
         else:
-            _table(f"scenes in {db}", ["scene", "versions", "latest", "nodes", "per level", "edges hier/adj", "models"],
+            _table(f"scenes in {db}", ["scene", "versions", "latest", "nodes", "per level", "edges", "models"],
                    [[r["scene"], r["versions"], r["latest"], r["nodes"],
                      ", ".join(f"{lv}: {n}" for lv, n in r["levels"].items()),
-                     f"{r['edges'].get('hier')}/{r['edges'].get('adj')}", ", ".join(r["models"])] for r in rows],
-                   right=("versions", "latest", "nodes", "edges hier/adj"))
+                     ", ".join(f"{kind} {n}" for kind, n in r["edges"].items()), ", ".join(r["models"])] for r in rows],
+                   right=("versions", "latest", "nodes"))
 
     @app.command("versions")
     def versions_cmd(db: DbArg, scene: Annotated[str | None, typer.Option(

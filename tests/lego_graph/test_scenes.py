@@ -39,7 +39,7 @@ def test_scene_summaries_give_each_scene_its_latest_version_and_size(db):
     assert [(r["scene"], r["versions"], r["latest"]) for r in rows] == [("garage", 1, 2), ("kitchen", 2, 3)]
     garage_row = rows[0]
     assert garage_row["nodes"] == 4 and garage_row["levels"] == {"1": 2, "2": 2}
-    assert garage_row["edges"] == {"hier": 2, "adj": 2} and garage_row["models"] == {MODEL: 32}
+    assert garage_row["edges"] == {"hier": 2, "adj": 2, "rel": 0} and garage_row["models"] == {MODEL: 32}
 
 
 @pytest.mark.parametrize("text, first, node", [
@@ -87,7 +87,7 @@ def test_lego_query_scenes_lists_the_scenes_with_their_sizes(db):
     assert code == 0, err
     assert [(r["scene"], r["nodes"], r["versions"]) for r in json.loads(out)] == [("garage", 4, 1), ("kitchen", 8, 2)]
     code, out, err = run("scenes", db)
-    assert code == 0 and "garage" in err and "kitchen" in err and "2/2" in err, err
+    assert code == 0 and "garage" in err and "kitchen" in err and "hier 2" in err, err
 
 
 def test_lego_query_all_scenes_names_the_scene_of_each_answer(db):

@@ -48,7 +48,7 @@ def test_scenes_versions_and_describe(client):
     (row,) = client.get("/scenes").json()
     assert {k: row[k] for k in ("scene", "versions", "latest", "nodes", "levels")} == {
         "scene": "kitchen", "versions": 1, "latest": 1, "nodes": 8, "levels": {"1": 4, "2": 4}}
-    assert row["edges"] == {"hier": 4, "adj": 3} and row["models"] == {"words": 32}
+    assert row["edges"] == {"hier": 4, "adj": 3, "rel": 0} and row["models"] == {"words": 32}
     versions = client.get("/versions").json()
     assert [v["id"] for v in versions] == [1] and versions[0]["scene"] == "kitchen"
     described = client.get("/describe", params={"ref": "kitchen@latest"}).json()
