@@ -141,13 +141,13 @@ def _build_options(paper: bool, items: list[str], where: str):
     """The `BuildOptions` of `--paper` and the settings `items` (later ones win), every value checked
     (a bad one is a `ConfigError` saying `where`)."""
     from lego.config import BUILD_STAGES, resolve
-    from lego.language.registry import parse_encoder_spec
+    from lego.language.registry import check_encoder_spec
     from lego.masks.sources import parse_mask_source
 
     try:
         opts = resolve(paper, items, BUILD_STAGES).build
         parse_mask_source(opts.masks)
-        parse_encoder_spec(opts.encoder)
+        check_encoder_spec(opts.encoder)
     except LegoError as exc:
         raise ConfigError(f"{where}: {exc}") from None
     if opts.gaussians is not None and not Path(opts.gaussians).is_file():

@@ -87,7 +87,7 @@ def test_lego_query_scenes_lists_the_scenes_with_their_sizes(db):
     assert code == 0, err
     assert [(r["scene"], r["nodes"], r["versions"]) for r in json.loads(out)] == [("garage", 4, 1), ("kitchen", 8, 2)]
     code, out, err = run("scenes", db)
-    assert code == 0 and "garage" in err and "kitchen" in err and "hier 2" in err, err
+    assert code == 0 and "garage" in out and "kitchen" in out and "hier 2" in out, err
 
 
 def test_lego_query_all_scenes_names_the_scene_of_each_answer(db):
@@ -97,7 +97,11 @@ def test_lego_query_all_scenes_names_the_scene_of_each_answer(db):
     assert [a["scene"] for a in data["answers"]] == ["garage", "kitchen"] and data["model"] == MODEL
     assert data["answers"][0]["results"][0]["node"] == 4 and data["answers"][0]["mode"] == "chain"
     code, out, err = run("query", db, "bicycle", "--all-scenes")
-    assert code == 0 and err.index("garage") < err.index("kitchen"), err
+    assert code == 0 and out.index("garage") < out.index("kitchen"), err
+    code, out, err = run("query", db, "bicycle", "--all-scenes", "--jsonl")
+    rows = [json.loads(line) for line in out.splitlines()]
+    assert code == 0 and rows[0]["scene_rank"] == 1 and rows[0]["scene"] == "garage" and rows[0]["node"] == 1, err
+    assert {r["scene"] for r in rows} == {"garage", "kitchen"} and all(r["rank"] >= 1 for r in rows)
     code, out, err = run("query", db, "bicycle", "--all-scenes", "--version", "1")
     assert code == 2 and "leave out --version" in err and not out, err
 
