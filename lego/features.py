@@ -18,7 +18,8 @@ computed in `lego.feature_losses`):
 - ``L_3d = |1 - ||f_k|| |`` on primitive features, ``L_2d = |1 - ||F_k^i|| |`` on rendered ones.
 
 Where the paper is silent (``bench/bench_features.py --sweep`` trains and scores each alternative
-on the synthetic world; ``docs/features.md`` explains them):
+on the synthetic world; ``docs/features.md`` explains them with their figures, ``docs/deviations.md``
+gives each deviation's):
 
 - **Reductions.** L_contrast is summed over B with the normalised weights (so every level weighs 1,
   as Supp A.2 says); L_pos, unweighted in the paper, is averaged over B (uniform 1/|B|, negatives
@@ -28,28 +29,27 @@ on the synthetic world; ``docs/features.md`` explains them):
   opacity kept by the top K) is at least ``l2d_min_weight`` (0.9). A partly background pixel
   renders ``||F|| <= sum_t w < 1``, so pushing it to unit length would fight L_3d.
 - **Loss weights** (the paper gives none): ``w_contrast = w_pos = w_3d = w_2d = 1``. Weaker norm
-  terms let L_pos shrink the features: ``w_3d = w_2d = 0.1`` gave a tabletop mean 3D mIoU of 0.168
-  against 0.555.
+  terms let L_pos shrink the features.
 - **Where L_3d applies**: to the Gaussians gathered in the iteration at the sampled levels, the only
   ones the rendered losses move; a Gaussian never rendered carries no identity signal and does not
   enter the tree (`lego.segment`). An iteration stays O(P K) instead of O(N).
 - **Adam** is lazy (``sparse_adam=True``): only the (Gaussian, level) entries gathered in an
   iteration are updated, each with its own step count for bias correction. Dense Adam also moves
-  untouched entries by stale momentum and costs O(N L d); it scored 0.523 against 0.555 lazy.
+  untouched entries by stale momentum and costs O(N L d).
 - **Constant learning rate** ``lr`` = 0.01 (the paper names Adam only). A decay to 0.001 curbed
   late drift on small scenes but left the room preset, whose entries get far fewer updates,
-  under-trained (room seed 0 mean 3D mIoU 0.663 -> 0.508).
+  under-trained.
 - *Deviation* — **the supervision's masks are confirmed across views** (``min_view_support`` =
   0.25; `lego.masks.consensus`): a mask pixel whose heaviest Gaussian fewer than a quarter of the
   mask's mutual partners hold leaves the supervision. SAM's masks leak over object boundaries, and
-  a leaked pixel's positives pull touching objects together (default scene: box and mug at level-1
-  cosine 0.92 -> 0.08; mean 3D mIoU 0.830 -> 0.847). ``min_view_support=0`` is the paper's rule.
+  a leaked pixel's positives pull touching objects together. ``min_view_support=0`` is the paper's
+  rule.
 - **Initialisation**: each f_k is a random unit vector (seeded), already satisfying L_3d.
 - **Pixel sampling mix** (the paper samples by ``p(i)`` "alongside uniform sampling", no ratio):
   ``uniform_fraction = 0.25`` of the 1,500 pixels are uniform, the rest by ``p(i)``
   (`lego.indicator.ViewSupervision.sample_pixels`). More uniform pixels spend the batch on large
-  masks and leave the small parts fewer pairs; with none, level 1 merged two touching objects on one
-  seed. Six tabletop seeds: 0.824, against 0.814 with 0.5.
+  masks and leave the small parts fewer pairs; with none, touching objects merge more often at
+  level 1.
 - **Levels and view sampling**: each iteration draws one view uniformly, then
   ``levels_per_iter`` distinct levels uniformly (fewer where fewer are on offer). Rows above
   ``n_levels`` (the level stage's count, at most L) are never trained.
@@ -58,8 +58,7 @@ on the synthetic world; ``docs/features.md`` explains them):
   where a view has no mask, every pixel inherits a coarser mask (Supp A.1), so the level only
   repeats a coarser one's pairs there; where a finer structure exists that SAM did not cut out in
   that view, those pairs pull its parts together against the views that did (the default scene's
-  petals are cut out in 3 of its 38 views). Eleven synthetic scenes: mean 3D mIoU 0.803 -> 0.828,
-  CoR mIoU 0.754 -> 0.747; the default scene's level 5 0.775 -> 0.891 (docs/deviations.md).
+  petals are cut out in 3 of its 38 views).
 
 Running state lives in an explicit `FeatureState` (features, Adam moments, step counts, iteration,
 random generator); `FeatureConfig` holds settings only (the gsplat strategy style). Checkpoints are

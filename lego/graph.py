@@ -19,17 +19,7 @@ model id) from `lego.language.grounding`. Edges:
   spheres enclose only the segment's clustered Gaussians (the surface some view shows, without stray
   fragments), so two objects standing a few centimetres apart, what a person calls "beside", have
   spheres that miss by a few per cent of their radii (a plush bear and a teapot 10 cm apart: by
-  1.5 cm). Measured on tabletop seeds 0 / 1 / 2 / 3 (``lego demo``, 5,000 iterations, then
-  ``lego eval scene``): level-1 edges find 17/19, 17/17, 12/16, 13/15 of the ground-truth
-  "on"/"next to" object pairs with no margin and 19/19, 17/17, 16/16, 15/15 with 0.2 (false pairs
-  2 / 1 / 3 / 8 -> 4 / 4 / 5 / 11); CoR mIoU (with the grounding's ``min_iou`` 0.2) 0.620 / 0.764 /
-  0.400 / 0.468 with no margin, 0.693 / 0.782 / 0.447 / 0.534 with 0.1, **0.685 / 0.782 / 0.549 /
-  0.534** with 0.2, 0.665 / 0.782 / 0.549 / 0.534 with 0.3. Room seed 0, both deviations against
-  neither: CoR 0.182 -> 0.222, flat 0.204 -> 0.215.
-  ``sphere_margin=0`` is the paper's rule. Tried and not kept: also requiring the two bodies to come
-  within 1.5 x the smaller radius (closest member Gaussians). It drops "the mug on the box" as
-  adjacent to the table, but "next to" pairs stand as far apart (gaps 0.06-0.18 against 0.13-0.17
-  over seeds 0-5), so it loses them too: CoR 0.685 -> 0.662 on seed 0.
+  1.5 cm). ``sphere_margin=0`` is the paper's rule.
 
 Memberships: every node holds all its Gaussians, those the tree clustered (confidence 1) and those
 `lego.segment.assign_rest` placed after it, each with its confidence (``member_confidence``); the
@@ -41,12 +31,7 @@ only (what some view shows), the sphere encloses the segment's
 *body* (`lego.segment.segment_body`: its member Gaussians minus the small spatially separate
 fragments, those holding less than ``min_fragment``, default 0.05, of the members); centroid = mean
 of the body's means, radius = the largest distance of a body member to it (the enclosing sphere),
-bbox = min/max over the body. ``min_fragment=0`` encloses every member. Measured on the synthetic
-tabletop (``lego demo`` graph, then ``lego eval scene``, before the tree's strays rejoined their
-siblings), against the 0.95 distance quantile of all members used before: level-1 adjacency finds
-17 of the 19 ground-truth "on"/"next to" object pairs (0.95 quantile: 15; enclosing every member:
-19, with 26 false pairs instead of 2), the graph has 1,378 adjacency edges instead of 1,982, and CoR
-mIoU is 0.641 -> 0.641 on seed 0 and 0.686 -> 0.732 on seed 1.
+bbox = min/max over the body. ``min_fragment=0`` encloses every member.
 
 **Directed relations** (beyond the paper's two edge kinds; `relation_edges`): each E_adj pair gets at
 most one typed ``rel`` edge, from the two nodes' bounding boxes in the frame of the scene's up
@@ -65,11 +50,14 @@ and every threshold a share of the objects' own sizes (never a length of one sce
   side by side). "near" is E_adj itself.
 
 The first rule that holds wins (inside, on, above, beside). ``up=None`` computes none (the paper's
-graph); the up vector and its source go into the graph attributes (``relations``). Described in
-``docs/graph.md``; ``docs/query.md`` says how queries follow them.
+graph); the up vector and its source go into the graph attributes (``relations``). ``docs/query.md``
+says how queries follow them.
 
 Optional zero-shot labels: with a vocabulary, each embedded node gets the vocabulary entry of
 highest cosine with E_c as ``label`` and that cosine as ``score``.
+
+``docs/graph.md`` explains these choices with their figures; ``docs/deviations.md`` gives each
+deviation's figure.
 """
 
 from __future__ import annotations

@@ -30,11 +30,9 @@ active, as in the paper; below it:
   at least the smallest; equal areas in mask order), so nested masks of one level act as a
   hierarchy of their own, one step per level.
 
-Both keep the axioms above. ``"all"`` -> ``"finest"`` raised the mean 3D mIoU (levels 1-5) of
-tabletop seed 0 from 0.659 to 0.789. Since the level stage stacks the masks of a view itself
-(`lego.levels`, ``view_stacking``), ``"finest"`` is also ahead of ``"stepwise"``: on the default
-scene's three training seeds at 10,000 iterations, 3D mIoU of levels 1-5 0.987 / 0.901 / 0.877 /
-0.849 / 0.891 (stepwise) -> 0.988 / 0.902 / 0.881 / 0.859 / 0.885 (docs/deviations.md).
+Both keep the axioms above. With the level stage's stacking within a view (`lego.levels`,
+``view_stacking``) most nested masks of one level are already graded a level apart, and
+``"finest"`` keeps the one mask that is left.
 
 An option, off by default (``min_inherit_pixels``, set by ``FeatureConfig.min_inherit_pixels``; 0 is
 the paper's rule): **no contrastive positive through a small inherited mask**. A pair positive at a
@@ -42,9 +40,8 @@ level k below its inherited level ``l*`` (``l* < k``, no mask finer than k cover
 weight 0 in L_contrast at k when the governing inherited mask (the smallest of level ``l*`` covering
 it) has fewer than ``min_inherit_pixels`` pixels; its own level, every negative pair and L_pos are
 untouched. Why: a view too coarse to resolve a region's parts (petals of 2-20 px) gives no finer
-mask, and inheritance then makes the parts positives. On the default scene with ground-truth levels,
-P = 200 lifts level-5 3D mIoU from 0.717 to 0.806; but the mean CoR mIoU of eight scenes falls from
-0.719 to 0.704, so it stays off.
+mask, and inheritance then makes the parts positives; but the same inherited positives hold large
+parts together in far views, so it stays off.
 
 Choices where the paper is silent:
 

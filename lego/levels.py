@@ -11,8 +11,7 @@ defaults (`lego.config.LevelParams`) add the measured *deviations* listed after 
 1. **Mask lifting** (Sec 3.1, "Mask Lifting and 3D Scale Estimation"). Each mask's pixels are lifted
    to 3D and its scale is ``s_i = 2 * sqrt(sum_d std_d(P_i)^2)`` (population std of the lifted
    points). The paper's map F comes from MASt3R-SfM; here (``lift``) it is the rendered expected
-   depth through the camera (``"depth"``, default; median ln error -0.00 against the nodes' 3D
-   scale) or the centre of the pixel's heaviest Gaussian (``"gaussian"``). Boundary pixels must not
+   depth through the camera (``"depth"``, default) or the centre of the pixel's heaviest Gaussian (``"gaussian"``). Boundary pixels must not
    inflate the std: with ``boundary="core"`` (default) the mask eroded by ``erosion_radius`` px only
    fixes the camera-depth range (widened by ``depth_margin``), and the full mask's pixels in it are
    lifted; ``"erode"`` lifts the eroded mask. A mask with fewer than ``min_points`` liftable pixels
@@ -35,53 +34,47 @@ defaults (`lego.config.LevelParams`) add the measured *deviations* listed after 
 Deviations (defaults; all off in the `paper` preset, rows of `lego.config.DEVIATIONS`):
 
 - **Cut masks do not vote** (``cut_masks_vote=False``): a mask touching the image border sees part
-  of its region, so its s_i is a lower bound (median ln error -0.37). It stays out of the other
-  masks' histograms and still gets a level.
+  of its region, so its s_i is a lower bound. It stays out of the other masks' histograms and
+  still gets a level.
 - **Framed overlap for cut masks** (``framed_overlap="cut"``): against a cut m_j, c(i -> j) counts
   only m_i's hits on Gaussians m_j's view sees. Unframed, a cut view of a whole is never mutual with
-  an uncut one and keeps its own, too small, scale (level AMI up on all seven bench scenes).
+  an uncut one and keeps its own, too small, scale.
 - **Consensus scale** (``consensus_scale=True``): histograms and argmin use the median s over m_i's
   uncut mutual group, a view-independent estimate of a region whose visible extent changes with the
   viewpoint. `LevelAssignment.scales` keeps each mask's own s_i.
 - **Consensus level** (``consensus_level=True``): each mask takes its mutual group's most common
   level, "the collective consensus of its co-visible neighbours" (Sec 3.1) applied to the level; a
   tie goes to the best-observed member. The vote repeats on its own output until no level changes
-  (``consensus_rounds``, at most 10), since mutual groups are not transitive (with the framed
-  overlap, room 0 view consistency 0.952, above the granularity baseline's 0.946).
+  (``consensus_rounds``, at most 10), since mutual groups are not transitive.
 - **Containment nesting** (``nest_containers=True``): scale alone cannot tell a part from a whole
-  of nearly its size (a bouquet is 0.83 of its flowerpot's scale, and both got level 1). Between
+  of nearly its size (a bouquet is 0.83 of its flowerpot's scale, so both get level 1). Between
   the argmin and the vote, each mask is put at least one level below each of its *containers*
   (`containers`: masks of any view that hold it, ``c(i -> j) >= nest_containment``, are not mutual
   with it, not cut, and larger, by ``nest_margin`` in ln s with a coarser SAM tag or by
   ``nest_margin_untagged`` whatever the tags), to a fixed point (`nest_levels`). The vote then
   leaves out every mutual pair that links a mask to a container or to a container's mutual
   partner (`apart_from_containers`), so it cannot carry the nesting onto whole objects nor pull a
-  part back through its container's group. It trades view consistency (0.971 -> 0.923 on the
-  default scene) for levels nearer the true depths; over eleven scenes the compound-query mIoU
-  goes up (docs/deviations.md).
+  part back through its container's group. It trades view consistency for levels nearer the true
+  depths.
 - **Nesting after the vote** (``nest_after_vote=True``): the vote can move a container deeper,
   so the nesting is applied once more to its output and no mask ends at or above a container's
-  level. Before it, a flower mask graded 2 that its group voted to 3 left its blossom, nested
-  below the 2, at the flower's own level. Over eleven scenes the compound-query mIoU goes 0.747
-  -> 0.777 and the 3D mIoU 0.828 -> 0.832; view consistency falls again (0.923 -> 0.862 on the
-  default scene).
+  level. Without it, a flower mask graded 2 that its group votes to 3 leaves its blossom, nested
+  below the 2, at the flower's own level.
 - **Stacking within a view** (``view_stacking=True``, ``stack_containment`` = 0.8):
   masks of one level can nest in one view (from above a flower is mostly its blossom, so their
   masks are mutual and share a level; from the side a box, its walls and one wall are nearly the
-  same pixels), and what they hold was then graded just below the stack, a level the stack's own
-  masks also fill (with `lego.indicator`'s stepwise inheritance, its second step). Last in the stage, every
+  same pixels), and what they hold would be graded just below the stack, a level the stack's own
+  masks also fill. Last in the stage, every
   mask is put at least one level below each larger mask of its own view that holds
   ``stack_containment`` of its pixels and that it does not hold back (a near-copy, SAM's one
-  region twice, is no stack; `view_holders`, `nest_levels`). On the default scene masks at their
-  true depth 0.648 -> 0.750 (room 1 0.668 -> 0.748), and over three training seeds mean 3D mIoU
-  0.890 -> 0.901 (level 4 0.831 -> 0.849); eight runs 0.8636 -> 0.8699, room 1 loses (0.835 ->
-  0.823, its level 5) (docs/deviations.md).
+  region twice, is no stack; `view_holders`, `nest_levels`).
 
 `lego.eval.levels` scores the stage against two baselines on the same masks: SAM's granularity tags
 (as LangSplat / THGS) and one set of scale thresholds for the whole scene (as GARField / SAGA).
 
 ``docs/levels.md`` explains each choice with its figure and the command that measures it
-(``lego eval levels``, ``bench/bench_levels.py --sweep``).
+(``lego eval levels``, ``bench/bench_levels.py --sweep``); ``docs/deviations.md`` gives each
+deviation's figure.
 """
 
 from __future__ import annotations

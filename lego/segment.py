@@ -20,30 +20,27 @@ until level L. Where the paper is silent:
 - *Deviation* — **a node that does not split** on f_k is tried again on f_{k+1}, f_{k+2}, ...;
   its children come from the first split found, so a level-k node may come from f_{k+1} or deeper.
   The level stage grades levels per local region, so an object's parts may split only on a deeper
-  level. ``carry_unsplit=False`` is the literal "until no split" (tabletop level-4 3D mIoU 0.24
-  literal, 0.34 carried). The children of a split found on f_m sit at level ``max(j + 1, m -
+  level. ``carry_unsplit=False`` is the literal "until no split". The children of a split found on f_m sit at level ``max(j + 1, m -
   carry_lift)`` below a level-j node (``carry_lift`` = 1): a split found one level late is lifted
   to just below its node, one found further down keeps its depth less one, and the levels between
   report the node (a child may then be more than one level below its parent). The root's children
   are always level 1. ``carry_lift=None`` puts every carried split just below its node,
-  which cut level-2 leaves such as a pitcher's body into pieces at level 3 (default scene,
-  three training seeds: level-3 3D mIoU 0.846 -> 0.854 with the lift).
+  which cuts level-2 leaves such as a pitcher's body into pieces at level 3.
 - **Minimum cluster size** is relative to the parent (``min_cluster_fraction`` = 0.02), with
   ``root_cluster_fraction`` = 0.005 for the root and a floor ``min_cluster_size``. An object's share
-  of the scene falls as the scene grows (in the room 2 % is 832 Gaussians, more than a mug): 0.01
-  lifted room seed 0 CoR mIoU 0.320 -> 0.466, and 0.005 the rooms' level-1 3D mIoU by
-  11 points on average, the tabletops' figures about unchanged.
+  of the scene falls as the scene grows (in the room preset 2 % is 832 Gaussians, more than a
+  mug).
 - **HDBSCAN settings**: ``allow_single_cluster`` lets a node without parts stay whole instead of
   splitting into density fragments; ``cluster_selection_epsilon`` = 0.1 merges clusters closer
   than that on the unit sphere; ``min_samples`` = 25 keeps thin bridges of blended Gaussians from
-  chaining touching objects (tabletop level-1 3D mIoU 0.55 with 5, 0.80 with 25).
+  chaining touching objects.
 - *Deviation* — **strays rejoin a sibling** (``stray_fragment`` = 0.05, with ``means``): after a
   split, a child's fragments outside its spatial body (`segment_body`) move to the sibling of the
   nearest body Gaussian, since feature clustering knows nothing of space. The paper's rule is
-  ``stray_fragment=0`` (room seed 0 3D mIoU 0.372 -> 0.457 with the rule).
+  ``stray_fragment=0``.
 - *Deviation* — **typical strays stay** (``stray_typical`` = 0.25): a stray whose cosine to its
   child's body mean is at least the 0.25 quantile of the body's cosines stays, as a sparse strip
-  of the object's own surface, not a blend (tabletop mean 3D mIoU 0.801 -> 0.814).
+  of the object's own surface, not a blend.
 - *Deviation* — **small parts get a node** (``small_part_min`` = 5, with ``means``): a part under
   the minimum cluster size (a teapot's knob is 18 Gaussians, 0.014 of its teapot) has no cluster of
   its own, and HDBSCAN gives it to a sibling. After a split, the members whose cosine to their
@@ -52,8 +49,7 @@ until level L. Where the paper is silent:
   ``small_part_link`` (0.8) with theirs; each connected group of at least ``small_part_min`` members and
   fewer than the minimum cluster size, whose mean has a cosine under ``small_part_cosine`` with every
   cluster's mean, becomes a child of its own. Only a node that HDBSCAN split: one that did not is
-  tried again deeper, as before. ``small_part_min=0`` is the paper's rule (default scene, three
-  training seeds at 10,000 iterations: mean 3D mIoU 0.864 -> 0.877).
+  tried again deeper, as before. ``small_part_min=0`` is the paper's rule.
 - *Deviation* — **a piece of the next level stays whole** (``deeper_share`` = 0.05, with
   ``means``; Supp A.1's recursive inclusion, "identity at a fine-grained level strictly
   necessitates identity at all coarser parent levels", applied to the tree). A split on f_k can cut
@@ -63,8 +59,7 @@ until level L. Where the paper is silent:
   ``neighbours`` (8) nearest whose f_{k+1} features have a cosine of at least
   ``deeper_cosine`` (0.9); the members of a piece that lie in a cluster other than the piece's
   majority move to it when they are under ``deeper_share`` of their cluster, so a cut-off fragment
-  returns and no cluster is dissolved. ``deeper_share=0`` is the paper's rule (eight runs: mean 3D
-  mIoU 0.853 -> 0.862, level 1 up on all eight).
+  returns and no cluster is dissolved. ``deeper_share=0`` is the paper's rule.
 - *Deviation* — **a late split must not interleave** (``carried_mixing`` = 0.4, with ``means``).
   A split found on a deeper level than the node's next (see the carry above) has no level between
   that agrees with it, and on the synthetic world it is often no part at all: f_5 cuts a box wall or
@@ -74,8 +69,7 @@ until level L. Where the paper is silent:
   the same sizes give (1: spread through one another; parts that only touch along a border stay
   near 0). Clusters of at least ``mixing_min_size`` (30) members that mix at least ``carried_mixing`` are
   one cluster; if one is left, the node has not split and is tried on the next level. A split on the
-  node's next level is never touched. ``carried_mixing=0`` is the paper's rule (eight runs: mean 3D
-  mIoU 0.862 -> 0.864, no run lower; default scene level 4 0.823 -> 0.831).
+  node's next level is never touched. ``carried_mixing=0`` is the paper's rule.
 - **Large parents**: HDBSCAN runs on a random sample of ``max_points`` Gaussians and the rest join
   the nearest cluster mean, so a million Gaussians finish in minutes.
 - *Deviation* — **every Gaussian gets a segment** (``assign_rest``, with ``means``). The tree
@@ -95,7 +89,8 @@ until level L. Where the paper is silent:
   ``assign_rest=False`` is the paper's tree.
 
 ``docs/tree.md`` explains these choices with their figures and the commands that measure them
-(``lego eval segments``, ``bench/bench_tree.py``).
+(``lego eval segments``, ``bench/bench_tree.py``); ``docs/deviations.md`` gives each deviation's
+figure.
 """
 
 from __future__ import annotations

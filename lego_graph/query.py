@@ -24,18 +24,13 @@ The functions take a `SceneGraph` (in memory or checked out of a store) and, opt
 
   Beam width (the paper gives none): default K = 8. The beam must hold the anchor's right instance
   for the chain to reach the target, so K has to cover the instances of the first object's class
-  (and parts whose embeddings carry it). On crafted confusable scenes (``bench/bench_query.py``,
-  "the P of the O beside the A", 2 / 4 / 8 instances per class) accuracy is 54 / 44 / 48 % at
-  K = 1, 100 / 99.9 / 95.3 % at K = 5, 100 / 100 / 99.6 % at K = 8 and 100 % at K = 16, at
-  1.3x (K = 8) and 2.4x (K = 16) the time of K = 5 (the entry search, the same for every K, not
-  counted); K = 8 is the smallest width that stays above 99 % with 8 look-alike instances.
+  (and parts whose embeddings carry it); 8 is the smallest width that does so for 8 look-alike
+  instances on crafted scenes (``bench/bench_query.py``, docs/query.md).
 
   Option (the paper is silent): ``descend=D > 1`` makes a hier step transitive, reaching the nodes
   within D hops straight down (descendants) or straight up (ancestors) -- a part can lie several
   levels below its object, and "the pitcher with a handle" steps up from the handle. D = 1 is the
-  paper's behaviour and the default: on the synthetic tabletop (`lego eval scene`, seeds 0 / 1 / 2 /
-  3) CoR mIoU is 0.685 / 0.782 / 0.549 / 0.534 with D = 1, 0.685 / 0.785 / 0.588 / 0.530 with
-  D = 2 and 0.652 / 0.785 / 0.588 / 0.530 with D = 3: too small and uneven a gain to leave the paper.
+  paper's behaviour and the default (docs/query.md).
 
 Directed relations (beyond the paper): a chain relation typed ``on`` / ``above`` / ``under`` /
 ``beside`` / ``inside`` (`lego_graph.parsers.RELATION_TYPES`, from the rules parser) steps through

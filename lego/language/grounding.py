@@ -19,32 +19,26 @@ is silent:
 - **m\\***: the SAM mask of v (any granularity) with the highest IoU with ``m_c^v``.
 - **tau** = 3 (`ground_segments(tau=...)`); views with S = 0 are never chosen, so a segment seen in
   fewer views gets fewer crops, and one seen in none gets no embedding (reported, not invented).
-  Measured (CoR mIoU of `lego eval scene`, 5,000 iterations): tabletop seed 0 0.615 / 0.667 /
-  0.690 / 0.671 for tau = 1 / 3 / 5 / 8, seed 1 0.695 / 0.644 / 0.640 for 3 / 5 / 8: no larger
-  tau is better on both.
 - *Deviation* — **complete views first** (``complete_first=True``): a view where ``m_c^v`` touches
   the image border shows only part of the segment, yet the coverage factor favours exactly such
   close-ups, and there m* is the mask of the visible part (a plush bear seen from up close: its
   head), so the crop names the part. The top-tau views are taken by S among the views where
-  ``m_c^v`` does not touch the border, and only then among the others. Measured on tabletop seed 0
-  (5,000 iterations, `lego eval scene`, 92 compound queries): the plush bear goes from "head"
-  (cos 0.98; "plush bear" 0.45) to "plush bear" (0.92), CoR accuracy 0.554 -> 0.576 (mIoU 0.492 ->
-  0.493); ``complete_first=False`` is the paper's ranking by S alone.
+  ``m_c^v`` does not touch the border, and only then among the others; ``complete_first=False`` is
+  the paper's ranking by S alone.
 - *Deviation* — **the crop must show the segment** (``min_iou``, default 0.2): a view is used
   only where IoU(m_c^v, m*) >= 0.2, and a segment with no such view gets no embedding. The crop is
   cut by m*, not by the segment, so where the best-aligned mask barely overlaps the segment the crop
   shows something else: a node of a few dozen Gaussians scattered over three objects (feature
   clustering's leftovers under a table leg) had IoU 0.07 with its m*, the flowerpot, was labelled
   "pot" and answered "the flowerpot next to the mug". S alone would pick such a view, since it is
-  the only one. Measured with the graph's ``sphere_margin`` 0.2 (`lego.graph`), CoR mIoU of
-  `lego eval scene` on tabletop seeds 0 / 1 / 2 / 3 (5,000 iterations): 0.655 / 0.751 / 0.534 /
-  0.534 with no minimum, 0.685 / 0.782 / 0.536 / 0.534 with 0.1, **0.685 / 0.782 / 0.549 / 0.534**
-  with 0.2, 0.686 / 0.782 / 0.549 / 0.525 with 0.3 (flat mIoU on seed 0: 0.452 / 0.463 / 0.463 /
-  0.427). ``min_iou=0`` is the paper's rule.
+  the only one. ``min_iou=0`` is the paper's rule.
 - **Crops**: the bounding box of m*, pixels outside m* filled with white (``background``), as LaGa
   does rather than LangSplat's black: a cut-out object on white is the common "isolated product
   photo" in CLIP's web training data, while black reads as a dark scene; the paper does not say.
   E_c is the mean of the crop embeddings, normalised to unit length.
+
+``docs/graph.md`` explains these choices with their figures; ``docs/deviations.md`` gives each
+deviation's figure.
 """
 
 from __future__ import annotations

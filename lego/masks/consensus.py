@@ -4,8 +4,8 @@ feature supervision (*deviation*; the paper supervises with SAM's masks as they 
 SAM's masks leak over object boundaries by a pixel or two, and the simulated SAM reproduces it. The
 leaked pixel of a mug's mask that lies on the box under the mug becomes a positive of every pixel of
 the mug's mask, with the mug mask's small area behind its weight. Positives pull until the cosine is
-1, while the zero-clamped negatives stop pushing at 0. So touching objects end with similar features:
-on the default scene the box and the mug on it reach a level-1 cosine of 0.92.
+1, while the zero-clamped negatives stop pushing at 0. So touching objects end with similar features
+(on the default scene, the box and the mug that stands on it).
 
 A leak differs from view to view; the region does not. The level stage's *mutual group* of a mask
 (`lego.levels.mutual_groups`: the masks of other views that cover the same 3D region) says which
@@ -21,11 +21,7 @@ whole: a disagreement that large is about the region, and that is the level stag
 levels are assigned on the masks as SAM gave them; only the supervision
 (`lego.indicator.ViewSupervision`) sees the confirmed masks.
 
-Measured on the default scene (``lego demo``): leaked pixels (heaviest Gaussian on another
-ground-truth object than the mask's) have a median score of 0, correct pixels 1.0; at 0.25, 82 % of
-the leaked pixels and 0.7 % of the correct ones leave (1.8 % of all mask pixels). The touching
-objects' mean level-1 cosine fell from 0.352 to 0.025. ``docs/features.md`` describes
-the rule with its figures.
+``docs/features.md`` describes the rule with its figures.
 """
 
 from __future__ import annotations
