@@ -228,11 +228,11 @@ def lift_masks(masks: MaskSet, contrib: Contributions, viewmat: Tensor, K: Tenso
     H, W = masks.shape
     points, ok = _pixel_points(contrib, viewmat, K, means, params.lift)
     ok &= contrib.alpha.reshape(-1).numpy() >= params.min_alpha
-    fr, fc = np.nonzero(masks.masks.reshape(M, -1) & ok[None])  # liftable pixels of each mask
+    fr, fc = np.nonzero(masks.masks.reshape(M, H * W) & ok[None])  # liftable pixels of each mask
     rows, cols = fr, fc
     if params.erosion_radius > 0 and M:
         eroded = binary_erosion(masks.masks, structure=_disk(params.erosion_radius)[None], border_value=1)
-        er, ec = np.nonzero(eroded.reshape(M, -1) & ok[None])
+        er, ec = np.nonzero(eroded.reshape(M, H * W) & ok[None])
         enough = np.bincount(er, minlength=M) >= params.min_points
         cr = np.concatenate([er[enough[er]], fr[~enough[fr]]])  # the core: eroded, or whole if too small
         cc = np.concatenate([ec[enough[er]], fc[~enough[fr]]])

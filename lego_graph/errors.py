@@ -27,7 +27,20 @@ __all__ = [
     "ParserUnavailable",
     "QueryError",
     "InvalidName",
+    "echoed",
 ]
+
+ECHO_LIMIT = 200  # characters of an input quoted back in a message
+
+
+def echoed(value: str, limit: int = ECHO_LIMIT) -> str:
+    """`value` quoted for a message, cut in the middle to about `limit` characters: a 100 kB query
+    echoed in an error stays a short line."""
+    text = repr(value)
+    if len(text) <= limit:
+        return text
+    half = limit // 2
+    return f"{text[:half]}...[{len(text) - 2 * half:,} characters cut]...{text[-half:]}"
 
 
 class LegoGraphError(Exception):

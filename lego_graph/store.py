@@ -873,7 +873,11 @@ class Store:
             levels = graph.level_of(ids)
         else:
             ids = e.get("ids", np.zeros(0, np.int64))
-            vectors = e.get("vectors", np.zeros((0, version.models[model_id]), np.float32)).reshape(len(ids), -1)
+            dim = version.models[model_id]
+            vectors = e.get("vectors", np.zeros((0, dim), np.float32))  # none: a version without embeddings
+            if vectors.shape != (len(ids), dim):
+                raise self._damaged(f"embeddings {model_id!r} of version {version.id}",
+                                    ValueError(f"{vectors.shape} vectors for {len(ids)} nodes of {dim} dimensions"))
             levels = nodes["level"][np.searchsorted(nodes["ids"], ids)] if len(ids) else np.zeros(0, np.int64)
         stored, problem = None, "is missing"
         deferred = bool(rows) and rows[0][4] == _DEFERRED

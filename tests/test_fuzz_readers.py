@@ -270,12 +270,23 @@ def test_the_overflowing_numbers_of_a_field_and_a_scene_warn_nothing(tmp_path):
     from lego.scene.ply import read_ply
 
     path = _ply(tmp_path)
-    data = bytearray(path.read_bytes())
-    start = data.index(b"end_header\n") + len(b"end_header\n")
-    data[start + 4 * 10:start + 4 * 11] = struct.pack("<f", 3e38)  # the first opacity logit's neighbour: a scale
-    data[start + 4 * 11:start + 4 * 12] = struct.pack("<f", 3e38)
-    path.write_bytes(bytes(data))
+    original = path.read_bytes()
+    start = original.index(b"end_header\n") + len(b"end_header\n")
+    names = [line.split()[-1] for line in original[:start].decode().splitlines() if line.startswith("property float")]
+
+    def with_values(values: dict[str, float]) -> None:  # the first vertex's properties set to `values`
+        data = bytearray(original)
+        for name, value in values.items():
+            data[start + 4 * names.index(name):start + 4 * names.index(name) + 4] = struct.pack("<f", value)
+        path.write_bytes(bytes(data))
+
+    with_values({"opacity": -3e38, "rot_0": 3e38, "rot_1": 3e38})  # opacity exactly 0, a huge but sound rotation
     read_within_bounds(lambda: read_ply(path))
+    assert read_ply(path).opacities[0] == 0
+    with_values({"scale_2": 3e38})  # exp(3e38): a size past float32
+    with warnings.catch_warnings(), pytest.raises(LegoError, match="log-scale"):
+        warnings.simplefilter("error", RuntimeWarning)
+        read_ply(path)
     scene = tmp_path / "scene"
     _transforms(scene)
     doc = json.loads((scene / "transforms.json").read_text())

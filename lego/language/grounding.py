@@ -235,7 +235,7 @@ def view_scores(tree: SegmentTree, contributions: Sequence[Contributions], masks
             seen_mask = np.zeros(tree.n_gaussians, bool)
             seen_mask[ids[ids >= 0]] = True  # (np.unique would sort P*K ids: 10x slower)
             visible = np.flatnonzero(seen_mask)
-            m_idx, p_idx = np.nonzero(ms.masks.reshape(len(ms), -1))
+            m_idx, p_idx = np.nonzero(ms.masks.reshape(len(ms), H * W))
             border = np.ones((H, W), bool)
             border[1:-1, 1:-1] = False
             border = border.reshape(-1)

@@ -58,7 +58,7 @@ def confirmed_masks(masks: list[MaskSet], contributions: list, mutual: sp.csr_ma
     N = max(int(t.max(initial=-1)) for t in tops) + 1
     view = np.repeat(np.arange(len(masks)), counts)
     offsets = np.concatenate([[0], np.cumsum(counts)])
-    covers = [m.masks.reshape(len(m), -1) & (t >= 0) for m, t in zip(masks, tops)]
+    covers = [m.masks.reshape(len(m), t.size) & (t >= 0) for m, t in zip(masks, tops)]
     # hits[t, g]: Gaussian g is the heaviest at one of mask t's pixels; shown[v, g]: ... at one of view v's
     heaviest = [sp.csr_matrix((np.ones(int((t >= 0).sum())), (np.flatnonzero(t >= 0), t[t >= 0])), shape=(t.size, N))
                 for t in tops]

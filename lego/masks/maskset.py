@@ -81,7 +81,7 @@ class MaskSet:
 
     @property
     def areas(self) -> np.ndarray:  # [M] int64 pixel counts
-        return self.masks.reshape(len(self), -1).sum(1)
+        return self.masks.sum(axis=(1, 2), dtype=np.int64)
 
     def select(self, keep: np.ndarray) -> "MaskSet":
         """The masks where `keep` (bool [M] or indices) is set."""

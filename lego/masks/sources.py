@@ -158,10 +158,15 @@ def _checked_source(record: SceneRecord, source: str | MaskSource) -> MaskSource
 
 def check_mask_source(record: SceneRecord, source: str | MaskSource) -> None:
     """Check what `masks_for_scene` will need before any work starts: every view's mask file read and
-    fitted to its view (the format and the offending file named), or the SAM model directory's files."""
+    fitted to its view (the format and the offending file named), at least one mask in all, or the SAM
+    model directory's files."""
     src = _checked_source(record, source)
     if src.kind in ("files", "synthetic"):
-        _read_folder(record, src, quiet=True)
+        masksets = _read_folder(record, src, quiet=True)
+        if not any(len(ms) for ms in masksets):
+            raise MaskError(f"the mask files in {masks_folder(record, src)} hold no mask in any of the {len(masksets)} "
+                            "views, so there is nothing to segment: compute them again (lego masks --source "
+                            "sam-onnx:DIR or classical)")
     elif src.kind == "sam-onnx":
         from lego.masks.sam_onnx import check_model_dir
 

@@ -9,8 +9,8 @@ Reading accepts binary little/big endian and ASCII, keeps every other vertex pro
 ``Gaussians.extras`` (float32 for float and 8/16-bit integer properties, float64 for double, int64
 for 32-bit integers, so nothing is rounded), applies the activations (sigmoid, exp, normalised
 quaternion) in float64 and stores float32. Other elements (faces, ...) are ignored. Malformed files
-(bad header, truncated data, missing properties, NaN or infinite values, zero quaternions) raise
-`PlyError` naming the file and the problem.
+(bad header, truncated data, missing properties, NaN or infinite values, zero quaternions, log-scales
+whose size overflows float32) raise `PlyError` naming the file and the problem.
 
 Round trip: `read_ply` remembers the stored (pre-activation) values of the Gaussians it returns;
 `write_ply` writes those exact values, in the file's property order, for every field that has not been
@@ -54,6 +54,7 @@ _PLY_NAME = {"i1": "char", "u1": "uchar", "i2": "short", "u2": "ushort", "i4": "
 _EXTRA_DTYPE = {"i1": torch.float32, "u1": torch.float32, "i2": torch.float32, "u2": torch.float32,
                 "i4": torch.int64, "u4": torch.int64, "f4": torch.float32, "f8": torch.float64}
 _SH_REST = {0: 0, 9: 1, 24: 2, 45: 3}  # number of f_rest properties -> SH degree
+_MAX_LOG_SCALE = float(np.log(np.finfo(np.float32).max))  # ~88.7: exp of a larger log-scale is inf in float32
 
 
 @dataclass
@@ -255,6 +256,11 @@ def read_ply(path: str | Path) -> Gaussians:
     rest = np.zeros((n, 0, 3))
     if n_rest:
         rest = f64(*(f"f_rest_{i}" for i in range(3 * n_rest))).reshape(n, 3, n_rest).transpose(0, 2, 1)
+    log_scales = f64("scale_0", "scale_1", "scale_2")
+    too_big = (log_scales > _MAX_LOG_SCALE).any(axis=1)
+    if too_big.any():
+        raise PlyError(f"{path}: {int(too_big.sum())} Gaussians have a log-scale scale_0..2 above {_MAX_LOG_SCALE:.1f}, "
+                       f"a size beyond float32 (first at vertex {int(np.argmax(too_big))}): the file is not a trained field")
     t = lambda a: torch.from_numpy(np.ascontiguousarray(a, dtype=np.float32))  # noqa: E731
     known = set(REQUIRED_PROPERTIES) | {f"f_rest_{i}" for i in range(3 * n_rest)}
     types = {name: data.dtype[name].str[1:] for name in names}
@@ -263,11 +269,13 @@ def read_ply(path: str | Path) -> Gaussians:
         if types[name] != "f4" else torch.from_numpy(col(name))
         for name in names if name not in known
     }
+    with np.errstate(over="ignore"):  # a logit below -709: exp is inf and the opacity exactly 0
+        opacities = 1.0 / (1.0 + np.exp(-col("opacity").astype(np.float64)))
     g = Gaussians(
         means=t(f64("x", "y", "z")),
         quats=t(q / qn),
-        scales=t(np.exp(f64("scale_0", "scale_1", "scale_2"))),
-        opacities=t(1.0 / (1.0 + np.exp(-col("opacity").astype(np.float64)))),
+        scales=t(np.exp(log_scales)),
+        opacities=t(opacities),
         sh=t(np.concatenate([dc, rest], axis=1)),
         extras=extras,
     )

@@ -53,7 +53,7 @@ from __future__ import annotations
 import re
 import unicodedata
 
-from lego_graph.errors import ParseError
+from lego_graph.errors import ParseError, echoed
 from lego_graph.parsers.base import Chain
 
 __all__ = ["RulesParser", "HIER_PHRASES", "ADJ_PHRASES", "TYPED_PHRASES", "singularise", "parse_rules", "known_words"]
@@ -240,7 +240,7 @@ def parse_rules(text: str) -> Chain:
         raise ParseError("the query is empty: name an object, e.g. 'the handle of the pitcher'")
     tokens = _strip_affixes(_normalise(text))
     if not tokens:
-        raise ParseError(f"the query {text!r} names no object (only request words or punctuation)")
+        raise ParseError(f"the query {echoed(text)} names no object (only request words or punctuation)")
     raw, kinds, types, words = _split(tokens)
     phrases = [_noun_phrase(p) for p in raw]
     if len(phrases) > 1 and phrases[-1] in _PRONOUNS:  # "... with a vase on it": the table is under the vase
@@ -250,14 +250,14 @@ def parse_rules(text: str) -> Chain:
         if kinds and kinds[-1] != _POSSESSIVE:
             kinds[-1], types[-1] = last, _INVERSE.get(last_type)
     if phrases == [""]:
-        raise ParseError(f"the query {text!r} names no object (only request words and articles)")
+        raise ParseError(f"the query {echoed(text)} names no object (only request words and articles)")
     for k, p in enumerate(phrases):
         if not p:
             if k == 0:
-                raise ParseError(f"in {text!r}, {words[0]!r} has no object before it: say what to find first")
+                raise ParseError(f"in {echoed(text)}, {words[0]!r} has no object before it: say what to find first")
             if k == len(phrases) - 1:
-                raise ParseError(f"in {text!r}, nothing follows {words[-1]!r}: name the object it refers to")
-            raise ParseError(f"in {text!r}, no object stands between {words[k - 1]!r} and {words[k]!r}")
+                raise ParseError(f"in {echoed(text)}, nothing follows {words[-1]!r}: name the object it refers to")
+            raise ParseError(f"in {echoed(text)}, no object stands between {words[k - 1]!r} and {words[k]!r}")
     # "A 's B 's C" -> "C of B of A": reverse each run joined by possessives
     out_p: list[str] = [phrases[0]]
     out_k: list[str] = []

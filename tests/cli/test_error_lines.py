@@ -44,4 +44,4 @@ def test_an_echoed_input_is_cut(tmp_path):
     text = "the " * 25_000  # a 100 kB query that names no object
     code, out, err = run(query_app, "parse", text)
     assert_one_error_line_first(code, out, err, "names no object")
-    assert len(err) < 700 and "characters cut" in err and err.rstrip().endswith("(only request words and articles)")
+    assert len(err) < 320 and "characters cut" in err and err.rstrip().endswith("(only request words and articles)")
