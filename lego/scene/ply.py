@@ -259,8 +259,9 @@ def read_ply(path: str | Path) -> Gaussians:
     log_scales = f64("scale_0", "scale_1", "scale_2")
     too_big = (log_scales > _MAX_LOG_SCALE).any(axis=1)
     if too_big.any():
-        raise PlyError(f"{path}: {int(too_big.sum())} Gaussians have a log-scale scale_0..2 above {_MAX_LOG_SCALE:.1f}, "
-                       f"a size beyond float32 (first at vertex {int(np.argmax(too_big))}): the file is not a trained field")
+        raise PlyError(f"{path}: {int(too_big.sum())} Gaussians have a log-scale scale_0..2 above "
+                       f"{_MAX_LOG_SCALE:.1f}, a size beyond float32 (first at vertex {int(np.argmax(too_big))}): "
+                       "the file is not a trained field")
     t = lambda a: torch.from_numpy(np.ascontiguousarray(a, dtype=np.float32))  # noqa: E731
     known = set(REQUIRED_PROPERTIES) | {f"f_rest_{i}" for i in range(3 * n_rest)}
     types = {name: data.dtype[name].str[1:] for name in names}
