@@ -340,7 +340,8 @@ class ViewSupervision:
         ug, inv = torch.unique(self.pixel_pattern[pixels], return_inverse=True)
         act = self.pattern_active[ug]  # [U, L, words]
         bits = (act.unsqueeze(-1) >> torch.arange(64)) & 1  # [U, L, words, 64]
-        member = bits.reshape(act.shape[0], self.n_levels, 64 * act.shape[2]).transpose(0, 1).float()  # [L, U, 64w]
+        n_bits = 64 * act.shape[2]  # (stated, not -1: a batch of no pixels has U = 0)
+        member = bits.reshape(act.shape[0], self.n_levels, n_bits).transpose(0, 1).float()  # [L, U, 64 words]
         inter = torch.bmm(member, member.transpose(1, 2)) > 0.5  # [L, U, U]
         shifts = torch.arange(self.n_levels, dtype=torch.int64)[:, None, None]
         return ug, inv, (inter.long() << shifts).sum(0)
