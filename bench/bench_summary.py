@@ -7,13 +7,14 @@ benchmark's compound queries without embeddings.
 
 1. **Size**: the summary (`lego_graph.summary`) of the latest version, cut to ``--max-tokens``, in
    tokens (characters / 4), beside the lossless ``lego-graph`` JSON export.
-2. **Answers from the summary alone**: each compound query of `lego.eval.queries.generate_queries`
+2. **Answers from the summary alone**: each query of `lego.eval.queries.generate_queries`
    (the scene's ground truth: "the handle of the mug on the box", ...) is parsed by the rule parser
    into a chain o_1 -r_1-> o_2 ...; the walk keeps the summary nodes whose label is o_1, then the
    nodes labelled o_t joined to a kept node by r_{t-1} (hier: the parent column, either way; adj: the
    adjacency relations), and answers with the largest remaining node (the summary's order). It is
-   right when that node's Gaussians cover the target with IoU >= 0.5 (as `lego eval scene` scores
-   CoR). Printed with the graph's own labels (the demo labels nodes from a vocabulary) and with
+   right when that node's Gaussians cover the target with IoU >= 0.5 over every Gaussian (as `lego
+   eval scene` scores CoR); a negative (its right answer: nothing) is right when the walk finds
+   nothing; a query the rule parser refuses counts as not answered. Printed with the graph's own labels (the demo labels nodes from a vocabulary) and with
    zero-shot labels (the labels removed, `lego_graph.labels`), beside CoR on the full graph.
 """
 
@@ -29,6 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from lego_graph import store
+from lego_graph.errors import ParseError
 from lego_graph.export import to_json
 from lego_graph.model import SceneGraph
 from lego_graph.query import parse
@@ -97,24 +99,33 @@ def main() -> None:
         lossless = len(to_json(graph, scene=version.scene)) / 4
         print(f"{version.scene}@{version.id}: {len(graph)} nodes; lossless JSON export {lossless:,.0f} tokens "
               f"(characters / 4, without embeddings)")
-        universe = np.unique(np.concatenate([n.members for n in graph.at_level(1)]))
+        positives = [gq for gq in queries if not gq.negative]
+        negatives = len(queries) - len(positives)
         for name, g in (("given labels", graph), ("zero-shot labels", unlabelled(graph))):
             doc = summary(g, scene=version.scene, version=version.id, max_tokens=args.max_tokens)
-            right = unanswered = 0
+            right = unanswered = unparsed = refused = 0
             for gq in queries:
-                chain = parse(gq.text, "rules")
+                try:
+                    chain = parse(gq.text, "rules")
+                except ParseError:
+                    unparsed += 1
+                    continue
                 answer = walk(doc, list(chain.objects), list(chain.relations))
+                if gq.negative:  # right: nothing answered
+                    refused += answer is None
+                    continue
                 if answer is None:
                     unanswered += 1
                     continue
                 target = np.flatnonzero(truth.gaussian_ids[:, truth.nodes[gq.target].depth] == gq.target)
-                right += _iou(graph.node(answer).members, target, universe) >= 0.5
+                right += _iou(graph.node(answer).members, target, None) >= 0.5  # over every Gaussian
             print(f"summary ({name}, max {args.max_tokens} tokens): {estimate_tokens(doc):,} tokens, "
                   f"{len(doc['nodes'])} nodes, {len(doc['relations'])} relations; rule parser + walk answers "
-                  f"{right}/{len(queries)} compound queries right ({unanswered} without an answer)")
+                  f"{right}/{len(positives)} queries right ({unanswered} without an answer), "
+                  f"{refused}/{negatives} negatives with none; {unparsed} of {len(queries)} not parsed")
         report = evaluate_queries(graph, truth, queries)
-        cor = sum(s.cor_iou >= 0.5 for s in report.scores)
-        print(f"CoR on the full graph (embeddings, MiniLM): {cor}/{len(queries)} right")
+        cor = sum(s.cor_iou >= 0.5 for s in report.scores if not s.query.negative)
+        print(f"CoR on the full graph (embeddings, MiniLM): {cor}/{len(positives)} queries right")
 
 
 if __name__ == "__main__":

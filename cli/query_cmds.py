@@ -163,8 +163,8 @@ def register(app: typer.Typer) -> None:
             "--model", help="Embedding model id, when the version has several.")] = None,
         relations: Annotated[bool, typer.Option(
             "--relations/--paper-relations",
-            help="Typed relations (on, under, beside, inside) follow the graph's rel edges; --paper-relations: "
-                 "the paper's CoR, hier and adj only.")] = True,
+            help="--relations: typed relations (on, under, beside, inside) follow only the graph's rel edges of "
+                 "their type; --paper-relations (the default): the paper's CoR, hier and adj.")] = defaults.rel,
         render: Annotated[Path | None, typer.Option(
             "--render", help="Save a PNG of the answer nodes (red) and the query's context nodes (blue) in the view "
                              "that shows them together, with a legend (needs the [train] extra and the build's run "

@@ -570,13 +570,10 @@ DEVIATIONS: tuple[Deviation, ...] = (
     Deviation("graph", "relations", False,
               "'On', 'under' and 'beside' are directions along the scene's up, so an undirected adjacency cannot "
               "tell 'the mug on the box' from 'the box under the mug'.",
-              "a crafted stack of 2 mugs (tests/lego_graph/test_query.py): 'the mug on the box' answers the mug on "
-              "the box, the paper's CoR the better-looking mug beside it; not yet measured on the dev split",
+              "typed edges for agents and for chains that ask for them (query.rel); CoR's answers at the defaults are "
+              "the paper's: chains stepping through them lose on dev at realistic, relation-query accuracy "
+              "0.517 / 0.645 against 0.690 / 0.968 (tabletop 0 / 1, bench/bench_answers.py)",
               "docs/graph.md, Deviation: directed relations"),
-    Deviation("query", "rel", False,
-              "A typed relation word in a chain steps only through the rel edges of its type.",
-              "the same crafted stack of 2 mugs; the paper's CoR follows every adj edge",
-              "docs/query.md, Deviation: directed relations"),
 )
 
 

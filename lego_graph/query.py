@@ -443,7 +443,7 @@ def beam_search(
     descend: int = QuerySettings.descend,
     levels: int | Sequence[int] | None = None,
     text: str | None = None,
-    rel: bool = True,
+    rel: bool = QuerySettings.rel,
 ) -> QueryResult:
     """Relation-constrained beam search (Supp A.3) with beam width `beam`.
 
@@ -622,7 +622,7 @@ def query(
     levels: int | Sequence[int] | None = None,
     ratio: float = QuerySettings.ratio,
     top: int | None = None,
-    rel: bool = True,
+    rel: bool = QuerySettings.rel,
 ) -> QueryResult:
     """Answer a query: text, a `Chain`, or precomputed query vectors.
 

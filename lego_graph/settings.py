@@ -20,7 +20,7 @@ class QuerySettings:
     descend: int = 1  # hops a hier step may go straight down or up (1: the paper's one hop)
     flat_levels: int = 3  # flat retrieval searches the top this many levels (Supp B: three)
     ratio: float = 0.9  # flat retrieval keeps the nodes of the best level with S >= ratio * S_max (Supp B)
-    rel: bool = True  # a typed relation steps through the rel edges of its type (deviation; False: the paper's CoR)
+    rel: bool = False  # True: a typed relation steps only through the graph's rel edges of its type (docs/query.md)
 
     def validate(self) -> None:
         for name in ("beam", "descend", "flat_levels"):

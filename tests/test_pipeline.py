@@ -128,7 +128,7 @@ def test_eval_scene_scores_every_stage(built):
     report = json.loads(r.stdout)
     assert report["graph"] == {"db": str(db), "scene": "scene", "version": 1}  # which graph was scored
     assert report["settings"] == {"build": {"preset": "default", "overrides": []}, "query": {
-        "beam": 8, "descend": 1, "flat_levels": 3, "ratio": 0.9, "rel": True}, "preset": "default", "overrides": []}
+        "beam": 8, "descend": 1, "flat_levels": 3, "ratio": 0.9, "rel": False}, "preset": "default", "overrides": []}
     assert 0 <= report["levels"]["lego"]["view_consistency"] <= 1
     assert report["segments"]["levels"][0]["level"] == 1
     assert set(report["levels"]) == {"lego", "granularity", "scale"}  # the level stage beside both baselines

@@ -487,24 +487,26 @@ def stacked_graph(with_rel: bool = True):
 
 def test_typed_relations_follow_the_rel_edges_and_the_paper_mode_ignores_them():
     q = np.stack([QA, QB])
-    on = beam_search(stacked_graph(), q, ["adj"], types=["on"])
+    default = beam_search(stacked_graph(), q, ["adj"], types=["on"])  # the default is the paper's CoR
+    assert default.best.node_id == 4 and default.params["relations"] == "paper"
+    on = beam_search(stacked_graph(), q, ["adj"], types=["on"], rel=True)
     assert on.best.node_id == 3 and on.params["relations"] == "rel"  # the mug on a box, not the better-looking one
-    assert beam_search(stacked_graph(), q, ["adj"], types=["beside"]).best.node_id == 4
-    under = beam_search(stacked_graph(), np.stack([QB, QA]), ["adj"], types=["under"])
+    assert beam_search(stacked_graph(), q, ["adj"], types=["beside"], rel=True).best.node_id == 4
+    under = beam_search(stacked_graph(), np.stack([QB, QA]), ["adj"], types=["under"], rel=True)
     assert [s.node_id for s in under.best.path] == [3, 1]  # the box under the mug
     paper = beam_search(stacked_graph(), q, ["adj"], types=["on"], rel=False)
     assert paper.best.node_id == 4 and paper.params["relations"] == "paper"
-    fallback = beam_search(stacked_graph(with_rel=False), q, ["adj"], types=["on"])
+    fallback = beam_search(stacked_graph(with_rel=False), q, ["adj"], types=["on"], rel=True)
     assert fallback.best.node_id == 4 and fallback.params["relations"] == "paper"
     with pytest.raises(QueryError, match="do not fit the relations"):
-        beam_search(stacked_graph(), q, ["hier"], types=["on"])
+        beam_search(stacked_graph(), q, ["hier"], types=["on"], rel=True)
 
 
 def test_inside_steps_through_rel_edges_and_the_hierarchy():
     g = graph([(1, 1, None, vec((QA, 1.0), k=5)), (2, 2, 1, vec((QB, 0.9), k=6)),
                (3, 1, None, vec((QB, 0.95), k=7))], adj=[(1, 3)])
     g = SceneGraph.from_table(g.table, g.adjacency(), rel=(np.array([[3, 1]]), ["inside"]))
-    r = beam_search(g, np.stack([QA, QB]), ["hier"], types=["inside"], beam=4)
+    r = beam_search(g, np.stack([QA, QB]), ["hier"], types=["inside"], beam=4, rel=True)
     assert sorted(h.node_id for h in r.results if h.path[0].node_id == 1) == [2, 3] and r.best.node_id == 3
 
 
