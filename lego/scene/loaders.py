@@ -120,6 +120,10 @@ def frame_intrinsics(frame: FrameSpec, actual: tuple[int, int], where: str) -> t
         raise SceneError(f"{where}: focal lengths must be positive, got fx={fx}, fy={fy}")
     K = np.array([[fx, 0.0, intr.get("cx", w / 2)], [0.0, fy, intr.get("cy", h / 2)], [0.0, 0.0, 1.0]])
     rescaled = (w, h) != tuple(actual)
+    if rescaled and abs(h * actual[0] / w - actual[1]) > 1 + 0.01 * actual[1]:  # (a resize rounds to a pixel)
+        raise SceneError(f"{where}: the intrinsics are given for {w:g}x{h:g} pixels but the image is "
+                         f"{actual[0]}x{actual[1]}, not that picture resized (the aspect ratios differ): "
+                         "correct w and h in the camera file")
     if rescaled:
         K[0] *= actual[0] / w
         K[1] *= actual[1] / h

@@ -86,6 +86,7 @@ def corpus(tmp_path_factory):
     _set_property(root / "huge-scale.ply", 3, {"scale_1": 3e38})  # exp() of it is past float32 (and float64)
     _scene_variant(scene, root / "object-path", lambda d: d["frames"][1].update(file_path={"path": "images/a.png"}))
     _scene_variant(scene, root / "huge-pose", lambda d: d["frames"][0]["transform_matrix"][1].__setitem__(3, 1e300))
+    _scene_variant(scene, root / "huge-width", lambda d: d.update(w=1e300))  # K would shrink to fx = 2e-298
     _empty_masks(root / "empty-masks", stems)
     return root
 
@@ -105,6 +106,10 @@ ROWS = {  # id -> (app, arguments ({c}: the corpus folder), what the error line 
     "transforms-pose-overflow-inspect": (lego_app, ["inspect", "{c}/huge-pose"], "contain NaN or infinity"),
     "transforms-pose-overflow-render": (lego_app, ["render", "{c}/huge-pose", "--out", "{c}/r.png"],
                                         "contain NaN or infinity"),
+    "transforms-huge-width-inspect": (lego_app, ["inspect", "{c}/huge-width"],
+                                      "given for 1e+300x12 pixels but the image is 16x12"),
+    "transforms-huge-width-build": (lego_app, ["build", "{c}/huge-width", "--masks", "files:{c}/masks", "--encoder",
+                                               "none", "--run-dir", "{c}/run"], "the aspect ratios differ"),
     "masks-all-empty-build": (lego_app, ["build", "{c}/scene", "--masks", "files:{c}/empty-masks", "--encoder", "none",
                                          "--db", "{c}/g.db", "--run-dir", "{c}/run"],
                               "hold no mask in any of the 2 views"),
