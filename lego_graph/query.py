@@ -76,7 +76,7 @@ from typing import Any, Literal
 import numpy as np
 
 from lego_graph.encoders import TextEncoder, encode_texts, resolve_text_encoder
-from lego_graph.errors import DimensionMismatch, LegoGraphError, NodeNotFound, ParseError, QueryError
+from lego_graph.errors import DimensionMismatch, LegoGraphError, NodeNotFound, ParseError, QueryError, echoed
 from lego_graph.index import NodeIndex, normalise_rows
 from lego_graph.model import SceneGraph
 from lego_graph.parsers.base import RELATION_TYPES, RELATIONS, Chain, QueryParser, get_parser
@@ -598,7 +598,8 @@ def parse(text: str, parser: str | QueryParser | None = None, **options: Any) ->
     except LegoGraphError:
         raise
     except Exception as exc:
-        raise ParseError(f"the query parser {type(p).__name__} failed on {text!r}: {type(exc).__name__}: {exc}") from exc
+        raise ParseError(f"the query parser {type(p).__name__} failed on {echoed(text)}: "
+                         f"{type(exc).__name__}: {exc}") from exc
     if isinstance(out, Mapping):
         out = Chain.from_json(out)
     if not isinstance(out, Chain):

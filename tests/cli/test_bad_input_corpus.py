@@ -140,6 +140,20 @@ def test_an_echoed_query_is_cut_to_about_200_characters(corpus):
     assert code == 2 and len(err.splitlines()[0]) < 320 and "characters cut" in err, err
 
 
+def test_a_failing_parser_quotes_the_query_cut():
+    from lego_graph.errors import ParseError
+    from lego_graph.query import parse
+
+    class Broken:
+        def parse(self, text):
+            raise ValueError("no model loaded")
+
+    with pytest.raises(ParseError) as caught:
+        parse("a mug " * 20_000, parser=Broken())
+    message = str(caught.value)
+    assert len(message) < 320 and "characters cut" in message and message.endswith("ValueError: no model loaded")
+
+
 # -- reads that need no refusal: they succeed and write nothing -------------------------------------------
 
 @pytest.fixture
