@@ -17,7 +17,9 @@ DIR/P_S/scene``, ``lego demo --seed S --preset P --out DIR/P_S [--iterations N] 
 commands. Scenes run in ``--jobs`` parallel workers, each with
 ``OMP_NUM_THREADS=1``. Per scene, ``DIR/results/P_S.json`` holds the options, the row and the whole
 evaluation; a rerun skips the scenes whose result is there (with the same options: other options
-need another ``--out``), and ``DIR/table.md`` is rewritten after every scene.
+need another ``--out``), and ``DIR/table.md`` is rewritten after every scene. ``--rescore`` runs only
+``lego eval scene`` again on the scenes already built there (after a change to the scoring or the
+query stage), keeping each build's wall time.
 
 Columns (`lego.eval.segments`, `lego.eval.queries`, `lego.eval.levels`): 3D mIoU over every Gaussian
 per level and its mean, the mean precision and recall at IoU >= 0.5, the rendered 2D mean, the
@@ -103,18 +105,25 @@ def row(scene: str, report: dict, seconds: float) -> dict:
     }
 
 
-def run_scene(preset: str, seed: int, out: Path, options: dict) -> dict:
-    """Build and score one scene (see the module docstring); writes and returns its result."""
+ENV = {"OMP_NUM_THREADS": "1", "NUMBA_NUM_THREADS": "1", "OMP_WAIT_POLICY": "PASSIVE"}
+
+
+def run_scene(preset: str, seed: int, out: Path, options: dict, rescore: dict | None = None) -> dict:
+    """Build and score one scene (see the module docstring); writes and returns its result. With
+    `rescore` (the scene's stored result) only ``lego eval scene`` runs again, on the stored build, and
+    the row keeps the build's wall time."""
     name, d = f"{preset}_{seed}", out / f"{preset}_{seed}"
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "NUMBA_NUM_THREADS": "1", "OMP_WAIT_POLICY": "PASSIVE"}
+    env = {**os.environ, **ENV}
     t0 = time.perf_counter()
     *build, evaluate = commands(preset, seed, d, options)
-    for cmd in build:
+    for cmd in build if rescore is None else []:
         subprocess.run(cmd, check=True, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     evaluated = subprocess.run(evaluate, check=True, env=env, capture_output=True, text=True)
-    seconds = time.perf_counter() - t0
+    seconds = time.perf_counter() - t0 if rescore is None else rescore["row"]["seconds"]
     report = json.loads(evaluated.stdout)
     result = {"scene": name, "options": options, "row": row(f"{preset} {seed}", report, seconds), "report": report}
+    if rescore is not None:
+        result["rescored"] = True  # scored by a later `lego eval scene` than the one of the build
     path = out / "results" / f"{name}.json"
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".json.tmp")
@@ -205,6 +214,8 @@ def main() -> None:
                         help="pass --set to lego demo, and to lego eval scene for the query stage (repeatable)")
     parser.add_argument("--sam-profile", default=None, help="pass --sam-profile to lego synth (default: its own)")
     parser.add_argument("--encoder-profile", default=None, help="pass --encoder-profile to lego synth (default: its own)")
+    parser.add_argument("--rescore", action="store_true", help="run only `lego eval scene` again, with the installed "
+                                                               "code, on the scenes already built in --out")
     parser.add_argument("--json", action="store_true", help="print the rows as JSON instead of the table")
     args = parser.parse_args()
     if args.out is None and not args.quick:
@@ -218,13 +229,18 @@ def main() -> None:
     with tempfile.TemporaryDirectory(prefix="lego-bench-scenes-") as tmp:
         out = args.out or Path(tmp)
         results = {f"{p}_{s}": _done(out, f"{p}_{s}", options) for p, s in scenes}
-        todo = [(p, s) for p, s in scenes if results[f"{p}_{s}"] is None]
+        if args.rescore:  # the built scenes, scored again
+            todo = [(p, s, results[f"{p}_{s}"]) for p, s in scenes if results[f"{p}_{s}"] is not None]
+        else:
+            todo = [(p, s, None) for p, s in scenes if results[f"{p}_{s}"] is None]
         for name, r in results.items():
-            if r is not None:
+            if args.rescore and r is None:
+                print(f"[bench] {name}: not built in {out}, left out", file=sys.stderr, flush=True)
+            elif r is not None and not args.rescore:
                 print(f"[bench] {name}: done before, skipped", file=sys.stderr, flush=True)
         failed = []
         with ThreadPoolExecutor(max_workers=args.jobs) as pool:
-            running = {pool.submit(run_scene, p, s, out, options): f"{p}_{s}" for p, s in todo}
+            running = {pool.submit(run_scene, p, s, out, options, r): f"{p}_{s}" for p, s, r in todo}
             for future in as_completed(running):
                 name = running[future]
                 try:
