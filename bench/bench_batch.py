@@ -5,9 +5,10 @@
 Synthesises N tiny scenes (seeds 0..N-1, the mild simulated sensors), then runs ``lego batch
 MANIFEST --db DB --workers W`` from nothing (fresh run directories and database) for W = 1 and W = 2,
 each a subprocess as a user runs it (so the Ray start-up is counted), and prints each wall time, the
-median build time of a scene inside its worker, and the speed-up of 2 workers over 1. On a machine
-with 2 cores the speed-up is bounded by 2 and lowered by whatever else runs: the figure is for the
-machine at hand. ``--quick``: 2 scenes.
+median build time of a scene inside its worker, the 1-minute load average before and after, and the
+speed-up of 2 workers over 1. Each task takes one CPU (Ray runs it with one thread), so on a machine
+with 2 cores the speed-up is bounded by 2 and lowered by whatever else runs there: the load average
+says how busy the machine was. ``--quick``: 2 scenes.
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ def _lego() -> str:
 
 
 def run(lego: str, manifest: Path, db: Path, workers: int, iterations: int) -> dict:
+    load = os.getloadavg()[0]
     t0 = time.perf_counter()
     r = subprocess.run([lego, "batch", str(manifest), "--db", str(db), "--workers", str(workers), "--set",
                         f"features.iterations={iterations}", "--json", "-q"], capture_output=True, text=True)
@@ -40,7 +42,8 @@ def run(lego: str, manifest: Path, db: Path, workers: int, iterations: int) -> d
     if r.returncode != 0:
         sys.exit(f"bench_batch: lego batch failed ({r.returncode}): {r.stderr.strip()[-2000:]}")
     out = json.loads(r.stdout)
-    return {"workers": workers, "wall_s": wall, "committed": out["committed"],
+    return {"workers": workers, "wall_s": wall, "committed": out["committed"], "load_before": load,
+            "load_after": os.getloadavg()[0],
             "scene_median_s": statistics.median(s["seconds"] for s in out["scenes"])}
 
 
@@ -77,9 +80,10 @@ def main() -> int:
         print(json.dumps(figures, indent=2))
         return 0
     print(f"lego batch: {n} tiny scenes, {args.iterations} feature iterations each, {os.cpu_count()} CPUs")
-    print(f"{'workers':>8} {'wall s':>8} {'scene median s':>15} {'committed':>10}")
+    print(f"{'workers':>8} {'wall s':>8} {'scene median s':>15} {'committed':>10} {'load before/after':>18}")
     for r in rows:
-        print(f"{r['workers']:>8} {r['wall_s']:>8.1f} {r['scene_median_s']:>15.1f} {r['committed']:>10}")
+        print(f"{r['workers']:>8} {r['wall_s']:>8.1f} {r['scene_median_s']:>15.1f} {r['committed']:>10} "
+              f"{r['load_before']:>9.1f}/{r['load_after']:.1f}")
     print(f"speed-up of 2 workers over 1: {speedup:.2f}x")
     return 0
 

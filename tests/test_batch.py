@@ -105,6 +105,8 @@ def rerun_then_change(root, manifest, db, before):
 
     code, out, err = lego("batch", manifest, "--db", db, "--workers", "2")
     assert code == 2 and "already runs Ray" in err and not out, err  # --workers would size no cluster
+    code, out, err = lego("batch", manifest, "--db", db, "--gpus-per-scene", "1")
+    assert code == 2 and "asks for 1 GPUs but the Ray cluster has 0" in err and not out, err
     code, out, err = lego("batch", manifest, "--db", db, "--set", "features.iterations=300", "--json")
     assert code == 1, err
     again = outcomes(out)
