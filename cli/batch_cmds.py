@@ -13,12 +13,15 @@ __all__ = ["register"]
 
 
 def batch(
-    manifest: Annotated[Path, typer.Argument(help="Text file: one scene folder (or glob) a line, then KEY=VALUE options.")],
+    manifest: Annotated[Path, typer.Argument(
+        help="Text file: one scene folder (or glob) a line, then KEY=VALUE options.")],
     db: Annotated[Path, typer.Option("--db", help="Database every scene is committed to (created if absent).")],
     address: Annotated[Optional[str], typer.Option(
         "--address", help="Ray cluster to run on (e.g. ray://head:10001 or auto); default a local cluster.")] = None,
     workers: Annotated[Optional[int], typer.Option(
         "--workers", help="Scenes built at once on the local cluster (default: one per CPU).")] = None,
+    cpus_per_scene: Annotated[float, typer.Option(
+        "--cpus-per-scene", help="CPUs each scene's task asks Ray for (its torch threads); default 1.")] = 1.0,
     gpus_per_scene: Annotated[float, typer.Option(
         "--gpus-per-scene", help="GPUs each scene's task asks Ray for (0.5 shares a GPU between two).")] = 0.0,
     paper: PaperOpt = False,
@@ -40,7 +43,8 @@ def batch(
     from lego.batch import read_manifest, run_batch
 
     jobs = read_manifest(manifest, paper=paper, settings=set_ or [])
-    outcomes = run_batch(jobs, db, address=address, workers=workers, gpus_per_scene=gpus_per_scene,
+    outcomes = run_batch(jobs, db, address=address, workers=workers, cpus_per_scene=cpus_per_scene,
+                         gpus_per_scene=gpus_per_scene,
                          progress=None if quiet else (lambda text: typer.echo(text, err=True)))
     counts = {s: sum(o.status == s for o in outcomes) for s in ("committed", "unchanged", "failed")}
     if json_out:

@@ -19,13 +19,14 @@ every line; a line's own options win::
 Every line is checked before any work: the keys and values, that each folder is a scene (its cameras
 parse), that no two lines build the same scene name or share a run directory.
 
-**Execution.** Each scene is one Ray task (`ray.remote`, one CPU and ``gpus_per_scene`` GPUs) running
-`lego.pipeline.build_scene` without a database; the task returns the scene's graph as the
-``lego-graph`` JSON document its graph stage wrote (embeddings and memberships included), its run
-digest and which stages ran. The **driver** commits each graph as it arrives (`lego.pipeline.commit_build`), so the database
-has exactly one writer, as SQLite requires, and never leaves the driver's disk; on a cluster the
-workers need only the scene folders and run directories (shared storage, or the same paths on every
-node). A scene that fails is reported with its one-line error and stops no other scene.
+**Execution.** Each scene is one Ray task (`ray.remote`, ``cpus_per_scene`` CPUs, default 1, and
+``gpus_per_scene`` GPUs) running `lego.pipeline.build_scene` without a database; the task returns the
+scene's graph as the ``lego-graph`` JSON document its graph stage wrote (embeddings and memberships
+included), its run digest and which stages ran. The **driver** commits each graph as it arrives
+(`lego.pipeline.commit_build`), so the database has exactly one writer, as SQLite requires, and never
+leaves the driver's disk; on a cluster the workers need only the scene folders and run directories
+(shared storage, or the same paths on every node). A scene that fails is reported with its one-line
+error and stops no other scene.
 
 **Reruns and incremental rebuilds.** Each scene's run directory (`lego.rundir`) skips every stage
 whose parameters and inputs are unchanged, and a graph from the same run digest as the scene's latest
@@ -275,13 +276,29 @@ def _check_db(db: Path) -> None:
         raise DatabaseNotFound(f"cannot create the database {db}: folder {db.parent} does not exist")
 
 
+def _check_address(address: str) -> None:
+    """`ConfigError` when nothing listens at a ``HOST:PORT`` address (Ray itself would retry for
+    minutes); ``auto``, ``local`` and ``ray://`` addresses are Ray's to resolve."""
+    import socket
+
+    host, sep, port = address.rpartition(":")
+    if not sep or "://" in address or not port.isdigit():
+        return
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=10).close()
+    except OSError as exc:
+        raise ConfigError(f"no Ray cluster answers at {address} ({exc.strerror or exc}): start one with "
+                          "`ray start --head`, or give the address it printed") from None
+
+
 def run_batch(jobs: list[SceneJob], db: str | Path, *, address: str | None = None, workers: int | None = None,
-              gpus_per_scene: float = 0.0, progress: Callable[[str], None] | None = None) -> list[SceneOutcome]:
+              cpus_per_scene: float = 1.0, gpus_per_scene: float = 0.0,
+              progress: Callable[[str], None] | None = None) -> list[SceneOutcome]:
     """Build `jobs` on Ray, on a local cluster of `workers` CPUs (all of them when None) or on the
     cluster at `address` (or on the cluster this process already joined with ``ray.init``, which then
     stays up), and commit each graph to `db` from this process as it arrives. Each task
-    takes one CPU and `gpus_per_scene` GPUs. `progress` gets one line per finished scene. Returns one
-    outcome per job, in manifest order."""
+    takes `cpus_per_scene` CPUs (Ray gives it as many threads) and `gpus_per_scene` GPUs. `progress`
+    gets one line per finished scene. Returns one outcome per job, in manifest order."""
     import ray
 
     db = Path(db)
@@ -291,11 +308,15 @@ def run_batch(jobs: list[SceneJob], db: str | Path, *, address: str | None = Non
         raise ConfigError("workers sizes a local cluster; a cluster at an address has its own CPUs")
     if gpus_per_scene < 0:
         raise ConfigError(f"gpus per scene must be >= 0, got {gpus_per_scene}")
+    if cpus_per_scene <= 0:
+        raise ConfigError(f"cpus per scene must be > 0, got {cpus_per_scene}")
     started = not ray.is_initialized()
     if not started and (address is not None or workers is not None):
         raise ConfigError("this process already runs Ray (ray.init), whose cluster the scenes go to: leave out "
                           "workers and address")
     _check_db(db)
+    if started and address is not None:
+        _check_address(address)
     say = progress or (lambda _text: None)
     if started:
         where: dict[str, Any] = {"address": address} if address else {"num_cpus": workers}
@@ -304,10 +325,11 @@ def run_batch(jobs: list[SceneJob], db: str | Path, *, address: str | None = Non
         ray.init(**where, include_dashboard=False, log_to_driver=False, configure_logging=False)
     try:
         resources = ray.cluster_resources()
-        if gpus_per_scene > resources.get("GPU", 0):
-            raise ConfigError(f"each scene asks for {gpus_per_scene:g} GPUs but the Ray cluster has "
-                              f"{resources.get('GPU', 0):g}: lower --gpus-per-scene")
-        task = ray.remote(build_one).options(num_cpus=1, num_gpus=gpus_per_scene, max_retries=0)
+        for kind, asked in (("CPU", cpus_per_scene), ("GPU", gpus_per_scene)):
+            if asked > resources.get(kind, 0):
+                raise ConfigError(f"each scene asks for {asked:g} {kind}s but the Ray cluster has "
+                                  f"{resources.get(kind, 0):g}: lower --{kind.lower()}s-per-scene")
+        task = ray.remote(build_one).options(num_cpus=cpus_per_scene, num_gpus=gpus_per_scene, max_retries=0)
         t0 = time.perf_counter()
         pending = {task.remote(str(job.folder), job.options, str(job.run_dir)): i for i, job in enumerate(jobs)}
         say(f"{len(jobs)} scenes on {resources.get('CPU', 0):g} CPUs" +

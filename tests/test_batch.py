@@ -35,7 +35,8 @@ def world(tmp_path_factory):
 
     root = tmp_path_factory.mktemp("batch")
     for seed in SEEDS:
-        synthesize(root / "scans" / f"tiny-{seed}", "tiny", seed, sam_profile="mild", encoder_profile="mild", quiet=True)
+        synthesize(root / "scans" / f"tiny-{seed}", "tiny", seed, sam_profile="mild", encoder_profile="mild",
+                   quiet=True)
     gt = root / "scans" / "tiny-3" / "gt.json"
     truth = json.loads(gt.read_text())
     for node in truth["nodes"]:
@@ -107,6 +108,8 @@ def rerun_then_change(root, manifest, db, before):
     assert code == 2 and "already runs Ray" in err and not out, err  # --workers would size no cluster
     code, out, err = lego("batch", manifest, "--db", db, "--gpus-per-scene", "1")
     assert code == 2 and "asks for 1 GPUs but the Ray cluster has 0" in err and not out, err
+    code, out, err = lego("batch", manifest, "--db", db, "--cpus-per-scene", "3")
+    assert code == 2 and "asks for 3 CPUs but the Ray cluster has 2" in err and not out, err
     code, out, err = lego("batch", manifest, "--db", db, "--set", "features.iterations=300", "--json")
     assert code == 1, err
     again = outcomes(out)
@@ -171,6 +174,8 @@ def site(tmp_path):
     ("a\n", ("--workers", "0"), "workers must be >= 1"),
     ("a\n", ("--workers", "2", "--address", "auto"), "a cluster at an address has its own CPUs"),
     ("a\n", ("--gpus-per-scene", "-1"), "gpus per scene must be >= 0"),
+    ("a\n", ("--cpus-per-scene", "0"), "cpus per scene must be > 0"),
+    ("a\n", ("--address", "127.0.0.1:1"), "no Ray cluster answers at 127.0.0.1:1"),
 ])
 def test_a_bad_manifest_is_one_error_line_before_any_work(site, manifest, extra, words):
     path = site / "scenes.txt"
