@@ -64,7 +64,7 @@ from torch import Tensor
 from lego.config import FitConfig
 from lego.errors import ConfigError, SceneError
 from lego.render.rasterize import RenderOutput, rasterize, resolve_backend
-from lego.render.torch_rasterizer import quat_to_rotmat
+from lego.scene.gaussians import quat_to_rotmat
 from lego.scene.cameras import Cameras
 from lego.scene.gaussians import Gaussians, rgb_to_sh_dc
 from lego.scene.record import SceneRecord

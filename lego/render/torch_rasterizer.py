@@ -47,11 +47,13 @@ import torch
 from torch import Tensor
 from torch.utils.checkpoint import checkpoint
 
+from lego.scene.gaussians import quat_to_rotmat
+
 __all__ = [
     "TILE_SIZE", "NEAR_PLANE", "EPS_2D", "ALPHA_MIN", "ALPHA_MAX", "T_MIN",
     "DEFAULT_CHUNK_ELEMENTS", "DEFAULT_SEGMENT",
     "Projection", "Binning", "Composite",
-    "quat_to_rotmat", "project_gaussians", "bin_tiles", "composite",
+    "project_gaussians", "bin_tiles", "composite",
 ]
 
 TILE_SIZE = 16  # pixels per tile side
@@ -99,20 +101,6 @@ class Composite:
     depth_sum: Tensor  # [H, W] sum_i w_i z_i
     top_ids: Tensor | None  # [H, W, K] int64 Projection index of the top-K contributors, -1 = none
     top_weights: Tensor | None  # [H, W, K] their weights, heaviest first
-
-
-def quat_to_rotmat(quats: Tensor) -> Tensor:
-    """Rotation matrices ``[N, 3, 3]`` of quaternions ``[N, 4]`` (w, x, y, z; normalised here)."""
-    q = quats / quats.norm(dim=-1, keepdim=True)
-    w, x, y, z = q.unbind(-1)
-    return torch.stack(
-        [
-            1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-            2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-            2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
-        ],
-        dim=-1,
-    ).reshape(-1, 3, 3)
 
 
 def project_gaussians(

@@ -250,7 +250,7 @@ def _intrinsics(cam: ColmapCamera) -> tuple[dict[str, float], np.ndarray | None]
 def _qvec_to_viewmat(q: np.ndarray, t: np.ndarray) -> np.ndarray:
     import torch
 
-    from lego.render.torch_rasterizer import quat_to_rotmat
+    from lego.scene.gaussians import quat_to_rotmat
 
     M = np.eye(4)
     M[:3, :3] = quat_to_rotmat(torch.from_numpy(q[None]))[0].numpy()

@@ -16,9 +16,23 @@ from torch import Tensor
 
 from lego.errors import PlyError
 
-__all__ = ["Gaussians", "SH_C0", "rgb_to_sh_dc"]
+__all__ = ["Gaussians", "SH_C0", "rgb_to_sh_dc", "quat_to_rotmat"]
 
 SH_C0 = 0.28209479177387814  # Y_0^0: colour = SH_C0 * dc + 0.5
+
+
+def quat_to_rotmat(quats: Tensor) -> Tensor:
+    """Rotation matrices ``[N, 3, 3]`` of quaternions ``[N, 4]`` (w, x, y, z; normalised here)."""
+    q = quats / quats.norm(dim=-1, keepdim=True)
+    w, x, y, z = q.unbind(-1)
+    return torch.stack(
+        [
+            1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+            2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+            2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
+        ],
+        dim=-1,
+    ).reshape(-1, 3, 3)
 
 
 def rgb_to_sh_dc(rgb: Tensor) -> Tensor:

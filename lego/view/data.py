@@ -135,7 +135,7 @@ def level_labels(graph, n: int) -> dict[int, np.ndarray]:
 
 
 def _field_arrays(gaussians) -> tuple[np.ndarray, ...]:
-    from lego.render.torch_rasterizer import quat_to_rotmat
+    from lego.scene.gaussians import quat_to_rotmat
     from lego.scene.gaussians import SH_C0
 
     R = quat_to_rotmat(gaussians.quats).double()
@@ -174,7 +174,7 @@ def _up(cameras: list[ViewCamera]) -> np.ndarray:
     """The scene's up: opposite the mean of the cameras' image-down axes (+y in OpenCV)."""
     if not cameras:
         return np.array([0.0, 0.0, 1.0])
-    from lego.render.torch_rasterizer import quat_to_rotmat
+    from lego.scene.gaussians import quat_to_rotmat
     import torch
 
     R = quat_to_rotmat(torch.tensor(np.stack([c.wxyz for c in cameras]))).numpy()

@@ -11,7 +11,7 @@ from lego.errors import ConfigError, DependencyError
 from lego.render import torch_rasterizer as tr
 from lego.render.rasterize import RenderOutput, rasterize, render_contributions, resolve_backend
 from lego.scene.cameras import Cameras, look_at
-from lego.scene.gaussians import Gaussians, rgb_to_sh_dc
+from lego.scene.gaussians import Gaussians, quat_to_rotmat, rgb_to_sh_dc
 from render_oracle import dense_composite
 
 F = 100.0  # focal length of the test camera (pixels)
@@ -214,7 +214,7 @@ def test_projection_matches_monte_carlo_covariance():
     K = torch.tensor([[300.0, 0, 64], [0, 320.0, 60], [0, 0, 1]], dtype=torch.float64)
     vm = look_at(torch.tensor([0.5, -4.0, 2.0]), torch.tensor([0.3, -0.2, 5.0])).double()
     proj = tr.project_gaussians(means, quats, scales, vm, K, 128, 120)
-    Rq = tr.quat_to_rotmat(quats)[0]
+    Rq = quat_to_rotmat(quats)[0]
     pts = means + (torch.randn(400_000, 3, generator=gen, dtype=torch.float64) * scales) @ Rq.T
     cam = pts @ vm[:3, :3].T + vm[:3, 3]
     uv = torch.stack([300.0 * cam[:, 0] / cam[:, 2] + 64, 320.0 * cam[:, 1] / cam[:, 2] + 60], -1)
