@@ -17,7 +17,10 @@ every line; a line's own options win::
     warehouse/run-* masks=classical
 
 Every line is checked before any work: the keys and values, that each folder is a scene (its cameras
-parse), that no two lines build the same scene name or share a run directory.
+parse), that no two lines build the same scene name or share a run directory. Before the tasks start,
+the driver checks each scene's inputs as `lego build` does before its first stage (`check_inputs`: the
+images at the line's downscale, the mask files or the SAM model folder); a scene that fails them is
+reported failed, with the offending file, and is not built.
 
 **Execution.** Each scene is one Ray task (`ray.remote`, ``cpus_per_scene`` CPUs, default 1, and
 ``gpus_per_scene`` GPUs) running `lego.pipeline.build_scene` without a database; the task returns the
@@ -291,6 +294,19 @@ def _check_address(address: str) -> None:
                           "`ray start --head`, or give the address it printed") from None
 
 
+def check_inputs(job: SceneJob) -> str | None:
+    """What `lego build` checks before its first stage, for one scene: its images at the job's
+    downscale and its mask files or SAM model folder. The one-line error, or None when they pass."""
+    from lego.masks.sources import check_mask_source
+    from lego.scene.loaders import load_scene
+
+    try:
+        check_mask_source(load_scene(job.folder, downscale=job.options.downscale), job.options.masks)
+    except LegoError as exc:
+        return f"its inputs, checked before any work: {exc}"
+    return None
+
+
 def run_batch(jobs: list[SceneJob], db: str | Path, *, address: str | None = None, workers: int | None = None,
               cpus_per_scene: float = 1.0, gpus_per_scene: float = 0.0,
               progress: Callable[[str], None] | None = None) -> list[SceneOutcome]:
@@ -331,10 +347,18 @@ def run_batch(jobs: list[SceneJob], db: str | Path, *, address: str | None = Non
                                   f"{resources.get(kind, 0):g}: lower --{kind.lower()}s-per-scene")
         task = ray.remote(build_one).options(num_cpus=cpus_per_scene, num_gpus=gpus_per_scene, max_retries=0)
         t0 = time.perf_counter()
-        pending = {task.remote(str(job.folder), job.options, str(job.run_dir)): i for i, job in enumerate(jobs)}
-        say(f"{len(jobs)} scenes on {resources.get('CPU', 0):g} CPUs" +
-            (f" and {resources.get('GPU', 0):g} GPUs" if gpus_per_scene else ""))
         outcomes: list[SceneOutcome | None] = [None] * len(jobs)
+        for i, job in enumerate(jobs):  # a scene whose inputs fail is not built
+            problem = check_inputs(job)
+            if problem is not None:
+                outcomes[i] = SceneOutcome(job.name, str(job.folder), "failed", 0.0, error=problem)
+        pending = {task.remote(str(job.folder), job.options, str(job.run_dir)): i
+                   for i, job in enumerate(jobs) if outcomes[i] is None}
+        say(f"{len(pending)} scenes on {resources.get('CPU', 0):g} CPUs" +
+            (f" and {resources.get('GPU', 0):g} GPUs" if gpus_per_scene else "") +
+            (f" ({len(jobs) - len(pending)} refused by the input checks)" if len(pending) < len(jobs) else ""))
+        for k, outcome in enumerate((o for o in outcomes if o is not None), 1):
+            say(f"[{k}/{len(jobs)}, 0 s] {outcome.line()}")
         while pending:
             done, _ = ray.wait(list(pending), num_returns=1)
             i = pending.pop(done[0])

@@ -46,9 +46,10 @@ def world(tmp_path_factory):
     shutil.copytree(root / "scans" / "tiny-0", root / "broken")
     (root / "broken" / "masks" / "view_0003.npz").write_text("not a mask file")
     manifest = root / "scenes.txt"
-    manifest.write_text("# the four tiny scans, then a scene with a damaged mask file\n"
+    manifest.write_text("# the four tiny scans, a scene with a damaged mask file, one shrunk to no pixel\n"
                         "scans/tiny-*\n"
-                        "broken   scene=damaged\n")
+                        "broken   scene=damaged\n"
+                        "scans/tiny-1 scene=shrunk downscale=1000 run-dir=shrunk-run\n")
     db = root / "scenes.db"
     first = lego("batch", manifest, "--db", db, "--workers", "2", "--set", "features.iterations=300", "--json")
     return root, manifest, db, first
@@ -60,16 +61,19 @@ def outcomes(out: str) -> dict[str, dict]:
 
 def test_every_scene_is_committed_and_the_failed_one_is_reported(world):
     root, _, db, (code, out, err) = world
-    assert code == 1, err  # one scene failed
+    assert code == 1, err  # two scenes failed
     got = outcomes(out)
-    assert json.loads(out)["committed"] == 4 and json.loads(out)["failed"] == 1
+    assert json.loads(out)["committed"] == 4 and json.loads(out)["failed"] == 2
     for seed in SEEDS:
         s = got[f"tiny-{seed}"]
         assert s["status"] == "committed" and s["parent"] is None and s["nodes"] > 2
         assert s["stages_run"] == ["contributions", "masks", "levels", "features", "tree", "grounding", "graph"]
         assert (root / "scans" / f"tiny-{seed}" / "lego-run" / "graph" / "manifest.json").is_file()
-    assert got["damaged"]["status"] == "failed" and "view_0003.npz" in got["damaged"]["error"]
-    assert "[5/5," in err and "damaged: failed" in err  # progress per scene and overall, on stderr
+    for name in ("damaged", "shrunk"):  # refused by the input checks on the driver, never built
+        assert got[name]["status"] == "failed" and "checked before any work" in got[name]["error"]
+    assert "view_0003.npz" in got["damaged"]["error"] and not (root / "broken" / "lego-run").exists()
+    assert "downscale" in got["shrunk"]["error"] and not (root / "shrunk-run").exists()
+    assert "[6/6," in err and "damaged: failed" in err  # progress per scene and overall, on stderr
     from lego_graph import store
 
     with store.open(db, readonly=True) as st:
