@@ -32,11 +32,13 @@ quadratic form is positive (impossible for a positive-definite conic up to round
 here); transmittance for the background is ``1 - sum_i w_i`` (equal to the product by telescoping).
 
 Autograd: everything returned except the top-K ids/weights is differentiable in means, quats,
-scales, opacities and colours/SH. When gradients are needed each (group, segment) step runs under
-`torch.utils.checkpoint`, so the backward pass recomputes it instead of storing every work tensor:
-the work memory stays bounded by ``chunk_elements`` (what autograd keeps beyond it is O(N + number of
-tile intersections): the projection, the SH colours, the per-step gather indices), at the cost of a
-second forward per step.
+scales, opacities and colours/SH. When gradients are needed each (group, segment) step saves only its
+inputs and recomputes its maps in the backward pass instead of storing every work tensor, so the work
+memory stays bounded by ``chunk_elements`` (what autograd keeps beyond it is O(N + number of tile
+intersections): the projection, the SH colours, the per-step gather indices), at the cost of a second
+forward per step. Without top-K the step's backward is written out in closed form (`_StepFunction`,
+the reference kernel's backward; equal to autograd through the step to rounding); with top-K it runs
+under `torch.utils.checkpoint`.
 """
 
 from __future__ import annotations
@@ -208,6 +210,55 @@ def _step(phi: Tensor, psi: Tensor, feats: Tensor, T_in: Tensor, top_k: int):
     return trans[..., -1], sums, top_w, top_i
 
 
+class _StepFunction(torch.autograd.Function):
+    """`_step` without top-K, with its backward written out (the reference kernel's backward pass).
+
+    Saves only the step's inputs and recomputes the forward maps in backward, like
+    `torch.utils.checkpoint`, but differentiates them in closed form instead of through autograd.
+    With ``c_i = alpha_i prod_{j<i} (1 - alpha_j)`` (the weight before the stop mask ``m_i``),
+    ``w_i = m_i T_in c_i``, ``T_out = T_in prod_j (1 - alpha_j)`` and ``g_i = dL/dw_i``:
+
+        dL/dalpha_i = g_i m_i T_in c_i / alpha_i - (sum_{k>i} g_k w_k + dL/dT_out T_out) / (1 - alpha_i)
+        dL/dT_in = sum_i g_i m_i c_i + dL/dT_out prod_j (1 - alpha_j)
+
+    and ``alpha = exp(power)`` passes its gradient where it is neither clamped at ``ALPHA_MAX`` nor
+    cut below ``ALPHA_MIN``, as autograd through `_step` would.
+    """
+
+    @staticmethod
+    def forward(ctx, phi: Tensor, psi: Tensor, feats: Tensor, T_in: Tensor):
+        ctx.save_for_backward(phi, psi, feats, T_in)
+        return _step(phi, psi, feats, T_in, 0)
+
+    @staticmethod
+    def backward(ctx, g_T: Tensor | None, g_sums: Tensor | None):
+        phi, psi, feats, T_in = ctx.saved_tensors
+        zero = torch.zeros((), dtype=psi.dtype, device=psi.device)
+        raw = torch.exp(torch.matmul(phi, psi.transpose(1, 2)))  # [G, 256, S]
+        alpha = torch.where(raw >= ALPHA_MIN, raw.clamp_max(ALPHA_MAX), zero)
+        keep = 1.0 - alpha
+        prod = torch.cumprod(keep, dim=-1)  # prod_{j<=i} (1 - alpha_j)
+        trans = prod * T_in[..., None]  # T after each Gaussian
+        before = torch.where(trans >= T_MIN, trans / keep, zero)  # m_i T_in prod_{j<i} (1 - alpha_j)
+        w = alpha * before
+        if g_sums is None:
+            g_sums = torch.zeros((*T_in.shape, feats.shape[-1] + 1), dtype=psi.dtype, device=psi.device)
+        g_w = torch.matmul(g_sums[..., :-1], feats.transpose(1, 2)) + g_sums[..., -1:]  # [G, 256, S]
+        g_feats = torch.matmul(w.transpose(1, 2), g_sums[..., :-1])  # [G, S, C + 1]
+        gw_w = g_w * w
+        total = gw_w.sum(-1)
+        after = total[..., None] - torch.cumsum(gw_w, dim=-1)  # sum_{k>i} g_k w_k
+        # Where T_in < T_MIN no Gaussian passes the stop mask, so every g_k w_k is zero there.
+        g_T_in = total / T_in.clamp_min(T_MIN)
+        if g_T is not None:
+            after = after + (g_T * trans[..., -1])[..., None]
+            g_T_in = g_T_in + g_T * prod[..., -1]
+        g_alpha = g_w * before - after / keep
+        g_power = torch.where(raw <= ALPHA_MAX, g_alpha * alpha, zero)  # alpha is 0 where cut
+        g_psi = torch.matmul(g_power.transpose(1, 2), phi)  # [G, S, 6]
+        return None, g_psi, g_feats, g_T_in
+
+
 def composite(
     proj: Projection,
     binning: Binning,
@@ -272,8 +323,12 @@ def composite(
                  log_o[g] - 0.5 * a_ * lx * lx - 0.5 * c_ * ly * ly - b_ * lx * ly],
                 dim=-1,
             )
-            args = (phi, psi, feats[g], T, top_k)
-            out = checkpoint(_step, *args, use_reentrant=False) if need_grad else _step(*args)
+            if need_grad and top_k == 0:
+                out = _StepFunction.apply(phi, psi, feats[g], T)
+            elif need_grad:
+                out = checkpoint(_step, phi, psi, feats[g], T, top_k, use_reentrant=False)
+            else:
+                out = _step(phi, psi, feats[g], T, top_k)
             T, sums = out[0], sums + out[1]
             if top_k > 0:
                 with torch.no_grad():

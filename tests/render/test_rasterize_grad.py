@@ -58,3 +58,38 @@ def test_gradients_reach_every_parameter_in_float32():
     out.image.sum().backward()
     for p in params:
         assert p.grad is not None and torch.isfinite(p.grad).all() and p.grad.abs().sum() > 0
+
+
+def test_step_backward_in_closed_form_matches_autograd_through_the_step():
+    # The compositing step's written-out backward against autograd through the very same forward, on
+    # a segment with pixels that stop (transmittance below T_MIN), clamped alphas, cut alphas and
+    # pixels that start stopped (T_in = 0, outside the image).
+    from lego.render import torch_rasterizer as tr
+
+    gen = torch.Generator().manual_seed(7)
+    d, G, S = torch.float64, 3, 40
+    lx, ly = 16 * torch.rand(G, S, generator=gen, dtype=d), 16 * torch.rand(G, S, generator=gen, dtype=d)
+    a, c = 0.05 + 0.2 * torch.rand(G, S, generator=gen, dtype=d), 0.05 + 0.2 * torch.rand(G, S, generator=gen, dtype=d)
+    b = 0.02 * torch.randn(G, S, generator=gen, dtype=d)
+    log_o = torch.log(0.05 + 0.95 * torch.rand(G, S, generator=gen, dtype=d))
+    log_o[:, :3] = 0.0  # opacity 1: alpha clamped at ALPHA_MAX near their centres
+    psi = torch.stack([-0.5 * a, -0.5 * c, -b, a * lx + b * ly, c * ly + b * lx,
+                       log_o - 0.5 * a * lx * lx - 0.5 * c * ly * ly - b * lx * ly], -1).requires_grad_(True)
+    feats = torch.rand(G, S, 4, generator=gen, dtype=d).requires_grad_(True)
+    T_in = 0.5 + 0.5 * torch.rand(G, 256, generator=gen, dtype=d)
+    T_in[0, :10] = 0.0
+    T_in = T_in.requires_grad_(True)
+    phi = tr._pixel_features(d, torch.device("cpu"))
+    r_T, r_S = torch.randn(G, 256, generator=gen, dtype=d), torch.randn(G, 256, 5, generator=gen, dtype=d)
+
+    def loss(out):
+        return (out[0] * r_T).sum() + (out[1] * r_S).sum()
+
+    with torch.no_grad():
+        T_out, _ = tr._step(phi, psi, feats, T_in, 0)
+    assert (T_out[1:] < tr.T_MIN).any() and (T_out[1:] > tr.T_MIN).any()  # some pixels stop, some go on
+    expected = torch.autograd.grad(loss(tr._step(phi, psi, feats, T_in, 0)), (psi, feats, T_in))
+    got = torch.autograd.grad(loss(tr._StepFunction.apply(phi, psi, feats, T_in)), (psi, feats, T_in))
+    for e, g in zip(expected, got):
+        assert e.abs().max() > 0
+        assert torch.allclose(g, e, rtol=1e-9, atol=1e-9 * float(e.abs().max()))
