@@ -374,6 +374,11 @@ class FitConfig:
     backend: str = "auto"  # auto | torch | gsplat (lego.render.rasterize)
     device: str = "cpu"  # where the field is optimised ("cuda" for gsplat)
     seed: int = 0  # seed of the initialisation and of the view order
+    holdout: int = 8  # every holdout-th view (0, 8, 16, ...) is held out of training for evaluation; 0 = none
+    eval_views: int = 4  # held-out views rendered per evaluation, evenly spaced among them; 0 = no evaluation
+    eval_every: int = 0  # iterations between held-out evaluations during training (the PSNR curve); 0 = at the end only
+    eval_train: bool = False  # also render every training view at the end (train loss and PSNR)
+    max_seconds: float | None = None  # stop the optimisation after this many seconds of it; None = every iteration
 
     def __post_init__(self) -> None:
         self.validate()
@@ -383,7 +388,8 @@ class FitConfig:
         from lego.render.rasterize import BACKENDS
 
         ints = {"iterations": 1, "sh_degree": 0, "sh_every": 1, "densify_from": 0, "densify_every": 1,
-                "opacity_reset_every": 1, "max_gaussians": 1, "init_points": 1, "seed": 0}
+                "opacity_reset_every": 1, "max_gaussians": 1, "init_points": 1, "seed": 0, "holdout": 0,
+                "eval_views": 0, "eval_every": 0}
         for name, low in ints.items():
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < low:
@@ -414,6 +420,14 @@ class FitConfig:
             raise ConfigError(f"FitConfig.backend must be one of {', '.join(BACKENDS)}, got {self.backend!r}")
         if self.seed >= 2**63:
             raise ConfigError(f"FitConfig.seed must be < 2^63, got {self.seed}")
+        if self.holdout == 1:
+            raise ConfigError("FitConfig.holdout 1 would hold out every view; use 0 (none) or >= 2")
+        if not isinstance(self.eval_train, bool):
+            raise ConfigError(f"FitConfig.eval_train must be a bool, got {self.eval_train!r}")
+        if self.max_seconds is not None and (
+                isinstance(self.max_seconds, bool) or not isinstance(self.max_seconds, (int, float))
+                or not (math.isfinite(self.max_seconds) and self.max_seconds > 0)):
+            raise ConfigError(f"FitConfig.max_seconds must be a finite number > 0 or None, got {self.max_seconds!r}")
 
     @property
     def densify_stop(self) -> int:

@@ -70,7 +70,7 @@ from lego.scene.gaussians import Gaussians, rgb_to_sh_dc
 from lego.scene.record import SceneRecord
 
 __all__ = [
-    "FitReport", "fit_gaussians", "ssim", "photometric_loss", "psnr", "evaluate_views",
+    "FitReport", "fit_gaussians", "ssim", "photometric_loss", "psnr", "evaluate_views", "split_views", "sample_views",
     "scene_extent", "auto_downscale", "downscaled_record", "initial_gaussians", "random_points",
     "raw_parameters", "activate", "make_optimizer", "new_stats", "accumulate_grad", "densify", "prune",
     "reset_opacity",
@@ -83,22 +83,29 @@ _ADAM_EPS = 1e-15  # the reference implementation's Adam epsilon
 class FitReport:
     """What `fit_gaussians` did."""
 
-    iterations: int
-    views: int
+    iterations: int  # optimisation steps run (fewer than asked when max_seconds stopped the run)
+    views: int  # training views
+    held_out: int  # views held out of training (FitConfig.holdout)
     image_size: tuple[int, int]  # (width, height) of the first training view
     init: str  # "points" | "random" | "given"
     initial_gaussians: int
     gaussians: int  # in the fitted field
-    loss: float  # Eq. 7 loss of the fitted field, mean over the training views (scene background)
-    psnr: float  # dB, mean over the training views (scene background)
-    seconds: float  # in all: initialisation, optimisation (image reads included) and the final evaluation
-    train_seconds: float  # the optimisation loop alone
+    eval_views: list[int]  # the held-out views evaluated (FitConfig.eval_views of them)
+    eval_loss: float | None  # Eq. 7 loss of the fitted field, mean over eval_views (scene background)
+    eval_psnr: float | None  # dB, mean over eval_views (scene background); None without eval_views
+    train_loss: float | None  # the same over every training view, with FitConfig.eval_train only
+    train_psnr: float | None
+    curve: list[dict]  # every eval_every iterations: iteration, train_seconds, gaussians, eval_loss, eval_psnr
+    seconds: float  # in all: initialisation, optimisation (image reads included) and evaluations
+    train_seconds: float  # the optimisation loop alone (evaluations during it excluded)
+    eval_seconds: float  # rendering the evaluated views, during the run and at the end
     backend: str  # the rasterizer backend that ran
+    stopped: str  # "iterations" (all run) | "max_seconds" (the time budget ran out first)
 
     def to_json(self) -> dict:
         out = asdict(self)
         out["image_size"] = list(self.image_size)
-        out["seconds_per_iteration"] = self.train_seconds / self.iterations
+        out["seconds_per_iteration"] = self.train_seconds / max(self.iterations, 1)
         return out
 
 
@@ -430,18 +437,46 @@ def _load_target(record: SceneRecord, v: int, device: torch.device) -> _Target:
     return _Target(rgba[..., :3], alpha, bool((alpha == 1).all()))
 
 
+def split_views(n: int, holdout: int) -> tuple[list[int], list[int]]:
+    """(training views, held-out views) of a scene of `n` views: views 0, holdout, 2 holdout, ... are
+    held out (the 3DGS evaluation convention for scenes without a test split, "llffhold" 8); holdout 0
+    holds none out."""
+    if holdout == 0:
+        return list(range(n)), []
+    train = [v for v in range(n) if v % holdout]
+    if not train:
+        raise SceneError(f"holding out every {holdout}th view leaves none of the {n} views for training; "
+                         "set holdout 0 (--holdout 0)")
+    return train, list(range(0, n, holdout))
+
+
+def sample_views(views: list[int], n: int) -> list[int]:
+    """Up to `n` of `views`, evenly spaced over them (the first and the last included)."""
+    if n <= 0 or not views:
+        return []
+    if n >= len(views):
+        return list(views)
+    return [views[i] for i in np.linspace(0, len(views) - 1, n).round().astype(int).tolist()]
+
+
 def evaluate_views(gaussians: Gaussians, record: SceneRecord, *, lambda_dssim: float = 0.2,
-                   backend: str = "auto", views: list[int] | None = None) -> tuple[float, float]:
+                   backend: str = "auto", views: list[int] | None = None,
+                   cache: dict[int, Tensor] | None = None) -> tuple[float, float]:
     """(Eq. 7 loss, PSNR in dB) of `gaussians` against the record's images, means over `views`
-    (default all), rendered over the record's background."""
+    (default all), rendered over the record's background. `cache` keeps the images read, by view."""
     views = list(range(len(record))) if views is None else views
+    if not views:
+        raise ConfigError("evaluate_views needs at least one view")
+    cache = {} if cache is None else cache
     dev = gaussians.means.device
     bg = torch.tensor(record.background, dtype=gaussians.means.dtype, device=dev)
     losses, psnrs = [], []
     with torch.no_grad():
         for v in views:
             w, h = record.cameras.size(v)
-            target = torch.from_numpy(record.image(v)).to(dev)
+            if v not in cache:
+                cache[v] = torch.from_numpy(record.image(v)).to(dev)
+            target = cache[v]
             image = rasterize(gaussians, record.cameras.viewmats[v], record.cameras.Ks[v], w, h, background=bg,
                               backend=backend).image
             losses.append(float(photometric_loss(image, target, lambda_dssim)))
@@ -458,15 +493,20 @@ def _check_record(record: SceneRecord) -> None:
 
 def fit_gaussians(record: SceneRecord, config: FitConfig | None = None, *, init: Gaussians | None = None,
                   quiet: bool = False) -> tuple[Gaussians, FitReport]:
-    """Optimise an RGB 3DGS field on the views of `record` (module docstring); returns the fitted
-    activated `Gaussians` (detached, on the CPU, SH degree ``config.sh_degree``) and a `FitReport`.
+    """Optimise an RGB 3DGS field on the training views of `record` (module docstring); returns the
+    fitted activated `Gaussians` (detached, on the CPU, SH degree ``config.sh_degree``) and a `FitReport`.
 
-    `init` starts from a given field instead of `initial_gaussians` (its SH is padded or cut to
-    ``sh_degree``). Progress is a rich bar on stderr unless `quiet`.
+    Views are split by ``config.holdout`` (`split_views`); ``config.eval_views`` of the held-out ones
+    (`sample_views`) are rendered every ``config.eval_every`` iterations and at the end; every training
+    view only with ``config.eval_train``. `init` starts from a given field instead of
+    `initial_gaussians` (its SH is padded or cut to ``sh_degree``). Progress (a rich bar, and one line
+    per evaluation during the run) goes to stderr unless `quiet`.
     """
     config = config or FitConfig()
     config.validate()
     _check_record(record)
+    train_views, held = split_views(len(record), config.holdout)
+    eval_views = sample_views(held, config.eval_views)
     t0 = time.perf_counter()
     device = torch.device(config.device)
     backend = resolve_backend(config.backend, device)
@@ -480,34 +520,73 @@ def fit_gaussians(record: SceneRecord, config: FitConfig | None = None, *, init:
     optimizer = make_optimizer(params, config, extent)
     stats = new_stats(len(start), device)
     targets: dict[int, _Target] = {}
+    eval_cache: dict[int, Tensor] = {}
     order: list[int] = []
+    curve: list[dict] = []
+    eval_seconds = 0.0
 
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
+    console = Console(stderr=True)
     progress = Progress(TextColumn("fit"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
-                        TextColumn("{task.fields[info]}"), console=Console(stderr=True), disable=quiet)
+                        TextColumn("{task.fields[info]}"), console=console, disable=quiet)
+
+    def evaluate(step: int, train_seconds: float) -> dict:
+        nonlocal eval_seconds
+        t = time.perf_counter()
+        with torch.no_grad():
+            field = activate(params)
+        loss, value = evaluate_views(field, record, lambda_dssim=config.lambda_dssim, backend=backend,
+                                     views=eval_views, cache=eval_cache)
+        eval_seconds += time.perf_counter() - t
+        return {"iteration": step, "train_seconds": round(train_seconds, 3), "gaussians": len(field),
+                "eval_loss": loss, "eval_psnr": value}
+
     t_train = time.perf_counter()
+    step, stopped = 0, "iterations"
     with progress:
         task = progress.add_task("fit", total=config.iterations, info="")
         for step in range(1, config.iterations + 1):
             if not order:
-                order = torch.randperm(len(record), generator=generator).tolist()
+                order = [train_views[i] for i in torch.randperm(len(train_views), generator=generator).tolist()]
             v = order.pop()
             if v not in targets:
                 targets[v] = _load_target(record, v, device)
             loss = _step(params, optimizer, stats, record, v, targets[v], step, extent, config, backend, generator)
             _refine(params, optimizer, stats, step, extent, config, generator)
-            if step % 10 == 0 or step == config.iterations:
+            train_seconds = time.perf_counter() - t_train - eval_seconds
+            out_of_time = config.max_seconds is not None and train_seconds >= config.max_seconds
+            if step % 10 == 0 or step == config.iterations or out_of_time:
                 progress.update(task, completed=step, info=f"loss {loss:.4f}, {len(params['means'])} Gaussians")
-    train_seconds = time.perf_counter() - t_train
+            if eval_views and config.eval_every and (step % config.eval_every == 0 or step == config.iterations
+                                                     or out_of_time):
+                curve.append(evaluate(step, train_seconds))
+                if not quiet:
+                    console.print(f"iteration {step}: held-out PSNR {curve[-1]['eval_psnr']:.2f} dB over "
+                                  f"{len(eval_views)} views, {curve[-1]['gaussians']} Gaussians, "
+                                  f"{train_seconds:.0f} s of training")
+            if out_of_time:
+                stopped = "max_seconds"
+                break
+    train_seconds = time.perf_counter() - t_train - eval_seconds
     with torch.no_grad():
         fitted = activate(params)
-    final_loss, final_psnr = evaluate_views(fitted, record, lambda_dssim=config.lambda_dssim, backend=backend)
+    eval_loss = eval_psnr = train_loss = train_psnr = None
+    if eval_views:
+        last = curve[-1] if curve and curve[-1]["iteration"] == step else evaluate(step, train_seconds)
+        eval_loss, eval_psnr = last["eval_loss"], last["eval_psnr"]
+    if config.eval_train:
+        t = time.perf_counter()
+        train_loss, train_psnr = evaluate_views(fitted, record, lambda_dssim=config.lambda_dssim, backend=backend,
+                                                views=train_views)
+        eval_seconds += time.perf_counter() - t
     report = FitReport(
-        iterations=config.iterations, views=len(record), image_size=record.cameras.size(0), init=how,
-        initial_gaussians=len(start), gaussians=len(fitted), loss=final_loss, psnr=final_psnr,
-        seconds=time.perf_counter() - t0, train_seconds=train_seconds, backend=backend,
+        iterations=step, views=len(train_views), held_out=len(held), image_size=record.cameras.size(train_views[0]),
+        init=how, initial_gaussians=len(start), gaussians=len(fitted), eval_views=eval_views, eval_loss=eval_loss,
+        eval_psnr=eval_psnr, train_loss=train_loss, train_psnr=train_psnr, curve=curve,
+        seconds=time.perf_counter() - t0, train_seconds=train_seconds, eval_seconds=eval_seconds, backend=backend,
+        stopped=stopped,
     )
     return fitted.to("cpu"), report
 

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -17,10 +19,11 @@ from typer.testing import CliRunner
 
 from _support import shared_data
 from lego.config import FitConfig
-from lego.errors import ConfigError
+from lego.errors import ConfigError, ImageError, SceneError
 from lego.fit import (
     accumulate_grad, activate, densify, evaluate_views, fit_gaussians, initial_gaussians,
-    make_optimizer, new_stats, photometric_loss, prune, psnr, raw_parameters, reset_opacity, ssim,
+    make_optimizer, new_stats, photometric_loss, prune, psnr, raw_parameters, reset_opacity, sample_views,
+    split_views, ssim,
 )
 from lego.render.rasterize import rasterize
 from lego.scene.cameras import look_at
@@ -122,6 +125,9 @@ def test_photometric_loss_on_a_hand_made_case():
     (dict(iterations=0), "iterations"), (dict(sh_degree=4), "sh_degree"), (dict(lambda_dssim=1.5), "lambda_dssim"),
     (dict(lr_means=float("nan")), "lr_means"), (dict(background="green"), "background"),
     (dict(backend="cuda"), "backend"), (dict(max_gaussians=0), "max_gaussians"), (dict(split_scale=1.0), "split_scale"),
+    (dict(holdout=1), "holdout"), (dict(holdout=-2), "holdout"), (dict(eval_views=-1), "eval_views"),
+    (dict(eval_every=-5), "eval_every"), (dict(eval_train=1), "eval_train"), (dict(max_seconds=0), "max_seconds"),
+    (dict(max_seconds=float("inf")), "max_seconds"),
 ])
 def test_config_rejects_bad_values(kw, match):
     with pytest.raises(ConfigError, match=match):
@@ -242,18 +248,65 @@ def test_reset_opacity_clamps_and_zeroes_moments():
 def test_fit_from_random_init_raises_the_training_psnr(tiny_scene):
     record = load_scene(tiny_scene)
     assert record.points is None and record.background == (1.0, 1.0, 1.0)
-    config = _tiny_config()
+    config = _tiny_config(holdout=0, eval_train=True)
     start, how = initial_gaussians(record, config, torch.Generator().manual_seed(config.seed))
     assert how == "random" and len(start) == 150
     _, psnr0 = evaluate_views(start, record, backend="torch")
     fitted, report = fit_gaussians(record, config, quiet=True)
     assert report.init == "random" and report.iterations == 120 and report.views == 8
     assert report.gaussians == len(fitted) and 0 < len(fitted) <= config.max_gaussians
-    assert report.psnr == pytest.approx(evaluate_views(fitted, record, backend="torch")[1], abs=1e-4)
+    assert report.train_psnr == pytest.approx(evaluate_views(fitted, record, backend="torch")[1], abs=1e-4)
     # measured +14 to +15 dB over seeds 0-3; with every learning rate at 1e-12 it gains 1.3 dB
-    assert report.psnr > psnr0 + 8.0, (psnr0, report.psnr)
+    assert report.train_psnr > psnr0 + 8.0, (psnr0, report.train_psnr)
+    assert report.eval_psnr is None and report.held_out == 0 and report.stopped == "iterations"
     again, report2 = fit_gaussians(record, config, quiet=True)
-    assert torch.equal(again.means, fitted.means) and report2.psnr == report.psnr  # seeded
+    assert torch.equal(again.means, fitted.means) and report2.train_psnr == report.train_psnr  # seeded
+
+
+def test_split_and_sample_views():
+    assert split_views(10, 0) == (list(range(10)), [])
+    assert split_views(10, 4) == ([1, 2, 3, 5, 6, 7, 9], [0, 4, 8])
+    assert split_views(100, 8)[1] == list(range(0, 100, 8)) and len(split_views(100, 8)[0]) == 87
+    with pytest.raises(SceneError, match="holdout 0"):
+        split_views(1, 8)
+    held = list(range(0, 100, 8))  # 13 views
+    assert sample_views(held, 4) == [0, 32, 64, 96]
+    assert sample_views(held, 1) == [0] and sample_views(held, 0) == [] and sample_views([], 3) == []
+    assert sample_views([8, 16], 5) == [8, 16]
+
+
+def test_fit_trains_on_the_held_in_views_and_evaluates_a_sample(tiny_scene, tmp_path):
+    # Training never reads a held-out view: view 0 (held out at holdout 8), made unreadable once the
+    # scene is loaded, is only read to evaluate it.
+    root = tmp_path / "broken"
+    shutil.copytree(tiny_scene, root)
+    broken = load_scene(root)
+    (root / "train" / "r_0.png").write_bytes(b"not a png")
+    _, report = fit_gaussians(broken, _tiny_config(iterations=12, eval_views=0), quiet=True)
+    assert (report.views, report.held_out, report.eval_views, report.eval_psnr) == (7, 1, [], None)
+    assert report.curve == [] and report.train_psnr is None and report.eval_seconds == 0.0
+    with pytest.raises(ImageError, match="r_0"):
+        fit_gaussians(broken, _tiny_config(iterations=2), quiet=True)
+
+    record = load_scene(tiny_scene)
+    config = _tiny_config(iterations=12, holdout=4, eval_views=1, eval_every=5)
+    fitted, report = fit_gaussians(record, config, quiet=True)
+    assert (report.views, report.held_out, report.eval_views) == (6, 2, [0])
+    assert [p["iteration"] for p in report.curve] == [5, 10, 12]
+    assert report.curve[-1]["eval_psnr"] == report.eval_psnr and report.curve[-1]["gaussians"] == len(fitted)
+    assert report.eval_psnr == pytest.approx(evaluate_views(fitted, record, backend="torch", views=[0])[1], abs=1e-4)
+    times = [p["train_seconds"] for p in report.curve]
+    assert times == sorted(times) and times[-1] <= report.train_seconds + 1e-3
+    assert report.train_psnr is None and report.eval_seconds > 0
+    again, report2 = fit_gaussians(record, replace(config, eval_every=0), quiet=True)
+    assert torch.equal(again.means, fitted.means) and report2.eval_psnr == report.eval_psnr  # evaluation changes nothing
+
+
+def test_fit_stops_when_its_time_budget_runs_out(tiny_scene):
+    record = load_scene(tiny_scene)
+    _, report = fit_gaussians(record, _tiny_config(iterations=500, max_seconds=1e-6, eval_every=100), quiet=True)
+    assert (report.iterations, report.stopped) == (1, "max_seconds")
+    assert [p["iteration"] for p in report.curve] == [1] and report.eval_psnr == report.curve[0]["eval_psnr"]
 
 
 # --- CLI ------------------------------------------------------------------------------------------------
@@ -279,9 +332,31 @@ def test_cli_fit_writes_a_ply_that_round_trips(tiny_scene, tmp_path):
     assert r.exit_code == 0, r.output
 
 
+def test_cli_fit_evaluates_a_held_out_sample_and_prints_results_on_stdout(tiny_scene, tmp_path):
+    out = tmp_path / "field.ply"
+    base = ["fit", str(tiny_scene), "--out", str(out), "--iterations", "6", "--sh-degree", "0", "--backend", "torch"]
+    r = runner.invoke(app, [*base, "--holdout", "4", "--eval-views", "2", "--eval-every", "3", "--json"])
+    assert r.exit_code == 0, r.output
+    info = json.loads(r.stdout)
+    assert (info["views"], info["held_out"], info["eval_views"]) == (6, 2, [0, 4])
+    assert [p["iteration"] for p in info["curve"]] == [3, 6] and info["eval_psnr"] == info["curve"][-1]["eval_psnr"]
+    assert info["train_psnr"] is None and info["stopped"] == "iterations" and info["seconds_per_iteration"] > 0
+    assert "held-out PSNR" in r.stderr  # the curve's progress lines
+    r = runner.invoke(app, [*base, "--overwrite", "--eval-train", "--quiet"])
+    assert r.exit_code == 0, r.output
+    assert r.stderr == "" and "held-out PSNR" in r.stdout and "views 0 (1 held out)" in r.stdout
+    assert "training-view PSNR" in r.stdout
+    r = runner.invoke(app, [*base, "--overwrite", "--eval-views", "0", "--holdout", "0", "--max-minutes", "1e-9",
+                            "--json", "--quiet"])
+    assert r.exit_code == 0, r.output
+    info = json.loads(r.stdout)
+    assert (info["views"], info["eval_psnr"], info["iterations"], info["stopped"]) == (8, None, 1, "max_seconds")
+
+
 @pytest.mark.parametrize("extra, match", [
     (["--iterations", "0"], "iterations"), (["--sh-degree", "5"], "sh_degree"), (["--backend", "vulkan"], "backend"),
-    (["--downscale", "0"], "downscale"),
+    (["--downscale", "0"], "downscale"), (["--holdout", "1"], "holdout"), (["--eval-views", "-1"], "eval_views"),
+    (["--eval-every", "-1"], "eval_every"), (["--max-minutes", "0"], "max-minutes"),
 ])
 def test_cli_fit_rejects_bad_values_and_writes_nothing(tiny_scene, tmp_path, extra, match):
     out = tmp_path / "field.ply"
