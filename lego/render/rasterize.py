@@ -190,7 +190,8 @@ def rasterize(
 def _rasterize_torch(gaussians, viewmat, K, width, height, colors, degree, bg, top_k, chunk_elements,
                      retain_means2d=False) -> RenderOutput:
     means = gaussians.means
-    proj = project_gaussians(means, gaussians.quats, gaussians.scales, viewmat, K, width, height)
+    proj = project_gaussians(means, gaussians.quats, gaussians.scales, viewmat, K, width, height,
+                             opacities=gaussians.opacities)
     if retain_means2d:
         proj.means2d.retain_grad()
     if colors is None:

@@ -7,8 +7,9 @@ does, in three vectorised stages:
    covariance ``Sigma = R_q S S^T R_q^T``, 2D covariance ``J W Sigma W^T J^T + 0.3 I`` (the low-pass
    dilation; J is the projection Jacobian with ``x/z``, ``y/z`` clamped to 1.3x the field of view as
    in the reference renderer), conic = inverse 2D covariance, radius = ``ceil(3 sqrt(lambda_max))``
-   (3-sigma extent). Gaussians with camera ``z < near`` (0.01) or a degenerate 2D covariance are
-   culled; so are those whose 3-sigma box misses the image.
+   (3-sigma extent; given the opacities, no further than where alpha falls to 1/255, as gsplat).
+   Gaussians with camera ``z < near`` (0.01) or a degenerate 2D covariance are culled; so are those
+   whose box misses the image.
 2. `bin_tiles` - every Gaussian is listed in each 16x16 tile its 3-sigma box touches; the (tile,
    depth) keys are sorted once, so each tile's list is front to back by camera z of the mean.
 3. `composite` - front-to-back alpha compositing at pixel centres (integer + 0.5):
@@ -77,7 +78,7 @@ class Projection:
     ids: Tensor  # [M] int64 index into the input Gaussians
     means2d: Tensor  # [M, 2] pixel coordinates (x right, y down)
     conics: Tensor  # [M, 3] inverse 2D covariance (a, b, c) of [[a, b], [b, c]]
-    radii: Tensor  # [M] int64 3-sigma radius in pixels
+    radii: Tensor  # [M] int64 radius in pixels (3 sigma, or where alpha falls to ALPHA_MIN given opacities)
     depths: Tensor  # [M] camera z of the mean
     tile_min: Tensor  # [M, 2] int64 first tile (x, y) touched
     tile_max: Tensor  # [M, 2] int64 one past the last tile (x, y) touched
@@ -115,8 +116,16 @@ def project_gaussians(
     height: int,
     near: float = NEAR_PLANE,
     eps2d: float = EPS_2D,
+    opacities: Tensor | None = None,  # [N]: bound the extent by where alpha reaches ALPHA_MIN
 ) -> Projection:
-    """EWA projection of 3D Gaussians to 2D (Zwicker et al. 2002; 3DGS Eq. 5), with culling."""
+    """EWA projection of 3D Gaussians to 2D (Zwicker et al. 2002; 3DGS Eq. 5), with culling.
+
+    With `opacities` the radius is ``ceil(min(3, sqrt(2 ln(o / ALPHA_MIN))) sqrt(lambda_max))`` and
+    Gaussians with ``o < ALPHA_MIN`` are culled (gsplat's opacity-aware extent): beyond that radius
+    ``alpha = o exp(-0.5 d^T conic d) <= o exp(-0.5 |d|^2 / lambda_max) <= ALPHA_MIN``, so the
+    (Gaussian, tile) pairs it drops are ones the compositor cuts anyway and the render and its
+    gradients are unchanged, with fewer pairs to evaluate.
+    """
     R, T = viewmat[:3, :3], viewmat[:3, 3]
     cam = means @ R.T + T  # [N, 3]
     keep = torch.nonzero(cam[:, 2] >= near).squeeze(1)
@@ -144,7 +153,11 @@ def project_gaussians(
     with torch.no_grad():
         mid = 0.5 * (a + c)
         lam = mid + torch.sqrt(torch.clamp(mid * mid - det, min=0.1))
-        radii = torch.ceil(3.0 * torch.sqrt(lam)).long()
+        extent = torch.full_like(lam, 3.0)
+        if opacities is not None:
+            o = opacities.detach()[keep].to(lam.dtype)
+            extent = torch.sqrt(2.0 * torch.log((o / ALPHA_MIN).clamp_min(1.0))).clamp_max(3.0)
+        radii = torch.ceil(extent * torch.sqrt(lam)).long()
         lo = torch.floor((means2d - radii[:, None]) / TILE_SIZE).long()
         hi = torch.ceil((means2d + radii[:, None]) / TILE_SIZE).long()
         grid = torch.tensor([(width + TILE_SIZE - 1) // TILE_SIZE, (height + TILE_SIZE - 1) // TILE_SIZE],
@@ -152,6 +165,8 @@ def project_gaussians(
         lo = torch.minimum(lo.clamp_min(0), grid)
         hi = torch.minimum(hi.clamp_min(0), grid)
         ok = (det > 0) & ((hi - lo) > 0).all(-1)
+        if opacities is not None:
+            ok &= o >= ALPHA_MIN
         sel = torch.nonzero(ok).squeeze(1)
 
     det = det[sel]

@@ -276,3 +276,33 @@ def test_empty_view_renders_background():
     out = rasterize(g, vm, K, 20, 10, background=torch.tensor([0.1, 0.2, 0.3]), top_k=2)
     assert torch.allclose(out.image, torch.tensor([0.1, 0.2, 0.3]).expand(10, 20, 3))
     assert (out.ids == -1).all() and out.alpha.abs().max() == 0
+
+
+def test_opacity_bounded_extent_drops_pairs_and_changes_nothing():
+    """Given the opacities, the projection's radius stops where alpha falls to 1/255 and Gaussians below
+    1/255 go: fewer (Gaussian, tile) pairs, the same image, alpha, depth, top-K and gradients."""
+    g = _random_scene()
+    gen = torch.Generator().manual_seed(5)
+    opac = torch.cat([torch.tensor([0.002, 0.003], dtype=torch.float64),
+                      0.004 + 0.3 * torch.rand(len(g) - 2, generator=gen, dtype=torch.float64)])
+    W, H = 45, 37
+    K = torch.tensor([[40.0, 0, 20.0], [0, 42.0, 19.0], [0, 0, 1]], dtype=torch.float64)
+    vm = torch.eye(4, dtype=torch.float64)
+    colors = torch.randn(len(g), 4, dtype=torch.float64)
+
+    def render(tight: bool):
+        means, o, c = (t.clone().requires_grad_(True) for t in (g.means, opac, colors))
+        proj = tr.project_gaussians(means, g.quats, g.scales, vm, K, W, H, opacities=o if tight else None)
+        binning = tr.bin_tiles(proj, W, H)
+        comp = tr.composite(proj, binning, o[proj.ids], c[proj.ids], W, H, top_k=4, chunk_elements=2048, segment=3)
+        (comp.color.sum() + comp.weight.sum() + comp.depth_sum.sum()).backward()
+        top = torch.where(comp.top_ids >= 0, proj.ids[comp.top_ids.clamp_min(0)], -1)
+        return len(binning.gauss), comp, top, (means.grad, o.grad, c.grad), proj
+
+    pairs, comp, top, grads, proj = render(False)
+    pairs_t, comp_t, top_t, grads_t, proj_t = render(True)
+    assert pairs_t < 0.9 * pairs and not {0, 1} & set(proj_t.ids.tolist()) and {0, 1} <= set(proj.ids.tolist())
+    for a, b in ((comp.color, comp_t.color), (comp.weight, comp_t.weight), (comp.depth_sum, comp_t.depth_sum),
+                 (comp.top_weights, comp_t.top_weights), *zip(grads, grads_t)):
+        assert torch.allclose(a, b, atol=1e-12)
+    assert torch.equal(top, top_t)
