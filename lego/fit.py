@@ -32,6 +32,12 @@ Sec. 5 and 6 (the equations cited beside each piece):
   synthetic-scene protocol); ``"random"`` always draws a random colour (transparent target pixels
   are composited over the same colour, so the field learns the images' alpha); ``"scene"`` always
   uses the record's background. Reported loss and PSNR use the record's background.
+- Evaluation (not in the paper's training loop): views 0, ``holdout``, 2 ``holdout``, ... (every 8th
+  by default, the 3DGS convention for scenes without a test split) are held out of training;
+  ``eval_views`` of them, evenly spaced, are rendered every ``eval_every`` iterations (the PSNR curve)
+  and at the end, and every training view only with ``eval_train``. ``max_seconds`` stops the
+  optimisation early (the learning-rate and densification schedule stays that of ``iterations``).
+  The images of the training and evaluated views are read once and kept as tensors.
 - Initialisation (Sec. 5.1): the record's COLMAP (or point-cloud PLY) ``points`` when present,
   coloured by them; otherwise ``init_points`` uniformly random points, grey, drawn in the box of
   the camera centres padded by the scene extent on every side and kept only where at least
@@ -39,8 +45,8 @@ Sec. 5 and 6 (the equations cited beside each piece):
   generic form of the paper's random cube around a synthetic object. Scales start isotropic at the
   root mean square distance to the 3 nearest neighbours, opacities at 0.1, quaternions at identity.
 
-Deviations from the paper's defaults, all for a CPU budget (the rasterizer's torch backend takes
-about 1 s per 200x200 step at 20k Gaussians on 2 cores): ``iterations`` 3000 instead of 30,000
+Deviations from the paper's defaults, all for a CPU budget (`bench/bench_fit.py` measures the
+torch backend's seconds per iteration and the held-out PSNR curve): ``iterations`` 3000 instead of 30,000
 (``densify_until`` defaults to half the run, as the paper's 15,000 of 30,000, and the position
 learning rate decays over the run); ``max_gaussians`` 50,000 caps densification (the highest
 gradients win when the cap binds; the paper has no cap); ``init_points`` 10,000 random points

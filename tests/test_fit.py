@@ -390,9 +390,9 @@ def test_fit_on_the_lego_renders_lowers_the_loss():
     full = downscaled_record(load_scene(shared_data("lego")), 16)  # 50x50 px
     views = list(range(0, len(full), 10))
     record = replace(full, cameras=full.cameras.subset(views), image_paths=[full.image_paths[v] for v in views])
-    config = FitConfig(iterations=30, init_points=2000, device="cpu", backend="torch")
+    config = FitConfig(iterations=30, init_points=2000, device="cpu", backend="torch", holdout=0, eval_train=True)
     start, _ = initial_gaussians(record, config, torch.Generator().manual_seed(0))
     loss0, _ = evaluate_views(start, record, backend="torch")
     fitted, report = fit_gaussians(record, config, quiet=True)
     assert report.init == "random" and report.image_size == (50, 50) and report.views == 10
-    assert report.loss < 0.85 * loss0, (loss0, report.loss)  # measured 0.45 -> 0.32
+    assert report.train_loss < 0.85 * loss0, (loss0, report.train_loss)  # measured 0.45 -> 0.32
