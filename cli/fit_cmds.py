@@ -42,7 +42,7 @@ def fit(
     eval_train: Annotated[bool, typer.Option(
         "--eval-train", help="Also render every training view at the end (training loss and PSNR).")] = False,
     max_minutes: Annotated[Optional[float], typer.Option(
-        "--max-minutes", help="Stop the optimisation after this many minutes of it (the schedule stays --iterations').")] = None,
+        "--max-minutes", help="Stop the optimisation after this many minutes of it (the schedule stays that of --iterations).")] = None,
     seed: Annotated[int, typer.Option("--seed", help="Random seed (initialisation, views, backgrounds).")] = 0,
     backend: Annotated[str, typer.Option("--backend", help="Rasterizer: auto | torch | gsplat (gsplat needs CUDA).")] = "auto",
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace --out if it exists.")] = False,
