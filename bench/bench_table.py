@@ -4,8 +4,10 @@ run and scene family, each the mean over the scenes that finished.
     python bench/bench_table.py "dev, defaults, realistic=OUT1" "dev, paper, realistic=OUT2" ...
 
 Each OUT is the ``--out`` folder of a ``bench/bench_scenes.py`` run; its ``results/*.json`` are read
-(the rows `bench_scenes.row` wrote). A row names how many scenes it averages; the time is the mean
-wall time of one scene (``lego synth`` + ``lego demo`` + ``lego eval scene``).
+(the rows `bench_scenes.row` wrote). A row names the scenes it averages, and those that were tried
+(their folder exists) but left no result: a build that failed (bench_scenes prints why) or one still
+running. The time is the mean wall time of one scene (``lego synth`` + ``lego demo`` + ``lego eval
+scene``).
 """
 
 from __future__ import annotations
@@ -29,27 +31,33 @@ COLUMNS = (  # header, row key, format
 )
 
 
-def load(out: Path) -> list[dict]:
+def load(out: Path) -> tuple[list[dict], list[str]]:
+    """The rows of `out`'s results, and the scenes tried there without a result (``tabletop 0``)."""
     rows = []
     for path in sorted((out / "results").glob("*.json")):
         try:
             rows.append(json.loads(path.read_text())["row"])
         except (OSError, ValueError, KeyError) as exc:
             sys.exit(f"bench_table: cannot read {path}: {exc}")
-    return rows
+    done = {r["scene"] for r in rows}
+    tried = [d.name.replace("_", " ") for d in sorted(out.iterdir()) if d.is_dir() and (d / "scene").is_dir()]
+    return rows, [t for t in tried if t not in done]
 
 
-def table(runs: list[tuple[str, list[dict]]]) -> str:
+def table(runs: list[tuple[str, tuple[list[dict], list[str]]]]) -> str:
     cells = lambda values: "| " + " | ".join(values) + " |"  # noqa: E731
     head = ["run", "scenes", *(h for h, _, _ in COLUMNS), "FP / negatives", "min / scene"]
     lines = [cells(head), cells(["---"] * len(head))]
-    for label, rows in runs:
+    for label, (rows, missing) in runs:
         for family in ("tabletop", "room"):
             mine = [r for r in rows if r["scene"].startswith(family)]
             if not mine:
                 continue
             mean = lambda key: sum(r[key] for r in mine) / len(mine)  # noqa: E731
             seeds = ", ".join(r["scene"].split()[-1] for r in mine)
+            absent = [m.split()[-1] for m in missing if m.startswith(family)]
+            if absent:
+                seeds += f" (no result: {', '.join(absent)})"
             fp = f"{sum(r['false_positives'] for r in mine)} / {sum(r['negatives'] for r in mine)}"
             lines.append(cells([label, f"{family} {seeds}", *(format(mean(k), f) for _, k, f in COLUMNS), fp,
                                 f"{mean('seconds') / 60:.1f}"]))
