@@ -62,12 +62,12 @@ def _lego() -> str:
 def commands(preset: str, seed: int, d: Path, options: dict) -> list[list[str]]:
     """The three commands of one scene (synth, demo, eval), with the options passed through."""
     lego = _lego()
-    synth = [lego, "synth", "--preset", preset, "--seed", str(seed), "--out", str(d / "scene"), "--overwrite", "--quiet"]
-    for flag in ("sam_profile", "encoder_profile"):
-        if options[flag] is not None:
-            synth += [f"--{flag.replace('_', '-')}", options[flag]]
+    profiles = [arg for flag in ("sam_profile", "encoder_profile") if options[flag] is not None
+                for arg in (f"--{flag.replace('_', '-')}", options[flag])]
+    synth = [lego, "synth", "--preset", preset, "--seed", str(seed), "--out", str(d / "scene"), "--overwrite", "--quiet",
+             *profiles]
     demo = [lego, "demo", "--seed", str(seed), "--train-seed", str(options["train_seed"]), "--preset", preset,
-            "--out", str(d), "--quiet"]
+            "--out", str(d), "--quiet", *profiles]  # the same profiles, so the demo reuses that scene
     if options["iterations"] is not None:
         demo += ["--iterations", str(options["iterations"])]
     if options["paper"]:

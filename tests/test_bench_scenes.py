@@ -33,6 +33,7 @@ def test_options_reach_the_commands_that_take_them(tmp_path):
     assert demo[1:2] == ["demo"] and "--paper" in demo and demo[demo.index("--iterations") + 1] == "300"
     assert [demo[i + 1] for i, a in enumerate(demo) if a == "--set"] == ["features.lr=0.01", "query.beam=16"]
     assert "--overwrite" not in demo  # it reuses the scene lego synth wrote with the profiles
+    assert demo[demo.index("--sam-profile") + 1] == "harsh" and demo[demo.index("--encoder-profile") + 1] == "mild"
     assert evaluate[1:3] == ["eval", "scene"] and "--paper" in evaluate
     assert [evaluate[i + 1] for i, a in enumerate(evaluate) if a == "--set"] == ["query.beam=16"]
     plain = bench.commands("tiny", 0, tmp_path / "tiny_0", OPTIONS)
