@@ -12,6 +12,7 @@ import re
 import zlib
 
 import numpy as np
+import pytest
 
 from lego_graph.encoders import register_text_encoder, unregister_text_encoder
 from lego_graph.model import Edge, Node, SceneGraph
@@ -54,6 +55,14 @@ def register_words() -> None:
 
 def unregister_words() -> None:
     unregister_text_encoder(MODEL)
+
+
+@pytest.fixture(autouse=True)
+def words():
+    """The word encoder registered for each test of a module that imports this fixture."""
+    register_words()
+    yield
+    unregister_words()
 
 
 def mix(*parts: tuple[float, str]) -> np.ndarray:

@@ -14,20 +14,13 @@ from pathlib import Path
 
 import pytest
 from graph_helpers import table_graph
-from query_world import kitchen, register_words, unregister_words
+from query_world import kitchen, words  # noqa: F401 (words: an autouse fixture)
 from typer.testing import CliRunner
 
 from lego_cli.lego_query import app
 from lego_graph import store
 from lego_graph.errors import NotADatabase
 from lego_graph.export import to_json
-
-
-@pytest.fixture(autouse=True)
-def words():
-    register_words()
-    yield
-    unregister_words()
 
 
 def run(*args):

@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 from graph_helpers import table_graph
 from input_files import ngp_scene, write_masks
-from query_world import kitchen, register_words, unregister_words
+from query_world import kitchen, words  # noqa: F401 (words: an autouse fixture)
 from typer.testing import CliRunner
 
 from lego.masks.maskset import MaskSet
@@ -28,13 +28,6 @@ from lego_cli.lego import app as lego_app
 from lego_cli.lego_query import app as query_app
 from lego_graph import store
 from lego_graph.export import to_json
-
-
-@pytest.fixture(autouse=True)
-def words():
-    register_words()
-    yield
-    unregister_words()
 
 
 def run(app, *args):

@@ -6,19 +6,12 @@ from __future__ import annotations
 import json
 
 import pytest
-from query_world import kitchen, register_words, unregister_words
+from query_world import kitchen, unregister_words, words  # noqa: F401 (words: an autouse fixture)
 from typer.testing import CliRunner
 
 from lego_cli.lego_query import app
 
 TEXT = "Find the handle of the pitcher beside the rolling pin"
-
-
-@pytest.fixture(autouse=True)
-def words():
-    register_words()
-    yield
-    unregister_words()
 
 
 @pytest.fixture

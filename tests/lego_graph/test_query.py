@@ -7,7 +7,7 @@ import json
 
 import numpy as np
 import pytest
-from query_world import DIM, MODEL, WordEncoder, kitchen, register_words, unit_with_cos, unregister_words
+from query_world import DIM, MODEL, WordEncoder, kitchen, unit_with_cos, unregister_words, words  # noqa: F401 (words: an autouse fixture)
 
 from lego_graph.errors import DimensionMismatch, EncoderUnavailable, ParseError, QueryError
 from lego_graph.index import IndexParams, NodeIndex
@@ -34,13 +34,6 @@ def graph(spec, adj=(), model="m"):
     """spec: (id, level, parent, vector) rows."""
     nodes = [Node(id=i, level=l, parent=p, label=f"n{i}", embeddings={model: v}) for i, l, p, v in spec]
     return SceneGraph(nodes, [Edge(a, b, "adj") for a, b in adj])
-
-
-@pytest.fixture(autouse=True)
-def words():
-    register_words()
-    yield
-    unregister_words()
 
 
 # -- flat (Supp B) -----------------------------------------------------------------------------------

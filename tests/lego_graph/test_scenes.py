@@ -7,20 +7,13 @@ import json
 
 import numpy as np
 import pytest
-from query_world import MODEL, WordEncoder, garage, kitchen, register_words, unregister_words
+from query_world import MODEL, WordEncoder, garage, kitchen, words  # noqa: F401 (words: an autouse fixture)
 from typer.testing import CliRunner
 
 from lego_cli.lego_query import app
 from lego_graph import store
 from lego_graph.errors import QueryError, RefNotFound
 from lego_graph.scenes import query_scenes, scene_summaries
-
-
-@pytest.fixture(autouse=True)
-def words():
-    register_words()
-    yield
-    unregister_words()
 
 
 @pytest.fixture

@@ -7,20 +7,13 @@ import json
 
 import numpy as np
 import pytest
-from query_world import MODEL, kitchen, register_words, unregister_words
+from query_world import MODEL, kitchen, unregister_words, words  # noqa: F401 (words: an autouse fixture)
 
 from lego_graph.errors import NodeNotFound, QueryError
 from lego_graph.export import to_json
 from lego_graph.labels import DEFAULT_VOCABULARY, zero_shot_labels
 from lego_graph.model import Edge, Node, SceneGraph
 from lego_graph.summary import COLUMNS, dumps, estimate_tokens, summary
-
-
-@pytest.fixture(autouse=True)
-def words():
-    register_words()
-    yield
-    unregister_words()
 
 
 def boxes() -> SceneGraph:
